@@ -1,0 +1,36 @@
+"""Textbook control operations, named as a control engineer would guess: LQR, c2d, observer gain."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+
+from sr_mav.errors import ConfigError
+
+
+def lqr_gain(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Continuous-time LQR: ``K = R^-1 B' X`` with X the stabilizing solution of ``A'X + XA - XBR^-1B'X + Q = 0``."""
+    try:
+        x = scipy.linalg.solve_continuous_are(a, b, q, r)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ConfigError(f"LQR design failed (is the model stabilizable and Q >= 0, R > 0?): {exc}") from None
+    return np.linalg.solve(r, b.T @ x)
+
+
+def discretize(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretization ``(Ad, Bd)`` of ``x_dot = A x + B u`` at period ``dt_s``."""
+    ad, bd, *_ = scipy.signal.cont2discrete((a, b, np.eye(a.shape[0]), np.zeros_like(b)), dt_s, method="zoh")
+    return ad, bd
+
+
+def kalman_observer_gain(ad: np.ndarray, c: np.ndarray, process_cov: np.ndarray, meas_cov: np.ndarray) -> np.ndarray:
+    """Steady-state Kalman gain L of the predictor observer ``x+ = Ad x + Bd u + L (y - C x)``.
+
+    ``L = Ad S C' (C S C' + V)^-1`` with S from the discrete Riccati equation; ``Ad - L C`` is Schur stable.
+    """
+    try:
+        s = scipy.linalg.solve_discrete_are(ad.T, c.T, process_cov, meas_cov)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ConfigError(f"observer design failed (is (A, C) detectable?): {exc}") from None
+    return ad @ s @ c.T @ np.linalg.inv(c @ s @ c.T + meas_cov)

@@ -1,0 +1,84 @@
+"""The flight controller's software: observer, LQR and the software image, one control tick at a time.
+
+Pure logic: measurements in, wrench out. The FC process wraps it with MAVLink; the in-process mission
+and the gym env call it directly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sr_mav.design import Design
+from sr_mav.image import ImageStore, SoftwareImage
+
+
+class FlightSoftware:
+    """Discrete observer (eq. ``observer``) and state feedback (eq. ``control_est``) with SR support.
+
+    Each tick: ``u = u_hover - K (x_hat - x_sp)``, then the predictor observer
+    ``x_hat+ = Ad x_hat + Bd (u - u_hover) + L (y - C x_hat)``. During a rollback the software is not
+    running: ``u`` stays at its last value and the estimate is frozen; when T_RB has elapsed the clean
+    image is restored.
+
+    :param design: the configuration's matrices
+    :param initial_estimate: x_hat at power-up (12, NED)
+    """
+
+    def __init__(self, design: Design, initial_estimate: np.ndarray):
+        self.design = design
+        self._k = design.k
+        self._ad = design.ad
+        self._bd = design.bd
+        self._l = design.l
+        self._c_idx = np.nonzero(design.c)[1]
+        self._u_hover = design.u_hover
+        self.estimate = np.array(initial_estimate, dtype=float)
+        self.setpoint = self.estimate.copy()
+        self.setpoint[3:] = 0.0
+        self.last_input = self._u_hover.copy()
+        self.store = ImageStore()
+        self.rollback_ticks_left = 0
+        self.checkpoints = 0
+        self.rollbacks = 0
+
+    @property
+    def in_rollback(self) -> bool:
+        return self.rollback_ticks_left > 0
+
+    def image(self) -> SoftwareImage:
+        return SoftwareImage(self.estimate, self.setpoint, self.last_input)
+
+    def set_setpoint(self, setpoint: np.ndarray) -> None:
+        self.setpoint = np.array(setpoint, dtype=float)
+
+    def checkpoint(self) -> None:
+        """CP: save the clean image (estimate, setpoint, controller memory) to protected memory."""
+        self.store.save(self.image())
+        self.checkpoints += 1
+
+    def begin_rollback(self) -> None:
+        """RB: stop the software for T_RB; the input is held at its last value meanwhile."""
+        self.rollback_ticks_left = self.design.ticks.n_rb
+        self.rollbacks += 1
+
+    def restore(self) -> None:
+        image = self.store.load()
+        self.estimate, self.setpoint, self.last_input = image.estimate, image.setpoint, image.last_input
+
+    def control(self) -> np.ndarray:
+        """The wrench for the coming tick from the current estimate."""
+        return self._u_hover - self._k @ (self.estimate - self.setpoint)
+
+    def tick(self, measurement: np.ndarray) -> np.ndarray:
+        """One control period: returns the wrench to apply until the next tick."""
+        if self.rollback_ticks_left > 0:
+            self.rollback_ticks_left -= 1
+            u = self.last_input
+            if self.rollback_ticks_left == 0:
+                self.restore()
+            return u
+        u = self.control()
+        innovation = measurement - self.estimate[self._c_idx]
+        self.estimate = self._ad @ self.estimate + self._bd @ (u - self._u_hover) + self._l @ innovation
+        self.last_input = u
+        return u

@@ -1,0 +1,46 @@
+"""The physical vehicle: nonlinear dynamics plus rotor saturation, advanced in plant steps."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sr_mav.airframe import Airframe
+from sr_mav.dynamics import N_STATES, _rk4_inplace
+
+
+class QuadrotorPlant:
+    """Ground truth of one quadrotor.
+
+    The commanded wrench goes through the rotor mixer; each rotor's thrust is clipped to
+    ``[0, rotor_max_thrust_n]`` and the wrench the rotors really produce drives the RK4 integration.
+    Rotor spin-up lag (jMAVSim: 5 ms) is not modelled: it is a quarter of one control period.
+
+    :param airframe: mass properties and rotor layout
+    :param dt_plant_s: RK4 step
+    :param state: initial 12-state (NED), hovering at the origin if omitted
+    """
+
+    def __init__(self, airframe: Airframe, dt_plant_s: float, state: np.ndarray | None = None):
+        self.airframe = airframe
+        self.dt_plant_s = float(dt_plant_s)
+        self.params = airframe.params_vector()
+        self._mixer = airframe.mixer()
+        self._mixer_inv = np.linalg.inv(self._mixer)
+        self._f_max = airframe.rotor_max_thrust_n
+        self.state = np.zeros(N_STATES) if state is None else np.array(state, dtype=float)
+        self.time_s = 0.0
+
+    def rotor_thrusts(self, u: np.ndarray) -> np.ndarray:
+        """Rotor thrusts the wrench ``u`` asks for, before saturation."""
+        return self._mixer_inv @ u
+
+    def saturate(self, u: np.ndarray) -> np.ndarray:
+        """The wrench the rotors can really deliver for the command ``u``."""
+        return self._mixer @ np.clip(self._mixer_inv @ u, 0.0, self._f_max)
+
+    def advance(self, u_cmd: np.ndarray, n_steps: int) -> np.ndarray:
+        """Hold ``u_cmd`` for ``n_steps`` plant steps; returns the wrench that was applied."""
+        u = self.saturate(np.asarray(u_cmd, dtype=float))
+        _rk4_inplace(self.state, u, self.params, self.dt_plant_s, int(n_steps))
+        self.time_s += n_steps * self.dt_plant_s
+        return u
