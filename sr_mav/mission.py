@@ -114,6 +114,8 @@ class MissionRunner:
             sc_ok = float(err @ p @ err) <= sr.rho_s
             at_goal = bool(np.array_equal(setpoint, goal))
             action = machine.update(tick, sc_ok, at_goal)
+            if trace is not None and action is not None:
+                trace.events.append((tick, action.value))
             if action is SRAction.FINISH:
                 reached = True
                 break
@@ -126,10 +128,9 @@ class MissionRunner:
                 e = plant.state - setpoint
                 b_points.append(float(e @ p @ e))
                 mc_max.append(b_points[-1])
+                max_pnorm = max(max_pnorm, b_points[-1])
             elif action is SRAction.ROLLBACK:
                 fsw.begin_rollback()
-            if trace is not None and action is not None:
-                trace.events.append((tick, action.value))
             if tick == max_ticks:
                 break
             u = fsw.tick(sensors.measure(plant.state))

@@ -1,0 +1,26 @@
+# Two entry points for a fresh machine: `make run` (the main job) and `make test`.
+# Both create .venv on first use; torch is pinned to the CPU build that lies on this machine's disk.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: run test bench clean
+
+$(STAMP): pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "torch==2.13.0"
+	$(PY) -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(VENV)/bin/sr-mav mission --governor baseline --seed 0
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+bench: $(STAMP)
+	$(PY) bench/bench_sr_cycle.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,62 @@
+import pytest
+
+from sr_mav.config import SRMavConfig
+from sr_mav.design import min_mission_time_s
+from sr_mav.errors import UsageError
+from sr_mav.mission import run_mission
+
+SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module")
+def missions():
+    return {(g, s): run_mission(g, s)[0] for g in ("conservative", "baseline", "analytic") for s in SEEDS}
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_baseline_mission_is_safe_and_reaches_the_goal(missions, seed):
+    s = missions[("baseline", seed)]
+    assert s.reached_goal and not s.terminated
+    assert not s.left_safe_set and s.max_pnorm < 1.0
+    assert s.safety_violations == 0 and s.max_pnorm_mc <= 0.01
+    assert s.final_error_m < 0.15
+    assert s.max_pnorm >= s.max_pnorm_mc >= s.b_point_max >= s.b_point_mean > 0
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_cycle_counts_follow_the_alpha_ordering(missions, seed):
+    c, b, a = (missions[(g, seed)].cycles for g in ("conservative", "baseline", "analytic"))
+    assert c >= b >= a
+
+
+def test_no_mission_beats_the_bound(missions, design):
+    bound = min_mission_time_s(design)
+    for s in missions.values():
+        assert s.reached_goal
+        assert s.mission_time_s >= bound
+        assert s.cycles >= 27
+
+
+def test_analytic_governor_with_its_margin_stays_below_rho_m(missions):
+    for seed in SEEDS:
+        assert missions[("analytic", seed)].safety_violations == 0
+
+
+def test_same_seed_same_result():
+    a, _ = run_mission("baseline", 5)
+    b, _ = run_mission("baseline", 5)
+    c, _ = run_mission("baseline", 6)
+    da, db = a.to_dict(), b.to_dict()
+    da.pop("wall_s"), db.pop("wall_s")
+    assert da == db
+    assert c.max_pnorm != a.max_pnorm
+
+
+def test_noise_free_mission_is_deterministic_and_safe():
+    s, _ = run_mission("baseline", 0, SRMavConfig().replace(noise={"sigma": 0.0}))
+    assert s.reached_goal and s.safety_violations == 0
+
+
+def test_bad_seed_is_a_usage_error():
+    with pytest.raises(UsageError):
+        run_mission("baseline", -3)
