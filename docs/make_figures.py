@@ -90,7 +90,8 @@ def main() -> Path:
         print(f"{name}: largest distance from the start-goal line {1000 * line_distance(pos).max():.1f} mm")
     ax3.set_xlabel("x north (m)")
     ax3.set_ylabel("y east (m)")
-    ax3.set_zlabel("altitude (m)")
+    ax3.set_zlabel("altitude (m)", labelpad=2)
+    ax3.set_box_aspect(None, zoom=0.9)
     ax3.set_title(f"(1,1,1) -> (5,5,5), seed {SEED}, noise {config.noise.sigma:g} m", fontsize=10)
     ax3.legend(fontsize=7, loc="upper left", framealpha=0.9)
     ax3.view_init(elev=20, azim=-60)
@@ -113,7 +114,7 @@ def main() -> Path:
     ax.legend(fontsize=7, loc="upper center", ncol=3, framealpha=0.9)
     ax.grid(alpha=0.3)
 
-    fig.tight_layout()
+    fig.tight_layout(w_pad=4.0)
     OUT.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(OUT, dpi=100)
     plt.close(fig)

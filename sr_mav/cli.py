@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from typing import Sequence
 
@@ -114,6 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="MAVLink SITL bridge for quadrotor navigation under software rejuvenation (SR).",
         epilog="Run 'sr-mav COMMAND --help' for the options of a command.",
     )
+    from sr_mav import __version__
+
+    parser.add_argument("--version", action="version", version=f"sr-mav {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
@@ -151,6 +155,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("sr-mav: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `sr-mav design | head`: the reader left, nothing to report
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

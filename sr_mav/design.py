@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
@@ -63,7 +63,6 @@ class Design:
     plant_steps_per_tick: int
     start_ned: np.ndarray
     goal_ned: np.ndarray
-    extras: dict = field(default_factory=dict)
 
     @property
     def start_state(self) -> np.ndarray:
@@ -97,6 +96,18 @@ def _build_design_cached(config: SRMavConfig) -> Design:
     airframe = load_airframe(config.airframe)
     ctl, sr = config.control, config.sr
     _check_timing(config)
+    # cheap checks first, so a bad config fails before the semidefinite programs run
+    start = paper_to_ned(config.mission.start)
+    goal = paper_to_ned(config.mission.goal)
+    if np.allclose(start, goal):
+        raise ConfigError("mission.start and mission.goal are the same point")
+    ticks = SRTicks(
+        dt_control_s=ctl.dt_control_s,
+        n_mc=_ticks(sr.t_mc_s, ctl.dt_control_s, "sr.t_mc_s"),
+        n_rb=_ticks(sr.t_rb_s, ctl.dt_control_s, "sr.t_rb_s"),
+        n_est=_ticks(sr.t_est_s, ctl.dt_control_s, "sr.t_est_s"),
+    )
+    plant_steps = _ticks(ctl.dt_control_s, ctl.dt_plant_s, "control.dt_control_s / dt_plant_s")
     params = airframe.params_vector()
     a, b = linearize_hover(params)
     c = output_matrix(config.noise)
@@ -123,15 +134,7 @@ def _build_design_cached(config: SRMavConfig) -> Design:
     else:
         p = p_box
     u_min, u_max = airframe.wrench_limits()
-    start = paper_to_ned(config.mission.start)
-    goal = paper_to_ned(config.mission.goal)
-    ticks = SRTicks(
-        dt_control_s=ctl.dt_control_s,
-        n_mc=_ticks(sr.t_mc_s, ctl.dt_control_s, "sr.t_mc_s"),
-        n_rb=_ticks(sr.t_rb_s, ctl.dt_control_s, "sr.t_rb_s"),
-        n_est=_ticks(sr.t_est_s, ctl.dt_control_s, "sr.t_est_s"),
-    )
-    design = Design(
+    return Design(
         config=config,
         airframe=airframe,
         a=a,
@@ -149,13 +152,10 @@ def _build_design_cached(config: SRMavConfig) -> Design:
         u_min=u_min,
         u_max=u_max,
         ticks=ticks,
-        plant_steps_per_tick=_ticks(ctl.dt_control_s, ctl.dt_plant_s, "control.dt_control_s / dt_plant_s"),
+        plant_steps_per_tick=plant_steps,
         start_ned=start,
         goal_ned=goal,
     )
-    if np.allclose(start, goal):
-        raise ConfigError("mission.start and mission.goal are the same point")
-    return design
 
 
 def observer_covariances(config: SRMavConfig) -> tuple[np.ndarray, np.ndarray]:
