@@ -233,28 +233,33 @@ def min_mission_time_s(design: Design) -> float:
     return (t.n_est + min_mission_cycles(design) * t.n_cycle_min) * t.dt_control_s
 
 
-def open_loop_attack_inputs(design: Design) -> np.ndarray:
-    """Vertices of the admissible input deviations ``w = M f - u_hover``, f in [0, f_max]^4 (16 rows)."""
+def attack_input_vertices(design: Design, authority: float | None = None) -> np.ndarray:
+    """Vertices of the attacker's input deviations ``w = u - u_hover`` (16 rows of 4).
+
+    ``authority=None``: anything the rotors can make, f in [0, f_max]^4. A number a in (0, 1]: each rotor
+    within ``a`` times its headroom of hover (the attacker model T_MC is certified against).
+    """
     af = design.airframe
-    corners = np.array(np.meshgrid(*[[0.0, af.rotor_max_thrust_n]] * 4, indexing="ij")).reshape(4, -1).T
+    if authority is None:
+        lo, hi = np.zeros(4), np.full(4, af.rotor_max_thrust_n)
+    else:
+        if not 0 < authority <= 1:
+            raise ConfigError(f"attack authority must be in (0, 1], got {authority}")
+        f_hover = af.hover_rotor_thrusts()
+        h = np.minimum(f_hover, af.rotor_max_thrust_n - f_hover) * authority
+        lo, hi = f_hover - h, f_hover + h
+    corners = np.array(np.meshgrid(*[[lo[i], hi[i]] for i in range(4)], indexing="ij")).reshape(4, -1).T
     return corners @ af.mixer().T - design.u_hover
 
 
-def reach_bound_curve(design: Design, horizon_s: float = 1.0, rho0: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Upper bound on ``||e(t)||_P`` from ``E(rho0)`` under the worst admissible input (linear model).
-
-    With the software compromised the input is anything the rotors can make: ``e(t) = Phi(t) e0 +
-    int_0^t Phi(s) B w(t - s) ds``, ``Phi = exp(A t)`` open loop. Hence ``||e(t)||_P <= sqrt(rho0)
-    ||Phi(t)||_P + int_0^t max_w ||Phi(s) B w||_P ds``, the max over the 16 vertices of the input set
-    (a convex function of w peaks at a vertex). Returns times and the bound on the ``dt_plant`` grid.
-    """
-    rho0 = design.config.sr.rho_m if rho0 is None else rho0
+def _reach_components(design: Design, horizon_s: float, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Times, ``||Phi(t)||_P`` and ``int_0^t max_w ||Phi(s) B w||_P ds`` on the ``dt_plant`` grid."""
     dt = design.config.control.dt_plant_s
     n = int(round(horizon_s / dt))
     root = np.real(scipy.linalg.sqrtm(design.p))
     root_inv = np.linalg.inv(root)
     step = scipy.linalg.expm(design.a * dt)
-    bw = design.b @ open_loop_attack_inputs(design).T
+    bw = design.b @ vertices.T
     phi = np.eye(N_STATES)
     free = np.empty(n + 1)
     forced_rate = np.empty(n + 1)
@@ -263,15 +268,44 @@ def reach_bound_curve(design: Design, horizon_s: float = 1.0, rho0: float | None
         forced_rate[i] = np.max(np.linalg.norm(root @ phi @ bw, axis=0))
         phi = step @ phi
     forced = np.concatenate([[0.0], np.cumsum(0.5 * (forced_rate[1:] + forced_rate[:-1]) * dt)])
-    return np.arange(n + 1) * dt, math.sqrt(rho0) * free + forced
+    return np.arange(n + 1) * dt, free, forced
 
 
-def longest_safe_t_mc_s(design: Design) -> float:
+def reach_bound_curve(design: Design, horizon_s: float = 1.0, rho0: float | None = None,
+                      authority: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Upper bound on ``||e(t)||_P`` from ``E(rho0)`` under the worst admissible input (linear model).
+
+    With the software compromised the input is anything the attacker can make: ``e(t) = Phi(t) e0 +
+    int_0^t Phi(s) B w(t - s) ds``, ``Phi = exp(A t)`` open loop. Hence ``||e(t)||_P <= sqrt(rho0)
+    ||Phi(t)||_P + int_0^t max_w ||Phi(s) B w||_P ds``, the max over the 16 vertices of the input set
+    (a convex function of w peaks at a vertex). Returns times and the bound on the ``dt_plant`` grid.
+    """
+    rho0 = design.config.sr.rho_m if rho0 is None else rho0
+    t, free, forced = _reach_components(design, horizon_s, attack_input_vertices(design, authority))
+    return t, math.sqrt(rho0) * free + forced
+
+
+def longest_safe_t_mc_s(design: Design, authority: float | None = None) -> float:
     """Longest T_MC for which the reach bound from E(rho_m) stays inside E(1) through T_MC + T_RB."""
-    t, bound = reach_bound_curve(design)
+    t, bound = reach_bound_curve(design, authority=authority)
     outside = np.nonzero(bound > 1.0)[0]
     t_uc = t[outside[0] - 1] if outside.size else t[-1]
     return max(float(t_uc) - design.config.sr.t_rb_s, 0.0)
+
+
+def certified_attack_authority(design: Design) -> float:
+    """Largest attacker authority (fraction of rotor headroom) for which the configured T_MC is safe.
+
+    The forced part of the reach bound is linear in the authority a, so the bound at T_UC = T_MC + T_RB
+    is ``sqrt(rho_m) free + a forced_1``; it equals 1 at ``a = (1 - sqrt(rho_m) free) / forced_1``.
+    """
+    sr = design.config.sr
+    t_uc = sr.t_mc_s + sr.t_rb_s
+    t, free, forced = _reach_components(design, t_uc, attack_input_vertices(design, 1.0))
+    slack = 1.0 - math.sqrt(sr.rho_m) * free[-1]
+    if slack <= 0:
+        return 0.0
+    return float(min(slack / forced[-1], 1.0))
 
 
 def observer_error_norms(design: Design, horizon_s: float = 10.0) -> tuple[np.ndarray, np.ndarray]:

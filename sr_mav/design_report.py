@@ -6,6 +6,7 @@ import numpy as np
 
 from sr_mav.design import (
     Design,
+    certified_attack_authority,
     longest_safe_t_mc_s,
     max_safe_step_p,
     min_mission_cycles,
@@ -55,6 +56,7 @@ def design_report(design: Design) -> dict:
         "min_mission_cycles": min_mission_cycles(design),
         "min_mission_time_s": min_mission_time_s(design),
         "t_mc_max_s": t_mc_max,
+        "certified_attack_authority": certified_attack_authority(design),
         "t_est_required_s": t_est_req,
         "paper_defaults_safe": {"T_MC": bool(sr.t_mc_s <= t_mc_max), "T_est": bool(sr.t_est_s >= t_est_req)},
     }
@@ -129,6 +131,8 @@ def format_design(report: dict) -> str:
     safe = report["paper_defaults_safe"]
     out.append(f"longest safe T_MC under a worst-case admissible input: {report['t_mc_max_s'] * 1000:.1f} ms "
                f"-> T_MC = {report['T_MC'] * 1000:g} ms is {'SAFE' if safe['T_MC'] else 'NOT safe'} for this model")
+    out.append(f"T_MC = {report['T_MC'] * 1000:g} ms is certified against an attacker limited to "
+               f"{report['certified_attack_authority'] * 100:.2f} % of each rotor's headroom (the attack model of --attack)")
     out.append(f"observer time T_est needed after a rollback: {report['t_est_required_s']:.2f} s "
                f"-> T_est = {report['T_est']:g} s is {'SAFE' if safe['T_est'] else 'NOT safe'}")
     if "reference_check" in report:

@@ -69,8 +69,12 @@ class FlightSoftware:
         """The wrench for the coming tick from the current estimate."""
         return self._u_hover - self._k @ (self.estimate - self.setpoint)
 
-    def tick(self, measurement: np.ndarray) -> np.ndarray:
-        """One control period: returns the wrench to apply until the next tick."""
+    def tick(self, measurement: np.ndarray, override=None) -> np.ndarray:
+        """One control period: returns the wrench to apply until the next tick.
+
+        ``override(u)`` models compromised software: it replaces the computed output, and the replaced
+        value is what the mixer gets, what the observer propagates and what a rollback holds.
+        """
         if self.rollback_ticks_left > 0:
             self.rollback_ticks_left -= 1
             u = self.last_input
@@ -78,6 +82,8 @@ class FlightSoftware:
                 self.restore()
             return u
         u = self.control()
+        if override is not None:
+            u = override(u)
         innovation = measurement - self.estimate[self._c_idx]
         self.estimate = self._ad @ self.estimate + self._bd @ (u - self._u_hover) + self._l @ innovation
         self.last_input = u

@@ -1,7 +1,8 @@
-"""The paper's mission flown in one process: plant, sensors, flight software, SR supervisor, governor.
+"""The paper's mission flown in one process: the FC core and the supervisor wired without sockets.
 
-No sockets and no clocks: time is the control-tick counter. The same pieces run in the FC and companion
-processes; this runner wires them together directly.
+Time is the control-tick counter. Values that cross the MAVLink wire in the two-process set-up (the
+estimate, the setpoints) are rounded here exactly as the wire rounds them (float32), so a lockstep
+flight over UDP reproduces this mission.
 """
 
 from __future__ import annotations
@@ -12,14 +13,14 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from sr_mav.attacks import make_attack
 from sr_mav.config import SRMavConfig
-from sr_mav.design import Design, build_design
+from sr_mav.design import build_design
 from sr_mav.errors import UsageError
-from sr_mav.flight_software import FlightSoftware
-from sr_mav.governors import Governor, governor_input, make_governor, next_setpoint
-from sr_mav.plant import QuadrotorPlant
-from sr_mav.sensors import Sensors
-from sr_mav.sr import SRAction, SRMode, SRStateMachine
+from sr_mav.fc_core import FlightControllerCore
+from sr_mav.governors import Governor, make_governor
+from sr_mav.protocol import GUIDED, wire_round
+from sr_mav.supervisor import Supervisor
 
 
 @dataclass
@@ -43,9 +44,31 @@ class MissionSummary:
     alpha_mean: float = 0.0
     b_point_max: float = 0.0
     final_error_m: float = 0.0
+    attack: str = "none"
+    max_pnorm_by_phase: dict = field(default_factory=dict)
+    protected_timer_rollbacks: int = 0
+    sr_commands: bool = True
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def summarize(supervisor: dict, fc: dict, seed: int, wall_s: float, **extra) -> MissionSummary:
+    """Merge the supervisor's half (timeline, governor) and the FC's half (ground truth) of a summary."""
+    fields = {**supervisor, **fc, "seed": seed, "wall_s": wall_s, **extra}
+    known = MissionSummary.__dataclass_fields__
+    return MissionSummary(**{k: v for k, v in fields.items() if k in known})
+
+
+def fc_summary(fc: FlightControllerCore) -> dict:
+    """The FC's half of the mission summary."""
+    return {
+        **fc.monitor.summary(),
+        "final_error_m": float(np.linalg.norm(fc.truth[:3] - fc.design.goal_ned)),
+        "attack": fc.attack.name if fc.attack else "none",
+        "protected_timer_rollbacks": sum(e.kind == "protected_timer" for e in fc.events),
+        "noise_sigma": fc.design.config.noise.sigma,
+    }
 
 
 @dataclass
@@ -63,6 +86,7 @@ class MissionTrace:
     alphas: list[float] = field(default_factory=list)
     b_points: list[float] = field(default_factory=list)
     mc_max: list[float] = field(default_factory=list)
+    fc_events: list = field(default_factory=list)
 
 
 def _seed_value(seed: int) -> int:
@@ -71,113 +95,79 @@ def _seed_value(seed: int) -> int:
     return int(seed)
 
 
+def apply_commands(fc: FlightControllerCore, supervisor: Supervisor, commands) -> None:
+    """Hand the supervisor's commands and its setpoint stream to the FC as the wire would carry them."""
+    for cmd in commands:
+        if cmd.kind == "checkpoint":
+            fc.sr_checkpoint(cmd.cycle, wire_round(cmd.setpoint))
+        else:
+            fc.sr_rollback(cmd.cycle)
+    fc.position_target(wire_round(supervisor.setpoint))
+    fc.heard_from_companion()
+
+
 class MissionRunner:
     """Flies (start -> goal) through the SR cycle; :meth:`run` returns the summary.
 
     :param config: the run's configuration (noise level, timing, airframe)
     :param governor: the setpoint governor deciding alpha at each CP
     :param seed: seeds the sensor noise; the same seed gives the same mission
+    :param attack: name of an attack during MC windows (``none``, ``hijack``, ``freeze``, ``spoof``)
     :param record: keep a per-tick :class:`MissionTrace` in ``self.trace``
     """
 
-    def __init__(self, config: SRMavConfig, governor: Governor, seed: int, record: bool = False):
+    def __init__(self, config: SRMavConfig, governor: Governor, seed: int, attack: str | None = None,
+                 record: bool = False):
         self.config = config
-        self.design: Design = build_design(config)
+        self.design = build_design(config)
         self.governor = governor
         self.seed = _seed_value(seed)
+        self.attack = make_attack(attack, self.design)
         self.trace = MissionTrace() if record else None
 
     def run(self) -> MissionSummary:
         wall0 = time.perf_counter()
-        d, cfg = self.design, self.config
-        sr = cfg.sr
-        p = d.p
-        rng = np.random.default_rng(self.seed)
-        plant = QuadrotorPlant(d.airframe, cfg.control.dt_plant_s, d.start_state)
-        sensors = Sensors(cfg.noise, rng)
-        fsw = FlightSoftware(d, d.start_state)
-        machine = SRStateMachine(d.ticks)
-        goal = d.goal_state
-        setpoint = fsw.setpoint.copy()
-        steps = d.plant_steps_per_tick
-        max_ticks = int(math.ceil(cfg.mission.max_time_s / d.ticks.dt_control_s))
+        d = self.design
+        fc = FlightControllerCore(d, self.seed, self.attack)
+        fc.set_mode(GUIDED)
+        fc.arm(True)
+        sup = Supervisor(d, self.governor)
+        max_ticks = int(math.ceil(self.config.mission.max_time_s / d.ticks.dt_control_s))
         trace = self.trace
-
-        alphas: list[float] = []
-        b_points: list[float] = []
-        mc_max: list[float] = []
-        max_pnorm = 0.0
-        terminated = reached = False
-        tick = 0
         for tick in range(max_ticks + 1):
-            err = fsw.estimate - setpoint
-            sc_ok = float(err @ p @ err) <= sr.rho_s
-            at_goal = bool(np.array_equal(setpoint, goal))
-            action = machine.update(tick, sc_ok, at_goal)
-            if trace is not None and action is not None:
-                trace.events.append((tick, action.value))
-            if action is SRAction.FINISH:
-                reached = True
+            history = len(sup.machine.history)
+            commands = sup.update(fc.tick, wire_round(fc.estimate))
+            if trace is not None and len(sup.machine.history) > history:
+                trace.events.append((tick, sup.machine.history[-1][1].value))
+            if sup.done or tick == max_ticks:
                 break
-            if action is SRAction.CHECKPOINT:
-                inp = governor_input(fsw.estimate, setpoint, goal, p, sr.rho_s, sr.rho_m)
-                setpoint, alpha = next_setpoint(setpoint, goal, float(self.governor.alpha(inp)), p)
-                fsw.set_setpoint(setpoint)
-                fsw.checkpoint()
-                alphas.append(alpha)
-                e = plant.state - setpoint
-                b_points.append(float(e @ p @ e))
-                mc_max.append(b_points[-1])
-                max_pnorm = max(max_pnorm, b_points[-1])
-            elif action is SRAction.ROLLBACK:
-                fsw.begin_rollback()
-            if tick == max_ticks:
-                break
-            u = fsw.tick(sensors.measure(plant.state))
-            plant.advance(u, steps)
-            e = plant.state - setpoint
-            v = float(e @ p @ e)
-            if machine.mode is SRMode.MC:
-                mc_max[-1] = max(mc_max[-1], v)
-            if v > max_pnorm:
-                max_pnorm = v
+            apply_commands(fc, sup, commands)
+            fc.step()
             if trace is not None:
-                trace.t_s.append((tick + 1) * d.ticks.dt_control_s)
-                trace.mode.append(machine.mode.value)
-                trace.pnorm.append(v)
-                trace.state.append(plant.state.copy())
-                trace.estimate.append(fsw.estimate.copy())
-                trace.setpoint.append(setpoint.copy())
-                trace.wrench.append(np.array(u))
-            if v > sr.rho_terminate or not np.all(np.isfinite(plant.state)):
-                terminated = True
+                self._record(trace, fc, sup)
+            if fc.monitor.terminated:
                 break
         if trace is not None:
-            trace.alphas, trace.b_points, trace.mc_max = alphas, b_points, mc_max
-        return MissionSummary(
-            governor=self.governor.name,
-            seed=self.seed,
-            reached_goal=reached,
-            mission_time_s=round(tick * d.ticks.dt_control_s, 9),
-            cycles=machine.cycle,
-            max_pnorm_mc=max(mc_max, default=0.0),
-            max_pnorm=max_pnorm,
-            b_point_mean=float(np.mean(b_points)) if b_points else 0.0,
-            safety_violations=int(sum(m > sr.rho_m for m in mc_max)),
-            left_safe_set=max_pnorm > 1.0,
-            terminated=terminated,
-            wall_s=time.perf_counter() - wall0,
-            noise_sigma=cfg.noise.sigma,
-            alpha_mean=float(np.mean(alphas)) if alphas else 0.0,
-            b_point_max=max(b_points, default=0.0),
-            final_error_m=float(np.linalg.norm(plant.state[:3] - d.goal_ned)),
-        )
+            trace.alphas = list(sup.alphas)
+            trace.b_points = list(fc.monitor.b_points)
+            trace.mc_max = list(fc.monitor.mc_max)
+            trace.fc_events = list(fc.events)
+        return summarize(sup.summary(), fc_summary(fc), self.seed, time.perf_counter() - wall0)
+
+    def _record(self, trace: MissionTrace, fc: FlightControllerCore, sup: Supervisor) -> None:
+        trace.t_s.append(fc.tick * self.design.ticks.dt_control_s)
+        trace.mode.append(sup.mode.value)
+        trace.pnorm.append(fc.monitor.last)
+        trace.state.append(fc.truth.copy())
+        trace.estimate.append(fc.estimate.copy())
+        trace.setpoint.append(sup.setpoint.copy())
+        trace.wrench.append(np.array(fc.last_output))
 
 
 def run_mission(governor: str | Governor = "baseline", seed: int = 0, config: SRMavConfig | None = None,
-                record: bool = False) -> tuple[MissionSummary, MissionTrace | None]:
+                record: bool = False, attack: str | None = None) -> tuple[MissionSummary, MissionTrace | None]:
     """Fly one mission; returns the summary and, with ``record``, the per-tick trace."""
     gov = make_governor(governor) if isinstance(governor, str) else governor
-    runner = MissionRunner(config or SRMavConfig(), gov, seed, record)
+    runner = MissionRunner(config or SRMavConfig(), gov, seed, attack, record)
     summary = runner.run()
     return summary, runner.trace

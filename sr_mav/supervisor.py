@@ -1,0 +1,96 @@
+"""The companion's brain: the SR supervisor and the setpoint governor, fed with estimates on FC ticks.
+
+Pure logic. The companion process feeds it telemetry decoded from MAVLink; the in-process mission feeds
+it the FC core's estimate rounded as the wire would round it. It answers with the commands to send.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sr_mav.design import Design
+from sr_mav.governors import Governor, governor_input, next_setpoint
+from sr_mav.protocol import wire_round_toward
+from sr_mav.sr import SRAction, SRMode, SRStateMachine
+
+
+@dataclass(frozen=True)
+class SRCommand:
+    """A command for the FC: ``checkpoint`` (with the cycle's new setpoint) or ``rollback``."""
+
+    kind: str
+    cycle: int
+    setpoint: np.ndarray | None = None
+
+
+class Supervisor:
+    """SR timeline plus governor.
+
+    :param design: the configuration
+    :param governor: decides alpha at each CP
+    :param sr_commands: send checkpoint/rollback; False for governor-only operation against an
+        autopilot without SR support (the timeline and the SC condition still gate every step)
+    """
+
+    def __init__(self, design: Design, governor: Governor, sr_commands: bool = True):
+        self.design = design
+        self.governor = governor
+        self.sr_commands = sr_commands
+        self.machine = SRStateMachine(design.ticks)
+        self.setpoint = design.start_state
+        self.goal = design.goal_state
+        self.start_tick: int | None = None
+        self.finish_tick: int | None = None
+        self.last_tick: int | None = None
+        self.alphas: list[float] = []
+        self._p = design.p
+        sr = design.config.sr
+        self._rho_s, self._rho_m = sr.rho_s, sr.rho_m
+
+    @property
+    def done(self) -> bool:
+        return self.finish_tick is not None
+
+    @property
+    def mode(self) -> SRMode:
+        return self.machine.mode
+
+    def update(self, tick: int, estimate: np.ndarray) -> list[SRCommand]:
+        """Called once per FC tick with the estimate of that tick; returns the commands to send now."""
+        if self.start_tick is None:
+            self.start_tick = tick
+        self.last_tick = tick
+        rel = tick - self.start_tick
+        err = estimate - self.setpoint
+        sc_ok = float(err @ self._p @ err) <= self._rho_s
+        at_goal = bool(np.array_equal(self.setpoint, self.goal))
+        action = self.machine.update(rel, sc_ok, at_goal)
+        if action is SRAction.FINISH:
+            self.finish_tick = tick
+        elif action is SRAction.CHECKPOINT:
+            inp = governor_input(estimate, self.setpoint, self.goal, self._p, self._rho_s, self._rho_m)
+            old = self.setpoint
+            new, alpha = next_setpoint(old, self.goal, float(self.governor.alpha(inp)), self._p)
+            self.setpoint = wire_round_toward(new, old)  # what the FC will receive, bit for bit
+            self.alphas.append(alpha)
+            if self.sr_commands:
+                return [SRCommand("checkpoint", self.machine.cycle, self.setpoint)]
+        elif action is SRAction.ROLLBACK and self.sr_commands:
+            return [SRCommand("rollback", self.machine.cycle)]
+        return []
+
+    def summary(self) -> dict:
+        """The supervisor's half of the mission summary (ground-truth figures come from the FC)."""
+        dt = self.design.ticks.dt_control_s
+        end = self.finish_tick if self.finish_tick is not None else self.last_tick
+        elapsed = 0 if end is None or self.start_tick is None else end - self.start_tick
+        return {
+            "governor": self.governor.name,
+            "reached_goal": self.done,
+            "mission_time_s": round(elapsed * dt, 9),
+            "cycles": self.machine.cycle,
+            "alpha_mean": float(np.mean(self.alphas)) if self.alphas else 0.0,
+            "sr_commands": self.sr_commands,
+        }
