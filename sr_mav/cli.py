@@ -45,6 +45,16 @@ def _noise(text: str) -> float:
     return value
 
 
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return value
+
+
 def _load(args: argparse.Namespace):
     from sr_mav.config import load_config
 
@@ -73,14 +83,62 @@ def _cmd_mission(args: argparse.Namespace) -> int:
 
     config = _load(args)
     governor = make_governor(args.governor)
-    summary, _ = run_mission(governor, args.seed, config)
+    summary, _ = run_mission(governor, args.seed, config, attack=args.attack)
     result = summary.to_dict()
     result["min_mission_time_s"] = min_mission_time_s(build_design(config))
-    if args.json:
+    _print_summary(result, args.json)
+    return 0
+
+
+def _print_summary(result: dict, as_json: bool) -> None:
+    if as_json:
         print(json.dumps(result))
     else:
         print(format_summary(result))
-    return 0
+
+
+def _url(text: str) -> str | None:
+    return None if text.lower() == "none" else text
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from sim.fc_process import run_fc
+    from sr_mav.attacks import ATTACKS
+
+    if args.attack not in (None, "none", *ATTACKS):
+        raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
+    return run_fc(_load(args), args.seed, args.attack, _url(args.gcs), _url(args.companion), args.clock,
+                  args.speedup, args.summary_out, args.duration, args.lockstep_timeout, args.verbose)
+
+
+def _cmd_companion(args: argparse.Namespace) -> int:
+    from companion.process import run_companion
+    from sr_mav.governors import make_governor
+
+    make_governor(args.governor)  # fail before connecting
+    return run_companion(_load(args), args.governor, args.connect, args.profile, args.summary_out, args.json,
+                         args.connect_timeout, args.verbose, args.clock)
+
+
+def _cmd_fly(args: argparse.Namespace) -> int:
+    from sr_mav.attacks import ATTACKS
+    from sr_mav.design import build_design, min_mission_time_s
+    from sr_mav.governors import make_governor
+    from sr_mav.launch import FlyOptions, fly
+
+    config = _load(args)
+    make_governor(args.governor)
+    if args.attack not in (None, "none", *ATTACKS):
+        raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
+    options = FlyOptions(governor=args.governor, seed=args.seed, clock=args.clock, speedup=args.speedup,
+                         attack=args.attack, noise=args.noise, config_path=args.config, gcs_url=args.gcs,
+                         companion_port=args.port, timeout_s=args.timeout, verbose=args.verbose)
+    summary, extra = fly(options, config.mission.max_time_s)
+    result = summary.to_dict()
+    result["min_mission_time_s"] = min_mission_time_s(build_design(config))
+    result.update(extra)
+    _print_summary(result, args.json)
+    return 0 if summary.reached_goal else 1
 
 
 def format_summary(s: dict) -> str:
@@ -89,6 +147,7 @@ def format_summary(s: dict) -> str:
         ("governor", s["governor"]),
         ("seed", s["seed"]),
         ("noise sigma", f"{s['noise_sigma']:g} m"),
+        ("attack", s.get("attack", "none")),
         ("reached goal", "yes" if s["reached_goal"] else "NO"),
         ("mission time", f"{s['mission_time_s']:.2f} s"),
         ("bound (any safe governor)", f"{s['min_mission_time_s']:.2f} s" if "min_mission_time_s" in s else "-"),
@@ -103,6 +162,18 @@ def format_summary(s: dict) -> str:
         ("final position error", f"{s['final_error_m']:.4f} m"),
         ("wall time", f"{s['wall_s']:.2f} s"),
     ]
+    if s.get("protected_timer_rollbacks"):
+        rows.insert(-1, ("protected-timer rollbacks", s["protected_timer_rollbacks"]))
+    if s.get("max_pnorm_by_phase"):
+        rows.insert(-3, ("max ||x-x_sp||_P^2 SC/MC/RB", " / ".join(f"{s['max_pnorm_by_phase'][k]:.4f}"
+                                                                    for k in ("SC", "MC", "RB"))))
+    if "clock" in s:
+        rows.append(("clock", s["clock"]))
+        lat = s["companion"]["reaction_latency_ms"]
+        rows.append(("companion reaction p50/p99", f"{lat['p50']:.3f} / {lat['p99']:.3f} ms"))
+        if s["clock"] == "realtime":
+            late = s["fc"]["tick_lateness_ms"]
+            rows.append(("FC tick lateness p50/p99", f"{late['p50']:.3f} / {late['p99']:.3f} ms"))
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
@@ -140,7 +211,70 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (default: 0)")
     p.add_argument("--noise", type=_noise, default=None, metavar="SIGMA",
                    help="position measurement std in metres (attitude and gyro scale with it; default 0.005)")
+    p.add_argument("--attack", default=None, metavar="NAME",
+                   help="attack during every MC window: none, hijack, freeze, spoof (default: none)")
     p.set_defaults(func=_cmd_mission)
+
+    from sr_mav.protocol import DEFAULT_COMPANION_URL, DEFAULT_GCS_URL
+
+    p = sub.add_parser("sim", parents=[common], help="the simulated flight controller alone (MAVLink on UDP)",
+                       description="Run the simulated flight controller: plant, sensors, observer, LQR and the SR "
+                                   "software image, speaking MAVLink 2 like an ArduCopter in GUIDED. It sends to "
+                                   "the GCS and the companion endpoints and answers whoever talks to it. "
+                                   "Stop with Ctrl-C.")
+    p.add_argument("--gcs", default=DEFAULT_GCS_URL, metavar="URL",
+                   help=f"ground-station link, a pymavlink URL or 'none' (default {DEFAULT_GCS_URL})")
+    p.add_argument("--companion", default=DEFAULT_COMPANION_URL, metavar="URL",
+                   help=f"companion link, a pymavlink URL or 'none' (default {DEFAULT_COMPANION_URL})")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
+                   help="realtime (wall clock, --speedup) or lockstep (a tick advances only once the companion "
+                        "has answered the previous one; default realtime)")
+    p.add_argument("--speedup", type=_positive, default=1.0, metavar="N", help="real time N times faster")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (default: 0)")
+    p.add_argument("--noise", type=_noise, default=None, metavar="SIGMA", help="position noise std in metres")
+    p.add_argument("--attack", default=None, metavar="NAME", help="attack in MC windows: none, hijack, freeze, spoof")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S simulated seconds")
+    p.add_argument("--lockstep-timeout", type=_positive, default=1.0, metavar="S",
+                   help="lockstep: after S wall seconds without the companion, run on in real time (default 1)")
+    p.add_argument("--summary-out", default=None, metavar="PATH", help="write the FC's summary JSON here on exit")
+    p.add_argument("--verbose", action="store_true", help="log every SR event")
+    p.set_defaults(func=_cmd_sim)
+
+    p = sub.add_parser("companion", parents=[common], help="the companion computer alone (SR supervisor)",
+                       description="Connect to an autopilot, set GUIDED (or PX4 OFFBOARD), arm, and fly the SR "
+                                   "mission with a governor on the autopilot's clock.")
+    p.add_argument("--connect", default="udpin:127.0.0.1:14540", metavar="URL",
+                   help="the autopilot, a pymavlink URL (default udpin:127.0.0.1:14540)")
+    p.add_argument("--governor", default="baseline", metavar="NAME",
+                   help=f"setpoint governor: {', '.join(GOVERNORS)} (default: baseline)")
+    p.add_argument("--profile", choices=("ardupilot", "px4"), default="ardupilot",
+                   help="ardupilot: GUIDED mode; px4: stream setpoints, then OFFBOARD (default ardupilot)")
+    p.add_argument("--connect-timeout", type=_positive, default=30.0, metavar="S",
+                   help="give up if no autopilot heartbeat comes within S seconds (default 30)")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
+                   help="the autopilot's clock; with lockstep the companion polls instead of sleeping between "
+                        "ticks (faster, uses a core)")
+    p.add_argument("--summary-out", default=None, metavar="PATH", help="write the summary JSON here")
+    p.add_argument("--verbose", action="store_true", help="print the autopilot's status texts")
+    p.set_defaults(func=_cmd_companion)
+
+    p = sub.add_parser("fly", parents=[common], help="the main job: FC and companion as two processes over UDP",
+                       description="Start the flight controller and the companion as two processes on localhost "
+                                   "UDP (free ports), fly the mission, print the summary and exit cleanly.")
+    p.add_argument("--governor", default="baseline", metavar="NAME",
+                   help=f"setpoint governor: {', '.join(GOVERNORS)} (default: baseline)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (default: 0)")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="lockstep",
+                   help="lockstep (deterministic, as fast as the link allows; default) or realtime")
+    p.add_argument("--speedup", type=_positive, default=1.0, metavar="N", help="realtime: N times faster")
+    p.add_argument("--attack", default=None, metavar="NAME", help="attack in MC windows: none, hijack, freeze, spoof")
+    p.add_argument("--noise", type=_noise, default=None, metavar="SIGMA", help="position noise std in metres")
+    p.add_argument("--gcs", default=None, metavar="URL",
+                   help="also stream to a ground station, e.g. udpout:127.0.0.1:14550 (default: none)")
+    p.add_argument("--port", type=int, default=None, help="UDP port of the companion link (default: a free one)")
+    p.add_argument("--timeout", type=_positive, default=None, metavar="S", help="wall-time limit of the flight")
+    p.add_argument("--verbose", action="store_true", help="show both processes' logs")
+    p.set_defaults(func=_cmd_fly)
     return parser
 
 

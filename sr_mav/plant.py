@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from sr_mav.airframe import Airframe
-from sr_mav.dynamics import N_STATES, _rk4_inplace
+from sr_mav.dynamics import N_STATES, _rk4_inplace, hover_input
 
 
 class QuadrotorPlant:
@@ -29,6 +29,10 @@ class QuadrotorPlant:
         self._f_max = airframe.rotor_max_thrust_n
         self.state = np.zeros(N_STATES) if state is None else np.array(state, dtype=float)
         self.time_s = 0.0
+
+    def warm_up(self) -> None:
+        """Load (or compile) the numba kernel now, not on the first tick of a real-time loop."""
+        _rk4_inplace(self.state.copy(), hover_input(self.params), self.params, self.dt_plant_s, 1)
 
     def rotor_thrusts(self, u: np.ndarray) -> np.ndarray:
         """Rotor thrusts the wrench ``u`` asks for, before saturation."""

@@ -1,0 +1,129 @@
+"""A MAVLink 2 endpoint over pymavlink: non-blocking receive of whole datagrams, counted errors.
+
+pymavlink does the framing, CRC and encoding; this class only adds the bookkeeping a simulator needs:
+every frame that fails to parse is counted and reported, never raised, and raw bytes stay available.
+"""
+
+from __future__ import annotations
+
+import time
+
+from sr_mav import protocol  # noqa: F401  (sets MAVLINK20 before pymavlink is imported)
+from pymavlink import mavutil  # noqa: E402
+
+from sr_mav.errors import UsageError  # noqa: E402
+
+
+class MavLink:
+    """One MAVLink endpoint (``udpin:``, ``udpout:``, ``tcp:`` ... as pymavlink spells them).
+
+    :param url: pymavlink connection string
+    :param system_id: our MAVLink system id
+    :param component_id: our component id
+    :param name: a label for logs and counters (``gcs``, ``companion``, ``fc``)
+    """
+
+    def __init__(self, url: str, system_id: int, component_id: int, name: str):
+        self.url = url
+        self.name = name
+        try:
+            self.conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id,
+                                                   dialect="common", autoreconnect=False)
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"cannot open MAVLink endpoint {url!r}: {exc}") from None
+        except Exception as exc:  # pymavlink raises bare Exceptions for unknown schemes
+            raise UsageError(f"cannot open MAVLink endpoint {url!r}: {exc}") from None
+        self.mav = self.conn.mav
+        self.mav.robust_parsing = True
+        self.rx_frames = 0
+        self.tx_frames = 0
+        self.bad_frames = 0
+        self.bad_reasons: dict[str, int] = {}
+        self.last_rx_wall = 0.0
+        self._queue: list[bytes] = []
+        self._queued_bytes = 0
+
+    def fileno(self) -> int:
+        return self.conn.fd
+
+    #: Frames queued with :meth:`queue` go out together, in datagrams of at most this many bytes.
+    MAX_DATAGRAM = 1200
+
+    def send(self, msg) -> None:
+        """Send one message now, in a datagram of its own."""
+        self.queue(msg)
+        self.flush()
+
+    def queue(self, msg) -> None:
+        """Pack ``msg`` (with this link's sequence number) for the next :meth:`flush`.
+
+        Several MAVLink frames in one UDP datagram are valid and cut the per-tick system calls and
+        wake-ups of both ends; frames keep their order.
+        """
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.mav.total_packets_sent += 1
+        self.mav.total_bytes_sent += len(buf)
+        if self._queued_bytes + len(buf) > self.MAX_DATAGRAM:
+            self.flush()
+        self._queue.append(buf)
+        self._queued_bytes += len(buf)
+        self.tx_frames += 1
+
+    def flush(self) -> None:
+        if not self._queue:
+            return
+        data = b"".join(self._queue)
+        self._queue.clear()
+        self._queued_bytes = 0
+        try:
+            self.conn.write(data)
+        except OSError:
+            # a UDP peer that is not there yet (ECONNREFUSED) must not stop the sender
+            self.bad_reasons["send_error"] = self.bad_reasons.get("send_error", 0) + 1
+
+    def receive(self) -> list:
+        """Every complete, valid message waiting on the socket (never blocks)."""
+        out = []
+        while True:
+            try:
+                data = self.conn.recv()
+            except OSError:
+                break
+            if not data:
+                break
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except Exception as exc:  # noqa: BLE001 - malformed input must never crash the endpoint
+                self._bad(type(exc).__name__)
+                continue
+            for msg in msgs:
+                if msg.get_type() == "BAD_DATA":
+                    self._bad(getattr(msg, "reason", "bad data").split(",")[0][:40])
+                    continue
+                self.rx_frames += 1
+                self.last_rx_wall = time.monotonic()
+                out.append(msg)
+        return out
+
+    def receive_spin(self, spin_s: float) -> list:
+        """Like :meth:`receive`, but keep polling the socket for up to ``spin_s`` until a message comes.
+
+        Spinning keeps the lockstep ping-pong off the scheduler's sleep/wake path, which costs more
+        than the work itself on small virtual machines; it only runs while a peer's answer is due.
+        """
+        deadline = time.perf_counter() + spin_s
+        while True:
+            msgs = self.receive()
+            if msgs or time.perf_counter() >= deadline:
+                return msgs
+
+    def _bad(self, reason: str) -> None:
+        self.bad_frames += 1
+        self.bad_reasons[reason] = self.bad_reasons.get(reason, 0) + 1
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass
