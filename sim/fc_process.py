@@ -81,7 +81,8 @@ class FlightControllerProcess:
 
     def __init__(self, config: SRMavConfig, seed: int, attack: str | None, gcs_url: str | None,
                  companion_url: str | None, clock: str = "realtime", speedup: float = 1.0,
-                 lockstep_timeout_s: float = 1.0, duration_s: float | None = None, verbose: bool = False):
+                 lockstep_timeout_s: float = 1.0, duration_s: float | None = None, verbose: bool = False,
+                 sr_commands: bool = True):
         self.design = build_design(config)
         self.core = FlightControllerCore(self.design, seed, make_attack(attack, self.design))
         self.core.plant.warm_up()
@@ -90,6 +91,8 @@ class FlightControllerProcess:
         self.lockstep_timeout_s = lockstep_timeout_s
         self.max_ticks = None if duration_s is None else int(round(duration_s / self.design.ticks.dt_control_s))
         self.verbose = verbose
+        self.sr_commands = sr_commands
+        """False: answer UNSUPPORTED to checkpoint/rollback, like a stock autopilot."""
         self.links: list[MavLink] = []
         self.gcs = self._open(gcs_url, "gcs")
         self.companion = self._open(companion_url, "companion")
@@ -107,6 +110,8 @@ class FlightControllerProcess:
         self._stop = False
         self._boot_wall = time.monotonic()
         self._last_sr_mode = None
+        self._bad_reported: dict[str, int] = {}
+        self._bad_report_wall: dict[str, float] = {}
 
     def _open(self, url: str | None, name: str) -> MavLink | None:
         if url in (None, "", "none"):
@@ -316,7 +321,7 @@ class FlightControllerProcess:
                                                 core.legit_setpoint[8]))
             return ACCEPTED
         if command in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK):
-            if abs(p[0] - SR_PROTOCOL_TAG) > 0.5:
+            if abs(p[0] - SR_PROTOCOL_TAG) > 0.5 or not self.sr_commands:
                 self.counters["unsupported_commands"] += 1
                 return mavlink.MAV_RESULT_UNSUPPORTED  # some other protocol on MAV_CMD_USER_n
             cycle = int(p[1])
@@ -458,6 +463,18 @@ class FlightControllerProcess:
             if link.fileno() in ready:
                 for msg in link.receive():
                     self.handle(link, msg)
+                self._report_bad_frames(link)
+
+    def _report_bad_frames(self, link: MavLink) -> None:
+        """One log line per second at most while malformed frames keep arriving on a link."""
+        seen = self._bad_reported.get(link.name, 0)
+        now = time.monotonic()
+        if link.bad_frames > seen and now - self._bad_report_wall.get(link.name, 0.0) >= 1.0:
+            reasons = ", ".join(f"{k} x{v}" for k, v in link.bad_reasons.items())
+            self.log(f"dropped {link.bad_frames - seen} malformed frame(s) on the {link.name} link "
+                     f"({link.bad_frames} in all: {reasons})")
+            self._bad_reported[link.name] = link.bad_frames
+            self._bad_report_wall[link.name] = now
 
     def run(self) -> dict:
         signal.signal(signal.SIGTERM, lambda *_: self.stop())
@@ -488,6 +505,8 @@ class FlightControllerProcess:
                     break
         finally:
             for link in self.links:
+                self._bad_report_wall[link.name] = 0.0
+                self._report_bad_frames(link)
                 link.close()
         return self.summary()
 
@@ -540,7 +559,7 @@ class FlightControllerProcess:
         return {
             **fc_summary(self.core),
             "fc_ticks": self.core.tick,
-            "fc_events": [[e.tick, e.kind, e.detail] for e in self.core.events if e.kind != "checkpoint"],
+            "fc_events": [[e.tick, e.kind, e.detail] for e in self.core.events],
             "counters": {**self.counters, "bad_frames": sum(link.bad_frames for link in self.links),
                          "bad_frame_reasons": {k: v for link in self.links for k, v in link.bad_reasons.items()}},
             "tick_lateness_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
@@ -550,10 +569,10 @@ class FlightControllerProcess:
 
 def run_fc(config: SRMavConfig, seed: int, attack: str | None, gcs_url: str | None, companion_url: str | None,
            clock: str, speedup: float, summary_out: str | None, duration_s: float | None = None,
-           lockstep_timeout_s: float = 1.0, verbose: bool = False) -> int:
+           lockstep_timeout_s: float = 1.0, verbose: bool = False, sr_commands: bool = True) -> int:
     """Entry point of ``sr-mav sim``."""
     process = FlightControllerProcess(config, seed, attack, gcs_url, companion_url, clock, speedup,
-                                      lockstep_timeout_s, duration_s, verbose)
+                                      lockstep_timeout_s, duration_s, verbose, sr_commands)
     summary = process.run()
     if summary_out:
         with open(summary_out, "w", encoding="utf-8") as fh:

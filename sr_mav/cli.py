@@ -108,7 +108,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if args.attack not in (None, "none", *ATTACKS):
         raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
     return run_fc(_load(args), args.seed, args.attack, _url(args.gcs), _url(args.companion), args.clock,
-                  args.speedup, args.summary_out, args.duration, args.lockstep_timeout, args.verbose)
+                  args.speedup, args.summary_out, args.duration, args.lockstep_timeout, args.verbose,
+                  not args.no_sr)
 
 
 def _cmd_companion(args: argparse.Namespace) -> int:
@@ -236,6 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S simulated seconds")
     p.add_argument("--lockstep-timeout", type=_positive, default=1.0, metavar="S",
                    help="lockstep: after S wall seconds without the companion, run on in real time (default 1)")
+    p.add_argument("--no-sr", action="store_true",
+                   help="behave like a stock autopilot: answer UNSUPPORTED to the SR checkpoint/rollback commands")
     p.add_argument("--summary-out", default=None, metavar="PATH", help="write the FC's summary JSON here on exit")
     p.add_argument("--verbose", action="store_true", help="log every SR event")
     p.set_defaults(func=_cmd_sim)

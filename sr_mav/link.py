@@ -40,6 +40,7 @@ class MavLink:
         self.bad_frames = 0
         self.bad_reasons: dict[str, int] = {}
         self.last_rx_wall = 0.0
+        self._datagrams = url.startswith(("udp", "udpin", "udpout", "udpbcast"))
         self._queue: list[bytes] = []
         self._queued_bytes = 0
 
@@ -92,11 +93,15 @@ class MavLink:
                 break
             if not data:
                 break
+            if self._datagrams:
+                self._reset_parser()
             try:
                 msgs = self.mav.parse_buffer(data) or []
             except Exception as exc:  # noqa: BLE001 - malformed input must never crash the endpoint
                 self._bad(type(exc).__name__)
                 continue
+            if self._datagrams and self.mav.buf_len() > 0:
+                self._bad("truncated frame")  # a frame never spans UDP datagrams
             for msg in msgs:
                 if msg.get_type() == "BAD_DATA":
                     self._bad(getattr(msg, "reason", "bad data").split(",")[0][:40])
@@ -117,6 +122,14 @@ class MavLink:
             msgs = self.receive()
             if msgs or time.perf_counter() >= deadline:
                 return msgs
+
+    def _reset_parser(self) -> None:
+        """Forget any partial frame: on UDP the next datagram starts afresh, so junk at the end of one
+        datagram (a stray 0xFD start byte, say) can never swallow the frames of the next."""
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        self.mav.expected_length = 8  # HEADER_LEN_V1 + 2, pymavlink's initial value
+        self.mav.have_prefix_error = False
 
     def _bad(self, reason: str) -> None:
         self.bad_frames += 1

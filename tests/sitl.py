@@ -1,0 +1,73 @@
+"""Helpers for tests that run real FC and companion processes on localhost UDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def sr_mav_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "sr_mav.cli", *args]
+
+
+def run_sr_mav(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run(sr_mav_cmd(*args), capture_output=True, text=True, timeout=timeout)
+
+
+@contextmanager
+def process(*args: str, stderr_path: Path | None = None):
+    """A child ``sr-mav`` process that is always stopped (TERM, then KILL) when the block ends."""
+    err = open(stderr_path, "w") if stderr_path else subprocess.DEVNULL
+    proc = subprocess.Popen(sr_mav_cmd(*args), stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        if stderr_path:
+            err.close()
+
+
+def listener(port: int):
+    """A pymavlink endpoint bound on ``port`` (the FC sends there with udpout)."""
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=191,
+                                      dialect="common")
+    return conn
+
+
+def wait_for(conn, kind: str, timeout: float = 20.0, condition=lambda m: True):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        msg = conn.recv_match(type=kind, blocking=True, timeout=0.2)
+        if msg is not None and condition(msg):
+            return msg
+    raise AssertionError(f"no {kind} within {timeout} s")
+
+
+def read_json(path: Path) -> dict:
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        if path.exists() and path.stat().st_size > 0:
+            return json.loads(path.read_text())
+        time.sleep(0.05)
+    raise AssertionError(f"{path} was not written")

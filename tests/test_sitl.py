@@ -1,0 +1,154 @@
+"""End to end over real UDP between real processes: parity, protected timer, failsafe, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import socket
+import subprocess
+import time
+
+import pytest
+
+from sitl import free_port, listener, process, read_json, run_sr_mav, sr_mav_cmd, wait_for
+from sr_mav.protocol import CMD_SR_CHECKPOINT, SR_EVENT_CODES, SR_PROTOCOL_TAG, mavlink
+
+
+def summary_of(*args):
+    out = run_sr_mav(*args, "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout)
+
+
+@pytest.mark.parametrize("governor, noise", [("baseline", None), ("baseline", "0"), ("analytic", None),
+                                             ("analytic", "0")])
+def test_lockstep_fly_reproduces_the_in_process_mission(governor, noise):
+    extra = ["--noise", noise] if noise is not None else []
+    fly = summary_of("fly", "--governor", governor, "--seed", "3", *extra)
+    mission = summary_of("mission", "--governor", governor, "--seed", "3", *extra)
+    assert fly["clock"] == "lockstep" and fly["reached_goal"] and mission["reached_goal"]
+    assert fly["cycles"] == mission["cycles"]
+    assert abs(fly["mission_time_s"] - mission["mission_time_s"]) <= 0.01 + 1e-9
+    assert fly["max_pnorm_mc"] == pytest.approx(mission["max_pnorm_mc"], rel=1e-3)
+    assert fly["companion"]["ack_failures"] == 0 and fly["fc"]["counters"]["bad_frames"] == 0
+
+
+def test_fly_under_attack_stays_in_the_safe_set():
+    fly = summary_of("fly", "--governor", "baseline", "--attack", "hijack")
+    mission = summary_of("mission", "--governor", "baseline", "--attack", "hijack")
+    assert fly["reached_goal"] and fly["attack"] == "hijack"
+    assert not fly["left_safe_set"] and max(fly["max_pnorm_by_phase"].values()) < 1.0
+    assert fly["cycles"] == mission["cycles"]
+
+
+def test_fly_reports_a_failing_child_in_one_line():
+    port = free_port()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as blocker:
+        blocker.bind(("127.0.0.1", port))  # the companion cannot listen there
+        out = run_sr_mav("fly", "--port", str(port), timeout=120)
+    assert out.returncode != 0
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "companion failed" in lines[0] and "cannot open MAVLink endpoint" in lines[0]
+    assert "Traceback" not in out.stderr
+    ps = subprocess.run(["pgrep", "-f", f"127.0.0.1:{port}"], capture_output=True, text=True)
+    assert ps.stdout.strip() == "", "a child process was left behind"
+
+
+@pytest.mark.parametrize("attempt", range(3))
+def test_killing_the_companion_mid_mc_fires_the_protected_timer(tmp_path, attempt):
+    comp_port, gcs_port = free_port(), free_port()
+    gcs = listener(gcs_port)
+    fc_json = tmp_path / "fc.json"
+    with process("sim", "--companion", f"udpout:127.0.0.1:{comp_port}", "--gcs", f"udpout:127.0.0.1:{gcs_port}",
+                 "--summary-out", str(fc_json)) as fc:
+        with process("companion", "--connect", f"udpin:127.0.0.1:{comp_port}") as comp:
+            wait_for(gcs, "NAMED_VALUE_INT", 30,
+                     lambda m: m.name == "SR_EVENT" and m.value == SR_EVENT_CODES["checkpoint"])
+            comp.send_signal(signal.SIGKILL)  # mid-MC: its rollback is 200 ms away
+            comp.wait()
+        wait_for(gcs, "NAMED_VALUE_INT", 5,
+                 lambda m: m.name == "SR_EVENT" and m.value == SR_EVENT_CODES["protected_timer"])
+        wait_for(gcs, "NAMED_VALUE_INT", 5, lambda m: m.name == "SR_EVENT" and m.value == SR_EVENT_CODES["failsafe"])
+        fc.terminate()
+        fc.wait(timeout=10)
+    summary = read_json(fc_json)
+    events = summary["fc_events"]
+    cp_tick = [t for t, kind, _ in events if kind == "checkpoint"][-1]
+    timer = [t for t, kind, _ in events if kind == "protected_timer"]
+    assert timer, events
+    # T_MC = 20 ticks plus the documented margin of 2 ticks, to the tick
+    assert timer[0] - cp_tick == 22
+    assert not [e for e in events if e[1] == "rollback" and e[0] > cp_tick]
+    failsafe = [t for t, kind, _ in events if kind == "failsafe"]
+    assert failsafe and failsafe[0] > timer[0]
+    assert not summary["left_safe_set"]
+
+
+def _armed_guided(conn):
+    wait_for(conn, "HEARTBEAT", 20, lambda m: m.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0)
+    assert wait_for(conn, "COMMAND_ACK", 5).result == mavlink.MAV_RESULT_ACCEPTED
+    conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    assert wait_for(conn, "COMMAND_ACK", 5).result == mavlink.MAV_RESULT_ACCEPTED
+
+
+def test_bad_input_is_counted_logged_and_harmless(tmp_path):
+    comp_port = free_port()
+    fc_json, fc_err = tmp_path / "fc.json", tmp_path / "fc.stderr"
+    conn = listener(comp_port)
+    with process("sim", "--companion", f"udpout:127.0.0.1:{comp_port}", "--gcs", "none", "--speedup", "2",
+                 "--summary-out", str(fc_json), stderr_path=fc_err) as fc:
+        _armed_guided(conn)
+        target = (1.5, 1.0, -1.0)
+        conn.mav.set_position_target_local_ned_send(0, 1, 1, 1, 3576, *target, 0, 0, 0, 0, 0, 0, 0, 0)
+        raw = conn.port
+        fc_addr = next(iter(conn.clients))
+        good = mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 0, 3).pack(mavlink.MAVLink(None, 1, 191))
+        for junk in (b"\x00" * 40, b"hello mavlink", bytes(range(256)), good[: len(good) // 2],
+                     good[:-2] + bytes([good[-2] ^ 0xFF, good[-1]])):  # garbage, truncated, bad CRC
+            raw.sendto(junk, fc_addr)
+        send = conn.mav.set_position_target_local_ned_send
+        send(0, 1, 1, 1, 3576, math.nan, 1.0, -1.0, 0, 0, 0, 0, 0, 0, 0, 0)  # NaN
+        send(0, 1, 1, 1, 3576, 5000.0, 1.0, -1.0, 0, 0, 0, 0, 0, 0, 0, 0)  # out of range
+        send(0, 1, 1, 8, 3576, 1.0, 1.0, -1.0, 0, 0, 0, 0, 0, 0, 0, 0)  # BODY_NED frame
+        send(0, 1, 1, 1, 3527, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0)  # velocity control
+        send(0, 42, 1, 1, 3576, 9.0, 9.0, -9.0, 0, 0, 0, 0, 0, 0, 0, 0)  # for another vehicle
+        conn.mav.command_long_send(42, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
+        conn.mav.command_long_send(1, 1, 4242, 0, 0, 0, 0, 0, 0, 0, 0)  # unknown command
+        assert wait_for(conn, "COMMAND_ACK", 5, lambda m: m.command == 4242).result == mavlink.MAV_RESULT_UNSUPPORTED
+        conn.mav.command_long_send(1, 1, CMD_SR_CHECKPOINT, 0, 777.0, 1, 1, 0, 9, 9, -9)  # wrong protocol tag
+        ack = wait_for(conn, "COMMAND_ACK", 5, lambda m: m.command == CMD_SR_CHECKPOINT)
+        assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED
+        time.sleep(3.0)  # the flight goes on: still armed, still heading for the valid target
+        hb = wait_for(conn, "HEARTBEAT", 5)
+        assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        pos = wait_for(conn, "LOCAL_POSITION_NED", 5)
+        assert 1.05 < pos.x < 1.6 and abs(pos.y - 1.0) < 0.05 and abs(pos.z + 1.0) < 0.05
+        status = wait_for(conn, "SYS_STATUS", 5)
+        assert status.errors_comm >= 4
+        fc.terminate()
+        fc.wait(timeout=10)
+    summary = read_json(fc_json)
+    counters = summary["counters"]
+    assert counters["bad_frames"] >= 4 and counters["refused_setpoints"] >= 4
+    assert counters["foreign_target"] >= 2 and counters["unsupported_commands"] >= 2
+    log = fc_err.read_text()
+    assert "setpoint refused" in log and "ignored SET_POSITION_TARGET_LOCAL_NED for system 42" in log
+    assert "malformed frame(s) on the companion link" in log
+    assert "Traceback" not in log
+
+
+def test_companion_runs_governor_only_against_an_autopilot_without_sr(tmp_path):
+    comp_port = free_port()
+    comp_json, comp_err = tmp_path / "c.json", tmp_path / "c.stderr"
+    with process("sim", "--no-sr", "--clock", "lockstep", "--companion", f"udpout:127.0.0.1:{comp_port}",
+                 "--gcs", "none"):
+        out = subprocess.run(sr_mav_cmd("companion", "--connect", f"udpin:127.0.0.1:{comp_port}", "--clock",
+                                        "lockstep", "--summary-out", str(comp_json)),
+                             capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = [line for line in out.stderr.splitlines() if "does not support SR" in line]
+    assert len(lines) == 1 and "governor-only" in lines[0]
+    summary = json.loads(comp_json.read_text())
+    assert summary["reached_goal"] and summary["sr_commands"] is False and summary["ack_failures"] == 0
