@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/sr-mav mission --governor baseline --seed 0
+	$(VENV)/bin/sr-mav fly --governor baseline --seed 0
 
 test: $(STAMP)
 	$(PY) -m pytest
