@@ -152,3 +152,22 @@ def test_companion_runs_governor_only_against_an_autopilot_without_sr(tmp_path):
     assert len(lines) == 1 and "governor-only" in lines[0]
     summary = json.loads(comp_json.read_text())
     assert summary["reached_goal"] and summary["sr_commands"] is False and summary["ack_failures"] == 0
+
+
+def test_ctrl_c_stops_fly_and_both_children():
+    port = free_port()
+    proc = subprocess.Popen(sr_mav_cmd("fly", "--port", str(port)), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:  # wait until both children run
+        ps = subprocess.run(["pgrep", "-f", f"127.0.0.1:{port}"], capture_output=True, text=True)
+        if len(ps.stdout.split()) >= 2:
+            break
+        time.sleep(0.1)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130
+    assert err.strip().splitlines() == ["sr-mav: interrupted"]
+    ps = subprocess.run(["pgrep", "-f", f"127.0.0.1:{port}"], capture_output=True, text=True)
+    assert ps.stdout.strip() == "", "a child process was left behind"
