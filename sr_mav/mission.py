@@ -106,6 +106,78 @@ def apply_commands(fc: FlightControllerCore, supervisor: Supervisor, commands) -
     fc.heard_from_companion()
 
 
+class _ExternalAlpha(Governor):
+    """Hands the supervisor the alpha its owner decided (the mission's governor or the RL agent)."""
+
+    name = "external"
+
+    def __init__(self) -> None:
+        self.value = 0.0
+
+    def alpha(self, inp) -> float:
+        return self.value
+
+
+class MissionLoop:
+    """The FC core and the supervisor wired in one process, advanced until the next decision.
+
+    ``advance()`` runs control ticks until the supervisor is about to ask for a step (``"decision"``),
+    the goal is reached (``"done"``), the vehicle became unstable (``"terminated"``) or the time limit
+    passed (``"timeout"``); ``decide(alpha)`` supplies the step. The in-process mission and the gym env
+    both drive this one loop.
+
+    :param design: the configuration's matrices
+    :param seed: seeds the sensor noise
+    :param attack: an attack during MC windows, or None
+    :param governor_name: reported in the summary
+    """
+
+    def __init__(self, design, seed: int, attack=None, governor_name: str = "external", on_tick=None):
+        self.design = design
+        self.seed = seed
+        self.fc = FlightControllerCore(design, seed, attack)
+        self.fc.set_mode(GUIDED)
+        self.fc.arm(True)
+        self._alpha = _ExternalAlpha()
+        self._alpha.name = governor_name
+        self.sup = Supervisor(design, self._alpha)
+        self.max_ticks = int(math.ceil(design.config.mission.max_time_s / design.ticks.dt_control_s))
+        self.on_tick = on_tick
+        self.pending: object | None = None
+        self.cycle_max_pnorm = 0.0
+        """Max of ``||x - x_sp||_P^2`` on ground truth since the last decision (the paper's r_mpn)."""
+
+    def advance(self) -> str:
+        fc, sup = self.fc, self.sup
+        while True:
+            if fc.tick >= self.max_ticks:
+                return "timeout"
+            estimate = wire_round(fc.estimate)
+            if self.pending is None:
+                self.pending = sup.decision_input(fc.tick, estimate)
+                if self.pending is not None:
+                    return "decision"
+            commands = sup.update(fc.tick, estimate)
+            self.pending = None
+            if sup.done:
+                return "done"
+            apply_commands(fc, sup, commands)
+            fc.step()
+            self.cycle_max_pnorm = max(self.cycle_max_pnorm, fc.monitor.last)
+            if self.on_tick is not None:
+                self.on_tick(self)
+            if fc.monitor.terminated:
+                return "terminated"
+
+    def decide(self, alpha: float) -> None:
+        """The step for the pending decision; the CP happens on the next :meth:`advance`."""
+        self._alpha.value = float(alpha)
+        self.cycle_max_pnorm = 0.0
+
+    def summary(self, wall_s: float) -> MissionSummary:
+        return summarize(self.sup.summary(), fc_summary(self.fc), self.seed, wall_s)
+
+
 class MissionRunner:
     """Flies (start -> goal) through the SR cycle; :meth:`run` returns the summary.
 
@@ -127,34 +199,21 @@ class MissionRunner:
 
     def run(self) -> MissionSummary:
         wall0 = time.perf_counter()
-        d = self.design
-        fc = FlightControllerCore(d, self.seed, self.attack)
-        fc.set_mode(GUIDED)
-        fc.arm(True)
-        sup = Supervisor(d, self.governor)
-        max_ticks = int(math.ceil(self.config.mission.max_time_s / d.ticks.dt_control_s))
-        trace = self.trace
-        for tick in range(max_ticks + 1):
-            history = len(sup.machine.history)
-            commands = sup.update(fc.tick, wire_round(fc.estimate))
-            if trace is not None and len(sup.machine.history) > history:
-                trace.events.append((tick, sup.machine.history[-1][1].value))
-            if sup.done or tick == max_ticks:
-                break
-            apply_commands(fc, sup, commands)
-            fc.step()
-            if trace is not None:
-                self._record(trace, fc, sup)
-            if fc.monitor.terminated:
-                break
-        if trace is not None:
+        loop = MissionLoop(self.design, self.seed, self.attack, self.governor.name,
+                           on_tick=self._record if self.trace is not None else None)
+        while (status := loop.advance()) == "decision":
+            loop.decide(self.governor.alpha(loop.pending))
+        if self.trace is not None:
+            trace, sup, fc = self.trace, loop.sup, loop.fc
+            trace.events = [(tick, action.value) for tick, action in sup.machine.history]
             trace.alphas = list(sup.alphas)
             trace.b_points = list(fc.monitor.b_points)
             trace.mc_max = list(fc.monitor.mc_max)
             trace.fc_events = list(fc.events)
-        return summarize(sup.summary(), fc_summary(fc), self.seed, time.perf_counter() - wall0)
+        return loop.summary(time.perf_counter() - wall0)
 
-    def _record(self, trace: MissionTrace, fc: FlightControllerCore, sup: Supervisor) -> None:
+    def _record(self, loop: MissionLoop) -> None:
+        trace, fc, sup = self.trace, loop.fc, loop.sup
         trace.t_s.append(fc.tick * self.design.ticks.dt_control_s)
         trace.mode.append(sup.mode.value)
         trace.pnorm.append(fc.monitor.last)

@@ -55,12 +55,16 @@ class SRStateMachine:
     def ticks_in_mode(self, tick: int) -> int:
         return tick - self.mode_start_tick
 
+    def sc_exit_due(self, tick: int, sc_condition: bool) -> bool:
+        """Would SC end at ``tick`` (with a CP, or the finish at the goal)? A query, no state change."""
+        return self.mode is SRMode.SC and tick - self.mode_start_tick >= self.ticks.n_est and sc_condition
+
     def update(self, tick: int, sc_condition: bool, setpoint_at_goal: bool) -> SRAction | None:
         """Advance to ``tick``; return the action to carry out at its start, if any."""
         elapsed = tick - self.mode_start_tick
         action: SRAction | None = None
         if self.mode is SRMode.SC:
-            if elapsed >= self.ticks.n_est and sc_condition:
+            if self.sc_exit_due(tick, sc_condition):
                 action = SRAction.FINISH if setpoint_at_goal else SRAction.CHECKPOINT
                 self._enter(SRMode.DONE if setpoint_at_goal else SRMode.MC, tick)
                 if action is SRAction.CHECKPOINT:

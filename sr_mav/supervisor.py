@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sr_mav.design import Design
-from sr_mav.governors import Governor, governor_input, next_setpoint
+from sr_mav.governors import Governor, GovernorInput, governor_input, next_setpoint
 from sr_mav.protocol import wire_round_toward
 from sr_mav.sr import SRAction, SRMode, SRStateMachine
 
@@ -57,16 +57,26 @@ class Supervisor:
     def mode(self) -> SRMode:
         return self.machine.mode
 
+    def _sc_condition(self, estimate: np.ndarray) -> bool:
+        """Eq. ``setpoint_condition`` on the estimate."""
+        err = estimate - self.setpoint
+        return float(err @ self._p @ err) <= self._rho_s
+
+    def decision_input(self, tick: int, estimate: np.ndarray) -> GovernorInput | None:
+        """If :meth:`update` at ``tick`` would ask the governor for a step, what the governor will see."""
+        rel = tick - (tick if self.start_tick is None else self.start_tick)
+        if np.array_equal(self.setpoint, self.goal) or not self.machine.sc_exit_due(rel, self._sc_condition(estimate)):
+            return None
+        return governor_input(estimate, self.setpoint, self.goal, self._p, self._rho_s, self._rho_m)
+
     def update(self, tick: int, estimate: np.ndarray) -> list[SRCommand]:
         """Called once per FC tick with the estimate of that tick; returns the commands to send now."""
         if self.start_tick is None:
             self.start_tick = tick
         self.last_tick = tick
         rel = tick - self.start_tick
-        err = estimate - self.setpoint
-        sc_ok = float(err @ self._p @ err) <= self._rho_s
         at_goal = bool(np.array_equal(self.setpoint, self.goal))
-        action = self.machine.update(rel, sc_ok, at_goal)
+        action = self.machine.update(rel, self._sc_condition(estimate), at_goal)
         if action is SRAction.FINISH:
             self.finish_tick = tick
         elif action is SRAction.CHECKPOINT:
