@@ -20,7 +20,7 @@ import numpy as np
 from sr_mav.config import SRMavConfig
 from sr_mav.design import build_design
 from sr_mav.errors import SRMavError
-from sr_mav.governors import make_governor
+from sr_mav.governors import Governor
 from sr_mav.link import MavLink
 from sr_mav.protocol import (
     CMD_SR_CHECKPOINT,
@@ -65,18 +65,18 @@ class CompanionProcess:
     """Connects to an autopilot and flies the SR mission.
 
     :param config: the configuration (its design gives P, the timing and the mission)
-    :param governor: governor name
+    :param governor: the setpoint governor
     :param url: pymavlink URL of the autopilot (``udpin:127.0.0.1:14540`` listens like an offboard API)
     :param profile: ``ardupilot`` (GUIDED) or ``px4`` (OFFBOARD, setpoints streamed before the switch)
     """
 
-    def __init__(self, config: SRMavConfig, governor: str, url: str, profile: str = "ardupilot",
+    def __init__(self, config: SRMavConfig, governor: Governor, url: str, profile: str = "ardupilot",
                  connect_timeout_s: float = 30.0, link_timeout_s: float = 5.0, verbose: bool = False,
                  clock: str = "realtime"):
         if profile not in PROFILES:
             raise SRMavError(f"unknown profile {profile!r} (choose from: {', '.join(PROFILES)})")
         self.design = build_design(config)
-        self.supervisor = Supervisor(self.design, make_governor(governor))
+        self.supervisor = Supervisor(self.design, governor)
         self.link = MavLink(url, COMPANION_SYSTEM_ID, COMPANION_COMPONENT_ID, "fc")
         self.profile = profile
         self.connect_timeout_s = connect_timeout_s
@@ -296,7 +296,7 @@ class CompanionProcess:
         }
 
 
-def run_companion(config: SRMavConfig, governor: str, url: str, profile: str, summary_out: str | None,
+def run_companion(config: SRMavConfig, governor: Governor, url: str, profile: str, summary_out: str | None,
                   as_json: bool, connect_timeout_s: float = 30.0, verbose: bool = False,
                   clock: str = "realtime") -> int:
     """Entry point of ``sr-mav companion``."""

@@ -82,7 +82,7 @@ def _cmd_mission(args: argparse.Namespace) -> int:
     from sr_mav.mission import run_mission
 
     config = _load(args)
-    governor = make_governor(args.governor)
+    governor = make_governor(args.governor, args.policy)
     summary, _ = run_mission(governor, args.seed, config, attack=args.attack)
     result = summary.to_dict()
     result["min_mission_time_s"] = min_mission_time_s(build_design(config))
@@ -116,8 +116,8 @@ def _cmd_companion(args: argparse.Namespace) -> int:
     from companion.process import run_companion
     from sr_mav.governors import make_governor
 
-    make_governor(args.governor)  # fail before connecting
-    return run_companion(_load(args), args.governor, args.connect, args.profile, args.summary_out, args.json,
+    governor = make_governor(args.governor, args.policy)  # fails before connecting
+    return run_companion(_load(args), governor, args.connect, args.profile, args.summary_out, args.json,
                          args.connect_timeout, args.verbose, args.clock)
 
 
@@ -128,10 +128,10 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     from sr_mav.launch import FlyOptions, fly
 
     config = _load(args)
-    make_governor(args.governor)
+    make_governor(args.governor, args.policy)  # fails before anything starts
     if args.attack not in (None, "none", *ATTACKS):
         raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
-    options = FlyOptions(governor=args.governor, seed=args.seed, clock=args.clock, speedup=args.speedup,
+    options = FlyOptions(governor=args.governor, policy=args.policy, seed=args.seed, clock=args.clock, speedup=args.speedup,
                          attack=args.attack, noise=args.noise, config_path=args.config, gcs_url=args.gcs,
                          companion_port=args.port, timeout_s=args.timeout, verbose=args.verbose)
     summary, extra = fly(options, config.mission.max_time_s)
@@ -179,8 +179,51 @@ def format_summary(s: dict) -> str:
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    import shutil
+
+    from sr_mav.rl.train import TrainOptions, train
+
+    options = TrainOptions(decisions=args.decisions, seed=args.seed, out_dir=args.out, noise=args.noise,
+                           attack=args.attack, resume=args.resume, eval_every=args.eval_every,
+                           time_weight=args.time_weight, progress=not args.json)
+    report = train(options, _load(args))
+    if args.export:
+        source = report["best_policy"] or report["policy"]
+        shutil.copyfile(source, args.export)
+        report["exported"] = args.export
+    if args.json:
+        print(json.dumps(report))
+    else:
+        best = report["best"]
+        print(f"trained {args.decisions} decisions in {report['wall_s']:.0f} s "
+              f"({report['decisions_per_s']:.1f}/s); best evaluation "
+              f"{best.get('mission_time_mean_s', float('nan')):.2f} s; policy {report['policy']}"
+              + (f", exported to {args.export}" if args.export else ""))
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from sr_mav.evaluate import evaluate, format_eval, parse_seeds
+
+    seeds = parse_seeds(args.seeds)
+    governors = [g.strip() for g in args.governors.split(",") if g.strip()]
+    result = evaluate(governors, seeds, _load(args), args.attack, args.policy, args.workers, progress=not args.json)
+    if args.plots:
+        from sr_mav.plots import paper_figures
+
+        result["plots"] = paper_figures(args.plots, governors, seeds[0], _load(args), args.policy, args.attack)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(format_eval(result))
+        if args.plots:
+            print("figures: " + ", ".join(result["plots"]))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
-    from sr_mav.governors import GOVERNORS
+    from sr_mav.governors import GOVERNOR_NAMES as GOVERNORS
 
     parser = _Parser(
         prog="sr-mav",
@@ -209,6 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "mission summary. The same seed gives the same result.")
     p.add_argument("--governor", default="baseline", metavar="NAME",
                    help=f"setpoint governor: {', '.join(GOVERNORS)} (default: baseline)")
+    p.add_argument("--policy", default=None, metavar="NPZ",
+                   help="with --governor rl: an exported policy (default: the shipped one)")
     p.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (default: 0)")
     p.add_argument("--noise", type=_noise, default=None, metavar="SIGMA",
                    help="position measurement std in metres (attitude and gyro scale with it; default 0.005)")
@@ -250,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the autopilot, a pymavlink URL (default udpin:127.0.0.1:14540)")
     p.add_argument("--governor", default="baseline", metavar="NAME",
                    help=f"setpoint governor: {', '.join(GOVERNORS)} (default: baseline)")
+    p.add_argument("--policy", default=None, metavar="NPZ",
+                   help="with --governor rl: an exported policy (default: the shipped one)")
     p.add_argument("--profile", choices=("ardupilot", "px4"), default="ardupilot",
                    help="ardupilot: GUIDED mode; px4: stream setpoints, then OFFBOARD (default ardupilot)")
     p.add_argument("--connect-timeout", type=_positive, default=30.0, metavar="S",
@@ -261,11 +308,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--verbose", action="store_true", help="print the autopilot's status texts")
     p.set_defaults(func=_cmd_companion)
 
+    p = sub.add_parser("train", parents=[common], help="train the SAC governor (stable-baselines3)",
+                       description="Train Soft Actor-Critic on SRMav-v0 (one decision per SR cycle) with 2 x 256 "
+                                   "networks, as the paper. Logs (CSV, TensorBoard if installed), evaluations, "
+                                   "checkpoints with replay buffer, policy.npz and report.json go to --out.")
+    p.add_argument("--decisions", type=int, default=20_000, help="training decisions (SR cycles; default 20000)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of SAC and the missions (default 0)")
+    p.add_argument("--out", default="runs/sac", metavar="DIR", help="output folder (default runs/sac)")
+    p.add_argument("--eval-every", type=int, default=2_000, metavar="N", help="evaluate every N decisions")
+    p.add_argument("--noise", type=_noise, default=None, metavar="SIGMA", help="position noise std in metres")
+    p.add_argument("--attack", default=None, metavar="NAME", help="train under an attack")
+    p.add_argument("--time-weight", type=float, default=0.0, metavar="W",
+                   help="extra reward -W * cycle seconds (0 = the paper's reward)")
+    p.add_argument("--resume", default=None, metavar="ZIP", help="continue from a checkpoint or model.zip")
+    p.add_argument("--export", default=None, metavar="NPZ", help="copy the best (else final) policy here")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("eval", parents=[common], help="Monte-Carlo comparison of governors",
+                       description="Fly every governor on the same seeds (in parallel on all cores) and compare "
+                                   "mission time, cycles, B points and safety; --plots writes the paper's figures.")
+    p.add_argument("--governors", default="conservative,baseline,analytic,rl", metavar="LIST",
+                   help="comma-separated governors (default conservative,baseline,analytic,rl)")
+    p.add_argument("--seeds", default="0-19", metavar="A-B", help="seed range, inclusive (default 0-19)")
+    p.add_argument("--policy", default=None, metavar="NPZ", help="policy for the rl governor (default: shipped)")
+    p.add_argument("--attack", default=None, metavar="NAME", help="attack in MC windows")
+    p.add_argument("--noise", type=_noise, default=None, metavar="SIGMA", help="position noise std in metres")
+    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    p.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures (PNG) here")
+    p.set_defaults(func=_cmd_eval)
+
     p = sub.add_parser("fly", parents=[common], help="the main job: FC and companion as two processes over UDP",
                        description="Start the flight controller and the companion as two processes on localhost "
                                    "UDP (free ports), fly the mission, print the summary and exit cleanly.")
     p.add_argument("--governor", default="baseline", metavar="NAME",
                    help=f"setpoint governor: {', '.join(GOVERNORS)} (default: baseline)")
+    p.add_argument("--policy", default=None, metavar="NPZ",
+                   help="with --governor rl: an exported policy (default: the shipped one)")
     p.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (default: 0)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="lockstep",
                    help="lockstep (deterministic, as fast as the link allows; default) or realtime")

@@ -214,8 +214,9 @@ def max_safe_step_p(design: Design) -> float:
     At CP the SC condition gives ``||x_hat - x_sp|| <= sqrt(rho_s)``; the safety condition asks
     ``||x_hat - x_sp'|| <= sqrt(rho_m)``. By the triangle inequality ``alpha <= sqrt(rho_s) + sqrt(rho_m)``.
     """
-    sr = design.config.sr
-    return math.sqrt(sr.rho_s) + math.sqrt(sr.rho_m)
+    from sr_mav.governors import max_step_p
+
+    return max_step_p(design.config.sr.rho_s, design.config.sr.rho_m)
 
 
 def min_mission_cycles(design: Design) -> int:

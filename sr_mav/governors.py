@@ -95,17 +95,59 @@ class AnalyticGovernor(Governor):
         return max(e_pv + math.sqrt(disc), 0.0)
 
 
+class Shield:
+    """Clips a requested alpha to the largest step that keeps the estimate in E((1 - margin) rho_m).
+
+    The rule is the analytic governor's bound, so a shielded policy can never step farther than the
+    SR safety condition allows on the estimate; ``interventions`` counts the clipped requests.
+    """
+
+    def __init__(self, margin: float = 0.15):
+        self._bound = AnalyticGovernor(margin)
+        self.margin = margin
+        self.interventions = 0
+        self.decisions = 0
+
+    def __call__(self, alpha: float, inp: GovernorInput) -> float:
+        self.decisions += 1
+        limit = self._bound.alpha(inp)
+        if alpha > limit:
+            self.interventions += 1
+            return limit
+        return max(alpha, 0.0)
+
+
+def max_step_p(rho_s: float, rho_m: float) -> float:
+    """The largest P-norm step any SR-respecting governor can take: ``sqrt(rho_s) + sqrt(rho_m)``."""
+    return math.sqrt(rho_s) + math.sqrt(rho_m)
+
+
+def alpha_from_action(action: float, alpha_max: float) -> float:
+    """The RL action in [-1, 1] mapped linearly onto [0, alpha_max]."""
+    return (min(max(float(action), -1.0), 1.0) + 1.0) * 0.5 * alpha_max
+
+
 GOVERNORS: dict[str, type[Governor]] = {
     g.name: g for g in (ConservativeGovernor, BaselineGovernor, AnalyticGovernor)
 }
 
 
-def make_governor(name: str) -> Governor:
-    """A governor by its CLI name; an unknown name is a one-line :class:`UsageError`."""
+GOVERNOR_NAMES = (*GOVERNORS, "rl")
+
+
+def make_governor(name: str, policy: str | None = None) -> Governor:
+    """A governor by its CLI name (``rl`` loads ``policy`` or the shipped one); an unknown name is a
+    one-line :class:`UsageError`."""
+    if name == "rl":
+        from sr_mav.rl.policy import RLGovernor
+
+        return RLGovernor(policy)
+    if policy is not None:
+        raise UsageError("--policy applies to --governor rl only")
     try:
         return GOVERNORS[name]()
     except KeyError:
-        raise UsageError(f"unknown governor {name!r} (choose from: {', '.join(GOVERNORS)})") from None
+        raise UsageError(f"unknown governor {name!r} (choose from: {', '.join(GOVERNOR_NAMES)})") from None
 
 
 def governor_input(estimate: np.ndarray, setpoint: np.ndarray, goal: np.ndarray, p: np.ndarray,

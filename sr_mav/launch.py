@@ -35,6 +35,7 @@ def free_udp_port() -> int:
 @dataclass
 class FlyOptions:
     governor: str = "baseline"
+    policy: str | None = None
     seed: int = 0
     clock: str = "lockstep"
     speedup: float = 1.0
@@ -93,11 +94,14 @@ class Flight:
                             "--gcs", gcs, "--summary-out", str(fc_out), *self._common())
         if self.o.noise is not None:
             fc_cmd += ["--noise", repr(self.o.noise)]
+
         if self.o.attack:
             fc_cmd += ["--attack", self.o.attack]
         comp_cmd = _child_cmd("companion", "--connect", f"udpin:127.0.0.1:{self.port}", "--governor",
                               self.o.governor, "--summary-out", str(comp_out), "--clock", self.o.clock,
                               *self._common())
+        if self.o.policy:
+            comp_cmd += ["--policy", str(Path(self.o.policy).resolve())]
         try:
             self._start("companion", comp_cmd)  # listens first, so the FC's first datagrams are not lost
             self._start("fc", fc_cmd)

@@ -48,6 +48,7 @@ class MissionSummary:
     max_pnorm_by_phase: dict = field(default_factory=dict)
     protected_timer_rollbacks: int = 0
     sr_commands: bool = True
+    shield_interventions: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -210,7 +211,11 @@ class MissionRunner:
             trace.b_points = list(fc.monitor.b_points)
             trace.mc_max = list(fc.monitor.mc_max)
             trace.fc_events = list(fc.events)
-        return loop.summary(time.perf_counter() - wall0)
+        summary = loop.summary(time.perf_counter() - wall0)
+        shield = getattr(self.governor, "shield", None)
+        if shield is not None:
+            summary.shield_interventions = shield.interventions
+        return summary
 
     def _record(self, loop: MissionLoop) -> None:
         trace, fc, sup = self.trace, loop.fc, loop.sup

@@ -103,4 +103,5 @@ class Supervisor:
             "cycles": self.machine.cycle,
             "alpha_mean": float(np.mean(self.alphas)) if self.alphas else 0.0,
             "sr_commands": self.sr_commands,
+            "shield_interventions": getattr(getattr(self.governor, "shield", None), "interventions", 0),
         }

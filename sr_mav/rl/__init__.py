@@ -1,0 +1,1 @@
+"""The RL setpoint governor: SB3 SAC training, export of the actor, SB3-free inference."""

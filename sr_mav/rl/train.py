@@ -1,0 +1,174 @@
+"""``sr-mav train``: Soft Actor-Critic (stable-baselines3) on ``SRMav-v0``.
+
+The paper's set-up: SAC with 2 x 256 actor and critics, 20,000 decisions (one per SR cycle), a
+stochastic policy during training and a deterministic one for evaluation. Everything a run produces
+goes to one folder: CSV (and TensorBoard if installed) logs, checkpoints with the replay buffer for
+``--resume``, the evaluations, the exported actor ``policy.npz`` and ``report.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sr_mav.config import SRMavConfig
+from sr_mav.errors import UsageError
+
+
+@dataclass
+class TrainOptions:
+    """Training settings; the SAC defaults are SB3's, the network is the paper's 2 x 256."""
+
+    decisions: int = 20_000
+    seed: int = 0
+    out_dir: str = "runs/sac"
+    learning_rate: float = 3e-4
+    buffer_size: int = 100_000
+    batch_size: int = 256
+    gamma: float = 0.99
+    learning_starts: int = 500
+    eval_every: int = 2_000
+    eval_episodes: int = 3
+    checkpoint_every: int = 5_000
+    time_weight: float = 0.0
+    noise: float | None = None
+    attack: str | None = None
+    resume: str | None = None
+    progress: bool = True
+
+
+def _evaluate(model, env_kwargs: dict, episodes: int, seed0: int = 10_000) -> dict:
+    """Deterministic missions on fixed seeds: mission time, reach, safety."""
+    from sr_mav.envs import SRMavEnv
+
+    env = SRMavEnv(**env_kwargs)
+    times, reached, violations, rewards = [], 0, 0, []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed0 + i)
+        done, total, info = False, 0.0, {}
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, r, term, trunc, info = env.step(action)
+            total += r
+            done = term or trunc
+        rewards.append(total)
+        reached += bool(info.get("reached_goal"))
+        times.append(info.get("mission_time_s", float("nan")))
+        violations += info.get("safety_violations", 0)
+    return {"mission_time_mean_s": float(np.mean(times)), "reached": reached, "episodes": episodes,
+            "safety_violations": violations, "return_mean": float(np.mean(rewards))}
+
+
+def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
+    """Train, evaluate, checkpoint and export; returns the final report."""
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.monitor import Monitor
+
+    from sr_mav.envs import SRMavEnv
+    from sr_mav.rl.policy import export_actor
+
+    if options.decisions <= 0:
+        raise UsageError("--decisions must be positive")
+    out = Path(options.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "checkpoints").mkdir(exist_ok=True)
+    config = config or SRMavConfig()
+    env_kwargs = {"config": config, "noise": options.noise, "attack": options.attack,
+                  "time_weight": options.time_weight}
+    env = Monitor(SRMavEnv(**env_kwargs), str(out / "monitor"), info_keywords=("mission_time_s", "reached_goal"))
+    formats = ["csv"]
+    try:
+        import tensorboard  # noqa: F401
+
+        formats.append("tensorboard")
+    except ModuleNotFoundError:
+        pass
+    if options.resume:
+        try:
+            model = SAC.load(options.resume, env=env)
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"cannot resume from {options.resume}: {exc}") from None
+        buffer = Path(options.resume).with_suffix(".buffer.pkl")
+        if buffer.exists():
+            model.load_replay_buffer(str(buffer))
+    else:
+        model = SAC("MlpPolicy", env, learning_rate=options.learning_rate, buffer_size=options.buffer_size,
+                    batch_size=options.batch_size, gamma=options.gamma, learning_starts=options.learning_starts,
+                    policy_kwargs={"net_arch": [256, 256]}, seed=options.seed, device="cpu", verbose=0)
+    model.set_logger(configure(str(out), formats))
+    inner = env.env
+    meta = {"obs_scale": inner.obs_scale.tolist(), "alpha_max": inner.alpha_max, "shield_margin": inner.shield.margin,
+            "trained_decisions": options.decisions, "seed": options.seed, "time_weight": options.time_weight}
+    evaluations: list[dict] = []
+    best = {"mission_time_mean_s": float("inf")}
+
+    class Progress(BaseCallback):
+        """tqdm bar with the last episodes' return and mission time; evaluations and checkpoints."""
+
+        def _on_training_start(self) -> None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=options.decisions, unit="decision", disable=not options.progress,
+                            dynamic_ncols=True)
+            self.returns, self.times = [], []
+            self.t0 = time.perf_counter()
+            self.done = 0
+
+        def _on_step(self) -> bool:
+            self.done += 1
+            self.bar.update(1)
+            for info in self.locals.get("infos", []):
+                if "episode" in info:
+                    self.returns.append(info["episode"]["r"])
+                    self.times.append(info.get("mission_time_s", float("nan")))
+                    self.bar.set_postfix(ret=f"{np.mean(self.returns[-10:]):.1f}",
+                                         mission=f"{np.mean(self.times[-10:]):.1f}s")
+                    self.logger.record("rollout/mission_time_s", float(np.mean(self.times[-10:])))
+            if self.done % options.eval_every == 0 or self.done == options.decisions:
+                result = _evaluate(self.model, env_kwargs, options.eval_episodes) | {"decisions": self.done}
+                evaluations.append(result)
+                self.logger.record("eval/mission_time_s", result["mission_time_mean_s"])
+                self.logger.record("eval/reached", result["reached"])
+                safe = result["reached"] == result["episodes"] and result["safety_violations"] == 0
+                if safe and result["mission_time_mean_s"] < best["mission_time_mean_s"]:
+                    best.update(result)
+                    export_actor(self.model, meta | {"decisions": self.done}).save(out / "best_policy.npz")
+                self.bar.write(f"eval @ {self.done}: mission {result['mission_time_mean_s']:.2f} s, "
+                               f"reached {result['reached']}/{result['episodes']}, "
+                               f"violations {result['safety_violations']}")
+            if self.done % options.checkpoint_every == 0:
+                path = out / "checkpoints" / f"sac_{self.done}.zip"
+                self.model.save(path)
+                self.model.save_replay_buffer(path.with_suffix(".buffer.pkl"))
+            return True
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    t0 = time.perf_counter()
+    callback = Progress()
+    model.learn(total_timesteps=options.decisions, callback=callback, reset_num_timesteps=not options.resume,
+                log_interval=10)
+    wall = time.perf_counter() - t0
+    model.save(out / "model.zip")
+    model.save_replay_buffer(out / "model.buffer.pkl")
+    final = export_actor(model, meta | {"decisions": options.decisions})
+    final.save(out / "policy.npz")
+    report = {
+        "options": asdict(options),
+        "wall_s": wall,
+        "decisions_per_s": options.decisions / wall,
+        "episodes": len(callback.returns),
+        "evaluations": evaluations,
+        "best": best,
+        "policy": str(out / "policy.npz"),
+        "best_policy": str(out / "best_policy.npz") if (out / "best_policy.npz").exists() else None,
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    return report

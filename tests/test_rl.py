@@ -1,0 +1,141 @@
+"""The RL pieces: env contract, shield, numpy actor vs SB3, policy files, eval."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import sr_mav  # noqa: F401  (registers SRMav-v0)
+from sr_mav.envs import SRMavEnv
+from sr_mav.errors import UsageError
+from sr_mav.evaluate import evaluate, parse_seeds
+from sr_mav.governors import AnalyticGovernor, Shield, governor_input
+from sr_mav.rl.policy import FORMAT, NumpyActor, RLGovernor, export_actor, load_actor
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    """A real SB3 SAC (2 x 256, as the paper) after a few learning steps."""
+    from stable_baselines3 import SAC
+
+    env = SRMavEnv(max_cycles=8)
+    model = SAC("MlpPolicy", env, learning_starts=10, batch_size=16, policy_kwargs={"net_arch": [256, 256]},
+                seed=0, device="cpu")
+    model.learn(total_timesteps=40)
+    path = tmp_path_factory.mktemp("policy") / "policy.npz"
+    meta = {"obs_scale": env.obs_scale.tolist(), "alpha_max": env.alpha_max, "shield_margin": 0.15}
+    export_actor(model, meta).save(path)
+    return model, path
+
+
+def test_env_passes_gymnasium_and_sb3_checkers():
+    from gymnasium.utils.env_checker import check_env as gym_check
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    env = gym.make("SRMav-v0").unwrapped
+    gym_check(env, skip_render_check=True)
+    sb3_check(env)
+
+
+def test_env_seeds_reproducibly_and_steps_one_sr_cycle():
+    a, b = SRMavEnv(), SRMavEnv()
+    oa, _ = a.reset(seed=7)
+    ob, _ = b.reset(seed=7)
+    assert np.array_equal(oa, ob)
+    ra = a.step(np.array([0.3], np.float32))
+    rb = b.step(np.array([0.3], np.float32))
+    assert np.array_equal(ra[0], rb[0]) and ra[1] == rb[1]
+    info = ra[4]
+    assert info["cycle_s"] >= 1.91 - 1e-9  # at least T_MC + T_RB + T_est
+    assert ra[1] < 0 and info["r_mpn"] > 0
+
+
+def test_env_reward_is_the_papers():
+    env = SRMavEnv()
+    env.reset(seed=1)
+    obs, reward, term, trunc, info = env.step(np.array([0.0], np.float32))
+    fc = env.loop.fc
+    dist = fc.monitor.pnorm2(fc.truth, env.design.goal_state)
+    assert reward == pytest.approx(-info["r_mpn"] - dist)
+
+
+def test_full_episode_reaches_the_goal_with_a_shielded_max_action():
+    env = SRMavEnv()
+    env.reset(seed=2)
+    done, info = False, {}
+    while not done:
+        _, _, term, trunc, info = env.step(np.array([1.0], np.float32))
+        done = term or trunc
+    assert info["reached_goal"] and info["safety_violations"] == 0 and not info["left_safe_set"]
+    assert info["shield_interventions"] == info["cycles"]  # a max request is always clipped
+
+
+def test_env_terminates_on_instability_with_r_mpn_10():
+    env = SRMavEnv(shield=False)
+    env.reset(seed=0)
+    # the reference design never gets near the instability level, so lower it for this episode: the first
+    # sample above it must end the episode with the paper's r_mpn = 10
+    env.loop.fc.monitor.rho_terminate = 1e-6
+    _, reward, term, trunc, info = env.step(np.array([1.0], np.float32))
+    assert term and not trunc and info["status"] == "terminated" and info["r_mpn"] == 10.0
+    assert reward <= -10.0
+
+
+def test_shield_clips_to_the_analytic_bound_and_counts(design):
+    shield = Shield(0.15)
+    inp = governor_input(design.start_state, design.start_state, design.goal_state, design.p, 0.0012, 0.01)
+    bound = AnalyticGovernor(0.15).alpha(inp)
+    assert shield(1.0, inp) == pytest.approx(bound)
+    assert shield(0.5 * bound, inp) == pytest.approx(0.5 * bound)
+    assert shield.interventions == 1 and shield.decisions == 2
+
+
+def test_numpy_actor_equals_sb3_deterministic_predict(tiny_model):
+    model, path = tiny_model
+    actor = load_actor(path)
+    rng = np.random.default_rng(0)
+    obs = rng.normal(0, 2, size=(500, 12)).astype(np.float32)
+    sb3, _ = model.predict(obs, deterministic=True)
+    ours = np.array([actor(o) for o in obs])
+    assert np.abs(ours - sb3).max() < 1e-6
+
+
+def test_rl_governor_flies_a_mission_without_sb3(tiny_model):
+    from sr_mav.mission import run_mission
+
+    governor = RLGovernor(tiny_model[1])
+    summary, _ = run_mission(governor, 0)
+    assert summary.governor == "rl" and summary.reached_goal and summary.safety_violations == 0
+
+
+def test_bad_policy_files_are_one_line_errors(tmp_path, tiny_model):
+    with pytest.raises(UsageError, match="not found"):
+        RLGovernor(tmp_path / "missing.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip at all")
+    with pytest.raises(UsageError, match="is not an sr-mav policy"):
+        RLGovernor(tmp_path / "junk.npz")
+    other = NumpyActor([np.zeros((8, 5)), np.zeros((1, 8))], [np.zeros(8), np.zeros(1)],
+                       {"format": FORMAT, "obs_scale": [1.0] * 5})
+    other.save(tmp_path / "five.npz")
+    with pytest.raises(UsageError, match="trained for 5 observations"):
+        RLGovernor(tmp_path / "five.npz")
+    np.savez(tmp_path / "foreign.npz", meta=np.array(json.dumps({"format": "other/2"})))
+    with pytest.raises(UsageError, match="has format 'other/2'"):
+        RLGovernor(tmp_path / "foreign.npz")
+
+
+def test_seed_ranges():
+    assert parse_seeds("0-3") == [0, 1, 2, 3] and parse_seeds("5") == [5]
+    for bad in ("3-1", "a-b", "-1", ""):
+        with pytest.raises(UsageError):
+            parse_seeds(bad)
+
+
+def test_eval_aggregates_per_governor(tiny_model):
+    result = evaluate(["baseline", "rl"], [0, 1], policy=str(tiny_model[1]), workers=2, progress=False)
+    assert set(result["governors"]) == {"baseline", "rl"} and len(result["runs"]) == 4
+    for g in result["governors"].values():
+        assert {"missions", "reached", "mission_time_mean_s", "mission_time_std_s", "cycles_mean", "b_point_mean",
+                "max_pnorm_mc", "safety_violations", "left_safe_set", "shield_interventions"} <= set(g)
+        assert g["missions"] == 2 and g["reached"] == 2
