@@ -3,7 +3,8 @@
 Flies the paper's mission in one process (``sr_mav.mission.run_mission``, seed 0, default configuration)
 with the baseline and the analytic governor. Left: 3D trajectories in the paper's frame (x north, y east,
 altitude up = -z NED), setpoints as dots. Right: ``||x - x_sp||_P^2`` on ground truth over the first 12 s
-of the baseline mission, with rho_s and rho_m and the MC windows shaded.
+of the baseline mission, with rho_s and rho_m and the MC windows shaded. The helpers live in
+``sr_mav.plots``, which also draws the paper's figures (``paper_figures``).
 """
 
 from __future__ import annotations
@@ -19,55 +20,11 @@ import numpy as np  # noqa: E402
 from sr_mav.config import SRMavConfig  # noqa: E402
 from sr_mav.frames import ned_to_paper  # noqa: E402
 from sr_mav.mission import run_mission  # noqa: E402
+from sr_mav.plots import line_distance, mc_windows, pnorm_with_b_points, setpoints_paper  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "figures" / "mission.png"
 SEED = 0
 WINDOW_S = 12.0
-
-
-def setpoints_paper(trace) -> np.ndarray:
-    """The initial setpoint and the one chosen at every CP, as paper-frame positions."""
-    ticks = [0] + [tick for tick, action in trace.events if action == "checkpoint"]
-    return np.array([ned_to_paper(trace.setpoint[k][:3]) for k in ticks])
-
-
-def pnorm_with_b_points(trace, dt: float):
-    """Per-tick pnorm samples (time = end of tick) with each B point inserted at its CP instant.
-
-    A CP at tick k changes the setpoint at t = k dt: the sample ending tick k-1 (old setpoint) and the
-    B point (new setpoint) share that time, which draws the jump the paper calls A -> B.
-    """
-    cp_ticks = [tick for tick, action in trace.events if action == "checkpoint"]
-    b_at = dict(zip(cp_ticks, trace.b_points))
-    t, v = [0.0], [trace.pnorm[0]]
-    for k, value in enumerate(trace.pnorm):
-        if k in b_at:
-            t.append(k * dt)
-            v.append(b_at[k])
-        t.append(trace.t_s[k])
-        v.append(value)
-    return np.array(t), np.array(v), np.array(cp_ticks) * dt, np.array(trace.b_points)
-
-
-def line_distance(pos: np.ndarray) -> np.ndarray:
-    """Distance (m) of each position from the straight line start -> goal (paper frame)."""
-    cfg = SRMavConfig().mission
-    a, b = np.array(cfg.start), np.array(cfg.goal)
-    d = (b - a) / np.linalg.norm(b - a)
-    rel = pos - a
-    return np.linalg.norm(rel - np.outer(rel @ d, d), axis=1)
-
-
-def mc_windows(trace, dt: float) -> list[tuple[float, float]]:
-    """(start, end) of every MC window: from the CP tick to the rollback tick."""
-    out, start = [], None
-    for tick, action in trace.events:
-        if action == "checkpoint":
-            start = tick * dt
-        elif action == "rollback" and start is not None:
-            out.append((start, tick * dt))
-            start = None
-    return out
 
 
 def main() -> Path:
