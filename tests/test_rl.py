@@ -139,3 +139,12 @@ def test_eval_aggregates_per_governor(tiny_model):
         assert {"missions", "reached", "mission_time_mean_s", "mission_time_std_s", "cycles_mean", "b_point_mean",
                 "max_pnorm_mc", "safety_violations", "left_safe_set", "shield_interventions"} <= set(g)
         assert g["missions"] == 2 and g["reached"] == 2
+
+
+def test_shipped_policy_loads_and_flies_safely():
+    from sr_mav.mission import run_mission
+
+    governor = RLGovernor()  # the policy inside the package, no training step
+    assert governor.actor.meta["trained_decisions"] == 20000
+    summary, _ = run_mission(governor, 0)
+    assert summary.reached_goal and summary.safety_violations == 0 and not summary.left_safe_set

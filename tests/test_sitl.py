@@ -22,7 +22,7 @@ def summary_of(*args):
 
 
 @pytest.mark.parametrize("governor, noise", [("baseline", None), ("baseline", "0"), ("analytic", None),
-                                             ("analytic", "0")])
+                                             ("analytic", "0"), ("rl", None)])
 def test_lockstep_fly_reproduces_the_in_process_mission(governor, noise):
     extra = ["--noise", noise] if noise is not None else []
     fly = summary_of("fly", "--governor", governor, "--seed", "3", *extra)
