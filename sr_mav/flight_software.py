@@ -9,7 +9,35 @@ from __future__ import annotations
 import numpy as np
 
 from sr_mav.design import Design
+from sr_mav.dynamics import njit
 from sr_mav.image import ImageStore, SoftwareImage
+
+
+@njit(cache=True)
+def lqr_output(estimate, setpoint, k, u_hover, out):
+    """Eq. ``control_est`` around hover: ``out = u_hover - K (x_hat - x_sp)``."""
+    for i in range(out.shape[0]):
+        acc = u_hover[i]
+        for j in range(estimate.shape[0]):
+            acc -= k[i, j] * (estimate[j] - setpoint[j])
+        out[i] = acc
+
+
+@njit(cache=True)
+def observer_update(estimate, u, u_hover, measurement, c_idx, ad, bd, l_gain, scratch):
+    """The predictor observer, in place: ``x_hat <- Ad x_hat + Bd (u - u_hover) + L (y - C x_hat)``."""
+    n = estimate.shape[0]
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += ad[i, j] * estimate[j]
+        for j in range(u.shape[0]):
+            acc += bd[i, j] * (u[j] - u_hover[j])
+        for j in range(c_idx.shape[0]):
+            acc += l_gain[i, j] * (measurement[j] - estimate[c_idx[j]])
+        scratch[i] = acc
+    for i in range(n):
+        estimate[i] = scratch[i]
 
 
 class FlightSoftware:
@@ -30,8 +58,10 @@ class FlightSoftware:
         self._ad = design.ad
         self._bd = design.bd
         self._l = design.l
-        self._c_idx = np.nonzero(design.c)[1]
+        self._c_idx = np.ascontiguousarray(np.nonzero(design.c)[1])
         self._u_hover = design.u_hover
+        self._scratch = np.empty(12)
+        # the three arrays are updated in place, never rebound: a batch of vehicles may own them
         self.estimate = np.array(initial_estimate, dtype=float)
         self.setpoint = self.estimate.copy()
         self.setpoint[3:] = 0.0
@@ -49,7 +79,7 @@ class FlightSoftware:
         return SoftwareImage(self.estimate, self.setpoint, self.last_input)
 
     def set_setpoint(self, setpoint: np.ndarray) -> None:
-        self.setpoint = np.array(setpoint, dtype=float)
+        self.setpoint[:] = setpoint
 
     def checkpoint(self) -> None:
         """CP: save the clean image (estimate, setpoint, controller memory) to protected memory."""
@@ -63,11 +93,29 @@ class FlightSoftware:
 
     def restore(self) -> None:
         image = self.store.load()
-        self.estimate, self.setpoint, self.last_input = image.estimate, image.setpoint, image.last_input
+        self.estimate[:] = image.estimate
+        self.setpoint[:] = image.setpoint
+        self.last_input[:] = image.last_input
+
+    def rollback_tick(self) -> np.ndarray:
+        """One tick of rollback: the held input; the image is restored when T_RB has elapsed."""
+        self.rollback_ticks_left -= 1
+        u = self.last_input.copy()
+        if self.rollback_ticks_left == 0:
+            self.restore()
+        return u
 
     def control(self) -> np.ndarray:
         """The wrench for the coming tick from the current estimate."""
-        return self._u_hover - self._k @ (self.estimate - self.setpoint)
+        u = np.empty(4)
+        lqr_output(self.estimate, self.setpoint, self._k, self._u_hover, u)
+        return u
+
+    def observe(self, u: np.ndarray, measurement: np.ndarray) -> None:
+        """Propagate the estimate with the wrench sent and correct it with the measurement."""
+        observer_update(self.estimate, u, self._u_hover, measurement, self._c_idx, self._ad, self._bd, self._l,
+                        self._scratch)
+        self.last_input[:] = u
 
     def tick(self, measurement: np.ndarray, override=None) -> np.ndarray:
         """One control period: returns the wrench to apply until the next tick.
@@ -76,15 +124,9 @@ class FlightSoftware:
         value is what the mixer gets, what the observer propagates and what a rollback holds.
         """
         if self.rollback_ticks_left > 0:
-            self.rollback_ticks_left -= 1
-            u = self.last_input
-            if self.rollback_ticks_left == 0:
-                self.restore()
-            return u
+            return self.rollback_tick()
         u = self.control()
         if override is not None:
-            u = override(u)
-        innovation = measurement - self.estimate[self._c_idx]
-        self.estimate = self._ad @ self.estimate + self._bd @ (u - self._u_hover) + self._l @ innovation
-        self.last_input = u
+            u = np.asarray(override(u), dtype=float)
+        self.observe(u, np.asarray(measurement, dtype=float))
         return u
