@@ -86,6 +86,8 @@ class FlightControllerProcess:
         self.design = build_design(config)
         self.core = FlightControllerCore(self.design, seed, make_attack(attack, self.design))
         self.core.plant.warm_up()
+        if companion_url in (None, "", "none"):
+            self.core.companion_timeout_ticks = None  # no companion, no companion failsafe
         self.clock = clock
         self.speedup = speedup
         self.lockstep_timeout_s = lockstep_timeout_s
@@ -110,6 +112,7 @@ class FlightControllerProcess:
         self._stop = False
         self._boot_wall = time.monotonic()
         self._last_sr_mode = None
+        self._instability_reported = False
         self._bad_reported: dict[str, int] = {}
         self._bad_report_wall: dict[str, float] = {}
 
@@ -133,8 +136,8 @@ class FlightControllerProcess:
             "SR_RHO_M": Param(sr.rho_m, real, doc="MC safety level"),
             "SR_PROT_MARGIN": Param(self.core.protected_margin_ticks, i32, True,
                                     "protected timer margin after T_MC (control ticks)"),
-            "SR_COMP_TMO": Param(self.core.companion_timeout_ticks, i32, True,
-                                 "companion silence before the failsafe hold (control ticks)"),
+            "SR_COMP_TMO": Param(self.core.companion_timeout_ticks or 0, i32, True,
+                                 "companion silence before the failsafe hold (control ticks, 0 = off)"),
             "SIM_SEED": Param(seed, i32, doc="sensor-noise seed"),
             "SIM_NOISE": Param(config.noise.sigma, real, doc="position noise std (m)"),
             "SIM_ATTACK": Param(["none", "hijack", "freeze", "spoof"].index(attack or "none"), i32,
@@ -244,7 +247,7 @@ class FlightControllerProcess:
             self._last_heartbeat_tick, self._last_heartbeat_wall = tick, wall
         for link in self.links:
             for name, period in self.periods[link.name].items():
-                if name in built or name == "HEARTBEAT" or period <= 0 or tick % period:
+                if name in ("LOCAL_POSITION_NED", "ATTITUDE", "HEARTBEAT") or period <= 0 or tick % period:
                     continue
                 if name not in built:
                     built[name] = self.telemetry(name)
@@ -386,6 +389,10 @@ class FlightControllerProcess:
         position = np.array([msg.x, msg.y, msg.z], dtype=float)
         if msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_OFFSET_NED:
             position = position + self.core.estimate[:3]
+        elif msg.coordinate_frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED):
+            # as ArduCopter: an offset from the current position, x forward / y right rotated by yaw
+            c, s_ = math.cos(self.core.estimate[8]), math.sin(self.core.estimate[8])
+            position = self.core.estimate[:3] + np.array([c * msg.x - s_ * msg.y, s_ * msg.x + c * msg.y, msg.z])
         problem = check_position_target(msg.coordinate_frame, msg.type_mask, position, msg.yaw)
         if problem is None and self.core.mode != GUIDED:
             problem = f"position targets need GUIDED, mode is {self.core.mode_name}"
@@ -429,7 +436,7 @@ class FlightControllerProcess:
             if name == "SR_PROT_MARGIN":
                 self.core.protected_margin_ticks = int(p.value)
             elif name == "SR_COMP_TMO":
-                self.core.companion_timeout_ticks = int(p.value)
+                self.core.companion_timeout_ticks = int(p.value) or None
         link.send(self._param_value(name, list(self.params).index(name)))  # the echo, changed or not
 
     def _on_mission_request_list(self, link: MavLink, msg) -> None:
@@ -441,8 +448,10 @@ class FlightControllerProcess:
         if not self._for_us(msg, "FILE_TRANSFER_PROTOCOL"):
             return
         req = bytes(msg.payload)
-        # NAK (opcode 129) of the request's opcode with error FileNotFound (10): no MAVFTP here
-        reply = req[0:2] + bytes([req[2], 129, 1, req[3], 0, 0]) + b"\x00" * 4 + bytes([10])
+        # NAK (opcode 129) of the request's opcode with error FileNotFound (10): no MAVFTP here;
+        # a reply carries the request's sequence number + 1
+        seq = (int.from_bytes(req[0:2], "little") + 1) % 65536
+        reply = seq.to_bytes(2, "little") + bytes([req[2], 129, 1, req[3], 0, 0]) + b"\x00" * 4 + bytes([10])
         link.send(mavlink.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(), msg.get_srcComponent(),
                                                                  list(reply.ljust(251, b"\x00"))))
 
@@ -500,8 +509,13 @@ class FlightControllerProcess:
                     self._next_wall += dt_wall
                 self.core.step()
                 self.publish()
-                if self.core.monitor.terminated:
-                    self.statustext("vehicle unstable: ||x - x_sp||_P^2 > 10, stopping", mavlink.MAV_SEVERITY_CRITICAL)
+                if self.core.monitor.terminated and not self._instability_reported:
+                    # the paper's instability rule ends an SR mission, not the autopilot: a GCS may well
+                    # command a far setpoint; the summary reports it and the FC flies on
+                    self._instability_reported = True
+                    self.statustext("SR mission terminated: ||x - x_sp||_P^2 > 10", mavlink.MAV_SEVERITY_CRITICAL)
+                if not np.all(np.isfinite(self.core.truth)):
+                    self.statustext("simulation diverged (non-finite state), stopping", mavlink.MAV_SEVERITY_CRITICAL)
                     break
         finally:
             for link in self.links:

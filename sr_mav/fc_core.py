@@ -40,11 +40,11 @@ class FlightControllerCore:
     :param protected_margin_ticks: the protected timer rolls back on its own if no rollback command has
         come ``T_MC`` plus this many ticks after a checkpoint (default 2 ticks = 20 ms)
     :param companion_timeout_ticks: after this long without a word from the companion the FC holds the
-        last checkpointed (clean) setpoint (default 100 ticks = 1 s)
+        last checkpointed (clean) setpoint (default 100 ticks = 1 s; None: no companion, no failsafe)
     """
 
     def __init__(self, design: Design, seed: int, attack: Attack | None = None,
-                 protected_margin_ticks: int = 2, companion_timeout_ticks: int = 100):
+                 protected_margin_ticks: int = 2, companion_timeout_ticks: int | None = 100):
         self.design = design
         cfg = design.config
         self.plant = QuadrotorPlant(design.airframe, cfg.control.dt_plant_s, design.start_state)
@@ -169,7 +169,7 @@ class FlightControllerCore:
         """Advance one control tick: timers, flight software (maybe attacked), vehicle, monitor."""
         if self.sr_mode == "MC" and self.tick - self.cp_tick >= self.design.ticks.n_mc + self.protected_margin_ticks:
             self._begin_rollback(self.last_checkpoint_id, "protected_timer")
-        if (self.armed and not self.failsafe
+        if (self.armed and not self.failsafe and self.companion_timeout_ticks is not None
                 and self.tick - self.last_companion_tick > self.companion_timeout_ticks):
             self.failsafe = True
             safe = self.fsw.store.load().setpoint if self.fsw.store.has_image else self.legit_setpoint

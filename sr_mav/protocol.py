@@ -51,7 +51,8 @@ _POSITION_BITS = 0x0007
 _VEL_ACC_BITS = 0x01F8  # velocity x3, acceleration x3 must be ignored
 _FORCE_BIT = 0x0200
 _YAW_BIT = 0x0400
-SUPPORTED_FRAMES = {mavlink.MAV_FRAME_LOCAL_NED: "LOCAL_NED", mavlink.MAV_FRAME_LOCAL_OFFSET_NED: "LOCAL_OFFSET_NED"}
+SUPPORTED_FRAMES = {mavlink.MAV_FRAME_LOCAL_NED: "LOCAL_NED", mavlink.MAV_FRAME_LOCAL_OFFSET_NED: "LOCAL_OFFSET_NED",
+                    mavlink.MAV_FRAME_BODY_NED: "BODY_NED", mavlink.MAV_FRAME_BODY_OFFSET_NED: "BODY_OFFSET_NED"}
 
 #: Setpoints farther than this from home (m) are refused as out of range.
 MAX_SETPOINT_RANGE_M = 1000.0
@@ -79,7 +80,7 @@ def wire_round_toward(values: np.ndarray, toward: np.ndarray) -> np.ndarray:
 def check_position_target(coordinate_frame: int, type_mask: int, position: np.ndarray, yaw: float) -> str | None:
     """Why a SET_POSITION_TARGET_LOCAL_NED cannot be followed, or None if it can."""
     if coordinate_frame not in SUPPORTED_FRAMES:
-        return f"frame {coordinate_frame} unsupported (use MAV_FRAME_LOCAL_NED=1 or LOCAL_OFFSET_NED=7)"
+        return f"frame {coordinate_frame} unsupported (use LOCAL_NED=1, LOCAL_OFFSET_NED=7, BODY_NED=8, BODY_OFFSET_NED=9)"
     if type_mask & _POSITION_BITS:
         return f"type_mask {type_mask:#06x} ignores position; only position targets are supported"
     if (type_mask & _VEL_ACC_BITS) != _VEL_ACC_BITS or type_mask & _FORCE_BIT:

@@ -111,7 +111,7 @@ def test_bad_input_is_counted_logged_and_harmless(tmp_path):
         send = conn.mav.set_position_target_local_ned_send
         send(0, 1, 1, 1, 3576, math.nan, 1.0, -1.0, 0, 0, 0, 0, 0, 0, 0, 0)  # NaN
         send(0, 1, 1, 1, 3576, 5000.0, 1.0, -1.0, 0, 0, 0, 0, 0, 0, 0, 0)  # out of range
-        send(0, 1, 1, 8, 3576, 1.0, 1.0, -1.0, 0, 0, 0, 0, 0, 0, 0, 0)  # BODY_NED frame
+        send(0, 1, 1, 3, 3576, 1.0, 1.0, -1.0, 0, 0, 0, 0, 0, 0, 0, 0)  # a global frame
         send(0, 1, 1, 1, 3527, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0)  # velocity control
         send(0, 42, 1, 1, 3576, 9.0, 9.0, -9.0, 0, 0, 0, 0, 0, 0, 0, 0)  # for another vehicle
         conn.mav.command_long_send(42, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
