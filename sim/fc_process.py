@@ -22,6 +22,7 @@ from sr_mav import __version__
 from sr_mav.attacks import make_attack
 from sr_mav.config import SRMavConfig
 from sr_mav.design import build_design
+from sr_mav.errors import UsageError
 from sr_mav.fc_core import ACCEPTED, DENIED, FlightControllerCore
 from sr_mav.link import MavLink
 from sr_mav.mission import fc_summary
@@ -83,6 +84,8 @@ class FlightControllerProcess:
                  companion_url: str | None, clock: str = "realtime", speedup: float = 1.0,
                  lockstep_timeout_s: float = 1.0, duration_s: float | None = None, verbose: bool = False,
                  sr_commands: bool = True):
+        if clock == "lockstep" and companion_url in (None, "", "none"):
+            raise UsageError("--clock lockstep needs a companion link: the FC advances only when it answers")
         self.design = build_design(config)
         self.core = FlightControllerCore(self.design, seed, make_attack(attack, self.design))
         self.core.plant.warm_up()

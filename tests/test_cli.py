@@ -49,6 +49,10 @@ def test_mission_table_without_json():
         (["mission", "--noise", "nan"], "noise must be a finite sigma >= 0"),
         (["mission", "--config", "/nonexistent/x.toml"], "cannot read config"),
         (["fly-to-the-moon"], "invalid choice"),
+        (["sim", "--clock", "lockstep", "--companion", "none"], "--clock lockstep needs a companion link"),
+        (["fly", "--governor", "warp"], "unknown governor 'warp'"),
+        (["mission", "--governor", "rl", "--policy", "/nonexistent.npz"], "not found"),
+        (["eval", "--seeds", "9-2"], "empty range"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(args, fragment):
