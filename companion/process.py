@@ -103,13 +103,17 @@ class CompanionProcess:
         print(f"[companion] {text}", file=sys.stderr, flush=True)
 
     # --- sending ------------------------------------------------------------------------------
-    def command(self, command: int, params: list[float]) -> None:
-        """Send a COMMAND_LONG and remember it until its ACK arrives."""
+    def command(self, command: int, params: list[float], queue: bool = False) -> None:
+        """Send a COMMAND_LONG (or queue it for the next datagram) and remember it until its ACK."""
         params = [float(v) for v in params] + [0.0] * (7 - len(params))
-        self.pending[command] = _Pending(command, params, self._fc_tick, time.monotonic())
-        self._send_command(self.pending[command])
+        self.pending[command] = p = _Pending(command, params, self._fc_tick, time.monotonic())
+        msg = mavlink.MAVLink_command_long_message(*self.target, p.command, p.confirmation, *p.params)
+        if queue:
+            self.link.queue(msg)
+        else:
+            self.link.send(msg)
 
-    def _send_command(self, p: _Pending) -> None:
+    def _resend(self, p: _Pending) -> None:
         self.link.send(mavlink.MAVLink_command_long_message(*self.target, p.command, p.confirmation, *p.params))
 
     def send_setpoint(self, t_ms: int) -> None:
@@ -159,7 +163,7 @@ class CompanionProcess:
             p.confirmation += 1
             p.sent_tick, p.sent_wall = self._fc_tick, now
             self.ack_retries += 1
-            self._send_command(p)
+            self._resend(p)
 
     def _receive(self, timeout_s: float, spin_s: float = 0.0) -> list:
         msgs = self.link.receive_spin(spin_s) if spin_s > 0 else []
@@ -258,15 +262,13 @@ class CompanionProcess:
             self._stop = True
 
     def _send_sr(self, cmd: SRCommand) -> None:
+        """Checkpoint (with the cycle's setpoint) or rollback, queued ahead of this tick's setpoint."""
         if cmd.kind == "checkpoint":
             sp = cmd.setpoint
-            params = [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION, sp[8], sp[0], sp[1], sp[2]]
-            command = CMD_SR_CHECKPOINT
+            self.command(CMD_SR_CHECKPOINT, [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION, sp[8], sp[0], sp[1], sp[2]],
+                         queue=True)
         else:
-            params, command = [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION], CMD_SR_ROLLBACK
-        self.pending[command] = p = _Pending(command, [float(v) for v in params] + [0.0] * (7 - len(params)),
-                                             self._fc_tick, time.monotonic())
-        self.link.queue(mavlink.MAVLink_command_long_message(*self.target, p.command, p.confirmation, *p.params))
+            self.command(CMD_SR_ROLLBACK, [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION], queue=True)
 
     def run(self) -> dict:
         signal.signal(signal.SIGTERM, lambda *_: self.stop())
