@@ -148,3 +148,22 @@ def test_shipped_policy_loads_and_flies_safely():
     assert governor.actor.meta["trained_decisions"] == 20000
     summary, _ = run_mission(governor, 0)
     assert summary.reached_goal and summary.safety_violations == 0 and not summary.left_safe_set
+
+
+def test_train_writes_its_outputs_and_resumes(tmp_path):
+    from sr_mav.rl.train import TrainOptions, train
+
+    first = train(TrainOptions(decisions=40, out_dir=str(tmp_path / "a"), learning_starts=20, batch_size=16,
+                               eval_every=40, eval_episodes=1, checkpoint_every=20, progress=False))
+    out = tmp_path / "a"
+    for name in ("model.zip", "model.buffer.pkl", "policy.npz", "report.json", "progress.csv",
+                 "checkpoints/sac_20.zip", "checkpoints/sac_20.buffer.pkl"):
+        assert (out / name).exists(), name
+    assert first["evaluations"][-1]["decisions"] == 40
+    RLGovernor(out / "policy.npz")  # the export loads as a governor
+    second = train(TrainOptions(decisions=20, out_dir=str(tmp_path / "b"), resume=str(out / "model.zip"),
+                                eval_every=20, eval_episodes=1, progress=False))
+    assert second["evaluations"][-1]["decisions"] == 20 and (tmp_path / "b" / "policy.npz").exists()
+    with pytest.raises(UsageError, match="cannot resume"):
+        train(TrainOptions(decisions=5, out_dir=str(tmp_path / "c"), resume=str(tmp_path / "nope.zip"),
+                           progress=False))

@@ -9,6 +9,7 @@ goes to one folder: CSV (and TensorBoard if installed) logs, checkpoints with th
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -139,7 +140,7 @@ def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
                 if safe and result["mission_time_mean_s"] < best["mission_time_mean_s"]:
                     best.update(result)
                     export_actor(self.model, meta | {"decisions": self.done}).save(out / "best_policy.npz")
-                self.bar.write(f"eval @ {self.done}: mission {result['mission_time_mean_s']:.2f} s, "
+                self.bar.write(file=sys.stderr, s=f"eval @ {self.done}: mission {result['mission_time_mean_s']:.2f} s, "
                                f"reached {result['reached']}/{result['episodes']}, "
                                f"violations {result['safety_violations']}")
             if self.done % options.checkpoint_every == 0:
