@@ -239,6 +239,19 @@ def build_parser() -> argparse.ArgumentParser:
     common = _Parser(add_help=False)
     common.add_argument("--config", metavar="PATH", help="TOML or JSON file overriding the reference configuration")
     common.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    # option groups shared by several commands, defined once
+    governed = _Parser(add_help=False)
+    governed.add_argument("--governor", default="baseline", metavar="NAME",
+                          help=f"setpoint governor: {', '.join(GOVERNORS)} (default: baseline)")
+    governed.add_argument("--policy", default=None, metavar="NPZ",
+                          help="with --governor rl: an exported policy (default: the shipped one)")
+    seeded = _Parser(add_help=False)
+    seeded.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (default: 0)")
+    flown = _Parser(add_help=False)
+    flown.add_argument("--noise", type=_noise, default=None, metavar="SIGMA",
+                       help="position measurement std in metres (attitude and gyro scale with it; default 0.005)")
+    flown.add_argument("--attack", default=None, metavar="NAME",
+                       help="attack during every MC window: none, hijack, freeze, spoof (default: none)")
 
     p = sub.add_parser("design", parents=[common], help="model, gains K and L, safe set P, SR timing and bounds",
                        description="Print the linear model, the LQR gain K, the observer gain L, the safe set P, "
@@ -247,23 +260,14 @@ def build_parser() -> argparse.ArgumentParser:
                                    "time T_est.")
     p.set_defaults(func=_cmd_design)
 
-    p = sub.add_parser("mission", parents=[common], help="fly the mission in one process (no sockets)",
+    p = sub.add_parser("mission", parents=[common, governed, seeded, flown], help="fly the mission in one process (no sockets)",
                        description="Fly (1,1,1) -> (5,5,5) through the SR cycle in one process and print the "
                                    "mission summary. The same seed gives the same result.")
-    p.add_argument("--governor", default="baseline", metavar="NAME",
-                   help=f"setpoint governor: {', '.join(GOVERNORS)} (default: baseline)")
-    p.add_argument("--policy", default=None, metavar="NPZ",
-                   help="with --governor rl: an exported policy (default: the shipped one)")
-    p.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (default: 0)")
-    p.add_argument("--noise", type=_noise, default=None, metavar="SIGMA",
-                   help="position measurement std in metres (attitude and gyro scale with it; default 0.005)")
-    p.add_argument("--attack", default=None, metavar="NAME",
-                   help="attack during every MC window: none, hijack, freeze, spoof (default: none)")
     p.set_defaults(func=_cmd_mission)
 
     from sr_mav.protocol import DEFAULT_COMPANION_URL, DEFAULT_GCS_URL
 
-    p = sub.add_parser("sim", parents=[common], help="the simulated flight controller alone (MAVLink on UDP)",
+    p = sub.add_parser("sim", parents=[common, seeded, flown], help="the simulated flight controller alone (MAVLink on UDP)",
                        description="Run the simulated flight controller: plant, sensors, observer, LQR and the SR "
                                    "software image, speaking MAVLink 2 like an ArduCopter in GUIDED. It sends to "
                                    "the GCS and the companion endpoints and answers whoever talks to it. "
@@ -276,9 +280,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="realtime (wall clock, --speedup) or lockstep (a tick advances only once the companion "
                         "has answered the previous one; default realtime)")
     p.add_argument("--speedup", type=_positive, default=1.0, metavar="N", help="real time N times faster")
-    p.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (default: 0)")
-    p.add_argument("--noise", type=_noise, default=None, metavar="SIGMA", help="position noise std in metres")
-    p.add_argument("--attack", default=None, metavar="NAME", help="attack in MC windows: none, hijack, freeze, spoof")
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S simulated seconds")
     p.add_argument("--lockstep-timeout", type=_positive, default=1.0, metavar="S",
                    help="lockstep: after S wall seconds without the companion, run on in real time (default 1)")
@@ -288,15 +289,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--verbose", action="store_true", help="log every SR event")
     p.set_defaults(func=_cmd_sim)
 
-    p = sub.add_parser("companion", parents=[common], help="the companion computer alone (SR supervisor)",
+    p = sub.add_parser("companion", parents=[common, governed], help="the companion computer alone (SR supervisor)",
                        description="Connect to an autopilot, set GUIDED (or PX4 OFFBOARD), arm, and fly the SR "
                                    "mission with a governor on the autopilot's clock.")
     p.add_argument("--connect", default="udpin:127.0.0.1:14540", metavar="URL",
                    help="the autopilot, a pymavlink URL (default udpin:127.0.0.1:14540)")
-    p.add_argument("--governor", default="baseline", metavar="NAME",
-                   help=f"setpoint governor: {', '.join(GOVERNORS)} (default: baseline)")
-    p.add_argument("--policy", default=None, metavar="NPZ",
-                   help="with --governor rl: an exported policy (default: the shipped one)")
     p.add_argument("--profile", choices=("ardupilot", "px4"), default="ardupilot",
                    help="ardupilot: GUIDED mode; px4: stream setpoints, then OFFBOARD (default ardupilot)")
     p.add_argument("--connect-timeout", type=_positive, default=30.0, metavar="S",
@@ -308,48 +305,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--verbose", action="store_true", help="print the autopilot's status texts")
     p.set_defaults(func=_cmd_companion)
 
-    p = sub.add_parser("train", parents=[common], help="train the SAC governor (stable-baselines3)",
+    p = sub.add_parser("train", parents=[common, seeded, flown], help="train the SAC governor (stable-baselines3)",
                        description="Train Soft Actor-Critic on SRMav-v0 (one decision per SR cycle) with 2 x 256 "
                                    "networks, as the paper. Logs (CSV, TensorBoard if installed), evaluations, "
                                    "checkpoints with replay buffer, policy.npz and report.json go to --out.")
     p.add_argument("--decisions", type=int, default=20_000, help="training decisions (SR cycles; default 20000)")
-    p.add_argument("--seed", type=_seed, default=0, help="seed of SAC and the missions (default 0)")
     p.add_argument("--out", default="runs/sac", metavar="DIR", help="output folder (default runs/sac)")
     p.add_argument("--eval-every", type=int, default=2_000, metavar="N", help="evaluate every N decisions")
-    p.add_argument("--noise", type=_noise, default=None, metavar="SIGMA", help="position noise std in metres")
-    p.add_argument("--attack", default=None, metavar="NAME", help="train under an attack")
     p.add_argument("--time-weight", type=float, default=0.0, metavar="W",
                    help="extra reward -W * cycle seconds (0 = the paper's reward)")
     p.add_argument("--resume", default=None, metavar="ZIP", help="continue from a checkpoint or model.zip")
     p.add_argument("--export", default=None, metavar="NPZ", help="copy the best (else final) policy here")
     p.set_defaults(func=_cmd_train)
 
-    p = sub.add_parser("eval", parents=[common], help="Monte-Carlo comparison of governors",
+    p = sub.add_parser("eval", parents=[common, flown], help="Monte-Carlo comparison of governors",
                        description="Fly every governor on the same seeds (in parallel on all cores) and compare "
                                    "mission time, cycles, B points and safety; --plots writes the paper's figures.")
     p.add_argument("--governors", default="conservative,baseline,analytic,rl", metavar="LIST",
                    help="comma-separated governors (default conservative,baseline,analytic,rl)")
     p.add_argument("--seeds", default="0-19", metavar="A-B", help="seed range, inclusive (default 0-19)")
     p.add_argument("--policy", default=None, metavar="NPZ", help="policy for the rl governor (default: shipped)")
-    p.add_argument("--attack", default=None, metavar="NAME", help="attack in MC windows")
-    p.add_argument("--noise", type=_noise, default=None, metavar="SIGMA", help="position noise std in metres")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures (PNG) here")
     p.set_defaults(func=_cmd_eval)
 
-    p = sub.add_parser("fly", parents=[common], help="the main job: FC and companion as two processes over UDP",
+    p = sub.add_parser("fly", parents=[common, governed, seeded, flown], help="the main job: FC and companion as two processes over UDP",
                        description="Start the flight controller and the companion as two processes on localhost "
                                    "UDP (free ports), fly the mission, print the summary and exit cleanly.")
-    p.add_argument("--governor", default="baseline", metavar="NAME",
-                   help=f"setpoint governor: {', '.join(GOVERNORS)} (default: baseline)")
-    p.add_argument("--policy", default=None, metavar="NPZ",
-                   help="with --governor rl: an exported policy (default: the shipped one)")
-    p.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (default: 0)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="lockstep",
                    help="lockstep (deterministic, as fast as the link allows; default) or realtime")
     p.add_argument("--speedup", type=_positive, default=1.0, metavar="N", help="realtime: N times faster")
-    p.add_argument("--attack", default=None, metavar="NAME", help="attack in MC windows: none, hijack, freeze, spoof")
-    p.add_argument("--noise", type=_noise, default=None, metavar="SIGMA", help="position noise std in metres")
     p.add_argument("--gcs", default=None, metavar="URL",
                    help="also stream to a ground station, e.g. udpout:127.0.0.1:14550 (default: none)")
     p.add_argument("--port", type=int, default=None, help="UDP port of the companion link (default: a free one)")
