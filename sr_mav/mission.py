@@ -202,7 +202,7 @@ class MissionRunner:
         wall0 = time.perf_counter()
         loop = MissionLoop(self.design, self.seed, self.attack, self.governor.name,
                            on_tick=self._record if self.trace is not None else None)
-        while (status := loop.advance()) == "decision":
+        while loop.advance() == "decision":
             loop.decide(self.governor.alpha(loop.pending))
         if self.trace is not None:
             trace, sup, fc = self.trace, loop.sup, loop.fc

@@ -12,7 +12,7 @@ import time
 import pytest
 
 from sitl import free_port, listener, process, read_json, run_sr_mav, sr_mav_cmd, wait_for
-from sr_mav.protocol import CMD_SR_CHECKPOINT, SR_EVENT_CODES, SR_PROTOCOL_TAG, mavlink
+from sr_mav.protocol import CMD_SR_CHECKPOINT, SR_EVENT_CODES, mavlink
 
 
 def summary_of(*args):
@@ -141,7 +141,7 @@ def test_bad_input_is_counted_logged_and_harmless(tmp_path):
 
 def test_companion_runs_governor_only_against_an_autopilot_without_sr(tmp_path):
     comp_port = free_port()
-    comp_json, comp_err = tmp_path / "c.json", tmp_path / "c.stderr"
+    comp_json = tmp_path / "c.json"
     with process("sim", "--no-sr", "--clock", "lockstep", "--companion", f"udpout:127.0.0.1:{comp_port}",
                  "--gcs", "none"):
         out = subprocess.run(sr_mav_cmd("companion", "--connect", f"udpin:127.0.0.1:{comp_port}", "--clock",
