@@ -17,9 +17,11 @@ from sr_mav.attacks import make_attack
 from sr_mav.config import SRMavConfig
 from sr_mav.design import build_design
 from sr_mav.errors import UsageError
+from sr_mav.fast_sc import HINT_MARGIN, sc_ticks
 from sr_mav.fc_core import FlightControllerCore
 from sr_mav.governors import Governor, make_governor
 from sr_mav.protocol import GUIDED, wire_round
+from sr_mav.sr import SRMode
 from sr_mav.supervisor import Supervisor
 
 
@@ -145,6 +147,8 @@ class MissionLoop:
         self.max_ticks = int(math.ceil(design.config.mission.max_time_s / design.ticks.dt_control_s))
         self.on_tick = on_tick
         self.pending: object | None = None
+        self._kernel_args = None
+        self._plant_args = None
         self.cycle_max_pnorm = 0.0
         """Max of ``||x - x_sp||_P^2`` on ground truth since the last decision (the paper's r_mpn)."""
 
@@ -153,6 +157,10 @@ class MissionLoop:
         while True:
             if fc.tick >= self.max_ticks:
                 return "timeout"
+            if self.on_tick is None and self._fast_forward():
+                if fc.monitor.terminated:
+                    return "terminated"
+                continue
             estimate = wire_round(fc.estimate)
             if self.pending is None:
                 self.pending = sup.decision_input(fc.tick, estimate)
@@ -169,6 +177,39 @@ class MissionLoop:
                 self.on_tick(self)
             if fc.monitor.terminated:
                 return "terminated"
+
+    def _fast_forward(self) -> bool:
+        """Run the SC ticks at which only the control loop happens in one compiled call
+        (:mod:`sr_mav.fast_sc`); False when none could be skipped, so this tick takes the ordinary path."""
+        fc, sup = self.fc, self.sup
+        fsw = fc.fsw
+        if (self.pending is not None or sup.start_tick is None or sup.mode is not SRMode.SC or fc.sr_mode != "SC"
+                or fsw.in_rollback or fc.failsafe or not fc.armed
+                or not np.array_equal(fsw.setpoint, fc.legit_setpoint)
+                or not np.array_equal(fc.legit_setpoint, wire_round(sup.setpoint))):
+            return False
+        d, monitor, sensors = self.design, fc.monitor, fc.sensors
+        if self._kernel_args is None:
+            plant = fc.plant
+            self._kernel_args = (d.k, d.ad, d.bd, d.l, d.u_hover, sensors.c_idx, sensors.stds)
+            self._plant_args = (plant._mixer, plant._mixer_inv, plant._f_max, plant.params, plant.dt_plant_s,
+                                d.plant_steps_per_tick, d.p, d.config.sr.rho_s * HINT_MARGIN)
+        sensors.rows_left()
+        elapsed = fc.tick - sup.start_tick - sup.machine.mode_start_tick
+        stats = np.array([monitor.max_pnorm, monitor.phase_max["SC"], self.cycle_max_pnorm, monitor.last])
+        done, row, terminated = sc_ticks(
+            fc.plant.state, fsw.estimate, fsw.setpoint, fsw.last_input, *self._kernel_args, sensors.block,
+            sensors.row, *self._plant_args, elapsed, d.ticks.n_est, self.max_ticks - fc.tick,
+            monitor.rho_terminate, stats)
+        if done == 0:
+            return False
+        sensors.row = row
+        fc.tick += done
+        fc.last_companion_tick = sup.last_tick = fc.tick - 1
+        fc.last_output = fsw.last_input.copy()
+        monitor.max_pnorm, monitor.phase_max["SC"], self.cycle_max_pnorm, monitor.last = (float(v) for v in stats)
+        monitor.terminated = monitor.terminated or terminated
+        return True
 
     def decide(self, alpha: float) -> None:
         """The step for the pending decision; the CP happens on the next :meth:`advance`."""

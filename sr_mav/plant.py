@@ -5,7 +5,23 @@ from __future__ import annotations
 import numpy as np
 
 from sr_mav.airframe import Airframe
-from sr_mav.dynamics import N_STATES, _rk4_inplace, hover_input
+from sr_mav.dynamics import N_STATES, _rk4_inplace, hover_input, njit
+
+
+@njit(cache=True)
+def saturate_wrench(u, mixer, mixer_inv, f_max, out):
+    """``out = M clip(M^-1 u, 0, f_max)``: the wrench the rotors can really deliver."""
+    f = np.empty(4)
+    for i in range(4):
+        acc = 0.0
+        for j in range(4):
+            acc += mixer_inv[i, j] * u[j]
+        f[i] = min(max(acc, 0.0), f_max)
+    for i in range(4):
+        acc = 0.0
+        for j in range(4):
+            acc += mixer[i, j] * f[j]
+        out[i] = acc
 
 
 class QuadrotorPlant:
@@ -40,7 +56,9 @@ class QuadrotorPlant:
 
     def saturate(self, u: np.ndarray) -> np.ndarray:
         """The wrench the rotors can really deliver for the command ``u``."""
-        return self._mixer @ np.clip(self._mixer_inv @ u, 0.0, self._f_max)
+        out = np.empty(4)
+        saturate_wrench(np.asarray(u, dtype=float), self._mixer, self._mixer_inv, self._f_max, out)
+        return out
 
     def advance(self, u_cmd: np.ndarray, n_steps: int) -> np.ndarray:
         """Hold ``u_cmd`` for ``n_steps`` plant steps; returns the wrench that was applied."""

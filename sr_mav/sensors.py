@@ -40,12 +40,30 @@ def output_stds(noise: NoiseConfig, sigma: float) -> np.ndarray:
 
 
 class Sensors:
-    """Noisy measurements from ground truth, reproducible from a numpy ``Generator``."""
+    """Noisy measurements from ground truth, reproducible from a numpy ``Generator``.
+
+    Normals are drawn in blocks of ``BLOCK`` ticks and handed out row by row, so a compiled loop can
+    consume the same rows as :meth:`measure` would: the noise sequence does not depend on the path.
+    """
+
+    BLOCK = 256
 
     def __init__(self, noise: NoiseConfig, rng: np.random.Generator):
-        self.c_idx = np.array(measured_states(noise))
-        self.stds = output_stds(noise, noise.sigma)
+        self.c_idx = np.ascontiguousarray(measured_states(noise), dtype=np.int64)
+        self.stds = np.ascontiguousarray(output_stds(noise, noise.sigma))
         self.rng = rng
+        self.block = np.empty((0, self.stds.shape[0]))
+        self.row = 0
+
+    def rows_left(self) -> int:
+        """Rows of noise still in the current block (refilled on demand)."""
+        if self.row >= self.block.shape[0]:
+            self.block = self.rng.standard_normal((self.BLOCK, self.stds.shape[0]))
+            self.row = 0
+        return self.block.shape[0] - self.row
 
     def measure(self, state: np.ndarray) -> np.ndarray:
-        return state[self.c_idx] + self.stds * self.rng.standard_normal(self.stds.shape[0])
+        self.rows_left()
+        n = self.block[self.row]
+        self.row += 1
+        return state[self.c_idx] + self.stds * n

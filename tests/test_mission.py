@@ -60,3 +60,14 @@ def test_noise_free_mission_is_deterministic_and_safe():
 def test_bad_seed_is_a_usage_error():
     with pytest.raises(UsageError):
         run_mission("baseline", -3)
+
+
+@pytest.mark.parametrize("seed, attack", [(0, None), (3, None), (1, "hijack")])
+def test_compiled_sc_ticks_equal_the_per_tick_path(seed, attack):
+    """Recording a trace forces the per-tick path; without it SC ticks run compiled. Same numbers."""
+    fast, _ = run_mission("analytic", seed, attack=attack)
+    slow, trace = run_mission("analytic", seed, attack=attack, record=True)
+    a, b = fast.to_dict(), slow.to_dict()
+    a.pop("wall_s"), b.pop("wall_s")
+    assert a == b
+    assert len(trace.t_s) == round(slow.mission_time_s / 0.01)  # every tick went through the slow path
