@@ -83,7 +83,7 @@ class FlightControllerProcess:
     def __init__(self, config: SRMavConfig, seed: int, attack: str | None, gcs_url: str | None,
                  companion_url: str | None, clock: str = "realtime", speedup: float = 1.0,
                  lockstep_timeout_s: float = 1.0, duration_s: float | None = None, verbose: bool = False,
-                 sr_commands: bool = True):
+                 sr_commands: bool = True, log_path: str | None = None):
         if clock == "lockstep" and companion_url in (None, "", "none"):
             raise UsageError("--clock lockstep needs a companion link: the FC advances only when it answers")
         self.design = build_design(config)
@@ -101,6 +101,9 @@ class FlightControllerProcess:
         self.links: list[MavLink] = []
         self.gcs = self._open(gcs_url, "gcs")
         self.companion = self._open(companion_url, "companion")
+        self.recorder = self._open_log(log_path, config, seed, attack) if log_path else None
+        for link in self.links:
+            link.recorder = self.recorder
         self.periods = {link.name: dict(DEFAULT_PERIODS) for link in self.links}
         """Telemetry periods per link: SET_MESSAGE_INTERVAL changes the requesting link's, as ArduPilot does."""
         self.params = self._make_params(config, seed, attack)
@@ -118,6 +121,34 @@ class FlightControllerProcess:
         self._instability_reported = False
         self._bad_reported: dict[str, int] = {}
         self._bad_report_wall: dict[str, float] = {}
+
+    def _open_log(self, path: str, config: SRMavConfig, seed: int, attack: str | None):
+        import pymavlink
+
+        from sr_mav.design_report import design_report, to_jsonable
+        from sr_mav.recorder import LOG_FORMAT_VERSION, FlightRecorder
+
+        report = to_jsonable(design_report(self.design))
+        design = {k: json.dumps(v) for k, v in report.items()}
+        run = {"format_version": LOG_FORMAT_VERSION, "sr_mav": __version__, "pymavlink": pymavlink.__version__,
+               "seed": seed, "attack": attack or "none", "clock": self.clock, "speedup": self.speedup,
+               "dt_control_s": self.design.ticks.dt_control_s, "home_lat_deg": HOME_LAT_DEG,
+               "home_lon_deg": HOME_LON_DEG, "home_alt_m": HOME_ALT_M}
+        cfg = {k: json.dumps(v) for k, v in config.to_dict().items()}
+        return FlightRecorder(path, {"run": run, "config": cfg, "design": design})
+
+    def _record_tick(self) -> None:
+        """Ground truth, estimate and ||x - x_sp||_P^2 of the tick just simulated, on the sim clock."""
+        core, rec = self.core, self.recorder
+        t_ns = core.time_boot_ms * 1_000_000
+        names = ("x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "p", "q", "r")
+        rec.json("/sim/truth", "sr_mav.State", {"t_s": core.time_boot_ms / 1000, **dict(zip(names, map(float, core.truth)))}, t_ns)
+        rec.json("/fc/estimate", "sr_mav.State", {"t_s": core.time_boot_ms / 1000, **dict(zip(names, map(float, core.estimate)))}, t_ns)
+        sp = core.legit_setpoint
+        rec.json("/sr/pnorm", "sr_mav.PNorm", {"t_s": core.time_boot_ms / 1000, "pnorm": float(core.monitor.last),
+                                                "phase": core.sr_mode, "sp_x": float(sp[0]), "sp_y": float(sp[1]),
+                                                "sp_z": float(sp[2]), "rho_s": self.design.config.sr.rho_s,
+                                                "rho_m": self.design.config.sr.rho_m}, t_ns)
 
     def _open(self, url: str | None, name: str) -> MavLink | None:
         if url in (None, "", "none"):
@@ -263,6 +294,10 @@ class FlightControllerProcess:
         while self._events_seen < len(events):
             ev = events[self._events_seen]
             self._events_seen += 1
+            if self.recorder is not None:
+                self.recorder.json("/sr/events", "sr_mav.Event",
+                                   {"tick": ev.tick, "t_s": ev.tick * self.design.ticks.dt_control_s,
+                                    "kind": ev.kind, "detail": ev.detail}, ev.tick * self.core.dt_ms * 1_000_000)
             if ev.kind in SR_EVENT_CODES:
                 self.broadcast(mavlink.MAVLink_named_value_int_message(
                     self.core.time_boot_ms, SR_EVENT_NAME, SR_EVENT_CODES[ev.kind]))
@@ -511,6 +546,8 @@ class FlightControllerProcess:
                     self.lateness_ms.append((time.monotonic() - self._next_wall) * 1000)
                     self._next_wall += dt_wall
                 self.core.step()
+                if self.recorder is not None:
+                    self._record_tick()
                 self.publish()
                 if self.core.monitor.terminated and not self._instability_reported:
                     # the paper's instability rule ends an SR mission, not the autopilot: a GCS may well
@@ -525,6 +562,8 @@ class FlightControllerProcess:
                 self._bad_report_wall[link.name] = 0.0
                 self._report_bad_frames(link)
                 link.close()
+            if self.recorder is not None:
+                self.recorder.close()
         return self.summary()
 
     def _wait_for_ack(self) -> bool:
@@ -579,6 +618,7 @@ class FlightControllerProcess:
             "fc_events": [[e.tick, e.kind, e.detail] for e in self.core.events],
             "counters": {**self.counters, "bad_frames": sum(link.bad_frames for link in self.links),
                          "bad_frame_reasons": {k: v for link in self.links for k, v in link.bad_reasons.items()}},
+            "log": str(self.recorder.path) if self.recorder is not None else None,
             "tick_lateness_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                  "max": float(lat.max()), "n": len(self.lateness_ms)},
         }
@@ -586,10 +626,11 @@ class FlightControllerProcess:
 
 def run_fc(config: SRMavConfig, seed: int, attack: str | None, gcs_url: str | None, companion_url: str | None,
            clock: str, speedup: float, summary_out: str | None, duration_s: float | None = None,
-           lockstep_timeout_s: float = 1.0, verbose: bool = False, sr_commands: bool = True) -> int:
+           lockstep_timeout_s: float = 1.0, verbose: bool = False, sr_commands: bool = True,
+           log_path: str | None = None) -> int:
     """Entry point of ``sr-mav sim``."""
     process = FlightControllerProcess(config, seed, attack, gcs_url, companion_url, clock, speedup,
-                                      lockstep_timeout_s, duration_s, verbose, sr_commands)
+                                      lockstep_timeout_s, duration_s, verbose, sr_commands, log_path)
     summary = process.run()
     if summary_out:
         with open(summary_out, "w", encoding="utf-8") as fh:

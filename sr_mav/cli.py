@@ -109,7 +109,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
     return run_fc(_load(args), args.seed, args.attack, _url(args.gcs), _url(args.companion), args.clock,
                   args.speedup, args.summary_out, args.duration, args.lockstep_timeout, args.verbose,
-                  not args.no_sr)
+                  not args.no_sr, args.log)
 
 
 def _cmd_companion(args: argparse.Namespace) -> int:
@@ -133,7 +133,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
     options = FlyOptions(governor=args.governor, policy=args.policy, seed=args.seed, clock=args.clock, speedup=args.speedup,
                          attack=args.attack, noise=args.noise, config_path=args.config, gcs_url=args.gcs,
-                         companion_port=args.port, timeout_s=args.timeout, verbose=args.verbose)
+                         companion_port=args.port, timeout_s=args.timeout, verbose=args.verbose,
+                         log_path=args.log)
     summary, extra = fly(options, config.mission.max_time_s)
     result = summary.to_dict()
     result["min_mission_time_s"] = min_mission_time_s(build_design(config))
@@ -285,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: after S wall seconds without the companion, run on in real time (default 1)")
     p.add_argument("--no-sr", action="store_true",
                    help="behave like a stock autopilot: answer UNSUPPORTED to the SR checkpoint/rollback commands")
+    p.add_argument("--log", default=None, metavar="PATH", help="record the flight to this MCAP file (never overwritten)")
     p.add_argument("--summary-out", default=None, metavar="PATH", help="write the FC's summary JSON here on exit")
     p.add_argument("--verbose", action="store_true", help="log every SR event")
     p.set_defaults(func=_cmd_sim)
@@ -339,6 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also stream to a ground station, e.g. udpout:127.0.0.1:14550 (default: none)")
     p.add_argument("--port", type=int, default=None, help="UDP port of the companion link (default: a free one)")
     p.add_argument("--timeout", type=_positive, default=None, metavar="S", help="wall-time limit of the flight")
+    p.add_argument("--log", default=None, metavar="PATH",
+                   help="MCAP log of the flight (default logs/<timestamp>-<governor>-<seed>.mcap; never overwritten)")
     p.add_argument("--verbose", action="store_true", help="show both processes' logs")
     p.set_defaults(func=_cmd_fly)
     return parser

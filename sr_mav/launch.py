@@ -46,6 +46,8 @@ class FlyOptions:
     gcs_url: str | None = None
     timeout_s: float | None = None
     verbose: bool = False
+    log_path: str | None = None
+    """The MCAP log; None: ``logs/<timestamp>-<governor>-<seed>.mcap``."""
 
 
 def _child_cmd(*args: str) -> list[str]:
@@ -88,10 +90,15 @@ class Flight:
     def run(self) -> MissionSummary:
         wall0 = time.perf_counter()
         fc_out, comp_out = self.tmp / "fc.json", self.tmp / "companion.json"
+        log = Path(self.o.log_path) if self.o.log_path else Path("logs") / (
+            f"{time.strftime('%Y%m%d-%H%M%S')}-{self.o.governor}-{self.o.seed}.mcap")
+        if log.exists():
+            raise FlightError(f"log {log} exists; sr-mav never overwrites a log (choose another --log)")
         gcs = self.o.gcs_url or "none"
         fc_cmd = _child_cmd("sim", "--clock", self.o.clock, "--speedup", repr(self.o.speedup),
                             "--seed", str(self.o.seed), "--companion", f"udpout:127.0.0.1:{self.port}",
-                            "--gcs", gcs, "--summary-out", str(fc_out), *self._common())
+                            "--gcs", gcs, "--summary-out", str(fc_out), "--log", str(log.resolve()),
+                            *self._common())
         if self.o.noise is not None:
             fc_cmd += ["--noise", repr(self.o.noise)]
 
@@ -113,7 +120,7 @@ class Flight:
             sup, fc = self._read(comp_out, "companion"), self._read(fc_out, "fc")
         finally:
             self._cleanup()
-        summary = summarize(sup, fc, self.o.seed, time.perf_counter() - wall0)
+        summary = summarize(sup, fc, self.o.seed, time.perf_counter() - wall0, log=fc.get("log"))
         self.extra = {"clock": self.o.clock, "fc": {k: fc[k] for k in ("counters", "tick_lateness_ms", "fc_ticks")},
                       "companion": {k: sup[k] for k in ("acks", "ack_failures", "ack_retries", "reaction_latency_ms",
                                                         "timesync_rtt_ms", "bad_frames")}}

@@ -40,6 +40,8 @@ class MavLink:
         self.bad_frames = 0
         self.bad_reasons: dict[str, int] = {}
         self.last_rx_wall = 0.0
+        self.recorder = None
+        """A :class:`sr_mav.recorder.FlightRecorder` that gets every frame in and out, or None."""
         self._datagrams = url.startswith(("udp", "udpin", "udpout", "udpbcast"))
         self._queue: list[bytes] = []
         self._queued_bytes = 0
@@ -62,6 +64,8 @@ class MavLink:
         wake-ups of both ends; frames keep their order.
         """
         buf = msg.pack(self.mav)
+        if self.recorder is not None:
+            self.recorder.frame(self.name, "tx", buf, msg)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
         self.mav.total_bytes_sent += len(buf)
@@ -99,13 +103,19 @@ class MavLink:
                 msgs = self.mav.parse_buffer(data) or []
             except Exception as exc:  # noqa: BLE001 - malformed input must never crash the endpoint
                 self._bad(type(exc).__name__)
+                if self.recorder is not None:
+                    self.recorder.frame(self.name, "rx", data, None)
                 continue
             if self._datagrams and self.mav.buf_len() > 0:
                 self._bad("truncated frame")  # a frame never spans UDP datagrams
             for msg in msgs:
                 if msg.get_type() == "BAD_DATA":
                     self._bad(getattr(msg, "reason", "bad data").split(",")[0][:40])
+                    if self.recorder is not None:
+                        self.recorder.frame(self.name, "rx", bytes(msg.data), None)
                     continue
+                if self.recorder is not None:
+                    self.recorder.frame(self.name, "rx", msg.get_msgbuf(), msg)
                 self.rx_frames += 1
                 self.last_rx_wall = time.monotonic()
                 out.append(msg)

@@ -1,0 +1,88 @@
+"""MCAP flight logs, read back with the mcap library itself."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import pytest
+from mcap.reader import NonSeekingReader, make_reader
+
+from sitl import free_port, process, run_sr_mav
+from sr_mav.protocol import mavlink
+
+
+@pytest.fixture(scope="module")
+def flight_log(tmp_path_factory):
+    path = tmp_path_factory.mktemp("log") / "flight.mcap"
+    out = run_sr_mav("fly", "--governor", "baseline", "--seed", "2", "--log", str(path), "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    return path, json.loads(out.stdout)
+
+
+def test_log_reads_back_with_crc_validation_and_every_raw_record_is_one_frame(flight_log):
+    path, summary = flight_log
+    assert summary["log"] == str(path)
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        raw = decoded = 0
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.message_encoding == "mavlink":
+                assert schema is None and {"link", "direction", "dialect"} <= set(channel.metadata)
+                parser = mavlink.MAVLink(None)
+                parser.robust_parsing = True
+                msgs = parser.parse_buffer(message.data) or []
+                assert len(msgs) == 1 and msgs[0].get_type() != "BAD_DATA", channel.topic
+                assert parser.buf_len() == 0  # nothing left over: exactly one frame
+                raw += 1
+            elif channel.topic.startswith("/mavlink/decoded/"):
+                assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+                json.loads(message.data)
+                decoded += 1
+    assert raw > 10_000 and decoded == raw
+
+
+def test_log_holds_metadata_events_and_state(flight_log):
+    path, summary = flight_log
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert {"run", "config", "design"} <= set(meta)
+        assert meta["run"]["seed"] == "2" and meta["run"]["format_version"] == "1"
+        assert len(json.loads(meta["design"]["P"])) == 12
+        events = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/sr/events"])]
+        topics = set(reader.get_summary().channels[c].topic for c in reader.get_summary().channels)
+    checkpoints = [e for e in events if e["kind"] == "checkpoint"]
+    assert len(checkpoints) == summary["cycles"]
+    assert {"/sim/truth", "/fc/estimate", "/sr/pnorm", "/mavlink/companion/tx", "/mavlink/companion/rx"} <= topics
+
+
+def test_an_existing_log_is_never_overwritten(flight_log):
+    path, _ = flight_log
+    size = path.stat().st_size
+    out = run_sr_mav("fly", "--log", str(path), timeout=120)
+    assert out.returncode != 0 and "never overwrites" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+    assert path.stat().st_size == size
+
+
+def test_a_killed_run_leaves_a_log_readable_up_to_its_last_flush(tmp_path):
+    path = tmp_path / "killed.mcap"
+    with process("sim", "--companion", f"udpout:127.0.0.1:{free_port()}", "--gcs", "none", "--log", str(path)) as fc:
+        time.sleep(4.0)  # the FC streams telemetry to a silent companion port; flushes once a second
+        fc.send_signal(signal.SIGKILL)
+        fc.wait()
+    with open(path, "rb") as fh:
+        try:
+            summary = make_reader(fh).get_summary()
+        except Exception:  # noqa: BLE001 - the reader may refuse a file without a footer
+            summary = None
+    assert summary is None  # cut off: no summary section was ever written
+    count = 0
+    with open(path, "rb") as fh:
+        try:
+            for _ in NonSeekingReader(fh, validate_crcs=True).iter_messages(log_time_order=False):
+                count += 1
+        except Exception:  # noqa: BLE001 - the cut-off tail
+            pass
+    assert count > 100
