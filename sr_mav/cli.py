@@ -342,7 +342,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=None, help="UDP port of the companion link (default: a free one)")
     p.add_argument("--timeout", type=_positive, default=None, metavar="S", help="wall-time limit of the flight")
     p.add_argument("--log", default=None, metavar="PATH",
-                   help="MCAP log of the flight (default logs/<timestamp>-<governor>-<seed>.mcap; never overwritten)")
+                   help="MCAP log of the flight (default logs/<timestamp>-<governor>-<seed>.mcap; never overwritten; "
+                        "'none' records nothing, for benchmarks)")
     p.add_argument("--verbose", action="store_true", help="show both processes' logs")
     p.set_defaults(func=_cmd_fly)
     return parser

@@ -90,15 +90,17 @@ class Flight:
     def run(self) -> MissionSummary:
         wall0 = time.perf_counter()
         fc_out, comp_out = self.tmp / "fc.json", self.tmp / "companion.json"
-        log = Path(self.o.log_path) if self.o.log_path else Path("logs") / (
+        record = self.o.log_path != "none"  # "none": no log, the baseline of the recording benchmark
+        log = Path(self.o.log_path) if self.o.log_path and record else Path("logs") / (
             f"{time.strftime('%Y%m%d-%H%M%S')}-{self.o.governor}-{self.o.seed}.mcap")
-        if log.exists():
+        if record and log.exists():
             raise FlightError(f"log {log} exists; sr-mav never overwrites a log (choose another --log)")
         gcs = self.o.gcs_url or "none"
         fc_cmd = _child_cmd("sim", "--clock", self.o.clock, "--speedup", repr(self.o.speedup),
                             "--seed", str(self.o.seed), "--companion", f"udpout:127.0.0.1:{self.port}",
-                            "--gcs", gcs, "--summary-out", str(fc_out), "--log", str(log.resolve()),
-                            *self._common())
+                            "--gcs", gcs, "--summary-out", str(fc_out), *self._common())
+        if record:
+            fc_cmd += ["--log", str(log.resolve())]
         if self.o.noise is not None:
             fc_cmd += ["--noise", repr(self.o.noise)]
 
