@@ -135,12 +135,16 @@ class FlightControllerProcess:
                "dt_control_s": self.design.ticks.dt_control_s, "home_lat_deg": HOME_LAT_DEG,
                "home_lon_deg": HOME_LON_DEG, "home_alt_m": HOME_ALT_M}
         cfg = {k: json.dumps(v) for k, v in config.to_dict().items()}
-        return FlightRecorder(path, {"run": run, "config": cfg, "design": design})
+        self._boot_epoch_ns = time.time_ns()
+        run["boot_epoch_ns"] = self._boot_epoch_ns
+        core = self.core
+        return FlightRecorder(path, {"run": run, "config": cfg, "design": design},
+                              clock=lambda: self._boot_epoch_ns + core.time_boot_ms * 1_000_000)
 
     def _record_tick(self) -> None:
         """Ground truth, estimate and ||x - x_sp||_P^2 of the tick just simulated, on the sim clock."""
         core, rec = self.core, self.recorder
-        t_ns = core.time_boot_ms * 1_000_000
+        t_ns = rec.clock()
         names = ("x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "p", "q", "r")
         rec.json("/sim/truth", "sr_mav.State", {"t_s": core.time_boot_ms / 1000, **dict(zip(names, map(float, core.truth)))}, t_ns)
         rec.json("/fc/estimate", "sr_mav.State", {"t_s": core.time_boot_ms / 1000, **dict(zip(names, map(float, core.estimate)))}, t_ns)
@@ -297,7 +301,8 @@ class FlightControllerProcess:
             if self.recorder is not None:
                 self.recorder.json("/sr/events", "sr_mav.Event",
                                    {"tick": ev.tick, "t_s": ev.tick * self.design.ticks.dt_control_s,
-                                    "kind": ev.kind, "detail": ev.detail}, ev.tick * self.core.dt_ms * 1_000_000)
+                                    "kind": ev.kind, "detail": ev.detail},
+                                   self._boot_epoch_ns + ev.tick * self.core.dt_ms * 1_000_000)
             if ev.kind in SR_EVENT_CODES:
                 self.broadcast(mavlink.MAVLink_named_value_int_message(
                     self.core.time_boot_ms, SR_EVENT_NAME, SR_EVENT_CODES[ev.kind]))

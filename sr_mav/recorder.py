@@ -49,9 +49,12 @@ class FlightRecorder:
     :param path: the new file (refused if it exists)
     :param metadata: name -> flat dict of strings, stored as MCAP metadata records
     :param flush_interval_s: close the chunk and flush at least this often (wall clock)
+    :param clock: log time in ns for records stamped "now" (the FC passes its simulated clock, boot epoch +
+        ``time_boot_ms``); ``publish_time`` is always the wall clock
     """
 
-    def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]], flush_interval_s: float = 1.0):
+    def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]], flush_interval_s: float = 1.0,
+                 clock=time.time_ns):
         self.path = Path(path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -71,6 +74,7 @@ class FlightRecorder:
         self._last_flush = time.monotonic()
         self.frames = 0
         self.closed = False
+        self.clock = clock
 
     # --- channels ---------------------------------------------------------------------------
     def _raw_channel(self, link: str, direction: str) -> int:
@@ -90,12 +94,12 @@ class FlightRecorder:
     def _put(self, channel: int, t_ns: int, data: bytes) -> None:
         seq = self._seq.get(channel, 0)
         self._seq[channel] = seq + 1
-        self._w.add_message(channel, t_ns, data, t_ns, seq)
+        self._w.add_message(channel, t_ns, data, time.time_ns(), seq)
 
     # --- records ----------------------------------------------------------------------------
     def frame(self, link: str, direction: str, raw: bytes, msg, t_ns: int | None = None) -> None:
         """One MAVLink frame in its wire bytes, and its decoded JSON (``msg`` None: bytes that did not parse)."""
-        t_ns = time.time_ns() if t_ns is None else t_ns
+        t_ns = self.clock() if t_ns is None else t_ns
         if msg is None:
             self._put(self._raw_channel(link, "rx_invalid"), t_ns, bytes(raw))
             return
@@ -120,7 +124,7 @@ class FlightRecorder:
 
     def json(self, topic: str, schema_name: str, record: dict, t_ns: int | None = None) -> None:
         """A JSON record on a topic of its own (schema inferred from the first record)."""
-        t_ns = time.time_ns() if t_ns is None else t_ns
+        t_ns = self.clock() if t_ns is None else t_ns
         channel = self._channels.get(topic)
         if channel is None:
             props = {k: {"type": "number" if isinstance(v, float) else "integer" if isinstance(v, int)
