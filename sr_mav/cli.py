@@ -223,6 +223,18 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export_tlog(args: argparse.Namespace) -> int:
+    from sr_mav.tlog import export_tlog
+
+    result = export_tlog(args.log, args.out)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"wrote {result['frames']} frames to {result['out']}"
+              + (" (the log was truncated: everything before the cut is exported)" if result["truncated"] else ""))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from sr_mav.governors import GOVERNOR_NAMES as GOVERNORS
 
@@ -330,6 +342,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures (PNG) here")
     p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("export-tlog", parents=[common], help="an MCAP log's raw MAVLink frames as a .tlog",
+                       description="Write the standard telemetry log (8-byte big-endian microsecond stamp before each "
+                                   "raw frame) that MAVProxy, MAVExplorer and mavlogdump.py read; one record per "
+                                   "raw frame of the log, both directions.")
+    p.add_argument("log", help="the MCAP flight log")
+    p.add_argument("out", help="the .tlog to write (never overwritten)")
+    p.set_defaults(func=_cmd_export_tlog)
 
     p = sub.add_parser("fly", parents=[common, governed, seeded, flown], help="the main job: FC and companion as two processes over UDP",
                        description="Start the flight controller and the companion as two processes on localhost "

@@ -86,3 +86,45 @@ def test_a_killed_run_leaves_a_log_readable_up_to_its_last_flush(tmp_path):
         except Exception:  # noqa: BLE001 - the cut-off tail
             pass
     assert count > 100
+
+
+def test_export_tlog_is_read_by_pymavlink_frame_for_frame(flight_log, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from pymavlink import mavutil
+
+    path, _ = flight_log
+    out = tmp_path / "flight.tlog"
+    result = run_sr_mav("export-tlog", str(path), str(out), "--json")
+    assert result.returncode == 0, result.stderr
+    exported = json.loads(result.stdout)
+    with open(path, "rb") as fh:
+        raw = sum(1 for _, ch, _ in make_reader(fh).iter_messages(log_time_order=False)
+                  if ch.message_encoding == "mavlink" and ch.metadata["direction"] != "rx_invalid")
+    assert exported["frames"] == raw and not exported["truncated"]
+    tlog = mavutil.mavlink_connection(str(out), dialect="common")
+    count = 0
+    while tlog.recv_msg() is not None:
+        count += 1
+    assert count == raw
+    dump = subprocess.run([str(Path(sys.executable).with_name("mavlogdump.py")), "--types", "HEARTBEAT", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert dump.returncode == 0 and "HEARTBEAT" in dump.stdout
+
+
+def test_export_tlog_bad_inputs(tmp_path, flight_log):
+    path, _ = flight_log
+    assert "not found" in run_sr_mav("export-tlog", str(tmp_path / "no.mcap"), str(tmp_path / "a.tlog")).stderr
+    (tmp_path / "text.mcap").write_text("hello")
+    out = run_sr_mav("export-tlog", str(tmp_path / "text.mcap"), str(tmp_path / "b.tlog"))
+    assert out.returncode == 2 and "is not an MCAP file" in out.stderr
+    (tmp_path / "exists.tlog").write_bytes(b"keep")
+    out = run_sr_mav("export-tlog", str(path), str(tmp_path / "exists.tlog"))
+    assert out.returncode == 2 and "never overwrites" in out.stderr
+    assert (tmp_path / "exists.tlog").read_bytes() == b"keep"
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    out = run_sr_mav("export-tlog", str(cut), str(tmp_path / "cut.tlog"), "--json")
+    assert out.returncode == 0 and json.loads(out.stdout)["truncated"] and json.loads(out.stdout)["frames"] > 1000

@@ -1,0 +1,43 @@
+"""``sr-mav export-tlog``: the MCAP log's raw MAVLink frames as a standard telemetry log.
+
+A ``.tlog`` is the concatenation of records ``8-byte big-endian microseconds since the epoch`` +
+``one raw frame`` (MAVProxy, QGroundControl, pymavlink's ``mavlogdump.py``, MAVExplorer read it). Every
+frame of the log's ``mavlink`` channels (both directions, every link) becomes one record, in file
+order, with its log time; bytes that never parsed (``rx_invalid``) are not frames and are left out.
+"""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
+
+from sr_mav.errors import UsageError
+
+
+def export_tlog(log_path: str | Path, out_path: str | Path) -> dict:
+    """Write the tlog; returns ``{"frames", "truncated", "out"}``. Never overwrites ``out_path``."""
+    log_path, out_path = Path(log_path), Path(out_path)
+    if not log_path.exists():
+        raise UsageError(f"log {log_path} not found")
+    with open(log_path, "rb") as fh:
+        if fh.read(8) != b"\x89MCAP0\r\n":
+            raise UsageError(f"{log_path} is not an MCAP file")
+    try:
+        out = open(out_path, "xb")
+    except FileExistsError:
+        raise UsageError(f"{out_path} exists; sr-mav never overwrites a file") from None
+    frames, truncated = 0, False
+    with open(log_path, "rb") as fh, out:
+        reader = NonSeekingReader(fh, validate_crcs=True)
+        try:
+            for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                if channel.message_encoding != "mavlink" or channel.metadata.get("direction") == "rx_invalid":
+                    continue
+                out.write(struct.pack(">Q", message.log_time // 1000) + message.data)
+                frames += 1
+        except (McapError, EOFError, struct.error, ValueError):
+            truncated = True  # a cut-off or damaged tail: everything before it is exported
+    return {"frames": frames, "truncated": truncated, "out": str(out_path)}
