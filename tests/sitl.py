@@ -7,6 +7,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -21,19 +22,24 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+#: Children run here, so the logs `sr-mav fly` always writes land in a scratch folder, not in the repo.
+WORKDIR = tempfile.mkdtemp(prefix="sr-mav-tests-")
+
+
 def sr_mav_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "sr_mav.cli", *args]
 
 
 def run_sr_mav(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run(sr_mav_cmd(*args), capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(sr_mav_cmd(*args), capture_output=True, text=True, timeout=timeout, cwd=WORKDIR)
 
 
 @contextmanager
 def process(*args: str, stderr_path: Path | None = None):
     """A child ``sr-mav`` process that is always stopped (TERM, then KILL) when the block ends."""
     err = open(stderr_path, "w") if stderr_path else subprocess.DEVNULL
-    proc = subprocess.Popen(sr_mav_cmd(*args), stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL)
+    proc = subprocess.Popen(sr_mav_cmd(*args), stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL,
+                            cwd=WORKDIR)
     try:
         yield proc
     finally:

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from sitl import free_port, listener, process, read_json, run_sr_mav, sr_mav_cmd, wait_for
+from sitl import WORKDIR, free_port, listener, process, read_json, run_sr_mav, sr_mav_cmd, wait_for
 from sr_mav.protocol import CMD_SR_CHECKPOINT, SR_EVENT_CODES, mavlink
 
 
@@ -157,7 +157,7 @@ def test_companion_runs_governor_only_against_an_autopilot_without_sr(tmp_path):
 def test_ctrl_c_stops_fly_and_both_children():
     port = free_port()
     proc = subprocess.Popen(sr_mav_cmd("fly", "--port", str(port)), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, cwd=WORKDIR)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:  # wait until both children run
         ps = subprocess.run(["pgrep", "-f", f"127.0.0.1:{port}"], capture_output=True, text=True)
