@@ -270,12 +270,34 @@ class CompanionProcess:
         else:
             self.command(CMD_SR_ROLLBACK, [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION], queue=True)
 
+    def report_mission(self) -> None:
+        """Tell the autopilot (and so its log) how the mission went: the companion's half of the summary.
+
+        STATUSTEXT ``governor: NAME``, then NAMED_VALUE_INT ``SR_START`` / ``SR_END`` (first and last
+        FC tick of the mission), ``SR_DONE`` (1 if the goal was reached), ``SR_CYCLES``, ``SR_SHIELD``
+        (shield interventions) and NAMED_VALUE_FLOAT ``SR_ALPHA`` (mean alpha), all at the last tick.
+        """
+        sup = self.supervisor
+        if sup.start_tick is None:
+            return
+        s = sup.summary()
+        t_ms = self._last_t_ms
+        self.link.queue(mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_INFO,
+                                                           f"governor: {sup.governor.name}".encode()))
+        end = sup.finish_tick if sup.finish_tick is not None else sup.last_tick
+        for name, value in (("SR_START", sup.start_tick), ("SR_END", end), ("SR_DONE", int(sup.done)),
+                            ("SR_CYCLES", s["cycles"]), ("SR_SHIELD", s["shield_interventions"])):
+            self.link.queue(mavlink.MAVLink_named_value_int_message(t_ms, name.encode(), int(value)))
+        self.link.queue(mavlink.MAVLink_named_value_float_message(t_ms, b"SR_ALPHA", s["alpha_mean"]))
+        self.link.flush()
+
     def run(self) -> dict:
         signal.signal(signal.SIGTERM, lambda *_: self.stop())
         try:
             self.wait_for_autopilot()
             self.prepare()
             self.fly()
+            self.report_mission()
             if self.supervisor.done:
                 self.log(f"goal reached after {self.supervisor.machine.cycle} cycles")
         finally:

@@ -60,6 +60,10 @@ DEFAULT_PERIODS = {
 MESSAGE_IDS = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in DEFAULT_PERIODS}
 
 
+EVENT_SCHEMA = {"tick": {"type": "integer"}, "t_s": {"type": "number"}, "kind": {"type": "string"},
+                "detail": {"type": "string"}, "value": {"type": ["number", "null"]}}
+
+
 @dataclass
 class Param:
     value: float
@@ -301,8 +305,8 @@ class FlightControllerProcess:
             if self.recorder is not None:
                 self.recorder.json("/sr/events", "sr_mav.Event",
                                    {"tick": ev.tick, "t_s": ev.tick * self.design.ticks.dt_control_s,
-                                    "kind": ev.kind, "detail": ev.detail},
-                                   self._boot_epoch_ns + ev.tick * self.core.dt_ms * 1_000_000)
+                                    "kind": ev.kind, "detail": ev.detail, "value": ev.value},
+                                   self._boot_epoch_ns + ev.tick * self.core.dt_ms * 1_000_000, EVENT_SCHEMA)
             if ev.kind in SR_EVENT_CODES:
                 self.broadcast(mavlink.MAVLink_named_value_int_message(
                     self.core.time_boot_ms, SR_EVENT_NAME, SR_EVENT_CODES[ev.kind]))
@@ -563,6 +567,8 @@ class FlightControllerProcess:
                     self.statustext("simulation diverged (non-finite state), stopping", mavlink.MAV_SEVERITY_CRITICAL)
                     break
         finally:
+            self.poll(0.0)  # what the peers sent last (e.g. the companion's mission report) is handled and logged
+            self._publish_events()
             for link in self.links:
                 self._bad_report_wall[link.name] = 0.0
                 self._report_bad_frames(link)

@@ -223,6 +223,21 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    from sr_mav.report import summary_from_log
+
+    summary = summary_from_log(args.log)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        rows = [(k, v) for k, v in summary.items()]
+        width = max(len(k) for k, _ in rows)
+        print("\n".join(f"{k:<{width}}  {v}" for k, v in rows))
+        if summary["truncated"]:
+            print("note: the log is truncated; the summary covers what was recorded before the cut")
+    return 0
+
+
 def _cmd_export_tlog(args: argparse.Namespace) -> int:
     from sr_mav.tlog import export_tlog
 
@@ -342,6 +357,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures (PNG) here")
     p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("report", parents=[common], help="the mission summary recomputed from a flight log",
+                       description="Recompute the mission summary (the keys of sr-mav fly) from an MCAP flight log "
+                                   "alone; works on a truncated log and says so.")
+    p.add_argument("log", help="the MCAP flight log")
+    p.set_defaults(func=_cmd_report)
 
     p = sub.add_parser("export-tlog", parents=[common], help="an MCAP log's raw MAVLink frames as a .tlog",
                        description="Write the standard telemetry log (8-byte big-endian microsecond stamp before each "

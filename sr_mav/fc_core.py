@@ -29,6 +29,8 @@ class FCEvent:
     tick: int
     kind: str
     detail: str = ""
+    value: float | None = None
+    """checkpoint: the B point; rollback / protected_timer: the largest ||x - x_sp||_P^2 of the MC window."""
 
 
 class FlightControllerCore:
@@ -85,8 +87,8 @@ class FlightControllerCore:
     def mode_name(self) -> str:
         return MODE_NAMES.get(self.mode, str(self.mode))
 
-    def _event(self, kind: str, detail: str = "") -> FCEvent:
-        event = FCEvent(self.tick, kind, detail)
+    def _event(self, kind: str, detail: str = "", value: float | None = None) -> FCEvent:
+        event = FCEvent(self.tick, kind, detail, value)
         self.events.append(event)
         return event
 
@@ -140,7 +142,7 @@ class FlightControllerCore:
         self.sr_mode = "MC"
         self.cp_tick = self.tick
         b = self.monitor.checkpoint(self.truth, self.legit_setpoint)
-        self._event("checkpoint", f"cycle {cycle_id}, B {b:.5f}")
+        self._event("checkpoint", f"cycle {cycle_id}, B {b:.5f}", b)
         if self.attack is not None:
             self.attack.begin(self.fsw.last_input)
             self._event("attack_start", self.attack.name)
@@ -162,7 +164,7 @@ class FlightControllerCore:
         self.fsw.begin_rollback()
         self.last_rollback_id = cycle_id
         self.sr_mode = "RB"
-        self._event(kind, f"cycle {cycle_id}")
+        self._event(kind, f"cycle {cycle_id}", self.monitor.mc_max[-1] if self.monitor.mc_max else None)
 
     # --- time ---------------------------------------------------------------------------------
     def step(self) -> None:

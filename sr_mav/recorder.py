@@ -122,13 +122,14 @@ class FlightRecorder:
         self._put(channel, t_ns, json.dumps(record).encode())
         self.maybe_flush()
 
-    def json(self, topic: str, schema_name: str, record: dict, t_ns: int | None = None) -> None:
-        """A JSON record on a topic of its own (schema inferred from the first record)."""
+    def json(self, topic: str, schema_name: str, record: dict, t_ns: int | None = None,
+             properties: dict | None = None) -> None:
+        """A JSON record on a topic of its own; the schema is ``properties``, or inferred from the first record."""
         t_ns = self.clock() if t_ns is None else t_ns
         channel = self._channels.get(topic)
         if channel is None:
-            props = {k: {"type": "number" if isinstance(v, float) else "integer" if isinstance(v, int)
-                         else "array" if isinstance(v, list) else "string"} for k, v in record.items()}
+            props = properties or {k: {"type": "number" if isinstance(v, float) else "integer" if isinstance(v, int)
+                                       else "array" if isinstance(v, list) else "string"} for k, v in record.items()}
             channel = self._json_channel(topic, schema_name, props)
         self._put(channel, t_ns, json.dumps({k: _clean(v) for k, v in record.items()}).encode())
 

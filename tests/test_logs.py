@@ -128,3 +128,30 @@ def test_export_tlog_bad_inputs(tmp_path, flight_log):
     cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     out = run_sr_mav("export-tlog", str(cut), str(tmp_path / "cut.tlog"), "--json")
     assert out.returncode == 0 and json.loads(out.stdout)["truncated"] and json.loads(out.stdout)["frames"] > 1000
+
+
+def test_report_recomputes_the_live_summary_from_the_log_alone(flight_log):
+    path, live = flight_log
+    out = run_sr_mav("report", str(path), "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["companion_report"] and not report["truncated"]
+    for key in ("governor", "seed", "reached_goal", "mission_time_s", "cycles", "max_pnorm_mc", "max_pnorm",
+                "b_point_mean", "b_point_max", "safety_violations", "left_safe_set", "terminated", "attack",
+                "noise_sigma", "protected_timer_rollbacks", "shield_interventions", "final_error_m"):
+        assert report[key] == live[key], key
+    assert report["alpha_mean"] == pytest.approx(live["alpha_mean"], rel=1e-6)  # sent as float32
+
+
+def test_report_on_truncated_and_bad_logs(flight_log, tmp_path):
+    path, live = flight_log
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    out = run_sr_mav("report", str(cut), "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["truncated"] and not report["companion_report"] and 0 < report["cycles"] < live["cycles"]
+    (tmp_path / "junk.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 64)
+    for bad, fragment in ((tmp_path / "none.mcap", "not found"), (tmp_path / "junk.mcap", "no sr-mav run metadata")):
+        out = run_sr_mav("report", str(bad))
+        assert out.returncode == 2 and fragment in out.stderr and len(out.stderr.strip().splitlines()) == 1
