@@ -10,6 +10,7 @@ the report says so.
 from __future__ import annotations
 
 import json
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -44,8 +45,8 @@ def read_log(path: str | Path) -> dict:
                 elif isinstance(record, Message):
                     out["records"] += 1
                     _take(out, channels.get(record.channel_id, ""), record.data)
-        except (McapError, EOFError, ValueError):
-            out["truncated"] = True
+        except (McapError, EOFError, ValueError, struct.error):
+            out["truncated"] = True  # a cut-off or damaged tail: everything before it counts
     if "run" not in out["metadata"]:
         raise UsageError(f"{path} has no sr-mav run metadata (not an sr-mav flight log, or cut before it)")
     version = out["metadata"]["run"].get("format_version")

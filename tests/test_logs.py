@@ -143,14 +143,19 @@ def test_report_recomputes_the_live_summary_from_the_log_alone(flight_log):
     assert report["alpha_mean"] == pytest.approx(live["alpha_mean"], rel=1e-6)  # sent as float32
 
 
-def test_report_on_truncated_and_bad_logs(flight_log, tmp_path):
+@pytest.mark.parametrize("fraction", [0.3, 0.5, 0.5 + 1e-6, 0.77])
+def test_report_on_truncated_logs(flight_log, tmp_path, fraction):
+    """Cut anywhere (inside a record too): the summary of what was recorded, no traceback."""
     path, live = flight_log
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    cut.write_bytes(path.read_bytes()[: int(path.stat().st_size * fraction)])
     out = run_sr_mav("report", str(cut), "--json")
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout)
     assert report["truncated"] and not report["companion_report"] and 0 < report["cycles"] < live["cycles"]
+
+
+def test_report_on_bad_logs(tmp_path):
     (tmp_path / "junk.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 64)
     for bad, fragment in ((tmp_path / "none.mcap", "not found"), (tmp_path / "junk.mcap", "no sr-mav run metadata")):
         out = run_sr_mav("report", str(bad))
