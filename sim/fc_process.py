@@ -37,6 +37,7 @@ from sr_mav.protocol import (
     SR_MODE_CODES,
     SR_MODE_NAME,
     SR_PROTOCOL_TAG,
+    TYPE_MASK_POSITION_ONLY,
     check_position_target,
     euler_to_quaternion,
     mavlink,
@@ -58,6 +59,9 @@ DEFAULT_PERIODS = {
     "HOME_POSITION": 0, "NAMED_VALUE_INT": 10, "NAMED_VALUE_FLOAT": 10,
 }
 MESSAGE_IDS = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in DEFAULT_PERIODS}
+MESSAGE_NAMES = {msg_id: name for name, msg_id in MESSAGE_IDS.items()}
+#: Field names of the logged state (sr_mav.dynamics order, Euler angles named as in MAVLink's ATTITUDE).
+LOG_STATE_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "p", "q", "r")
 
 
 EVENT_SCHEMA = {"tick": {"type": "integer"}, "t_s": {"type": "number"}, "kind": {"type": "string"},
@@ -149,9 +153,10 @@ class FlightControllerProcess:
         """Ground truth, estimate and ||x - x_sp||_P^2 of the tick just simulated, on the sim clock."""
         core, rec = self.core, self.recorder
         t_ns = rec.clock()
-        names = ("x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "p", "q", "r")
-        rec.json("/sim/truth", "sr_mav.State", {"t_s": core.time_boot_ms / 1000, **dict(zip(names, map(float, core.truth)))}, t_ns)
-        rec.json("/fc/estimate", "sr_mav.State", {"t_s": core.time_boot_ms / 1000, **dict(zip(names, map(float, core.estimate)))}, t_ns)
+        t_s = core.time_boot_ms / 1000
+        rec.json("/sim/truth", "sr_mav.State", {"t_s": t_s, **dict(zip(LOG_STATE_FIELDS, map(float, core.truth)))}, t_ns)
+        rec.json("/fc/estimate", "sr_mav.State", {"t_s": t_s, **dict(zip(LOG_STATE_FIELDS, map(float, core.estimate)))},
+                 t_ns)
         sp = core.legit_setpoint
         rec.json("/sr/pnorm", "sr_mav.PNorm", {"t_s": core.time_boot_ms / 1000, "pnorm": float(core.monitor.last),
                                                 "phase": core.sr_mode, "sp_x": float(sp[0]), "sp_y": float(sp[1]),
@@ -379,7 +384,7 @@ class FlightControllerProcess:
                 return core.sr_rollback(cycle)
             position = np.array(p[4:7], dtype=float)
             yaw = float(p[3]) if math.isfinite(p[3]) else 0.0
-            problem = check_position_target(mavlink.MAV_FRAME_LOCAL_NED, 0x0DF8, position, 0.0)
+            problem = check_position_target(mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_ONLY, position, 0.0)
             if problem:
                 self.counters["refused_setpoints"] += 1
                 self.statustext(f"checkpoint refused: {problem}", mavlink.MAV_SEVERITY_WARNING)
@@ -395,8 +400,7 @@ class FlightControllerProcess:
             link.send(reply)
             return ACCEPTED
         if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            names = {v: k for k, v in MESSAGE_IDS.items()}
-            name = names.get(int(p[0]))
+            name = MESSAGE_NAMES.get(int(p[0]))
             if name is None:
                 return DENIED
             interval_us, periods = p[1], self.periods[link.name]
@@ -421,9 +425,8 @@ class FlightControllerProcess:
             version = (major << 24) | (minor << 16) | (patch << 8) | 255
             return mavlink.MAVLink_autopilot_version_message(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
                                                              0, 0, 0)
-        names = {v: k for k, v in MESSAGE_IDS.items()}
-        if msg_id in names:
-            return self.telemetry(names[msg_id])
+        if msg_id in MESSAGE_NAMES:
+            return self.telemetry(MESSAGE_NAMES[msg_id])
         return None
 
     def _on_set_mode(self, link: MavLink, msg) -> None:

@@ -26,6 +26,16 @@ from sr_mav import __version__
 from sr_mav.errors import UsageError
 
 LOG_FORMAT_VERSION = "1"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def check_log_file(path: Path) -> None:
+    """A one-line error unless ``path`` exists and starts like an MCAP file."""
+    if not path.exists():
+        raise UsageError(f"log {path} not found")
+    with open(path, "rb") as fh:
+        if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise UsageError(f"{path} is not an MCAP file")
 _JSON_TYPES = {"float": "number", "double": "number", "char": "string"}
 
 

@@ -20,18 +20,13 @@ from mcap.stream_reader import StreamReader
 
 from sr_mav.errors import UsageError
 from sr_mav.frames import paper_to_ned
-
-_MAGIC = b"\x89MCAP0\r\n"
+from sr_mav.recorder import LOG_FORMAT_VERSION, check_log_file
 
 
 def read_log(path: str | Path) -> dict:
     """Metadata, events, per-tick samples and the companion's report of one log (streamed from disk)."""
     path = Path(path)
-    if not path.exists():
-        raise UsageError(f"log {path} not found")
-    with open(path, "rb") as fh:
-        if fh.read(8) != _MAGIC:
-            raise UsageError(f"{path} is not an MCAP file")
+    check_log_file(path)
     out = {"metadata": {}, "events": [], "pnorm_max": 0.0, "last_truth": None, "companion": {},
            "truncated": False, "records": 0}
     channels: dict[int, str] = {}
@@ -50,8 +45,8 @@ def read_log(path: str | Path) -> dict:
     if "run" not in out["metadata"]:
         raise UsageError(f"{path} has no sr-mav run metadata (not an sr-mav flight log, or cut before it)")
     version = out["metadata"]["run"].get("format_version")
-    if version != "1":
-        raise UsageError(f"{path} is log format {version!r}; this sr-mav reads format '1'")
+    if version != LOG_FORMAT_VERSION:
+        raise UsageError(f"{path} is log format {version!r}; this sr-mav reads format {LOG_FORMAT_VERSION!r}")
     return out
 
 

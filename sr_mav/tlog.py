@@ -15,16 +15,13 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 
 from sr_mav.errors import UsageError
+from sr_mav.recorder import check_log_file
 
 
 def export_tlog(log_path: str | Path, out_path: str | Path) -> dict:
     """Write the tlog; returns ``{"frames", "truncated", "out"}``. Never overwrites ``out_path``."""
     log_path, out_path = Path(log_path), Path(out_path)
-    if not log_path.exists():
-        raise UsageError(f"log {log_path} not found")
-    with open(log_path, "rb") as fh:
-        if fh.read(8) != b"\x89MCAP0\r\n":
-            raise UsageError(f"{log_path} is not an MCAP file")
+    check_log_file(log_path)
     try:
         out = open(out_path, "xb")
     except FileExistsError:
