@@ -9,6 +9,7 @@ answers UNSUPPORTED to checkpoint/rollback gets governor-only operation.
 from __future__ import annotations
 
 import json
+import os
 import select
 import signal
 import sys
@@ -72,7 +73,7 @@ class CompanionProcess:
 
     def __init__(self, config: SRMavConfig, governor: Governor, url: str, profile: str = "ardupilot",
                  connect_timeout_s: float = 30.0, link_timeout_s: float = 5.0, verbose: bool = False,
-                 clock: str = "realtime"):
+                 clock: str = "realtime", log_feed_fd: int | None = None, log_path: str | None = None):
         if profile not in PROFILES:
             raise SRMavError(f"unknown profile {profile!r} (choose from: {', '.join(PROFILES)})")
         self.design = build_design(config)
@@ -98,6 +99,40 @@ class CompanionProcess:
         self._stop = False
         self._last_timesync = 0.0
         self._fc_tick = 0
+        self.sink = None
+        """``sr-mav fly``: the FC's flight log, written here while we wait for the FC (:mod:`sr_mav.log_feed`)."""
+        if log_feed_fd is not None:
+            from sr_mav.log_feed import FeedSink
+
+            self.sink = FeedSink(log_feed_fd)
+        self.recorder = self._open_log(log_path, config) if log_path else None
+        """``--log``: the companion's own view (its link's frames, the SR commands it sends)."""
+        self.link.recorder = self.recorder
+        self._idle = self._idle_work if self.sink is not None or self.recorder is not None else None
+
+    def _open_log(self, path: str, config: SRMavConfig):
+        import pymavlink
+
+        from sr_mav import __version__
+        from sr_mav.design_report import design_report, to_jsonable
+        from sr_mav.recorder import LOG_FORMAT_VERSION, FlightRecorder
+
+        run = {"format_version": LOG_FORMAT_VERSION, "role": "companion", "sr_mav": __version__,
+               "pymavlink": pymavlink.__version__, "governor": self.supervisor.governor.name,
+               "autopilot_url": self.link.url, "profile": self.profile,
+               "dt_control_s": self.design.ticks.dt_control_s}
+        return FlightRecorder(path, {"run": run, "config": {k: json.dumps(v) for k, v in config.to_dict().items()},
+                                     "design": {k: json.dumps(v) for k, v in
+                                                to_jsonable(design_report(self.design)).items()}})
+
+    def _idle_work(self) -> bool:
+        """One piece of log writing while nothing has arrived; False when there is none."""
+        if self.sink is not None and self.sink.work_one():
+            return True
+        if self.recorder is not None and self.recorder.pending:
+            self.recorder.work_one()
+            return True
+        return False
 
     def log(self, text: str) -> None:
         print(f"[companion] {text}", file=sys.stderr, flush=True)
@@ -166,10 +201,16 @@ class CompanionProcess:
             self._resend(p)
 
     def _receive(self, timeout_s: float, spin_s: float = 0.0) -> list:
-        msgs = self.link.receive_spin(spin_s) if spin_s > 0 else []
+        sink = self.sink
+        msgs = self.link.receive_spin(spin_s, self._idle) if spin_s > 0 else []
         if not msgs:
-            ready, _, _ = select.select([self.link.fileno()], [], [], timeout_s)
-            msgs = self.link.receive() if ready else []
+            if self._idle is not None:  # the log first: what arrives meanwhile waits in the socket buffer
+                deadline = time.perf_counter() + min(timeout_s, 0.002)
+                while time.perf_counter() < deadline and self._idle():
+                    pass
+            fds = [self.link.fileno()] + ([sink.fd] if sink is not None and not sink.eof else [])
+            ready, _, _ = select.select(fds, [], [], timeout_s)  # new log records wake us too
+            msgs = self.link.receive() if self.link.fileno() in ready else []
         for msg in msgs:
             kind = msg.get_type()
             if kind == "COMMAND_ACK":
@@ -263,6 +304,11 @@ class CompanionProcess:
 
     def _send_sr(self, cmd: SRCommand) -> None:
         """Checkpoint (with the cycle's setpoint) or rollback, queued ahead of this tick's setpoint."""
+        if self.recorder is not None:
+            sp = cmd.setpoint
+            self.recorder.json("/companion/sr_commands", "sr_mav.SRCommand",
+                               {"fc_tick": self._fc_tick, "kind": cmd.kind, "cycle": cmd.cycle,
+                                "setpoint": [float(v) for v in sp[:3]] if sp is not None else None})
         if cmd.kind == "checkpoint":
             sp = cmd.setpoint
             self.command(CMD_SR_CHECKPOINT, [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION, sp[8], sp[0], sp[1], sp[2]],
@@ -302,6 +348,8 @@ class CompanionProcess:
                 self.log(f"goal reached after {self.supervisor.machine.cycle} cycles")
         finally:
             self.link.close()
+            if self.recorder is not None:
+                self.recorder.close()
         return self.summary()
 
     def stop(self) -> None:
@@ -320,23 +368,34 @@ class CompanionProcess:
         }
 
 
+def _write_summary(summary: dict, path: str | None) -> None:
+    """Atomically (a reader polling for the file never sees half of it)."""
+    if path:
+        tmp = f"{path}.tmp"
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(summary, fh)
+        os.replace(tmp, path)
+
+
 def run_companion(config: SRMavConfig, governor: Governor, url: str, profile: str, summary_out: str | None,
                   as_json: bool, connect_timeout_s: float = 30.0, verbose: bool = False,
-                  clock: str = "realtime") -> int:
-    """Entry point of ``sr-mav companion``."""
-    process = CompanionProcess(config, governor, url, profile, connect_timeout_s, verbose=verbose, clock=clock)
+                  clock: str = "realtime", log_feed_fd: int | None = None, log_path: str | None = None) -> int:
+    """Entry point of ``sr-mav companion``. With a log feed, the FC's log is finished after the summary
+    is out: the launcher then stops the FC, whose last records close the feed."""
+    process = CompanionProcess(config, governor, url, profile, connect_timeout_s, verbose=verbose, clock=clock,
+                               log_feed_fd=log_feed_fd, log_path=log_path)
     try:
         summary = process.run()
     except CompanionError as exc:
         summary = process.summary()
         summary["error"] = str(exc)
-        if summary_out:
-            with open(summary_out, "w", encoding="utf-8") as fh:
-                json.dump(summary, fh)
+        _write_summary(summary, summary_out)
+        if process.sink is not None:
+            process.sink.drain()
         raise
-    if summary_out:
-        with open(summary_out, "w", encoding="utf-8") as fh:
-            json.dump(summary, fh)
+    _write_summary(summary, summary_out)
+    if process.sink is not None:
+        process.sink.drain()
     if as_json:
         print(json.dumps(summary))
     return 0 if summary["reached_goal"] else 1

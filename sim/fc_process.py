@@ -91,7 +91,7 @@ class FlightControllerProcess:
     def __init__(self, config: SRMavConfig, seed: int, attack: str | None, gcs_url: str | None,
                  companion_url: str | None, clock: str = "realtime", speedup: float = 1.0,
                  lockstep_timeout_s: float = 1.0, duration_s: float | None = None, verbose: bool = False,
-                 sr_commands: bool = True, log_path: str | None = None):
+                 sr_commands: bool = True, log_path: str | None = None, log_feed_fd: int | None = None):
         if clock == "lockstep" and companion_url in (None, "", "none"):
             raise UsageError("--clock lockstep needs a companion link: the FC advances only when it answers")
         self.design = build_design(config)
@@ -109,7 +109,8 @@ class FlightControllerProcess:
         self.links: list[MavLink] = []
         self.gcs = self._open(gcs_url, "gcs")
         self.companion = self._open(companion_url, "companion")
-        self.recorder = self._open_log(log_path, config, seed, attack) if log_path else None
+        self.recorder = self._open_log(log_path, config, seed, attack, log_feed_fd) if log_path else None
+        self._rows = None
         for link in self.links:
             link.recorder = self.recorder
         self.periods = {link.name: dict(DEFAULT_PERIODS) for link in self.links}
@@ -130,7 +131,9 @@ class FlightControllerProcess:
         self._bad_reported: dict[str, int] = {}
         self._bad_report_wall: dict[str, float] = {}
 
-    def _open_log(self, path: str, config: SRMavConfig, seed: int, attack: str | None):
+    def _open_log(self, path: str, config: SRMavConfig, seed: int, attack: str | None, feed_fd: int | None):
+        """The flight log: written here, or (``feed_fd``, from ``sr-mav fly``) streamed to the process
+        that writes it in its idle time (:mod:`sr_mav.log_feed`)."""
         import pymavlink
 
         from sr_mav.design_report import design_report, to_jsonable
@@ -146,22 +149,32 @@ class FlightControllerProcess:
         self._boot_epoch_ns = time.time_ns()
         run["boot_epoch_ns"] = self._boot_epoch_ns
         core = self.core
-        return FlightRecorder(path, {"run": run, "config": cfg, "design": design},
-                              clock=lambda: self._boot_epoch_ns + core.time_boot_ms * 1_000_000)
+        metadata = {"run": run, "config": cfg, "design": design}
+        clock = lambda: self._boot_epoch_ns + core.time_boot_ms * 1_000_000  # noqa: E731
+        if feed_fd is not None:
+            from sr_mav.log_feed import FeedWriter
+
+            return FeedWriter(feed_fd, path, metadata, clock=clock)
+        return FlightRecorder(path, metadata, clock=clock)
 
     def _record_tick(self) -> None:
         """Ground truth, estimate and ||x - x_sp||_P^2 of the tick just simulated, on the sim clock."""
         core, rec = self.core, self.recorder
+        if self._rows is None:
+            number = {"type": "number"}
+            state = {"t_s": number, **{f: number for f in LOG_STATE_FIELDS}}
+            pnorm = {"t_s": number, "pnorm": number, "phase": {"type": "string"}, "sp_x": number, "sp_y": number,
+                     "sp_z": number, "rho_s": number, "rho_m": number}
+            self._rows = (rec.rows("/sim/truth", "sr_mav.State", state), rec.rows("/fc/estimate", "sr_mav.State", state),
+                          rec.rows("/sr/pnorm", "sr_mav.PNorm", pnorm, strings=("phase",)))
+        truth, estimate, pnorm = self._rows
         t_ns = rec.clock()
         t_s = core.time_boot_ms / 1000
-        rec.json("/sim/truth", "sr_mav.State", {"t_s": t_s, **dict(zip(LOG_STATE_FIELDS, map(float, core.truth)))}, t_ns)
-        rec.json("/fc/estimate", "sr_mav.State", {"t_s": t_s, **dict(zip(LOG_STATE_FIELDS, map(float, core.estimate)))},
-                 t_ns)
-        sp = core.legit_setpoint
-        rec.json("/sr/pnorm", "sr_mav.PNorm", {"t_s": core.time_boot_ms / 1000, "pnorm": float(core.monitor.last),
-                                                "phase": core.sr_mode, "sp_x": float(sp[0]), "sp_y": float(sp[1]),
-                                                "sp_z": float(sp[2]), "rho_s": self.design.config.sr.rho_s,
-                                                "rho_m": self.design.config.sr.rho_m}, t_ns)
+        rec.row(truth, t_ns, (t_s, *core.truth.tolist()))
+        rec.row(estimate, t_ns, (t_s, *core.estimate.tolist()))
+        sp, sr = core.legit_setpoint, self.design.config.sr
+        rec.row(pnorm, t_ns, (t_s, float(core.monitor.last), core.sr_mode, float(sp[0]), float(sp[1]), float(sp[2]),
+                              sr.rho_s, sr.rho_m))
 
     def _open(self, url: str | None, name: str) -> MavLink | None:
         if url in (None, "", "none"):
@@ -552,6 +565,9 @@ class FlightControllerProcess:
                         remaining = self._next_wall - time.monotonic()
                         if remaining <= 0:
                             break
+                        if self.recorder is not None and self.recorder.pending and remaining > 0.002:
+                            self.recorder.work(64)  # the log is written in the time a tick leaves over
+                            continue
                         self.poll(remaining)
                     if self._stop:
                         break
@@ -590,7 +606,8 @@ class FlightControllerProcess:
         companion = self.companion
         while self._ack_tick < self.core.tick:
             if companion is not None and self._lockstep_engaged:
-                for msg in companion.receive_spin(0.002):
+                idle = self.recorder.work_one if self.recorder is not None else None
+                for msg in companion.receive_spin(0.002, idle):
                     self.handle(companion, msg)
                 if self._ack_tick >= self.core.tick:
                     break
@@ -641,10 +658,10 @@ class FlightControllerProcess:
 def run_fc(config: SRMavConfig, seed: int, attack: str | None, gcs_url: str | None, companion_url: str | None,
            clock: str, speedup: float, summary_out: str | None, duration_s: float | None = None,
            lockstep_timeout_s: float = 1.0, verbose: bool = False, sr_commands: bool = True,
-           log_path: str | None = None) -> int:
+           log_path: str | None = None, log_feed_fd: int | None = None) -> int:
     """Entry point of ``sr-mav sim``."""
     process = FlightControllerProcess(config, seed, attack, gcs_url, companion_url, clock, speedup,
-                                      lockstep_timeout_s, duration_s, verbose, sr_commands, log_path)
+                                      lockstep_timeout_s, duration_s, verbose, sr_commands, log_path, log_feed_fd)
     summary = process.run()
     if summary_out:
         with open(summary_out, "w", encoding="utf-8") as fh:

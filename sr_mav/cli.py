@@ -109,7 +109,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
     return run_fc(_load(args), args.seed, args.attack, _url(args.gcs), _url(args.companion), args.clock,
                   args.speedup, args.summary_out, args.duration, args.lockstep_timeout, args.verbose,
-                  not args.no_sr, args.log)
+                  not args.no_sr, args.log, args.log_feed)
 
 
 def _cmd_companion(args: argparse.Namespace) -> int:
@@ -118,7 +118,7 @@ def _cmd_companion(args: argparse.Namespace) -> int:
 
     governor = make_governor(args.governor, args.policy)  # fails before connecting
     return run_companion(_load(args), governor, args.connect, args.profile, args.summary_out, args.json,
-                         args.connect_timeout, args.verbose, args.clock)
+                         args.connect_timeout, args.verbose, args.clock, args.log_feed, args.log)
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
@@ -314,6 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-sr", action="store_true",
                    help="behave like a stock autopilot: answer UNSUPPORTED to the SR checkpoint/rollback commands")
     p.add_argument("--log", default=None, metavar="PATH", help="record the flight to this MCAP file (never overwritten)")
+    p.add_argument("--log-feed", type=int, default=None, metavar="FD", help=argparse.SUPPRESS)  # set by `fly`
     p.add_argument("--summary-out", default=None, metavar="PATH", help="write the FC's summary JSON here on exit")
     p.add_argument("--verbose", action="store_true", help="log every SR event")
     p.set_defaults(func=_cmd_sim)
@@ -331,6 +332,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the autopilot's clock; with lockstep the companion polls instead of sleeping between "
                         "ticks (faster, uses a core)")
     p.add_argument("--summary-out", default=None, metavar="PATH", help="write the summary JSON here")
+    p.add_argument("--log", default=None, metavar="PATH",
+                   help="record the companion's view (its link's frames both ways, the SR commands it sends) to "
+                        "this MCAP file (never overwritten); `sr-mav fly` records the FC's log instead")
+    p.add_argument("--log-feed", type=int, default=None, metavar="FD", help=argparse.SUPPRESS)  # set by `fly`
     p.add_argument("--verbose", action="store_true", help="print the autopilot's status texts")
     p.set_defaults(func=_cmd_companion)
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sr_mav.errors import SRMavError
+from sr_mav.log_feed import make_pipe
 from sr_mav.mission import MissionSummary, summarize
 
 
@@ -79,12 +80,12 @@ class Flight:
             out += ["--verbose"]
         return out
 
-    def _start(self, name: str, cmd: list[str]) -> None:
+    def _start(self, name: str, cmd: list[str], pass_fds: tuple[int, ...] = ()) -> None:
         log = self.tmp / f"{name}.stderr"
         self.logs[name] = log
         fh = open(log, "w", encoding="utf-8")
         self.procs[name] = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=fh, stdin=subprocess.DEVNULL,
-                                            start_new_session=True)
+                                            start_new_session=True, pass_fds=pass_fds)
         fh.close()
 
     def run(self) -> MissionSummary:
@@ -99,8 +100,11 @@ class Flight:
         fc_cmd = _child_cmd("sim", "--clock", self.o.clock, "--speedup", repr(self.o.speedup),
                             "--seed", str(self.o.seed), "--companion", f"udpout:127.0.0.1:{self.port}",
                             "--gcs", gcs, "--summary-out", str(fc_out), *self._common())
+        feed = make_pipe() if record else None
         if record:
-            fc_cmd += ["--log", str(log.resolve())]
+            # the FC streams its records; the companion writes the MCAP while it waits for the FC, the
+            # one idle core in lockstep (sr_mav.log_feed)
+            fc_cmd += ["--log", str(log.resolve()), "--log-feed", str(feed[1])]
         if self.o.noise is not None:
             fc_cmd += ["--noise", repr(self.o.noise)]
 
@@ -111,16 +115,28 @@ class Flight:
                               *self._common())
         if self.o.policy:
             comp_cmd += ["--policy", str(Path(self.o.policy).resolve())]
+        if record:
+            comp_cmd += ["--log-feed", str(feed[0])]
         try:
-            self._start("companion", comp_cmd)  # listens first, so the FC's first datagrams are not lost
-            self._start("fc", fc_cmd)
-            self._wait_companion(wall0)
+            # the companion listens first, so the FC's first datagrams are not lost
+            self._start("companion", comp_cmd, (feed[0],) if record else ())
+            self._start("fc", fc_cmd, (feed[1],) if record else ())
+            if feed:
+                os.close(feed[0])
+                os.close(feed[1])
+                feed = None
+            self._wait_companion(wall0, comp_out if record else None)
             self._stop("fc")
             fc_rc = self.procs["fc"].wait(timeout=15)
             if fc_rc != 0:
                 raise FlightError(f"flight controller failed (exit {fc_rc}): {_last_line(self.logs['fc'].read_text())}")
+            if record:  # the companion finishes the log once the FC has closed the feed
+                self._wait_exit("companion", 120.0)
             sup, fc = self._read(comp_out, "companion"), self._read(fc_out, "fc")
         finally:
+            if feed:
+                os.close(feed[0])
+                os.close(feed[1])
             self._cleanup()
         summary = summarize(sup, fc, self.o.seed, time.perf_counter() - wall0, log=fc.get("log"))
         self.extra = {"clock": self.o.clock, "fc": {k: fc[k] for k in ("counters", "tick_lateness_ms", "fc_ticks")},
@@ -128,7 +144,8 @@ class Flight:
                                                         "timesync_rtt_ms", "bad_frames")}}
         return summary
 
-    def _wait_companion(self, wall0: float) -> None:
+    def _wait_companion(self, wall0: float, summary: Path | None = None) -> None:
+        """Until the mission is over: the companion has exited, or (while it writes the log) its summary is out."""
         comp, fc = self.procs["companion"], self.procs["fc"]
         while True:
             rc = comp.poll()
@@ -136,12 +153,22 @@ class Flight:
                 if rc != 0:
                     raise FlightError(f"companion failed (exit {rc}): {_last_line(self.logs['companion'].read_text())}")
                 return
+            if summary is not None and summary.exists():
+                return
             if fc.poll() is not None:
                 raise FlightError(f"flight controller exited early (exit {fc.returncode}): "
                                   f"{_last_line(self.logs['fc'].read_text())}")
             if time.perf_counter() - wall0 > self.timeout_s:
                 raise FlightError(f"mission did not finish within {self.timeout_s:.0f} s of wall time")
             time.sleep(0.02)
+
+    def _wait_exit(self, name: str, timeout_s: float) -> None:
+        try:
+            rc = self.procs[name].wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise FlightError(f"{name} did not finish the flight log within {timeout_s:.0f} s") from None
+        if rc not in (0, 1):  # 1: the mission ended without reaching the goal, which the summary reports
+            raise FlightError(f"{name} failed (exit {rc}): {_last_line(self.logs[name].read_text())}")
 
     def _read(self, path: Path, who: str) -> dict:
         try:

@@ -121,17 +121,20 @@ class MavLink:
                 out.append(msg)
         return out
 
-    def receive_spin(self, spin_s: float) -> list:
+    def receive_spin(self, spin_s: float, idle=None) -> list:
         """Like :meth:`receive`, but keep polling the socket for up to ``spin_s`` until a message comes.
 
         Spinning keeps the lockstep ping-pong off the scheduler's sleep/wake path, which costs more
         than the work itself on small virtual machines; it only runs while a peer's answer is due.
+        ``idle``, if given, is called between polls: a short piece of deferred work (the flight log).
         """
         deadline = time.perf_counter() + spin_s
         while True:
             msgs = self.receive()
             if msgs or time.perf_counter() >= deadline:
                 return msgs
+            if idle is not None:
+                idle()
 
     def _reset_parser(self) -> None:
         """Forget any partial frame: on UDP the next datagram starts afresh, so junk at the end of one

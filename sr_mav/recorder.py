@@ -17,13 +17,16 @@ from __future__ import annotations
 
 import json
 import math
+import operator
 import time
+from collections import deque
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
 from sr_mav import __version__
 from sr_mav.errors import UsageError
+from sr_mav.protocol import mavlink
 
 LOG_FORMAT_VERSION = "1"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -53,18 +56,75 @@ def _clean(value):
     return value
 
 
+class RowChannel:
+    """A JSON channel whose records all have the same fields (per-tick state): encoded from a template,
+    several times faster than ``json.dumps`` of a dict, with the same text."""
+
+    def __init__(self, channel: int, fields: tuple[str, ...], strings: tuple[str, ...] = ()):
+        self.channel = channel
+        self.fields = fields
+        parts = [f'"{f}": "%s"' if f in strings else f'"{f}": %s' for f in fields]
+        self.template = "{" + ", ".join(parts) + "}"
+        self.fast = "nan" not in self.template and "inf" not in self.template
+
+    def encode(self, values: tuple) -> bytes:
+        text = self.template % values if self.fast else ""
+        if not text or "nan" in text or "inf" in text:
+            text = json.dumps({f: _clean(v) for f, v in zip(self.fields, values)})
+        return text.encode()
+
+
+class _Decoder:
+    """How one message type on one link and direction becomes JSON: a template for the common case
+    (numbers and short strings), ``json.dumps`` of a cleaned dict for arrays and non-finite values."""
+
+    def __init__(self, channel: int, msg, link: str, direction: str):
+        self.channel = channel
+        self.fields = tuple(msg.get_fieldnames())
+        lengths = getattr(msg, "array_lengths", [0] * len(self.fields))
+        self.chars = tuple(i for i, t in enumerate(msg.fieldtypes) if t == "char")
+        arrays = any(n and t != "char" for n, t in zip(lengths, msg.fieldtypes))
+        self.get = (lambda m, f=self.fields[0]: (getattr(m, f),)) if len(self.fields) == 1 \
+            else operator.attrgetter(*self.fields)
+        self.suffix = {"_link": link, "_dir": direction}
+        self.template = ("{" + ", ".join(f'"{f}": %s' for f in self.fields)
+                         + f', "_link": {json.dumps(link)}, "_dir": {json.dumps(direction)}, "_sysid": %d, "_compid": %d}}')
+        self.fast = not arrays and "nan" not in self.template and "inf" not in self.template
+
+    def encode(self, msg) -> bytes:
+        ids = (msg.get_srcSystem(), msg.get_srcComponent())
+        values = self.get(msg)
+        if self.fast:
+            if self.chars:
+                values = list(values)
+                for i in self.chars:
+                    values[i] = json.dumps(_clean(values[i]))
+            text = self.template % (*values, *ids)
+            if "nan" not in text and "inf" not in text:
+                return text.encode()
+        record = {f: _clean(v) for f, v in zip(self.fields, values)}
+        record.update(self.suffix, _sysid=ids[0], _compid=ids[1])
+        return json.dumps(record).encode()
+
+
 class FlightRecorder:
     """Writes one flight's MCAP log; call :meth:`close` at the end (a crash leaves the last flush).
+
+    Records are queued, cheaply, where they happen and written by :meth:`work`, which the owner calls
+    when it would otherwise wait (the FC between ticks, or while its lockstep peer computes): encoding
+    and compression then stay off the critical path. The queue is bounded (``max_pending``): past it,
+    records are written at once, so nothing is ever dropped.
 
     :param path: the new file (refused if it exists)
     :param metadata: name -> flat dict of strings, stored as MCAP metadata records
     :param flush_interval_s: close the chunk and flush at least this often (wall clock)
     :param clock: log time in ns for records stamped "now" (the FC passes its simulated clock, boot epoch +
         ``time_boot_ms``); ``publish_time`` is always the wall clock
+    :param max_pending: queued records beyond which the queue is worked down at once
     """
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]], flush_interval_s: float = 1.0,
-                 clock=time.time_ns):
+                 clock=time.time_ns, max_pending: int = 4096):
         self.path = Path(path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -79,10 +139,17 @@ class FlightRecorder:
         for name, data in metadata.items():
             self._w.add_metadata(name, {k: str(v) for k, v in data.items()})
         self._channels: dict[str, int] = {}
+        self._decoders: dict[tuple[str, str, str], _Decoder] = {}
         self._seq: dict[int, int] = {}
+        self._pending: deque = deque()
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
+        self.max_pending = max_pending
         self.flush_interval_s = flush_interval_s
         self._last_flush = time.monotonic()
         self.frames = 0
+        self.forced = 0
+        """Records written at once because the queue was full (the owner did not call :meth:`work` enough)."""
         self.closed = False
         self.clock = clock
 
@@ -101,47 +168,114 @@ class FlightRecorder:
             self._channels[topic] = self._w.register_channel(topic, "json", schema_id)
         return self._channels[topic]
 
+    def rows(self, topic: str, schema_name: str, properties: dict, strings: tuple[str, ...] = ()) -> RowChannel:
+        """A channel for fixed-field records (``properties``: field -> JSON Schema), for :meth:`row`."""
+        return RowChannel(self._json_channel(topic, schema_name, properties), tuple(properties), strings)
+
     def _put(self, channel: int, t_ns: int, data: bytes) -> None:
         seq = self._seq.get(channel, 0)
         self._seq[channel] = seq + 1
         self._w.add_message(channel, t_ns, data, time.time_ns(), seq)
 
-    # --- records ----------------------------------------------------------------------------
-    def frame(self, link: str, direction: str, raw: bytes, msg, t_ns: int | None = None) -> None:
-        """One MAVLink frame in its wire bytes, and its decoded JSON (``msg`` None: bytes that did not parse)."""
-        t_ns = self.clock() if t_ns is None else t_ns
-        if msg is None:
-            self._put(self._raw_channel(link, "rx_invalid"), t_ns, bytes(raw))
-            return
-        self._put(self._raw_channel(link, direction), t_ns, bytes(raw))
-        self.frames += 1
-        kind = msg.get_type()
-        fields = msg.get_fieldnames()
-        topic = f"/mavlink/decoded/{kind}"
-        channel = self._channels.get(topic)
-        if channel is None:
-            props = {f: {"type": _json_type(t)} for f, t in zip(fields, msg.fieldtypes)}
-            for f, length in zip(fields, getattr(msg, "array_lengths", [0] * len(fields))):
-                if length and props[f]["type"] != "string":
-                    props[f] = {"type": "array", "items": {"type": props[f]["type"]}}
-            props.update({"_link": {"type": "string"}, "_dir": {"type": "string"}, "_sysid": {"type": "integer"},
-                          "_compid": {"type": "integer"}})
-            channel = self._json_channel(topic, f"mavlink.{kind}", props)
-        record = {f: _clean(getattr(msg, f)) for f in fields}
-        record.update(_link=link, _dir=direction, _sysid=msg.get_srcSystem(), _compid=msg.get_srcComponent())
-        self._put(channel, t_ns, json.dumps(record).encode())
-        self.maybe_flush()
+    # --- records (queued) -------------------------------------------------------------------
+    def _queue(self, item: tuple) -> None:
+        self._pending.append(item)
+        if len(self._pending) > self.max_pending:
+            n = len(self._pending) - self.max_pending // 2
+            self.forced += n
+            self.work(n)
+
+    def frame(self, link: str, direction: str, raw: bytes, msg, t_ns: int | None = None, valid: bool = False) -> None:
+        """One MAVLink frame in its wire bytes, and its decoded JSON.
+
+        ``msg`` None: bytes that did not parse (``rx_invalid``), unless ``valid`` says they did parse
+        where they were received and only the decoding here failed (raw record, no JSON). Sent frames
+        are decoded again from their bytes, so the JSON holds what went on the wire (float32, not the
+        float64 the message was built from).
+        """
+        if msg is not None and direction == "tx" and not valid:
+            msg = self.decode(raw)
+            valid = True
+        self._queue((self._write_frame, self.clock() if t_ns is None else t_ns, link, direction, bytes(raw), msg,
+                     valid))
+
+    def decode(self, raw: bytes):
+        """The one message in ``raw``, or None."""
+        p = self._parser
+        p.buf, p.buf_index, p.expected_length, p.have_prefix_error = bytearray(), 0, 8, False
+        try:
+            msgs = p.parse_buffer(raw) or []
+        except Exception:  # noqa: BLE001 - undecodable bytes are logged raw, never raised
+            return None
+        return msgs[0] if len(msgs) == 1 and msgs[0].get_type() != "BAD_DATA" else None
 
     def json(self, topic: str, schema_name: str, record: dict, t_ns: int | None = None,
              properties: dict | None = None) -> None:
         """A JSON record on a topic of its own; the schema is ``properties``, or inferred from the first record."""
-        t_ns = self.clock() if t_ns is None else t_ns
+        self._queue((self._write_json, self.clock() if t_ns is None else t_ns, topic, schema_name, dict(record),
+                     properties))
+
+    def row(self, channel: RowChannel, t_ns: int, values: tuple) -> None:
+        """One fixed-field record: ``values`` in the channel's field order (copied numbers, not live arrays)."""
+        self._queue((self._write_row, t_ns, channel, values))
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    def work(self, max_records: int | None = None) -> int:
+        """Write up to ``max_records`` queued records (all when None); returns how many are left."""
+        pending = self._pending
+        n = len(pending) if max_records is None else min(max_records, len(pending))
+        for _ in range(n):
+            item = pending.popleft()
+            item[0](*item[1:])
+        self.maybe_flush()
+        return len(pending)
+
+    def work_one(self) -> None:
+        """One queued record, for a caller that polls a socket between records."""
+        if self._pending:
+            item = self._pending.popleft()
+            item[0](*item[1:])
+            self.maybe_flush()
+
+    # --- writers ----------------------------------------------------------------------------
+    def _write_frame(self, t_ns: int, link: str, direction: str, raw: bytes, msg, valid: bool) -> None:
+        if msg is None and not valid:
+            self._put(self._raw_channel(link, "rx_invalid"), t_ns, raw)
+            return
+        self._put(self._raw_channel(link, direction), t_ns, raw)
+        self.frames += 1
+        if msg is None:
+            return
+        key = (msg.get_type(), link, direction)
+        decoder = self._decoders.get(key)
+        if decoder is None:
+            decoder = self._decoders[key] = _Decoder(self._decoded_channel(msg), msg, link, direction)
+        self._put(decoder.channel, t_ns, decoder.encode(msg))
+
+    def _decoded_channel(self, msg) -> int:
+        kind = msg.get_type()
+        fields = msg.get_fieldnames()
+        props = {f: {"type": _json_type(t)} for f, t in zip(fields, msg.fieldtypes)}
+        for f, length in zip(fields, getattr(msg, "array_lengths", [0] * len(fields))):
+            if length and props[f]["type"] != "string":
+                props[f] = {"type": "array", "items": {"type": props[f]["type"]}}
+        props.update({"_link": {"type": "string"}, "_dir": {"type": "string"}, "_sysid": {"type": "integer"},
+                      "_compid": {"type": "integer"}})
+        return self._json_channel(f"/mavlink/decoded/{kind}", f"mavlink.{kind}", props)
+
+    def _write_json(self, t_ns: int, topic: str, schema_name: str, record: dict, properties: dict | None) -> None:
         channel = self._channels.get(topic)
         if channel is None:
             props = properties or {k: {"type": "number" if isinstance(v, float) else "integer" if isinstance(v, int)
                                        else "array" if isinstance(v, list) else "string"} for k, v in record.items()}
             channel = self._json_channel(topic, schema_name, props)
         self._put(channel, t_ns, json.dumps({k: _clean(v) for k, v in record.items()}).encode())
+
+    def _write_row(self, t_ns: int, channel: RowChannel, values: tuple) -> None:
+        self._put(channel.channel, t_ns, channel.encode(values))
 
     def maybe_flush(self) -> None:
         now = time.monotonic()
@@ -152,6 +286,7 @@ class FlightRecorder:
 
     def close(self) -> None:
         if not self.closed:
+            self.work()
             self.closed = True
             self._w.finish()
             self._fh.close()
