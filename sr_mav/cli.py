@@ -250,6 +250,22 @@ def _cmd_export_tlog(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from sr_mav import replay as rp
+
+    start, end = rp.parse_seconds(args.start, "--start") or 0.0, rp.parse_seconds(args.end, "--end")
+    if args.governor is not None:
+        if args.to is not None:
+            raise UsageError("--governor runs the offline what-if and sends nothing; drop --to (replay separately)")
+        result = rp.what_if(args.log, args.governor, args.policy, args.tol, start, end)
+        print(json.dumps(result) if args.json else rp.format_what_if(result))
+        return 0
+    result = rp.replay(args.log, args.to or rp.DEFAULT_TO, rp.parse_speed(args.speed), start, end, args.link,
+                       args.quiet)
+    print(json.dumps(result) if args.json else rp.format_replay(result))
+    return 130 if result["interrupted"] else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from sr_mav.governors import GOVERNOR_NAMES as GOVERNORS
 
@@ -371,6 +387,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("log", help="the MCAP flight log")
     p.add_argument("out", help="the .tlog to write (never overwritten)")
     p.set_defaults(func=_cmd_export_tlog)
+
+    p = sub.add_parser(
+        "replay", help="stream a flight log's FC telemetry over UDP to a ground station, or a governor what-if",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Send the MAVLink frames the FC sent during a recorded flight (the gcs link if it had one,\n"
+                    "else the companion link) to a ground station, byte for byte, paced by the flight's clock.\n"
+                    "On a terminal: space pauses and resumes, s (or .) steps one frame while paused, q quits.\n"
+                    "Streams from disk; a truncated log replays up to its cut. Ctrl-C stops with a summary.\n\n"
+                    "With --governor NAME nothing is sent: at each recorded decision NAME is asked what it would\n"
+                    "have commanded from the recorded estimate and setpoint, and its setpoints are compared with\n"
+                    "the recorded ones. An open-loop what-if on the recorded estimates: the flight is not\n"
+                    "re-simulated, so each decision starts from where the recorded flight was.",
+        epilog="examples:\n"
+               "  mavproxy.py --master udpin:0.0.0.0:14550        # or QGroundControl: it listens on 14550\n"
+               "  sr-mav replay logs/X.mcap --to udpout:127.0.0.1:14550 --speed 4\n"
+               "  sr-mav replay logs/X.mcap --start 30 --end 45 --speed 0.5\n"
+               "  sr-mav replay logs/X.mcap --governor analytic    # what would analytic have done?")
+    p.add_argument("log", help="the MCAP flight log")
+    p.add_argument("--to", default=None, metavar="URL",
+                   help="where to send, udpout:HOST:PORT or udpbcast:HOST:PORT (default udpout:127.0.0.1:14550)")
+    p.add_argument("--speed", default="1", metavar="N", help="N times the flight's speed; 0 or max = as fast as "
+                                                             "possible (default 1)")
+    p.add_argument("--start", default=None, metavar="S", help="begin S seconds into the flight (default 0)")
+    p.add_argument("--end", default=None, metavar="S", help="stop S seconds into the flight (default: the end)")
+    p.add_argument("--link", default=None, metavar="NAME", help="the FC link to replay: gcs or companion")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--governor", default=None, metavar="NAME",
+                   help=f"what-if instead of replay: {', '.join(GOVERNORS)}")
+    p.add_argument("--policy", default=None, metavar="NPZ", help="with --governor rl: the policy (default: shipped)")
+    p.add_argument("--tol", type=float, default=1e-6, metavar="M",
+                   help="what-if: setpoints farther apart than M metres differ (default 1e-6)")
+    p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser("fly", parents=[common, governed, seeded, flown], help="the main job: FC and companion as two processes over UDP",
                        description="Start the flight controller and the companion as two processes on localhost "

@@ -25,6 +25,19 @@ class SRCommand:
     setpoint: np.ndarray | None = None
 
 
+def governed_step(governor: Governor, estimate: np.ndarray, setpoint: np.ndarray, goal: np.ndarray,
+                  p: np.ndarray, rho_s: float, rho_m: float) -> tuple[np.ndarray, float]:
+    """One CP decision: the governor's alpha on the estimate, the step clamped at the goal and rounded
+    for the wire; returns the new setpoint and the alpha applied.
+
+    The supervisor and ``sr-mav replay --governor`` (the what-if on a log) both decide through this one
+    function, so a what-if with the flight's own governor reproduces the recorded setpoints bit for bit.
+    """
+    inp = governor_input(estimate, setpoint, goal, p, rho_s, rho_m)
+    new, alpha = next_setpoint(setpoint, goal, float(governor.alpha(inp)), p)
+    return wire_round_toward(new, setpoint), alpha  # what the FC will receive, bit for bit
+
+
 class Supervisor:
     """SR timeline plus governor.
 
@@ -80,10 +93,8 @@ class Supervisor:
         if action is SRAction.FINISH:
             self.finish_tick = tick
         elif action is SRAction.CHECKPOINT:
-            inp = governor_input(estimate, self.setpoint, self.goal, self._p, self._rho_s, self._rho_m)
-            old = self.setpoint
-            new, alpha = next_setpoint(old, self.goal, float(self.governor.alpha(inp)), self._p)
-            self.setpoint = wire_round_toward(new, old)  # what the FC will receive, bit for bit
+            self.setpoint, alpha = governed_step(self.governor, estimate, self.setpoint, self.goal, self._p,
+                                                 self._rho_s, self._rho_m)
             self.alphas.append(alpha)
             if self.sr_commands:
                 return [SRCommand("checkpoint", self.machine.cycle, self.setpoint)]

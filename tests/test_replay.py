@@ -1,0 +1,373 @@
+"""`sr-mav replay`: a recorded flight streamed to a real UDP socket, its pacing, the keyboard, and the
+governor what-if, all against a log flown by the real processes."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pty
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import termios
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Metadata
+from mcap.stream_reader import StreamReader
+from sitl import WORKDIR, run_sr_mav, sr_mav_cmd
+
+from sr_mav.config import SRMavConfig
+from sr_mav.protocol import mavlink
+from sr_mav.recorder import LOG_FORMAT_VERSION, FlightRecorder
+from sr_mav.replay import Player
+
+TX = "/mavlink/companion/tx"
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    path = tmp_path_factory.mktemp("replay") / "flight.mcap"
+    out = run_sr_mav("fly", "--governor", "baseline", "--seed", "3", "--log", str(path), "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    return path, json.loads(out.stdout)
+
+
+def recorded(path: Path, topic: str = TX, start_s: float = 0.0, end_s: float = math.inf) -> list[bytes]:
+    """The raw frames of ``topic`` in file order, read with the mcap library itself (a cut tail tolerated);
+    times count from the FC's boot (``run.boot_epoch_ns``)."""
+    frames, t0, topics = [], None, {}
+    with open(path, "rb") as fh:
+        try:
+            for record in StreamReader(fh, validate_crcs=True).records:
+                if isinstance(record, Metadata) and record.name == "run":
+                    t0 = int(record.metadata["boot_epoch_ns"])
+                elif isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif (isinstance(record, Message) and topics[record.channel_id] == topic
+                      and start_s <= (record.log_time - t0) / 1e9 <= end_s):
+                    frames.append(record.data)
+        except (McapError, EOFError, ValueError, struct.error):
+            assert path.name.startswith("cut")  # only the truncated copy ends like this
+    return frames
+
+
+class Receiver:
+    """The test's own UDP socket, bound where a ground station would listen; keeps every datagram."""
+
+    def __init__(self):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)  # --speed max bursts
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.url = f"udpout:127.0.0.1:{self.sock.getsockname()[1]}"
+        self.datagrams: list[bytes] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.datagrams.append(self.sock.recv(65535))
+            except TimeoutError:
+                pass
+
+    def wait_for(self, n: int, timeout_s: float = 5.0) -> int:
+        deadline = time.monotonic() + timeout_s
+        while len(self.datagrams) < n and time.monotonic() < deadline:
+            time.sleep(0.01)
+        return len(self.datagrams)
+
+    def settle(self, quiet_s: float = 0.3) -> list[bytes]:
+        """Wait until nothing has come for ``quiet_s``; the datagrams so far."""
+        n = -1
+        while n != len(self.datagrams):
+            n = len(self.datagrams)
+            time.sleep(quiet_s)
+        return list(self.datagrams)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.sock.close()
+
+
+@pytest.fixture
+def receiver():
+    rx = Receiver()
+    yield rx
+    rx.close()
+
+
+def replay(*args: str) -> subprocess.CompletedProcess:
+    """``sr-mav replay`` with no terminal on stdin (so no keyboard handling, whoever runs pytest)."""
+    return subprocess.run(sr_mav_cmd("replay", *args), stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          check=False, timeout=120, cwd=WORKDIR)
+
+
+def test_replay_sends_every_recorded_tx_frame_byte_for_byte(flight, receiver):
+    path, _ = flight
+    out = replay(str(path), "--to", receiver.url, "--speed", "0", "--json")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    got, want = receiver.settle(), recorded(path)
+    assert len(want) > 10_000 and result["frames_sent"] == len(want)
+    assert got == want  # one datagram per frame, in file order, the flight's own bytes (seq, sysid, CRC)
+    assert result["link"] == "companion" and not result["truncated"] and result["first_s"] == 0.0
+    assert "replaying" in out.stderr and "companion link" in out.stderr
+
+
+def test_replay_window_sends_exactly_the_frames_inside_it(flight, receiver):
+    path, _ = flight
+    out = replay(str(path), "--to", receiver.url, "--speed", "max", "--start", "20", "--end", "25.5", "--json",
+                 "--quiet")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    want = recorded(path, start_s=20, end_s=25.5)
+    assert receiver.settle() == want and result["frames_sent"] == len(want) > 500
+    assert 20 <= result["first_s"] < 20.1 and 25.4 < result["last_s"] <= 25.5 and out.stderr == ""
+
+
+@pytest.mark.parametrize("speed, start, end", [("4", 10, 14), ("0.5", 30, 30.5)])
+def test_speed_n_takes_window_over_n_wall_seconds(flight, receiver, speed, start, end):
+    path, _ = flight
+    out = replay(str(path), "--to", receiver.url, "--speed", speed, "--start", str(start), "--end", str(end),
+                 "--json", "--quiet")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    expected_s = (end - start) / float(speed)  # 1 s both times: the speed divides, it does not multiply
+    assert 0.9 * expected_s <= result["wall_s"] <= expected_s + 1.0
+    assert len(receiver.settle()) == result["frames_sent"] == len(recorded(path, start_s=start, end_s=end))
+
+
+def test_player_paces_without_sockets():
+    """The timing logic alone: 21 frames over 1 s of flight at speed 5 take about 0.2 s, in order."""
+    frames = [(i * 50_000_000, bytes([i])) for i in range(21)]
+    sent: list[bytes] = []
+    player = Player(sent.append, speed=5.0)
+    player.play(frames)
+    assert sent == [data for _, data in frames] and player.frames == 21
+    assert 0.18 <= player.wall_s <= 0.6
+    fast = Player(sent.append, speed=0.0)
+    fast.play(frames)
+    assert fast.wall_s < 0.1
+
+
+def test_what_if_with_the_flights_own_governor_reproduces_every_decision(flight):
+    path, live = flight
+    out = replay(str(path), "--governor", "baseline", "--json")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["recorded_governor"] == "baseline" and result["open_loop"] and result["design_matches_log"]
+    assert result["decisions"] == live["cycles"] > 10 and result["missing_estimates"] == 0
+    assert result["differ"] == 0 and result["max_diff_m"] == 0.0
+    assert all(r["what_if"] == r["recorded"] and r["b_point"] is not None for r in result["rows"])
+
+
+def test_what_if_with_another_governor_reports_the_differences(flight):
+    path, live = flight
+    out = replay(str(path), "--governor", "conservative", "--json")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    rows = result["rows"]
+    assert result["decisions"] == live["cycles"] and result["recorded_governor"] == "baseline"
+    assert result["differ"] == sum(r["diff_m"] > 1e-6 for r in rows) >= live["cycles"] // 2
+    assert result["max_diff_m"] == max(r["diff_m"] for r in rows) > 1e-3
+    # it really is the conservative rule: alpha = sqrt(rho_m) - sqrt(rho_s) except the last step, clamped at the goal
+    step = math.sqrt(0.01) - math.sqrt(0.0012)
+    assert all(r["what_if_alpha"] == pytest.approx(step, rel=1e-5) for r in rows[:-1])
+    text = replay(str(path), "--governor", "conservative", "--tol", "1e-3")
+    coarse = sum(r["diff_m"] > 1e-3 for r in rows)
+    assert text.returncode == 0 and "open loop" in text.stdout and "not re-simulated" in text.stdout
+    assert 0 < coarse < result["differ"]  # the tolerance counts
+    assert sum(line.endswith(" *") for line in text.stdout.splitlines()) == coarse
+    assert f"{result['decisions']} decisions compared, {coarse} differ by more than 0.001 m" in text.stdout
+
+
+def test_what_if_window(flight):
+    path, live = flight
+    result = json.loads(replay(str(path), "--governor", "analytic", "--start", "20", "--end", "60", "--json").stdout)
+    assert 0 < result["decisions"] < live["cycles"] and all(20 <= r["t_s"] <= 60 for r in result["rows"])
+
+
+def test_a_truncated_log_replays_up_to_its_cut_and_says_so(flight, receiver, tmp_path):
+    path, live = flight
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    out = replay(str(cut), "--to", receiver.url, "--speed", "0", "--json", "--quiet")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    got, full = receiver.settle(), recorded(path)
+    assert result["truncated"] and 1000 < result["frames_sent"] < len(full)
+    assert got == full[: len(got)] and len(got) == result["frames_sent"]
+    text = replay(str(cut), "--to", receiver.url, "--speed", "0", "--quiet")
+    assert text.returncode == 0 and "truncated" in text.stdout
+    what_if = json.loads(replay(str(cut), "--governor", "baseline", "--json").stdout)
+    assert what_if["truncated"] and 0 < what_if["decisions"] < live["cycles"] and what_if["differ"] == 0
+
+
+def _synthetic_log(path: Path, version: str = LOG_FORMAT_VERSION, links: tuple[str, ...] = ("gcs", "companion")) -> dict:
+    """A small log written by the real recorder: heartbeats sent on ``links``, 10 ms apart."""
+    config = {k: json.dumps(v) for k, v in SRMavConfig().to_dict().items()}
+    recorder = FlightRecorder(path, {"run": {"format_version": version, "boot_epoch_ns": 0}, "config": config},
+                              clock=lambda: 0)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    sent: dict[str, list[bytes]] = {link: [] for link in links}
+    for i in range(20):
+        for link in links:
+            msg = mavlink.MAVLink_heartbeat_message(2, 3, 129, 4, 4, 3)
+            raw = msg.pack(mav)
+            mav.seq = (mav.seq + 1) % 256
+            recorder.frame(link, "tx", raw, msg, t_ns=i * 10_000_000)
+            sent[link].append(raw)
+    recorder.json("/sr/events", "sr_mav.Event", {"tick": 0, "kind": "armed"}, t_ns=0)
+    recorder.close()
+    return sent
+
+
+def test_default_link_is_the_gcs_one_and_link_chooses(tmp_path, receiver):
+    path = tmp_path / "two-links.mcap"
+    sent = _synthetic_log(path)
+    out = replay(str(path), "--to", receiver.url, "--speed", "0", "--json", "--quiet")
+    assert out.returncode == 0 and json.loads(out.stdout)["link"] == "gcs"
+    assert receiver.settle(0.2) == sent["gcs"]
+    receiver.datagrams.clear()
+    out = replay(str(path), "--to", receiver.url, "--speed", "0", "--link", "companion", "--json", "--quiet")
+    assert out.returncode == 0 and receiver.settle(0.2) == sent["companion"]
+
+
+@pytest.fixture(scope="module")
+def bad_logs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bad")
+    (d / "text.mcap").write_text("hello")
+    (d / "junk.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 64)
+    _synthetic_log(d / "old.mcap", version="0")
+    _synthetic_log(d / "silent.mcap", links=())
+    return d
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["{bad}/none.mcap"], "not found"),
+    (["{bad}/text.mcap"], "is not an MCAP file"),
+    (["{bad}/junk.mcap"], "no sr-mav run metadata"),
+    (["{bad}/old.mcap"], "is log format '0'"),
+    (["{bad}/silent.mcap"], "no transmitted MAVLink frames"),
+    (["{log}", "--to", "udpin:0.0.0.0:14550"], "not a URL replay can send to"),
+    (["{log}", "--to", "14550"], "not a URL replay can send to"),
+    (["{log}", "--to", "udpout:127.0.0.1:0"], "not a URL replay can send to"),
+    (["{log}", "--start", "30", "--end", "10"], "--start 30 s is after --end 10 s"),
+    (["{log}", "--start", "9999"], "past the end of the flight"),
+    (["{log}", "--speed", "-2"], "--speed must be a number >= 0 or 'max'"),
+    (["{log}", "--speed", "fast"], "--speed must be a number >= 0 or 'max'"),
+    (["{log}", "--link", "gcs"], "no frames sent on link 'gcs' (links: companion)"),
+    (["{log}", "--governor", "warp"], "unknown governor 'warp'"),
+    (["{log}", "--governor", "baseline", "--to", "udpout:127.0.0.1:14550"], "sends nothing"),
+    (["{bad}/silent.mcap", "--governor", "baseline"], "no recorded decisions"),
+])
+def test_bad_input_is_one_line_exit_2(flight, bad_logs, args, fragment):
+    path, _ = flight
+    out = replay(*(a.format(bad=bad_logs, log=path) for a in args))
+    assert out.returncode == 2, out.stderr
+    assert fragment in out.stderr and len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+
+
+def test_keyboard_pauses_steps_and_quits_and_restores_the_terminal(flight, receiver):
+    path, _ = flight
+    master, slave = pty.openpty()
+    before = termios.tcgetattr(slave)
+    # as from a shell: the pty is the child's controlling terminal and its job is in the foreground
+    as_in_a_shell = ("import fcntl, os, sys, termios; os.setsid(); fcntl.ioctl(0, termios.TIOCSCTTY, 0); "
+                     "os.execv(sys.executable, [sys.executable] + sys.argv[1:])")
+    cmd = sr_mav_cmd("replay", str(path), "--to", receiver.url, "--start", "1", "--json")
+    proc = subprocess.Popen([sys.executable, "-c", as_in_a_shell, *cmd[1:]], stdin=slave, stdout=subprocess.PIPE,
+                            stderr=slave, text=True, cwd=WORKDIR)
+    try:
+        assert receiver.wait_for(20, timeout_s=20) >= 20  # playing
+        os.write(master, b" ")
+        time.sleep(0.5)
+        paused = len(receiver.datagrams)
+        time.sleep(0.6)
+        assert len(receiver.datagrams) == paused  # nothing while paused
+        for _ in range(3):
+            os.write(master, b"s")
+        assert receiver.wait_for(paused + 3) == paused + 3
+        time.sleep(0.3)
+        assert len(receiver.datagrams) == paused + 3  # exactly one frame per step
+        os.write(master, b" ")
+        assert receiver.wait_for(paused + 30) >= paused + 30  # playing again
+        os.write(master, b"q")
+        out, _ = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    result = json.loads(out)
+    assert proc.returncode == 0 and result["quit"] and result["frames_sent"] == len(receiver.settle())
+    assert termios.tcgetattr(slave) == before  # cbreak undone
+    os.set_blocking(master, False)
+    screen = os.read(master, 1 << 16).decode(errors="replace")
+    assert "PAUSED" in screen and "frames" in screen and "space pause/resume" in screen
+    os.close(master)
+    os.close(slave)
+
+
+def test_ctrl_c_stops_with_a_summary(flight, receiver):
+    path, _ = flight
+    proc = subprocess.Popen(sr_mav_cmd("replay", str(path), "--to", receiver.url, "--json", "--quiet"),
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=WORKDIR)
+    try:
+        assert receiver.wait_for(50, timeout_s=20) >= 50
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    result = json.loads(out)
+    assert proc.returncode == 130 and result["interrupted"] and "Traceback" not in err
+    assert result["frames_sent"] == len(receiver.settle()) >= 50
+
+
+def test_mavproxy_sees_the_replayed_vehicle(flight, tmp_path):
+    """MAVProxy listening like a GCS on its usual udpin master detects the vehicle, its mode and arming."""
+    pytest.importorskip("MAVProxy")
+    path, _ = flight
+    script = Path(sys.executable).with_name("mavproxy.py")
+    if not script.exists():
+        pytest.skip("mavproxy.py is not installed next to the interpreter")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, HOME=str(tmp_path), PYTHONUNBUFFERED="1")
+    mp = subprocess.Popen([sys.executable, str(script), f"--master=udpin:127.0.0.1:{port}",
+                           f"--state-basedir={tmp_path}", "--daemon", "--non-interactive"],
+                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                          env=env, cwd=tmp_path)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(mp.stdout), daemon=True).start()
+    try:
+        deadline = time.monotonic() + 30
+        while not any("Waiting for heartbeat" in line for line in lines) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        out = replay(str(path), "--to", f"udpout:127.0.0.1:{port}", "--speed", "4", "--end", "6", "--quiet")
+        assert out.returncode == 0, out.stderr
+        deadline = time.monotonic() + 10
+        while not any("ARMED" in line for line in lines) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        mp.terminate()
+        try:
+            mp.wait(5)
+        except subprocess.TimeoutExpired:
+            mp.kill()
+            mp.wait()
+    text = "".join(lines)
+    assert "Detected vehicle 1:1" in text and "GUIDED" in text and "ARMED" in text, text[-2000:]
