@@ -167,6 +167,12 @@ class FlightControllerProcess:
                      "sp_z": number, "rho_s": number, "rho_m": number}
             self._rows = (rec.rows("/sim/truth", "sr_mav.State", state), rec.rows("/fc/estimate", "sr_mav.State", state),
                           rec.rows("/sr/pnorm", "sr_mav.PNorm", pnorm, strings=("phase",)))
+            from sr_mav.foxglove import ellipsoid_axes
+
+            shadow = ellipsoid_axes(self.design.p, self.design.config.sr.rho_m)
+            rec.viz(rec.clock(), {"rho": shadow.rho, "semi_axes_m": shadow.semi_axes_m.tolist(),
+                                  "orientation": list(shadow.orientation)},
+                    self.design.goal_ned.tolist(), self._rows[0], self._rows[2])
         truth, estimate, pnorm = self._rows
         t_ns = rec.clock()
         t_s = core.time_boot_ms / 1000

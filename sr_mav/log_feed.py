@@ -25,7 +25,7 @@ import time
 from sr_mav.recorder import FlightRecorder
 
 _LEN = struct.Struct("<I")
-META, FRAME, JSON, ROWS, ROW = range(5)
+META, FRAME, JSON, ROWS, ROW, VIZ = range(6)
 PIPE_BYTES = 1 << 20  # a megabyte of pipe: several hundred ticks of records
 
 
@@ -93,6 +93,10 @@ class FeedWriter:
 
     def row(self, channel: _RowHandle, t_ns: int, values: tuple) -> None:
         self._put((ROW, t_ns, channel.index, values))
+
+    def viz(self, t_ns: int, ellipsoid: dict, goal_ned: list, pose_rows: _RowHandle, setpoint_rows: _RowHandle) -> None:
+        self._put((VIZ, t_ns, json.dumps(ellipsoid), [float(v) for v in goal_ned], pose_rows.index,
+                   setpoint_rows.index))
 
     @property
     def pending(self) -> int:
@@ -185,6 +189,9 @@ class FeedSink:
         elif kind == ROWS:
             _, index, topic, schema_name, props, strings = record
             self._rows[index] = rec.rows(topic, schema_name, json.loads(props), strings)
+        elif kind == VIZ:
+            _, t_ns, ellipsoid, goal, pose_index, setpoint_index = record
+            rec.viz(t_ns, json.loads(ellipsoid), goal, self._rows[pose_index], self._rows[setpoint_index])
         elif kind == META:
             self.recorder = FlightRecorder(record[1], record[2])
         rec = self.recorder

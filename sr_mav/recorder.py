@@ -22,6 +22,7 @@ import time
 from collections import deque
 from pathlib import Path
 
+import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from sr_mav import __version__
@@ -140,6 +141,7 @@ class FlightRecorder:
             self._w.add_metadata(name, {k: str(v) for k, v in data.items()})
         self._channels: dict[str, int] = {}
         self._decoders: dict[tuple[str, str, str], _Decoder] = {}
+        self._derived: dict[int, object] = {}
         self._seq: dict[int, int] = {}
         self._pending: deque = deque()
         self._parser = mavlink.MAVLink(None)
@@ -171,6 +173,15 @@ class FlightRecorder:
     def rows(self, topic: str, schema_name: str, properties: dict, strings: tuple[str, ...] = ()) -> RowChannel:
         """A channel for fixed-field records (``properties``: field -> JSON Schema), for :meth:`row`."""
         return RowChannel(self._json_channel(topic, schema_name, properties), tuple(properties), strings)
+
+    def _foxglove_channel(self, topic: str, schema_name: str) -> int:
+        """A channel with one of Foxglove's well-known schemas (verbatim text, the name its panels look for)."""
+        if topic not in self._channels:
+            from sr_mav import foxglove
+
+            schema_id = self._w.register_schema(schema_name, "jsonschema", foxglove.schema_data(schema_name))
+            self._channels[topic] = self._w.register_channel(topic, "json", schema_id)
+        return self._channels[topic]
 
     def _put(self, channel: int, t_ns: int, data: bytes) -> None:
         seq = self._seq.get(channel, 0)
@@ -219,8 +230,39 @@ class FlightRecorder:
         """One fixed-field record: ``values`` in the channel's field order (copied numbers, not live arrays)."""
         self._queue((self._write_row, t_ns, channel, values))
 
-    @property
-    def pending(self) -> int:
+    def viz(self, t_ns: int, ellipsoid: dict, goal_ned: list, pose_rows: RowChannel, setpoint_rows: RowChannel) -> None:
+        """The Foxglove 3D view, derived here from the state rows (no extra work for the caller per tick):
+        ``/viz/pose`` from each ``pose_rows`` record (``t_s`` then x y z ... roll pitch yaw), ``/viz/scene``
+        whenever the setpoint in ``setpoint_rows`` (fields ``sp_x sp_y sp_z``) changes, ``/tf`` once.
+        ``ellipsoid``: ``rho``, ``semi_axes_m``, ``orientation`` of :func:`sr_mav.foxglove.ellipsoid_axes`."""
+        self._queue((self._write_viz, t_ns, ellipsoid, goal_ned, pose_rows, setpoint_rows))
+
+    def _write_viz(self, t_ns: int, ellipsoid: dict, goal_ned: list, pose_rows: RowChannel,
+                   setpoint_rows: RowChannel) -> None:
+        from sr_mav import foxglove
+
+        shadow = foxglove.EllipsoidAxes(rho=float(ellipsoid["rho"]), shape=np.zeros((3, 3)),
+                                        semi_axes_m=np.asarray(ellipsoid["semi_axes_m"], dtype=float),
+                                        axes=np.eye(3), orientation=tuple(ellipsoid["orientation"]))
+        self._put(self._foxglove_channel("/tf", foxglove.FRAME_TRANSFORM), t_ns,
+                  json.dumps(foxglove.world_to_ned(t_ns)).encode())
+        pose_ch = self._foxglove_channel("/viz/pose", foxglove.POSE_IN_FRAME)
+        scene_ch = self._foxglove_channel("/viz/scene", foxglove.SCENE_UPDATE)
+        sp_idx = [setpoint_rows.fields.index(f) for f in ("sp_x", "sp_y", "sp_z")]
+        path: list[tuple[float, float, float]] = []
+
+        def pose(t: int, values: tuple) -> None:
+            self._put(pose_ch, t, json.dumps(foxglove.pose_in_frame(t, foxglove.NED_FRAME, values[1:4],
+                                                                     values[7:10])).encode())
+
+        def scene(t: int, values: tuple) -> None:
+            sp = tuple(values[i] for i in sp_idx)
+            if not path or sp != path[-1]:
+                path.append(sp)
+                self._put(scene_ch, t, json.dumps(foxglove.setpoint_scene(t, sp, goal_ned, shadow, path)).encode())
+
+        self._derived[id(pose_rows)] = pose
+        self._derived[id(setpoint_rows)] = scene
         return len(self._pending)
 
     def work(self, max_records: int | None = None) -> int:
@@ -276,6 +318,9 @@ class FlightRecorder:
 
     def _write_row(self, t_ns: int, channel: RowChannel, values: tuple) -> None:
         self._put(channel.channel, t_ns, channel.encode(values))
+        derived = self._derived.get(id(channel))
+        if derived is not None:
+            derived(t_ns, values)
 
     def maybe_flush(self) -> None:
         now = time.monotonic()

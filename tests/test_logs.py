@@ -160,3 +160,40 @@ def test_report_on_bad_logs(tmp_path):
     for bad, fragment in ((tmp_path / "none.mcap", "not found"), (tmp_path / "junk.mcap", "no sr-mav run metadata")):
         out = run_sr_mav("report", str(bad))
         assert out.returncode == 2 and fragment in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_the_log_holds_foxglove_3d_view_channels_that_match_the_flight(flight_log, design):
+    """/viz/pose per tick (ground truth), /viz/scene on each setpoint change with E(rho_m), /tf once,
+    each with the verbatim Foxglove schema, each message valid against it."""
+    from test_foxglove import assert_valid
+
+    from sr_mav import foxglove as fg
+
+    path, summary = flight_log
+    seen: dict[str, int] = {}
+    truth, poses, scenes = {}, {}, []
+    with open(path, "rb") as fh:
+        for schema, channel, message in make_reader(fh).iter_messages(
+                topics=["/viz/pose", "/viz/scene", "/tf", "/sim/truth"], log_time_order=False):
+            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+            data = json.loads(message.data)
+            if channel.topic == "/sim/truth":
+                truth[message.log_time] = data
+                continue
+            assert schema.name == {"/viz/pose": fg.POSE_IN_FRAME, "/viz/scene": fg.SCENE_UPDATE,
+                                   "/tf": fg.FRAME_TRANSFORM}[channel.topic]
+            assert schema.data == fg.schema_data(schema.name)
+            if seen[channel.topic] <= 3 or channel.topic == "/viz/scene":
+                assert_valid(data, schema.name)
+            if channel.topic == "/viz/pose":
+                poses[message.log_time] = data
+            elif channel.topic == "/viz/scene":
+                scenes.append(data)
+    assert seen["/tf"] == 1 and seen["/viz/pose"] == seen["/sim/truth"]
+    assert len(scenes) == summary["cycles"] + 1  # the start setpoint, then one per checkpoint
+    t = sorted(truth)[len(truth) // 2]
+    p = poses[t]["pose"]["position"]
+    assert (p["x"], p["y"], p["z"]) == (truth[t]["x"], truth[t]["y"], truth[t]["z"])
+    shadow = fg.ellipsoid_axes(design.p, design.config.sr.rho_m)
+    sphere = {e["id"]: e for e in scenes[-1]["entities"]}[fg.ELLIPSOID_ID]["spheres"][0]
+    assert [sphere["size"][k] for k in "xyz"] == pytest.approx(2 * shadow.semi_axes_m, rel=1e-12)
