@@ -152,9 +152,9 @@ class FlightControllerProcess:
         metadata = {"run": run, "config": cfg, "design": design}
         clock = lambda: self._boot_epoch_ns + core.time_boot_ms * 1_000_000  # noqa: E731
         if feed_fd is not None:
-            from sr_mav.log_feed import FeedWriter
+            from sr_mav.log_feed import FeedBackend
 
-            return FeedWriter(feed_fd, path, metadata, clock=clock)
+            return FlightRecorder(path, metadata, clock=clock, backend=FeedBackend(feed_fd, path))
         return FlightRecorder(path, metadata, clock=clock)
 
     def _record_tick(self) -> None:

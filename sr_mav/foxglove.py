@@ -181,6 +181,20 @@ def pose_in_frame(t_ns: int, frame_id: str, position_ned, euler_rpy) -> dict:
     return {"timestamp": timestamp(t_ns), "frame_id": frame_id, "pose": _pose(position, orientation)}
 
 
+_POSE_NED_TEMPLATE = ('{"timestamp": {"sec": %d, "nsec": %d}, "frame_id": "ned", "pose": {"position": '
+                      '{"x": %r, "y": %r, "z": %r}, "orientation": {"x": %r, "y": %r, "z": %r, "w": %r}}}')
+
+
+def pose_in_ned_json(t_ns: int, x: float, y: float, z: float, roll: float, pitch: float, yaw: float) -> bytes:
+    """``json.dumps(pose_in_frame(t_ns, "ned", ...))`` by a template, a few times faster: the recorder
+    writes one per tick. Non-finite numbers take the dict path (and its error)."""
+    q = quaternion_from_euler(roll, pitch, yaw)
+    values = (float(x), float(y), float(z), *q)
+    if all(math.isfinite(v) for v in values):
+        return (_POSE_NED_TEMPLATE % (t_ns // 1_000_000_000, t_ns % 1_000_000_000, *values)).encode()
+    return json.dumps(pose_in_frame(t_ns, NED_FRAME, (x, y, z), (roll, pitch, yaw))).encode()
+
+
 def frame_transform(t_ns: int, parent_frame_id: str, child_frame_id: str, translation, rotation_xyzw) -> dict:
     """``foxglove.FrameTransform``: the child frame's origin and orientation in the parent frame."""
     return {"timestamp": timestamp(t_ns), "parent_frame_id": parent_frame_id, "child_frame_id": child_frame_id,

@@ -1,37 +1,37 @@
-"""The flight log as a stream: the FC queues its records into a pipe, another process writes the MCAP.
+"""The MCAP file written by another process: the FC encodes its records, a pipe carries them to the writer.
 
-In lockstep the FC is the bottleneck and its own waits are short (its peer answers in tens of
-microseconds), so the MCAP writing (decoding, JSON, chunking, zstd) cannot hide there. The companion,
-though, waits for the FC most of each tick, spinning on its socket. :class:`FeedWriter` gives the FC
-the recorder's interface at the cost of packing a few bytes per record; :class:`FeedSink` turns the
-stream into the same MCAP file through :class:`sr_mav.recorder.FlightRecorder`, one record at a time,
-so its host can call it between socket polls. ``sr-mav fly`` connects the two with a pipe; the pipe
-blocks the FC when full, so a slow writer slows the flight and never loses a record.
+In lockstep the FC is the bottleneck, and it waits only the few tens of microseconds its peer takes to
+answer: too little for all of the log's work (decoding every frame, JSON, MCAP records, zstd chunks,
+about 20 µs a record, ten records a tick). So the work is split where the idle time is. The FC's
+:class:`~sr_mav.recorder.FlightRecorder` still decodes and encodes every record, in its own waits, but
+hands the finished records to a :class:`FeedBackend` instead of a file: the MCAP writer's calls, packed
+into a pipe, and sends each MAVLink frame's bytes on, for the writer to decode. The companion, which spends most of each tick waiting for the FC's next datagram, runs a
+:class:`FeedSink` between its socket polls: it replays those calls on an
+:class:`~sr_mav.recorder.McapFile`, one record per call. ``sr-mav fly`` connects the two.
 
-Records are length-prefixed :mod:`marshal` tuples: both ends are the same Python, and marshal is the
-cheapest way to move bytes, floats and short strings between them.
+The pipe blocks the FC when it is full, so a slow writer slows the flight and never loses a record.
+Records are :mod:`marshal`-led tuples in length-prefixed batches: both ends run the same Python, and marshal is the
+cheapest way to move bytes, numbers and short strings between them.
 """
 
 from __future__ import annotations
 
 import fcntl
-import json
 import marshal
 import os
 import struct
 import sys
 import time
 
-from sr_mav.recorder import FlightRecorder
+from sr_mav.recorder import FlightRecorder, McapFile
 
 _LEN = struct.Struct("<I")
-META, FRAME, JSON, ROWS, ROW, VIZ = range(6)
+OPEN, SCHEMA, CHANNEL, MESSAGE, METADATA, FLUSH, FINISH, FRAME = range(8)
 PIPE_BYTES = 1 << 20  # a megabyte of pipe: several hundred ticks of records
 
 
 def make_pipe() -> tuple[int, int]:
-    """A pipe for the feed, enlarged where Linux allows (F_SETPIPE_SZ), so short stalls of the writer
-    process never block the FC."""
+    """(read end, write end), enlarged where Linux allows (F_SETPIPE_SZ) so a busy writer rarely blocks the FC."""
     r, w = os.pipe()
     try:
         fcntl.fcntl(w, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
@@ -40,90 +40,75 @@ def make_pipe() -> tuple[int, int]:
     return r, w
 
 
-class _RowHandle:
-    def __init__(self, index: int):
-        self.index = index
+class FeedBackend:
+    """The FC's end: :class:`~sr_mav.recorder.McapFile`'s interface, each call packed for the pipe.
 
-
-class FeedWriter:
-    """The FC's end: the :class:`~sr_mav.recorder.FlightRecorder` interface, packing records for the pipe.
+    Schema and channel ids are assigned here; the sink maps them to the file's own.
 
     :param fd: the pipe's write end (blocking: a full pipe makes the FC wait for the writer)
-    :param path: the log file the sink will create
-    :param metadata: as for :class:`~sr_mav.recorder.FlightRecorder`
-    :param clock: log time in ns for records stamped "now"
+    :param path: the file the sink creates
+    :param batch_records: records that go into the pipe in one write
     """
 
-    def __init__(self, fd: int, path: str, metadata: dict[str, dict[str, str]], clock=time.time_ns,
-                 batch_bytes: int = 16384):
+    def __init__(self, fd: int, path: str, batch_records: int = 64):
         self.fd = fd
-        self.path = path
-        self.clock = clock
-        self.batch_bytes = batch_bytes
-        self.frames = 0
+        self.batch_records = batch_records
         self.broken = False
         self._parts: list[bytes] = []
         self._size = 0
-        self._rows = 0
-        self._put((META, str(path), {k: {a: str(b) for a, b in v.items()} for k, v in metadata.items()}))
-        self.work()  # the sink creates the file now, so a bad path shows at once
+        self._schemas = 0
+        self._channels = 0
+        self._put((OPEN, str(path)))
+        self._send()
 
     def _put(self, record: tuple) -> None:
-        data = marshal.dumps(record)
-        self._parts.append(_LEN.pack(len(data)))
-        self._parts.append(data)
-        self._size += len(data) + 4
-        if self._size >= self.batch_bytes:
-            self.work()
+        self._parts.append(record)
+        self._size += 1
+        if self._size >= self.batch_records:
+            self._send()
 
-    def frame(self, link: str, direction: str, raw: bytes, msg, t_ns: int | None = None) -> None:
-        self.frames += msg is not None
-        self._put((FRAME, self.clock() if t_ns is None else t_ns, link, direction, bytes(raw), msg is not None))
-
-    def json(self, topic: str, schema_name: str, record: dict, t_ns: int | None = None,
-             properties: dict | None = None) -> None:
-        self._put((JSON, self.clock() if t_ns is None else t_ns, topic, schema_name, json.dumps(record),
-                   json.dumps(properties) if properties else ""))
-
-    def rows(self, topic: str, schema_name: str, properties: dict, strings: tuple[str, ...] = ()) -> _RowHandle:
-        handle = _RowHandle(self._rows)
-        self._rows += 1
-        self._put((ROWS, handle.index, topic, schema_name, json.dumps(properties), tuple(strings)))
-        return handle
-
-    def row(self, channel: _RowHandle, t_ns: int, values: tuple) -> None:
-        self._put((ROW, t_ns, channel.index, values))
-
-    def viz(self, t_ns: int, ellipsoid: dict, goal_ned: list, pose_rows: _RowHandle, setpoint_rows: _RowHandle) -> None:
-        self._put((VIZ, t_ns, json.dumps(ellipsoid), [float(v) for v in goal_ned], pose_rows.index,
-                   setpoint_rows.index))
-
-    @property
-    def pending(self) -> int:
-        return len(self._parts)
-
-    def work(self, max_records: int | None = None) -> int:
-        """Hand the packed records to the pipe (one write; blocks while the pipe is full)."""
+    def _send(self) -> None:
+        """One batch: a length, then the marshalled list of records (one marshal call per batch, not per record)."""
         if self._parts and not self.broken:
-            data = b"".join(self._parts)
+            data = marshal.dumps(self._parts)
+            view = memoryview(_LEN.pack(len(data)) + data)
             try:
-                view = memoryview(data)
                 while view:
                     view = view[os.write(self.fd, view):]
             except BrokenPipeError:
                 self.broken = True
-                print(f"[fc] the log writer for {self.path} has gone; the log ends here", file=sys.stderr,
-                      flush=True)
+                print(f"[fc] the log writer has gone: the log ends at its last flush ({self._size} bytes lost)",
+                      file=sys.stderr, flush=True)
         self._parts.clear()
         self._size = 0
-        return 0
 
-    def work_one(self) -> None:
-        if self._parts:
-            self.work()
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        self._schemas += 1
+        self._put((SCHEMA, self._schemas, name, encoding, bytes(data)))
+        return self._schemas
 
-    def close(self) -> None:
-        self.work()
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata=None) -> int:
+        self._channels += 1
+        self._put((CHANNEL, self._channels, topic, message_encoding, schema_id, dict(metadata or {})))
+        return self._channels
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
+        self._put((MESSAGE, channel_id, log_time, data, publish_time, sequence))
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._put((METADATA, name, dict(data)))
+
+    def frame(self, t_ns: int, link: str, direction: str, raw: bytes, valid: bool) -> None:
+        """A frame's bytes, for the sink to log and decode (the FC's waits are too short for decoding)."""
+        self._put((FRAME, t_ns, link, direction, raw, valid))
+
+    def flush(self) -> None:
+        self._put((FLUSH,))
+        self._send()
+
+    def finish(self) -> None:
+        self._put((FINISH,))
+        self._send()
         try:
             os.close(self.fd)
         except OSError:
@@ -131,7 +116,7 @@ class FeedWriter:
 
 
 class FeedSink:
-    """The writing end: reads the feed (never blocking) and writes the MCAP one record per call.
+    """The writing end: reads the feed without blocking and replays one call on the file per :meth:`work_one`.
 
     :param fd: the pipe's read end
     """
@@ -139,11 +124,15 @@ class FeedSink:
     def __init__(self, fd: int):
         self.fd = fd
         os.set_blocking(fd, False)
-        self.recorder: FlightRecorder | None = None
+        self.file: McapFile | None = None
         self.eof = False
+        self.finished = False
+        self.error: str | None = None
         self._buf = b""
-        self._pos = 0
-        self._rows: dict[int, object] = {}
+        self._batch: list[tuple] = []
+        self._next_index = 0
+        self._schemas = {0: 0}
+        self._channels: dict[int, int] = {}
 
     def _fill(self) -> bool:
         try:
@@ -153,50 +142,58 @@ class FeedSink:
         if not data:
             self.eof = True
             return False
-        self._buf = self._buf[self._pos:] + data
-        self._pos = 0
+        self._buf += data
         return True
 
     def _next(self) -> tuple | None:
+        if self._next_index < len(self._batch):
+            self._next_index += 1
+            return self._batch[self._next_index - 1]
         while True:
-            buf, pos = self._buf, self._pos
-            if len(buf) - pos >= 4:
-                (n,) = _LEN.unpack_from(buf, pos)
-                if len(buf) - pos - 4 >= n:
-                    self._pos = pos + 4 + n
-                    return marshal.loads(buf[pos + 4:pos + 4 + n])
+            buf = self._buf
+            if len(buf) >= 4:
+                (n,) = _LEN.unpack_from(buf, 0)
+                if len(buf) - 4 >= n:
+                    self._batch = marshal.loads(buf[4:4 + n])
+                    self._buf = buf[4 + n:]
+                    self._next_index = 1
+                    return self._batch[0]
             if self.eof or not self._fill():
                 return None
 
     def work_one(self) -> bool:
-        """Write one record if one has arrived; False when there was nothing to do."""
+        """Replay one record if one has arrived; False when there was nothing to do."""
         record = self._next()
         if record is None:
             return False
-        kind = record[0]
-        rec = self.recorder
-        if kind == FRAME:
-            _, t_ns, link, direction, raw, valid = record
-            if not valid:
-                rec.frame(link, direction, raw, None, t_ns)
-            else:
-                rec.frame(link, direction, raw, rec.decode(raw), t_ns, valid=True)
-        elif kind == ROW:
-            rec.row(self._rows[record[2]], record[1], record[3])
-        elif kind == JSON:
-            _, t_ns, topic, schema_name, text, props = record
-            rec.json(topic, schema_name, json.loads(text), t_ns, json.loads(props) if props else None)
-        elif kind == ROWS:
-            _, index, topic, schema_name, props, strings = record
-            self._rows[index] = rec.rows(topic, schema_name, json.loads(props), strings)
-        elif kind == VIZ:
-            _, t_ns, ellipsoid, goal, pose_index, setpoint_index = record
-            rec.viz(t_ns, json.loads(ellipsoid), goal, self._rows[pose_index], self._rows[setpoint_index])
-        elif kind == META:
-            self.recorder = FlightRecorder(record[1], record[2])
-        rec = self.recorder
-        if rec is not None:
-            rec.work()  # the recorder's own queue holds at most this record
+        kind, f = record[0], self.file
+        if kind == MESSAGE:
+            _, channel, log_time, data, publish_time, sequence = record
+            f.add_message(self._channels[channel], log_time, data, publish_time, sequence)
+        elif kind == FRAME:
+            self._frames.write_frame(*record[1:])
+        elif kind == CHANNEL:
+            _, remote, topic, encoding, schema, metadata = record
+            self._channels[remote] = f.register_channel(topic, encoding, self._schemas[schema], metadata)
+        elif kind == SCHEMA:
+            _, remote, name, encoding, data = record
+            self._schemas[remote] = f.register_schema(name, encoding, data)
+        elif kind == METADATA:
+            f.add_metadata(record[1], record[2])
+        elif kind == FLUSH:
+            f.flush()
+        elif kind == FINISH:
+            f.finish()
+            self.finished = True
+        elif kind == OPEN:
+            try:
+                self.file = McapFile(record[1])
+            except Exception as exc:  # noqa: BLE001 - reported, and the feed is read to its end regardless
+                self.error = str(exc)
+                print(f"[log] {exc}", file=sys.stderr, flush=True)
+                self.file = _Discard()
+            # frames are decoded and written here, on channels of this end's own (/mavlink/...)
+            self._frames = FlightRecorder(record[1], {}, backend=self.file)
         return True
 
     def drain(self, timeout_s: float = 30.0) -> None:
@@ -206,15 +203,25 @@ class FeedSink:
             if self.work_one():
                 last = time.monotonic()
             elif time.monotonic() - last > timeout_s:
+                print(f"[log] nothing from the FC for {timeout_s:g} s: closing the log", file=sys.stderr, flush=True)
                 break
             else:
                 time.sleep(0.001)
         self.close()
 
     def close(self) -> None:
-        if self.recorder is not None:
-            self.recorder.close()
+        """Finish the file if the FC did not (it was killed): the records that arrived are all kept."""
+        if self.file is not None and not self.finished:
+            self.file.finish()
+            self.finished = True
         try:
             os.close(self.fd)
         except OSError:
             pass
+
+
+class _Discard:
+    """Stands in for a file that could not be created, so the FC is never blocked by a full pipe."""
+
+    def __getattr__(self, name):
+        return lambda *args, **kwargs: 0

@@ -108,6 +108,40 @@ class _Decoder:
         return json.dumps(record).encode()
 
 
+class McapFile:
+    """The MCAP file itself: mcap's :class:`~mcap.writer.Writer` on a new file, which is never an existing one.
+
+    zstd chunks of 512 KiB, chunk and data-section CRCs on. :class:`FlightRecorder` writes through this
+    interface; :class:`sr_mav.log_feed.FeedBackend` offers the same one across a pipe.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.path, "xb")
+        except FileExistsError:
+            raise UsageError(f"log {self.path} exists; sr-mav never overwrites a log (choose another --log)") from None
+        except OSError as exc:
+            raise UsageError(f"cannot create log {self.path}: {exc.strerror or exc}") from None
+        self._w = Writer(self._fh, chunk_size=512 * 1024, compression=CompressionType.ZSTD, enable_crcs=True,
+                         enable_data_crcs=True)
+        self._w.start(profile="", library=f"sr-mav {__version__}")
+        self.register_schema = self._w.register_schema
+        self.register_channel = self._w.register_channel
+        self.add_message = self._w.add_message
+        self.add_metadata = self._w.add_metadata
+
+    def flush(self) -> None:
+        """Close the open chunk and push it to disk: what a killed run leaves readable."""
+        self._w.flush()
+        self._fh.flush()
+
+    def finish(self) -> None:
+        self._w.finish()
+        self._fh.close()
+
+
 class FlightRecorder:
     """Writes one flight's MCAP log; call :meth:`close` at the end (a crash leaves the last flush).
 
@@ -122,26 +156,22 @@ class FlightRecorder:
     :param clock: log time in ns for records stamped "now" (the FC passes its simulated clock, boot epoch +
         ``time_boot_ms``); ``publish_time`` is always the wall clock
     :param max_pending: queued records beyond which the queue is worked down at once
+    :param backend: where the encoded records go: an :class:`McapFile` on ``path`` (the default), or a
+        :class:`sr_mav.log_feed.FeedBackend` that has another process write that file
     """
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]], flush_interval_s: float = 1.0,
-                 clock=time.time_ns, max_pending: int = 4096):
+                 clock=time.time_ns, max_pending: int = 4096, backend=None):
         self.path = Path(path)
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh = open(self.path, "xb")
-        except FileExistsError:
-            raise UsageError(f"log {self.path} exists; sr-mav never overwrites a log (choose another --log)") from None
-        except OSError as exc:
-            raise UsageError(f"cannot create log {self.path}: {exc.strerror or exc}") from None
-        self._w = Writer(self._fh, chunk_size=512 * 1024, compression=CompressionType.ZSTD, enable_crcs=True,
-                         enable_data_crcs=True)
-        self._w.start(profile="", library=f"sr-mav {__version__}")
+        self._w = backend if backend is not None else McapFile(self.path)
+        self._remote_frame = getattr(self._w, "frame", None)
+        """The backend's own frame writer (it decodes in its process), else None: decoded here."""
         for name, data in metadata.items():
             self._w.add_metadata(name, {k: str(v) for k, v in data.items()})
         self._channels: dict[str, int] = {}
         self._decoders: dict[tuple[str, str, str], _Decoder] = {}
         self._derived: dict[int, object] = {}
+        self._raw: dict[tuple[str, str], int] = {}
         self._seq: dict[int, int] = {}
         self._pending: deque = deque()
         self._parser = mavlink.MAVLink(None)
@@ -157,11 +187,12 @@ class FlightRecorder:
 
     # --- channels ---------------------------------------------------------------------------
     def _raw_channel(self, link: str, direction: str) -> int:
-        topic = f"/mavlink/{link}/{direction}"
-        if topic not in self._channels:
-            self._channels[topic] = self._w.register_channel(
+        channel = self._raw.get((link, direction))
+        if channel is None:
+            topic = f"/mavlink/{link}/{direction}"
+            channel = self._raw[link, direction] = self._channels[topic] = self._w.register_channel(
                 topic, "mavlink", 0, {"link": link, "direction": direction, "dialect": "common", "mavlink": "2"})
-        return self._channels[topic]
+        return channel
 
     def _json_channel(self, topic: str, schema_name: str, properties: dict) -> int:
         if topic not in self._channels:
@@ -196,29 +227,25 @@ class FlightRecorder:
             self.forced += n
             self.work(n)
 
-    def frame(self, link: str, direction: str, raw: bytes, msg, t_ns: int | None = None, valid: bool = False) -> None:
-        """One MAVLink frame in its wire bytes, and its decoded JSON.
+    def frame(self, link: str, direction: str, raw: bytes, msg, t_ns: int | None = None) -> None:
+        """One MAVLink frame in its wire bytes (``msg`` None: bytes that did not parse, ``rx_invalid``).
 
-        ``msg`` None: bytes that did not parse (``rx_invalid``), unless ``valid`` says they did parse
-        where they were received and only the decoding here failed (raw record, no JSON). Sent frames
-        are decoded again from their bytes, so the JSON holds what went on the wire (float32, not the
-        float64 the message was built from).
+        The JSON is decoded from the bytes when the record is written, in both directions, so it holds
+        what went on the wire (float32, not the float64 a sent message was built from). A backend that
+        writes in another process (:class:`sr_mav.log_feed.FeedBackend`) takes the bytes as they are and
+        does the decoding there.
         """
-        if msg is not None and direction == "tx" and not valid:
-            msg = self.decode(raw)
-            valid = True
-        self._queue((self._write_frame, self.clock() if t_ns is None else t_ns, link, direction, bytes(raw), msg,
-                     valid))
+        t_ns = self.clock() if t_ns is None else t_ns
+        # queued like every record, so the file keeps the order in which things happened
+        self._queue((self._remote_frame or self.write_frame, t_ns, link, direction, bytes(raw), msg is not None))
 
     def decode(self, raw: bytes):
-        """The one message in ``raw``, or None."""
-        p = self._parser
-        p.buf, p.buf_index, p.expected_length, p.have_prefix_error = bytearray(), 0, 8, False
+        """The one message in ``raw`` (one whole frame, as the link cut it), or None."""
         try:
-            msgs = p.parse_buffer(raw) or []
+            msg = self._parser.decode(bytearray(raw))
         except Exception:  # noqa: BLE001 - undecodable bytes are logged raw, never raised
             return None
-        return msgs[0] if len(msgs) == 1 and msgs[0].get_type() != "BAD_DATA" else None
+        return None if msg.get_type() in ("BAD_DATA", "UNKNOWN") or msg.get_type().startswith("UNKNOWN") else msg
 
     def json(self, topic: str, schema_name: str, record: dict, t_ns: int | None = None,
              properties: dict | None = None) -> None:
@@ -251,9 +278,10 @@ class FlightRecorder:
         sp_idx = [setpoint_rows.fields.index(f) for f in ("sp_x", "sp_y", "sp_z")]
         path: list[tuple[float, float, float]] = []
 
+        pose_json = foxglove.pose_in_ned_json
+
         def pose(t: int, values: tuple) -> None:
-            self._put(pose_ch, t, json.dumps(foxglove.pose_in_frame(t, foxglove.NED_FRAME, values[1:4],
-                                                                     values[7:10])).encode())
+            self._put(pose_ch, t, pose_json(t, *values[1:4], *values[7:10]))
 
         def scene(t: int, values: tuple) -> None:
             sp = tuple(values[i] for i in sp_idx)
@@ -263,6 +291,10 @@ class FlightRecorder:
 
         self._derived[id(pose_rows)] = pose
         self._derived[id(setpoint_rows)] = scene
+
+    @property
+    def pending(self) -> int:
+        """Records queued and not yet written."""
         return len(self._pending)
 
     def work(self, max_records: int | None = None) -> int:
@@ -283,14 +315,16 @@ class FlightRecorder:
             self.maybe_flush()
 
     # --- writers ----------------------------------------------------------------------------
-    def _write_frame(self, t_ns: int, link: str, direction: str, raw: bytes, msg, valid: bool) -> None:
-        if msg is None and not valid:
+    def write_frame(self, t_ns: int, link: str, direction: str, raw: bytes, valid: bool) -> None:
+        """Write one frame now: the raw record, and its decoded JSON (``valid``: it parsed where it was received)."""
+        if not valid:
             self._put(self._raw_channel(link, "rx_invalid"), t_ns, raw)
             return
         self._put(self._raw_channel(link, direction), t_ns, raw)
         self.frames += 1
+        msg = self.decode(raw)
         if msg is None:
-            return
+            return  # it parsed at the link, so this does not happen; the raw record is kept regardless
         key = (msg.get_type(), link, direction)
         decoder = self._decoders.get(key)
         if decoder is None:
@@ -326,7 +360,6 @@ class FlightRecorder:
         now = time.monotonic()
         if now - self._last_flush >= self.flush_interval_s:
             self._w.flush()
-            self._fh.flush()
             self._last_flush = now
 
     def close(self) -> None:
@@ -334,4 +367,3 @@ class FlightRecorder:
             self.work()
             self.closed = True
             self._w.finish()
-            self._fh.close()
