@@ -11,6 +11,7 @@ import json
 import math
 import os
 import sys
+from pathlib import Path
 from typing import Sequence
 
 from sr_mav.errors import SRMavError, UsageError
@@ -224,17 +225,42 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from sr_mav.report import summary_from_log
+    from sr_mav.report import (
+        check_out_dir,
+        format_audit,
+        report_from_log,
+        write_audit_csv,
+        write_figures,
+    )
 
-    summary = summary_from_log(args.log)
+    files = check_out_dir(args.out, args.force) if args.out else None  # refuse before reading the log
+    summary, audit, traces, log = report_from_log(args.log, traces=args.out is not None)
+    result = {**summary, "audit": audit}
+    if files is not None:
+        out = Path(args.out)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            figures = write_figures(out, summary, traces, log)
+            write_audit_csv(files[-2], audit, args.force)
+            result["files"] = [*figures, str(files[-2]), str(files[-1])]
+            with open(files[-1], "w" if args.force else "x", encoding="utf-8") as fh:
+                json.dump(result, fh, indent=1)
+        except FileExistsError as exc:  # appeared since the check
+            raise UsageError(f"{exc.filename} exists; sr-mav report never overwrites (use --force)") from None
+        except OSError as exc:
+            raise UsageError(f"cannot write to {out}: {exc.strerror or exc}") from None
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(result))
     else:
         rows = [(k, v) for k, v in summary.items()]
         width = max(len(k) for k, _ in rows)
         print("\n".join(f"{k:<{width}}  {v}" for k, v in rows))
+        print()
+        print(format_audit(audit))
         if summary["truncated"]:
-            print("note: the log is truncated; the summary covers what was recorded before the cut")
+            print("note: the log is truncated; the summary and the audit cover what was recorded before the cut")
+        if files is not None:
+            print("wrote: " + ", ".join(result["files"]))
     return 0
 
 
@@ -358,10 +384,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures (PNG) here")
     p.set_defaults(func=_cmd_eval)
 
-    p = sub.add_parser("report", parents=[common], help="the mission summary recomputed from a flight log",
+    p = sub.add_parser("report", parents=[common], help="summary, SR audit and figures from a flight log",
                        description="Recompute the mission summary (the keys of sr-mav fly) from an MCAP flight log "
-                                   "alone; works on a truncated log and says so.")
+                                   "alone, and audit every SR cycle: SC, MC and RB durations, T_est and the SC "
+                                   "condition at each setpoint update, B points and MC maxima against rho_m, "
+                                   "protected-timer firings and protocol breaks. Works on a truncated log and "
+                                   "says so.")
     p.add_argument("log", help="the MCAP flight log")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="also write the paper's figures (PNG), audit.csv and summary.json here (created if needed; "
+                        "existing files are never overwritten)")
+    p.add_argument("--force", action="store_true", help="with --out: overwrite the files of an earlier report")
     p.set_defaults(func=_cmd_report)
 
     p = sub.add_parser("export-tlog", parents=[common], help="an MCAP log's raw MAVLink frames as a .tlog",

@@ -405,9 +405,15 @@ def paper_figures(out_dir, governors: list[str], seed: int, config: SRMavConfig 
     if not governors:
         raise ValueError("paper_figures needs at least one governor")
     config = config or SRMavConfig()
+    runs = record_runs(list(governors), seed, config, policy, attack)
+    return write_figures(out_dir, runs, config, seed, attack)
+
+
+def write_figures(out_dir, runs: list[Run], config: SRMavConfig, seed: int, attack: str | None = None) -> list[str]:
+    """Write the figures of :data:`FIGURES` for recorded runs (from missions or from a flight log,
+    ``sr-mav report --out``) into ``out_dir``; the first run gets the zoomed cycle figure."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    runs = record_runs(list(governors), seed, config, policy, attack)
     paths = [
         plot_trajectory_3d(runs, out / FIGURES[0], config, seed, attack),
         plot_xyz_time(runs, out / FIGURES[1], config, seed, attack),
