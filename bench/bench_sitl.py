@@ -249,7 +249,8 @@ def _yn(ok: bool) -> str:
 
 def _print_cpu(cpu: dict) -> None:
     print(f"other processes' CPU during this phase: {cpu['foreign_cpu_s']:.1f} CPU-s over {cpu['wall_s']:.0f} s "
-          f"({cpu['foreign_cpu_share'] * 100:.0f}% of one CPU), hypervisor steal {cpu['steal_cpu_s']:.1f} CPU-s; load average at end {' '.join(cpu['loadavg_end'])}")
+          f"({cpu['foreign_cpu_share'] * 100:.0f}% of one CPU), hypervisor steal {cpu['steal_cpu_s']:.1f} CPU-s; "
+          f"load average at end {' '.join(cpu['loadavg_end'])}")
 
 
 def print_table(res: dict) -> None:
@@ -257,7 +258,8 @@ def print_table(res: dict) -> None:
     print(f"machine: {m['cpu_model'] or '?'}, {m['cpu_count']} CPUs ({m['cpus_usable']} usable), {m['platform']}")
     print(f"python {m['python']}, numpy {m['numpy']}, pymavlink {m['pymavlink']}, sr-mav {m['sr_mav']}")
     c = res.get("code", {})
-    print(f"code: HEAD {c.get('head', '?')}" + (f", modified: {' '.join(c['modified'])}" if c.get("modified") else ", clean"))
+    print(f"code: HEAD {c.get('head', '?')}"
+          + (f", modified: {' '.join(c['modified'])}" if c.get("modified") else ", clean"))
     ls, v = res["lockstep"], res["verdicts"]
     f, mi = ls["fly"], ls["mission"]
     print()
@@ -291,7 +293,8 @@ def print_table(res: dict) -> None:
               f"wall_s {rt['wall_s']:.1f} s, reached goal {rt['reached_goal']}")
         print("| figure | p50 (ms) | p99 (ms) | max (ms) | samples |")
         print("|---|---:|---:|---:|---:|")
-        for name, key in (("FC tick lateness", "tick_lateness_ms"), ("companion reaction latency", "reaction_latency_ms")):
+        for name, key in (("FC tick lateness", "tick_lateness_ms"),
+                          ("companion reaction latency", "reaction_latency_ms")):
             s = rt[key]
             print(f"| {name} | {s['p50']:.3f} | {s['p99']:.3f} | {s['max']:.3f} | {s['n']} |")
         c = rt["counters"]

@@ -28,8 +28,8 @@ import platform
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Callable
 
 import numba
 import numpy as np
@@ -271,7 +271,8 @@ def print_table(report: dict) -> None:
           f"(mean cycle {mi['mean_cycle_flight_s']:.3f} s), wall {mi['wall_s_median']:.3f} s median, "
           f"= {mi['ms_per_1p91s_flight']:.2f} ms per 1.91 s of flight")
     print()
-    head = f"{'path':<16} {'N':>3} {'ms/cycle':>10} {'min ms':>10} {'x real time':>12} {'fast speed-up':>14} {'max |dx|':>10}"
+    head = (f"{'path':<16} {'N':>3} {'ms/cycle':>10} {'min ms':>10} {'x real time':>12} {'fast speed-up':>14} "
+            f"{'max |dx|':>10}")
     print(head)
     print("-" * len(head))
     for r in report["paths"]:

@@ -17,7 +17,8 @@ from sr_mav.design import build_design, min_mission_time_s
 from sr_mav.mission import run_mission
 
 GOVERNORS = ("conservative", "baseline", "analytic")
-PAPER = {"baseline": {"mission_time_s": 116.0, "b_point_mean": 0.0075}, "rl": {"mission_time_s": 106.0, "b_point_mean": 0.009}}
+PAPER = {"baseline": {"mission_time_s": 116.0, "b_point_mean": 0.0075},
+         "rl": {"mission_time_s": 106.0, "b_point_mean": 0.009}}
 
 
 def compare(seeds: int, noise: float | None) -> dict:

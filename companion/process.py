@@ -180,7 +180,8 @@ class CompanionProcess:
                 self.supervisor.sr_commands = False
             return
         self.ack_failures += 1
-        result = mavlink.enums["MAV_RESULT"][msg.result].name if msg.result in mavlink.enums["MAV_RESULT"] else msg.result
+        result = (mavlink.enums["MAV_RESULT"][msg.result].name if msg.result in mavlink.enums["MAV_RESULT"]
+                  else msg.result)
         self.log(f"{name} refused by the autopilot: {result}")
         if msg.command in (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM):
             raise CompanionError(f"{name} refused by the autopilot ({result})")
@@ -311,8 +312,8 @@ class CompanionProcess:
                                 "setpoint": [float(v) for v in sp[:3]] if sp is not None else None})
         if cmd.kind == "checkpoint":
             sp = cmd.setpoint
-            self.command(CMD_SR_CHECKPOINT, [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION, sp[8], sp[0], sp[1], sp[2]],
-                         queue=True)
+            self.command(CMD_SR_CHECKPOINT,
+                         [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION, sp[8], sp[0], sp[1], sp[2]], queue=True)
         else:
             self.command(CMD_SR_ROLLBACK, [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION], queue=True)
 

@@ -165,7 +165,8 @@ class FlightControllerProcess:
             state = {"t_s": number, **{f: number for f in LOG_STATE_FIELDS}}
             pnorm = {"t_s": number, "pnorm": number, "phase": {"type": "string"}, "sp_x": number, "sp_y": number,
                      "sp_z": number, "rho_s": number, "rho_m": number}
-            self._rows = (rec.rows("/sim/truth", "sr_mav.State", state), rec.rows("/fc/estimate", "sr_mav.State", state),
+            self._rows = (rec.rows("/sim/truth", "sr_mav.State", state),
+                          rec.rows("/fc/estimate", "sr_mav.State", state),
                           rec.rows("/sr/pnorm", "sr_mav.PNorm", pnorm, strings=("phase",)))
             from sr_mav.foxglove import ellipsoid_axes
 
@@ -334,7 +335,8 @@ class FlightControllerProcess:
             if ev.kind in SR_EVENT_CODES:
                 self.broadcast(mavlink.MAVLink_named_value_int_message(
                     self.core.time_boot_ms, SR_EVENT_NAME, SR_EVENT_CODES[ev.kind]))
-            loud = ev.kind in ("protected_timer", "failsafe", "failsafe_cleared", "refused", "armed", "disarmed", "mode")
+            loud = ev.kind in ("protected_timer", "failsafe", "failsafe_cleared", "refused", "armed", "disarmed",
+                               "mode")
             if loud:
                 severity = mavlink.MAV_SEVERITY_WARNING if ev.kind in ("protected_timer", "failsafe", "refused") \
                     else mavlink.MAV_SEVERITY_INFO

@@ -36,7 +36,7 @@ class Attack(ABC):
         """``u`` with every rotor clipped to the attacker's admissible band around hover."""
         return self._mixer @ np.clip(self._mixer_inv @ u, self._f_lo, self._f_hi)
 
-    def begin(self, u_last: np.ndarray) -> None:
+    def begin(self, u_last: np.ndarray) -> None:  # noqa: B027 - an optional hook, empty by default
         """MC starts; ``u_last`` is the last output before the window."""
 
     def setpoint(self, setpoint: np.ndarray) -> np.ndarray:

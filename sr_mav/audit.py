@@ -86,8 +86,8 @@ NOTICES = {
 
 CSV_COLUMNS = ("cycle", "complete", "t_start_s", "sc_start_tick", "cp_tick", "rb_tick", "resume_tick", "cut_at_tick",
                "sc_s", "mc_s", "rb_s", "sc_ticks", "mc_ticks", "rb_ticks", "t_est_ok", "sc_test_pnorm",
-               "sc_condition_ok", "sc_hold_ticks", "cp_delay_ticks", "truth_pnorm_at_cp", "b_point", "b_ok", "mc_max", "mc_ok",
-               "rollback_by", "attack", "findings")
+               "sc_condition_ok", "sc_hold_ticks", "cp_delay_ticks", "truth_pnorm_at_cp", "b_point", "b_ok", "mc_max",
+               "mc_ok", "rollback_by", "attack", "findings")
 
 
 def _ticks_of(seconds: float, dt_s: float, name: str) -> int:
@@ -151,7 +151,8 @@ class Finding:
 
 @dataclass
 class CycleRow:
-    """One SR cycle: SC (from ``sc_start_tick``) -> CP at ``cp_tick`` -> MC -> RB at ``rb_tick`` -> SC at ``resume_tick``."""
+    """One SR cycle: SC (from ``sc_start_tick``) -> CP at ``cp_tick`` -> MC -> RB at ``rb_tick`` -> SC at
+    ``resume_tick``."""
 
     cycle: int
     cp_tick: int | None
@@ -240,7 +241,8 @@ class SRAudit:
         self._samples: deque = deque()
         self._events: list[dict] = []
         self._sp_moves: set[int] = set()    # ticks at which an event moved the setpoint (checkpoint, failsafe)
-        self._early_sp: list[tuple[int, str]] = []  # setpoint moves before the first CP: set-up or not, decided at the end
+        # setpoint moves before the first CP: set-up or not, decided at the end
+        self._early_sp: list[tuple[int, str]] = []
         self._early_sp_overflow = 0
         self._last_tick: int | None = None   # last sample processed
         self._last_sp: tuple | None = None

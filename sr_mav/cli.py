@@ -11,8 +11,8 @@ import json
 import math
 import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from sr_mav.errors import SRMavError, UsageError
 
@@ -132,9 +132,9 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     make_governor(args.governor, args.policy)  # fails before anything starts
     if args.attack not in (None, "none", *ATTACKS):
         raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
-    options = FlyOptions(governor=args.governor, policy=args.policy, seed=args.seed, clock=args.clock, speedup=args.speedup,
-                         attack=args.attack, noise=args.noise, config_path=args.config, gcs_url=args.gcs,
-                         companion_port=args.port, timeout_s=args.timeout, verbose=args.verbose,
+    options = FlyOptions(governor=args.governor, policy=args.policy, seed=args.seed, clock=args.clock,
+                         speedup=args.speedup, attack=args.attack, noise=args.noise, config_path=args.config,
+                         gcs_url=args.gcs, companion_port=args.port, timeout_s=args.timeout, verbose=args.verbose,
                          log_path=args.log)
     summary, extra = fly(options, config.mission.max_time_s)
     result = summary.to_dict()
@@ -330,14 +330,16 @@ def build_parser() -> argparse.ArgumentParser:
                                    "time T_est.")
     p.set_defaults(func=_cmd_design)
 
-    p = sub.add_parser("mission", parents=[common, governed, seeded, flown], help="fly the mission in one process (no sockets)",
+    p = sub.add_parser("mission", parents=[common, governed, seeded, flown],
+                       help="fly the mission in one process (no sockets)",
                        description="Fly (1,1,1) -> (5,5,5) through the SR cycle in one process and print the "
                                    "mission summary. The same seed gives the same result.")
     p.set_defaults(func=_cmd_mission)
 
     from sr_mav.protocol import DEFAULT_COMPANION_URL, DEFAULT_GCS_URL
 
-    p = sub.add_parser("sim", parents=[common, seeded, flown], help="the simulated flight controller alone (MAVLink on UDP)",
+    p = sub.add_parser("sim", parents=[common, seeded, flown],
+                       help="the simulated flight controller alone (MAVLink on UDP)",
                        description="Run the simulated flight controller: plant, sensors, observer, LQR and the SR "
                                    "software image, speaking MAVLink 2 like an ArduCopter in GUIDED. It sends to "
                                    "the GCS and the companion endpoints and answers whoever talks to it. "
@@ -355,7 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: after S wall seconds without the companion, run on in real time (default 1)")
     p.add_argument("--no-sr", action="store_true",
                    help="behave like a stock autopilot: answer UNSUPPORTED to the SR checkpoint/rollback commands")
-    p.add_argument("--log", default=None, metavar="PATH", help="record the flight to this MCAP file (never overwritten)")
+    p.add_argument("--log", default=None, metavar="PATH",
+                   help="record the flight to this MCAP file (never overwritten)")
     p.add_argument("--log-feed", type=int, default=None, metavar="FD", help=argparse.SUPPRESS)  # set by `fly`
     p.add_argument("--summary-out", default=None, metavar="PATH", help="write the FC's summary JSON here on exit")
     p.add_argument("--verbose", action="store_true", help="log every SR event")
@@ -459,7 +462,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     p.set_defaults(func=_cmd_replay)
 
-    p = sub.add_parser("fly", parents=[common, governed, seeded, flown], help="the main job: FC and companion as two processes over UDP",
+    p = sub.add_parser("fly", parents=[common, governed, seeded, flown],
+                       help="the main job: FC and companion as two processes over UDP",
                        description="Start the flight controller and the companion as two processes on localhost "
                                    "UDP (free ports), fly the mission, print the summary and exit cleanly.")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="lockstep",

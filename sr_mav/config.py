@@ -191,7 +191,8 @@ def load_config(path: str | Path | None = None) -> SRMavConfig:
         else:
             data = _load_toml(text)
     except ValueError as exc:  # json.JSONDecodeError and tomllib.TOMLDecodeError are ValueErrors
-        raise ConfigError(f"config {path} is not valid {'JSON' if path.suffix.lower() == '.json' else 'TOML'}: {exc}") from None
+        raise ConfigError(f"config {path} is not valid {'JSON' if path.suffix.lower() == '.json' else 'TOML'}: "
+                          f"{exc}") from None
     return _merge(config, data, "config")
 
 

@@ -53,7 +53,7 @@ class Design:
     k: np.ndarray
     ad: np.ndarray
     bd: np.ndarray
-    l: np.ndarray
+    l: np.ndarray  # noqa: E741 - the observer gain L, named like the other matrices (a, b, c, k, p, q, r)
     p: np.ndarray
     p_box_only: np.ndarray
     u_hover: np.ndarray
@@ -195,7 +195,8 @@ def _ticks(duration_s: float, period_s: float, name: str) -> int:
 def _check_timing(config: SRMavConfig) -> None:
     sr = config.sr
     if not 0 < sr.rho_s < sr.rho_m < 1:
-        raise ConfigError(f"need 0 < rho_s < rho_m < 1 (paper, section Safety), got rho_s={sr.rho_s:g}, rho_m={sr.rho_m:g}")
+        raise ConfigError(f"need 0 < rho_s < rho_m < 1 (paper, section Safety), "
+                          f"got rho_s={sr.rho_s:g}, rho_m={sr.rho_m:g}")
     if sr.rho_terminate <= 1:
         raise ConfigError("sr.rho_terminate must be above 1 (outside the safe set E(1))")
     if config.noise.sigma < 0:
@@ -253,7 +254,8 @@ def attack_input_vertices(design: Design, authority: float | None = None) -> np.
     return corners @ af.mixer().T - design.u_hover
 
 
-def _reach_components(design: Design, horizon_s: float, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _reach_components(design: Design, horizon_s: float,
+                      vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Times, ``||Phi(t)||_P`` and ``int_0^t max_w ||Phi(s) B w||_P ds`` on the ``dt_plant`` grid."""
     dt = design.config.control.dt_plant_s
     n = int(round(horizon_s / dt))

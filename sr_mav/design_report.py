@@ -132,15 +132,18 @@ def format_design(report: dict) -> str:
     out.append(f"longest safe T_MC under a worst-case admissible input: {report['t_mc_max_s'] * 1000:.1f} ms "
                f"-> T_MC = {report['T_MC'] * 1000:g} ms is {'SAFE' if safe['T_MC'] else 'NOT safe'} for this model")
     out.append(f"T_MC = {report['T_MC'] * 1000:g} ms is certified against an attacker limited to "
-               f"{report['certified_attack_authority'] * 100:.2f} % of each rotor's headroom (the attack model of --attack)")
+               f"{report['certified_attack_authority'] * 100:.2f} % of each rotor's headroom "
+               f"(the attack model of --attack)")
     out.append(f"observer time T_est needed after a rollback: {report['t_est_required_s']:.2f} s "
                f"-> T_est = {report['T_est']:g} s is {'SAFE' if safe['T_est'] else 'NOT safe'}")
     if "reference_check" in report:
         ref = report["reference_check"]
         section("Against the authors' design")
-        out.append(f"under their assumptions (no drag, box only): K rel. error {ref['authors_assumptions_k_rel_error']:.1e}, "
+        out.append(f"under their assumptions (no drag, box only): "
+                   f"K rel. error {ref['authors_assumptions_k_rel_error']:.1e}, "
                    f"P rel. error {ref['authors_assumptions_p_rel_error']:.1e}")
-        out.append(f"this design vs theirs: K {ref['this_design_k_rel_error']:.1e}, P {ref['this_design_p_rel_error']:.2f}; "
+        out.append(f"this design vs theirs: K {ref['this_design_k_rel_error']:.1e}, "
+                   f"P {ref['this_design_p_rel_error']:.2f}; "
                    f"their E(1) asks rotors for +-{ref['authors_p_rotor_thrust_range_n']:.2f} N around hover; "
                    f"their mission length {ref['authors_p_mission_distance']:.4f} in P-norm")
     return "\n".join(out)

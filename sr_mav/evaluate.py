@@ -95,5 +95,6 @@ def format_eval(result: dict) -> str:
         lines.append(f"{name:<13} {g['reached']:>4}/{g['missions']:<3} {t_txt} {g['mission_time_std_s'] or 0:5.2f} "
                      f"{g['cycles_mean']:6.1f} {g['b_point_mean']:8.5f} {g['max_pnorm_mc']:8.5f} "
                      f"{g['safety_violations']:5d} {g['left_safe_set']:7d} {g['shield_interventions']:6d}"
-                     + (f"   {100 * (t - base) / base:+.1f} % vs baseline" if base and t and name != "baseline" else ""))
+                     + (f"   {100 * (t - base) / base:+.1f} % vs baseline"
+                        if base and t and name != "baseline" else ""))
     return "\n".join(lines)

@@ -182,7 +182,7 @@ class Flight:
             proc.send_signal(signal.SIGTERM)
 
     def _cleanup(self) -> None:
-        for name, proc in self.procs.items():
+        for proc in self.procs.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + 5
@@ -193,7 +193,7 @@ class Flight:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
         if self.o.verbose:
-            for name, log in self.logs.items():
+            for log in self.logs.values():
                 sys.stderr.write(log.read_text())
         for path in self.tmp.iterdir():
             path.unlink()

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import time
 
-from sr_mav import protocol  # noqa: F401  (sets MAVLINK20 before pymavlink is imported)
 from pymavlink import mavutil  # noqa: E402
 
+from sr_mav import protocol  # noqa: F401  (sets MAVLINK20 before pymavlink is imported)
 from sr_mav.errors import UsageError  # noqa: E402
 
 

@@ -80,7 +80,8 @@ def wire_round_toward(values: np.ndarray, toward: np.ndarray) -> np.ndarray:
 def check_position_target(coordinate_frame: int, type_mask: int, position: np.ndarray, yaw: float) -> str | None:
     """Why a SET_POSITION_TARGET_LOCAL_NED cannot be followed, or None if it can."""
     if coordinate_frame not in SUPPORTED_FRAMES:
-        return f"frame {coordinate_frame} unsupported (use LOCAL_NED=1, LOCAL_OFFSET_NED=7, BODY_NED=8, BODY_OFFSET_NED=9)"
+        return (f"frame {coordinate_frame} unsupported "
+                "(use LOCAL_NED=1, LOCAL_OFFSET_NED=7, BODY_NED=8, BODY_OFFSET_NED=9)")
     if type_mask & _POSITION_BITS:
         return f"type_mask {type_mask:#06x} ignores position; only position targets are supported"
     if (type_mask & _VEL_ACC_BITS) != _VEL_ACC_BITS or type_mask & _FORCE_BIT:

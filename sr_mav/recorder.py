@@ -89,7 +89,8 @@ class _Decoder:
             else operator.attrgetter(*self.fields)
         self.suffix = {"_link": link, "_dir": direction}
         self.template = ("{" + ", ".join(f'"{f}": %s' for f in self.fields)
-                         + f', "_link": {json.dumps(link)}, "_dir": {json.dumps(direction)}, "_sysid": %d, "_compid": %d}}')
+                         + f', "_link": {json.dumps(link)}, "_dir": {json.dumps(direction)}'
+                           f', "_sysid": %d, "_compid": %d}}')
         self.fast = not arrays and "nan" not in self.template and "inf" not in self.template
 
     def encode(self, msg) -> bytes:

@@ -100,7 +100,8 @@ def check_run_metadata(path: Path, metadata: dict) -> None:
         raise UsageError(f"{path} has no sr-mav run metadata (not an sr-mav flight log, or cut before it)")
     version = metadata["run"].get("format_version")
     if version != LOG_FORMAT_VERSION:
-        raise UsageError(f"{path} is log format {version!r}; this sr-mav reads format {LOG_FORMAT_VERSION!r}")
+        raise UsageError(f"{path} is log format {version!r}; this sr-mav reads format {LOG_FORMAT_VERSION!r} "
+                         f"(its raw MAVLink frames do not depend on it: `sr-mav export-tlog` still exports them)")
 
 
 @dataclass
@@ -421,7 +422,8 @@ def replay(path: str | Path, to: str = DEFAULT_TO, speed: float = 1.0, start_s: 
     info = scan_log(path)
     topic = tx_topic(info, link)
     if info.end_ns is not None and start_s > (info.end_ns - info.t0_ns) / 1e9:
-        raise UsageError(f"--start {start_s:g} s is past the end of the flight ({(info.end_ns - info.t0_ns) / 1e9:.2f} s)")
+        raise UsageError(f"--start {start_s:g} s is past the end of the flight "
+                         f"({(info.end_ns - info.t0_ns) / 1e9:.2f} s)")
     conn = open_connection(to)
     stream = LogStream(path)
     t0 = info.t0_ns
@@ -634,7 +636,8 @@ def format_what_if(result: dict) -> str:
     for r in result["rows"]:
         rec = " ".join(f"{v:9.5f}" for v in r["recorded"])
         new = " ".join(f"{v:9.5f}" for v in r["what_if"])
-        lines.append(f"{r['cycle']:>5} {r['t_s']:>8.2f}  {rec}  {new}  {r['diff_m']:9.3g}{' *' if r['differs'] else ''}")
+        lines.append(f"{r['cycle']:>5} {r['t_s']:>8.2f}  {rec}  {new}  "
+                     f"{r['diff_m']:9.3g}{' *' if r['differs'] else ''}")
     worst = "" if result["max_diff_cycle"] is None else f" (cycle {result['max_diff_cycle']})"
     lines.append(f"{result['decisions']} decisions compared, {result['differ']} differ by more than "
                  f"{result['tol_m']:g} m (marked *), max difference {result['max_diff_m']:.3g} m{worst}")

@@ -228,7 +228,8 @@ def read_log(path: str | Path, audit: bool = False, traces: bool = False) -> dic
         raise UsageError(f"{path} has no sr-mav run metadata (not an sr-mav flight log, or cut before it)")
     version = out["metadata"]["run"].get("format_version")
     if version != LOG_FORMAT_VERSION:
-        raise UsageError(f"{path} is log format {version!r}; this sr-mav reads format {LOG_FORMAT_VERSION!r}")
+        raise UsageError(f"{path} is log format {version!r}; this sr-mav reads format {LOG_FORMAT_VERSION!r} "
+                         f"(its raw MAVLink frames do not depend on it: `sr-mav export-tlog` still exports them)")
     return out
 
 
@@ -366,7 +367,8 @@ def format_audit(audit: dict, max_rows: int = 12) -> str:
                                         ("the safety levels", audit["safety_ok"])) if not ok]
         verdict = "VIOLATIONS: " + " and ".join(broken) + " broken (see above)"
     if audit["truncated"]:
-        verdict += "; the log is TRUNCATED" + (": the last cycle is incomplete" if audit["last_cycle_incomplete"] else "")
+        verdict += ("; the log is TRUNCATED"
+                    + (": the last cycle is incomplete" if audit["last_cycle_incomplete"] else ""))
     lines.append(verdict)
     return "\n".join(lines)
 

@@ -92,7 +92,8 @@ def test_the_text_report_shows_the_audit_at_a_glance(flight):
     assert out.returncode == 0, out.stderr
     text = out.stdout
     assert f"SR audit: {live['cycles']} cycles ({live['cycles']} complete)" in text
-    assert "more cycles without findings" in text and text.rstrip().endswith("CLEAN: every cycle followed the SR protocol")
+    assert ("more cycles without findings" in text
+            and text.rstrip().endswith("CLEAN: every cycle followed the SR protocol"))
     assert len(text.splitlines()) < 60
 
 

@@ -43,7 +43,8 @@ def test_the_example_flies_the_sim_through_one_sr_cycle(tmp_path):
                                      "SR_EVENT = 3")]
     assert order == sorted(order), text
     assert "SR_EVENT = 4" not in text
-    positions = [tuple(map(float, m)) for m in re.findall(r"x=\s*(-?[\d.]+) y=\s*(-?[\d.]+) z=\s*(-?[\d.]+) \(NED", text)]
+    positions = [tuple(map(float, m))
+                 for m in re.findall(r"x=\s*(-?[\d.]+) y=\s*(-?[\d.]+) z=\s*(-?[\d.]+) \(NED", text)]
     assert len(positions) >= 5
     first, last = positions[0], positions[-1]
     assert abs(first[0] - 1) < 0.05 and abs(first[1] - 1) < 0.05 and abs(first[2] + 1) < 0.05  # the spawn hover

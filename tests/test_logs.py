@@ -8,8 +8,8 @@ import time
 
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
-
 from sitl import free_port, process, run_sr_mav
+
 from sr_mav.protocol import mavlink
 
 
@@ -197,3 +197,53 @@ def test_the_log_holds_foxglove_3d_view_channels_that_match_the_flight(flight_lo
     shadow = fg.ellipsoid_axes(design.p, design.config.sr.rho_m)
     sphere = {e["id"]: e for e in scenes[-1]["entities"]}[fg.ELLIPSOID_ID]["spheres"][0]
     assert [sphere["size"][k] for k in "xyz"] == pytest.approx(2 * shadow.semi_axes_m, rel=1e-12)
+
+
+def test_a_log_of_another_format_version_gets_a_clear_message_and_its_frames_still_export(tmp_path):
+    """report and replay refuse it in one line that says what still works; export-tlog recovers every frame."""
+    from sr_mav.recorder import FlightRecorder
+
+    path = tmp_path / "old.mcap"
+    recorder = FlightRecorder(path, {"run": {"format_version": "0", "boot_epoch_ns": 0}}, clock=lambda: 0)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    for i in range(25):
+        msg = mavlink.MAVLink_heartbeat_message(2, 3, 129, 4, 4, 3)
+        recorder.frame("gcs", "tx", msg.pack(mav), msg, t_ns=i * 10_000_000)
+        mav.seq = (mav.seq + 1) % 256
+    recorder.close()
+    for args in (("report", str(path)), ("replay", str(path), "--speed", "0", "--quiet")):
+        out = run_sr_mav(*args)
+        assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+        assert "log format '0'" in out.stderr and "export-tlog" in out.stderr
+        assert len(out.stderr.strip().splitlines()) == 1
+    tlog = tmp_path / "old.tlog"
+    out = run_sr_mav("export-tlog", str(path), str(tlog))
+    assert out.returncode == 0, out.stderr
+    assert tlog.stat().st_size == 25 * (8 + len(msg.pack(mavlink.MAVLink(None))))
+
+
+def test_the_companion_records_its_own_view_with_log(tmp_path):
+    """`sr-mav companion --log`: both directions of its link, decoded, its SR commands, readable with CRCs."""
+    path = tmp_path / "companion.mcap"
+    port = free_port()
+    with process("companion", "--connect", f"udpin:127.0.0.1:{port}", "--clock", "lockstep",
+                 "--log", str(path)) as comp:
+        time.sleep(1.5)  # listening before the FC's first datagram
+        fc = run_sr_mav("sim", "--clock", "lockstep", "--companion", f"udpout:127.0.0.1:{port}", "--gcs", "none",
+                        "--duration", "12")
+        assert fc.returncode == 0, fc.stderr[-2000:]
+        comp.wait(timeout=60)  # it gives up on the silent FC after 5 s and closes its log
+    counts: dict[str, int] = {}
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic == "/companion/sr_commands":
+                command = json.loads(message.data)
+                assert command["kind"] in ("checkpoint", "rollback") and command["cycle"] >= 1
+    assert meta["run"]["role"] == "companion" and meta["run"]["format_version"] == "1"
+    assert counts["/mavlink/fc/rx"] > 1000 and counts["/mavlink/fc/tx"] > 1000  # 12 s at 100 Hz each way
+    decoded = sum(n for topic, n in counts.items() if topic.startswith("/mavlink/decoded/"))
+    assert decoded == counts["/mavlink/fc/rx"] + counts["/mavlink/fc/tx"]  # every frame decoded, once
+    assert counts["/companion/sr_commands"] >= 8  # about 4 cycles in 12 s, a checkpoint and a rollback each

@@ -143,7 +143,8 @@ class Listener:
         deadline = time.monotonic() + timeout_s
         while kind not in self.latest:
             if time.monotonic() > deadline:
-                pytest.fail(f"no {kind} from the sim on the companion link within {timeout_s} s (got {sorted(self.latest)})")
+                pytest.fail(f"no {kind} from the sim on the companion link within {timeout_s} s "
+                            f"(got {sorted(self.latest)})")
             time.sleep(0.02)
         return self.latest[kind]
 

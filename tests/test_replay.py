@@ -213,7 +213,8 @@ def test_a_truncated_log_replays_up_to_its_cut_and_says_so(flight, receiver, tmp
     assert what_if["truncated"] and 0 < what_if["decisions"] < live["cycles"] and what_if["differ"] == 0
 
 
-def _synthetic_log(path: Path, version: str = LOG_FORMAT_VERSION, links: tuple[str, ...] = ("gcs", "companion")) -> dict:
+def _synthetic_log(path: Path, version: str = LOG_FORMAT_VERSION,
+                   links: tuple[str, ...] = ("gcs", "companion")) -> dict:
     """A small log written by the real recorder: heartbeats sent on ``links``, 10 ms apart."""
     config = {k: json.dumps(v) for k, v in SRMavConfig().to_dict().items()}
     recorder = FlightRecorder(path, {"run": {"format_version": version, "boot_epoch_ns": 0}, "config": config},

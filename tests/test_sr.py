@@ -68,7 +68,7 @@ def test_rollback_holds_u_and_restores_the_checkpointed_image(design):
     fsw.set_setpoint(setpoint)
     fsw.checkpoint()
     saved = fsw.image().copy()
-    for k in range(design.ticks.n_mc):  # MC: the software runs on, the estimate moves
+    for _ in range(design.ticks.n_mc):  # MC: the software runs on, the estimate moves
         y[0] += 0.002
         fsw.tick(y)
     assert not np.allclose(fsw.estimate, saved.estimate)

@@ -199,7 +199,8 @@ def run(url: str, connect_timeout_s: float, leg_s: float) -> int:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--connect", default="udpin:127.0.0.1:14540", metavar="URL", help="pymavlink URL of the autopilot "
+    parser.add_argument("--connect", default="udpin:127.0.0.1:14540", metavar="URL",
+                        help="pymavlink URL of the autopilot "
                         "(default udpin:127.0.0.1:14540, where `sr-mav sim` sends its companion link)")
     parser.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
                         help="give up without a heartbeat after S seconds (default 30)")

@@ -26,7 +26,6 @@ from sr_mav.governors import Shield, alpha_from_action, max_step_p
 from sr_mav.mission import MissionLoop
 from sr_mav.protocol import wire_round
 
-
 #: Observation bound: a state still inside the termination level 10 is within sqrt(10 / rho_m) ~ 32.
 OBS_LIMIT = 1000.0
 

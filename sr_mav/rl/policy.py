@@ -62,7 +62,8 @@ def load_actor(path: str | Path | None = None) -> NumpyActor:
     except FileNotFoundError:
         raise UsageError(f"policy file {path or SHIPPED} not found") from None
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the user's input
-        raise UsageError(f"policy file {path or SHIPPED} is not an sr-mav policy ({type(exc).__name__}: {exc})") from None
+        raise UsageError(f"policy file {path or SHIPPED} is not an sr-mav policy "
+                         f"({type(exc).__name__}: {exc})") from None
 
 
 def _read(path: Path) -> NumpyActor:
