@@ -16,6 +16,8 @@ The helpers (setpoints, B points, MC windows, the A-B-C-D picker) are shared wit
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -409,15 +411,35 @@ def paper_figures(out_dir, governors: list[str], seed: int, config: SRMavConfig 
     return write_figures(out_dir, runs, config, seed, attack)
 
 
-def write_figures(out_dir, runs: list[Run], config: SRMavConfig, seed: int, attack: str | None = None) -> list[str]:
+def write_figures(out_dir, runs: list[Run], config: SRMavConfig, seed: int, attack: str | None = None,
+                  parallel: bool = True) -> list[str]:
     """Write the figures of :data:`FIGURES` for recorded runs (from missions or from a flight log,
-    ``sr-mav report --out``) into ``out_dir``; the first run gets the zoomed cycle figure."""
+    ``sr-mav report --out``) into ``out_dir``; the first run gets the zoomed cycle figure.
+
+    With ``parallel`` (and fork and a second CPU available) a forked child draws two of the four:
+    matplotlib renders on one core, and the figures are most of what ``report --out`` costs.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = [
-        plot_trajectory_3d(runs, out / FIGURES[0], config, seed, attack),
-        plot_xyz_time(runs, out / FIGURES[1], config, seed, attack),
-        plot_pnorm_time(runs, out / FIGURES[2], config, seed, attack),
-        plot_pnorm_cycle(runs[0], out / FIGURES[3], config, seed, attack),
+    jobs = [
+        (plot_trajectory_3d, runs, FIGURES[0]),
+        (plot_xyz_time, runs, FIGURES[1]),
+        (plot_pnorm_time, runs, FIGURES[2]),
+        (plot_pnorm_cycle, runs[0], FIGURES[3]),
     ]
-    return [str(p) for p in paths]
+
+    def draw(selected) -> None:
+        for plot, data, name in selected:
+            plot(data, out / name, config, seed, attack)
+
+    child = None
+    if parallel and (os.cpu_count() or 1) > 1 and "fork" in multiprocessing.get_all_start_methods():
+        child = multiprocessing.get_context("fork").Process(target=draw, args=([jobs[0], jobs[3]],))
+        child.start()
+        draw([jobs[1], jobs[2]])
+        child.join()
+        if child.exitcode != 0:
+            draw([jobs[0], jobs[3]])  # the child failed (its error is on stderr): draw them here, where it raises
+    else:
+        draw(jobs)
+    return [str(out / name) for _, _, name in jobs]
