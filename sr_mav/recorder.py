@@ -33,6 +33,26 @@ LOG_FORMAT_VERSION = "1"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
+def _damage_errors() -> tuple[type[BaseException], ...]:
+    import struct
+
+    import zstandard
+    from mcap.exceptions import McapError
+
+    errors: list[type[BaseException]] = [McapError, EOFError, ValueError, struct.error, zstandard.ZstdError]
+    try:
+        import lz4.frame  # noqa: F401 - lz4 reports a damaged frame as RuntimeError
+        errors.append(RuntimeError)
+    except ImportError:
+        pass
+    return tuple(errors)
+
+
+LOG_DAMAGE_ERRORS = _damage_errors()
+"""What reading a cut-off or damaged MCAP raises (a record cut short, a bad CRC, a chunk that does not
+decompress): the readers keep what came before and report the log as truncated."""
+
+
 def check_log_file(path: Path) -> None:
     """A one-line error unless ``path`` exists and starts like an MCAP file."""
     if not path.exists():

@@ -22,7 +22,6 @@ import os
 import re
 import select
 import socket
-import struct
 import sys
 import time
 from collections import OrderedDict
@@ -32,7 +31,6 @@ from pathlib import Path
 from typing import TextIO
 
 import numpy as np
-from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
@@ -44,7 +42,7 @@ from sr_mav.protocol import (  # first: it sets MAVLINK20 before pymavlink loads
     setpoint_state,
     wire_round,
 )
-from sr_mav.recorder import LOG_FORMAT_VERSION, check_log_file
+from sr_mav.recorder import LOG_DAMAGE_ERRORS, LOG_FORMAT_VERSION, check_log_file
 
 DEFAULT_TO = "udpout:127.0.0.1:14550"
 """Where MAVProxy (``--master udpin:0.0.0.0:14550``) and QGroundControl listen by default."""
@@ -52,7 +50,7 @@ LINK_PREFERENCE = ("gcs", "companion")
 """Without ``--link``: the ground-station link if the FC had one (its telemetry is what a GCS saw)."""
 STATE_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "p", "q", "r")
 """``/fc/estimate`` fields in state order (``docs/logs.md``)."""
-_CUT = (McapError, EOFError, ValueError, struct.error)  # what a cut-off or damaged tail raises
+_CUT = LOG_DAMAGE_ERRORS  # what a cut-off or damaged tail raises
 _URL = re.compile(r"^(udpout|udpbcast):([^:\s]+):(\d{1,5})$")
 _HEAD_MESSAGES = 5000  # enough to see every channel a flight opens at boot (both links send at tick 0)
 _KEYS_STEP = (b"s", b".")

@@ -15,20 +15,18 @@ in flat arrays (16 doubles a tick, about 1.8 MB for a 140-s mission).
 from __future__ import annotations
 
 import json
-import struct
 from array import array
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
-from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from sr_mav.audit import CSV_COLUMNS, AuditTiming, SRAudit, csv_value
 from sr_mav.errors import UsageError
 from sr_mav.frames import paper_to_ned
-from sr_mav.recorder import LOG_FORMAT_VERSION, check_log_file
+from sr_mav.recorder import LOG_DAMAGE_ERRORS, LOG_FORMAT_VERSION, check_log_file
 
 STATE_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "p", "q", "r")
 """The fields of ``/sim/truth`` and ``/fc/estimate`` in state order (``docs/logs.md``)."""
@@ -220,7 +218,7 @@ def read_log(path: str | Path, audit: bool = False, traces: bool = False) -> dic
                     state.channels[record.id] = record.topic
                 elif isinstance(record, Metadata):
                     state.out["metadata"][record.name] = dict(record.metadata)
-        except (McapError, EOFError, ValueError, struct.error):
+        except LOG_DAMAGE_ERRORS:
             state.out["truncated"] = True  # a cut-off or damaged tail: everything before it counts
     state.close()
     out = state.out

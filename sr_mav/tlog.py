@@ -11,11 +11,10 @@ from __future__ import annotations
 import struct
 from pathlib import Path
 
-from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 
 from sr_mav.errors import UsageError
-from sr_mav.recorder import check_log_file
+from sr_mav.recorder import LOG_DAMAGE_ERRORS, check_log_file
 
 
 def export_tlog(log_path: str | Path, out_path: str | Path) -> dict:
@@ -35,6 +34,6 @@ def export_tlog(log_path: str | Path, out_path: str | Path) -> dict:
                     continue
                 out.write(struct.pack(">Q", message.log_time // 1000) + message.data)
                 frames += 1
-        except (McapError, EOFError, struct.error, ValueError):
+        except LOG_DAMAGE_ERRORS:
             truncated = True  # a cut-off or damaged tail: everything before it is exported
     return {"frames": frames, "truncated": truncated, "out": str(out_path)}

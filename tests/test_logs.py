@@ -247,3 +247,23 @@ def test_the_companion_records_its_own_view_with_log(tmp_path):
     decoded = sum(n for topic, n in counts.items() if topic.startswith("/mavlink/decoded/"))
     assert decoded == counts["/mavlink/fc/rx"] + counts["/mavlink/fc/tx"]  # every frame decoded, once
     assert counts["/companion/sr_commands"] >= 8  # about 4 cycles in 12 s, a checkpoint and a rollback each
+
+
+def test_a_corrupt_log_is_read_up_to_the_damage(flight_log, tmp_path):
+    """Bytes flipped inside a chunk: the chunk CRC fails, and report / export-tlog keep what came before."""
+    path, live = flight_log
+    with open(path, "rb") as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    chunk = chunks[len(chunks) // 2]  # the middle chunk of the flight: flip bytes inside its compressed data
+    middle = chunk.chunk_start_offset + chunk.chunk_length // 2
+    data = bytearray(path.read_bytes())
+    data[middle:middle + 64] = bytes(b ^ 0xFF for b in data[middle:middle + 64])
+    bad = tmp_path / "corrupt.mcap"
+    bad.write_bytes(bytes(data))
+    out = run_sr_mav("report", str(bad), "--json")
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["truncated"] and 0 < summary["cycles"] < live["cycles"]
+    tlog = tmp_path / "corrupt.tlog"
+    out = run_sr_mav("export-tlog", str(bad), str(tlog))
+    assert out.returncode == 0 and "truncated" in out.stdout and tlog.stat().st_size > 0
