@@ -203,5 +203,13 @@ class Flight:
 def fly(options: FlyOptions, mission_time_hint_s: float = 300.0) -> tuple[MissionSummary, dict]:
     """Run the two-process mission; returns the merged summary and the transport figures."""
     flight = Flight(options, mission_time_hint_s)
-    summary = flight.run()
+
+    def terminate(signum, frame):
+        raise KeyboardInterrupt  # a `kill` ends the flight like Ctrl-C: children stopped, the log finished
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        summary = flight.run()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return summary, flight.extra

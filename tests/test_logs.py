@@ -267,3 +267,35 @@ def test_a_corrupt_log_is_read_up_to_the_damage(flight_log, tmp_path):
     tlog = tmp_path / "corrupt.tlog"
     out = run_sr_mav("export-tlog", str(bad), str(tlog))
     assert out.returncode == 0 and "truncated" in out.stdout and tlog.stat().st_size > 0
+
+
+def _children_with(text: str) -> list[int]:
+    """Pids of processes whose command line contains ``text`` (from /proc)."""
+    import os
+
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/cmdline", "rb") as fh:
+                    if text.encode() in fh.read():
+                        pids.append(int(entry))
+            except OSError:
+                pass
+    return pids
+
+
+def test_a_fly_stopped_by_a_signal_leaves_no_process_and_a_finished_log(tmp_path):
+    """SIGTERM to `sr-mav fly` mid-mission: both children stop, the companion finishes the MCAP from
+    what the FC sent (summary section and all), and the launcher exits 130."""
+    path = tmp_path / "stopped.mcap"
+    with process("fly", "--governor", "baseline", "--seed", "1", "--log", str(path)) as fly:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 500_000):
+            time.sleep(0.05)  # the mission is under way: the log has grown past its first flushes
+        fly.send_signal(signal.SIGTERM)
+        assert fly.wait(timeout=30) == 130
+    assert _children_with(str(path)) == []
+    with open(path, "rb") as fh:
+        summary = make_reader(fh, validate_crcs=True).get_summary()
+    assert summary is not None and summary.statistics.message_count > 1000
