@@ -24,10 +24,10 @@ import struct
 import sys
 import time
 
-from sr_mav.recorder import FlightRecorder, McapFile
+from sr_mav.recorder import FlightRecorder, JsonDecoder, McapFile
 
 _LEN = struct.Struct("<I")
-OPEN, SCHEMA, CHANNEL, MESSAGE, METADATA, FLUSH, FINISH, FRAME = range(8)
+OPEN, SCHEMA, CHANNEL, MESSAGE, METADATA, FLUSH, FINISH, DECODE = range(8)
 PIPE_BYTES = 1 << 20  # a megabyte of pipe: several hundred ticks of records
 
 
@@ -99,9 +99,10 @@ class FeedBackend:
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._put((METADATA, name, dict(data)))
 
-    def frame(self, t_ns: int, link: str, direction: str, raw: bytes, valid: bool) -> None:
-        """A frame's bytes, for the sink to log and decode (the FC's waits are too short for decoding)."""
-        self._put((FRAME, t_ns, link, direction, raw, valid))
+    def decode(self, channel_id: int, t_ns: int, sequence: int, link: str, direction: str, raw: bytes) -> None:
+        """A frame to decode on the writer's side, as message ``sequence`` of ``channel_id``: the FC
+        hands these over when it is short of idle time (its queue of records is long)."""
+        self._put((DECODE, channel_id, t_ns, sequence, link, direction, raw))
 
     def flush(self) -> None:
         self._put((FLUSH,))
@@ -134,6 +135,7 @@ class FeedSink:
         self._next_index = 0
         self._schemas = {0: 0}
         self._channels: dict[int, int] = {}
+        self._decoders: dict[tuple[str, str, str], JsonDecoder] = {}
 
     def _fill(self) -> bool:
         try:
@@ -171,8 +173,15 @@ class FeedSink:
         if kind == MESSAGE:
             _, channel, log_time, data, publish_time, sequence = record
             f.add_message(self._channels[channel], log_time, data, publish_time, sequence)
-        elif kind == FRAME:
-            self._frames.write_frame(*record[1:])
+        elif kind == DECODE:
+            _, channel, t_ns, sequence, link, direction, raw = record
+            msg = self._decode(raw)
+            if msg is not None:
+                key = (msg.get_type(), link, direction)
+                decoder = self._decoders.get(key)
+                if decoder is None:
+                    decoder = self._decoders[key] = JsonDecoder(self._channels[channel], msg, link, direction)
+                f.add_message(decoder.channel, t_ns, decoder.encode(msg), time.time_ns(), sequence)
         elif kind == CHANNEL:
             _, remote, topic, encoding, schema, metadata = record
             self._channels[remote] = f.register_channel(topic, encoding, self._schemas[schema], metadata)
@@ -193,8 +202,7 @@ class FeedSink:
                 self.error = str(exc)
                 print(f"[log] {exc}", file=sys.stderr, flush=True)
                 self.file = _Discard()
-            # frames are decoded and written here, on channels of this end's own (/mavlink/...)
-            self._frames = FlightRecorder(record[1], {}, backend=self.file)
+            self._decode = FlightRecorder.decoder()
         return True
 
     def drain(self, timeout_s: float = 30.0) -> None:

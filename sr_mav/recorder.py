@@ -53,6 +53,11 @@ LOG_DAMAGE_ERRORS = _damage_errors()
 decompress): the readers keep what came before and report the log as truncated."""
 
 
+def _msg_id(frame: bytes) -> int:
+    """The message id in a frame's header (MAVLink 2: three bytes at 7..9; MAVLink 1: byte 5)."""
+    return frame[7] | frame[8] << 8 | frame[9] << 16 if frame[0] == 0xFD else frame[5]
+
+
 def check_log_file(path: Path) -> None:
     """A one-line error unless ``path`` exists and starts like an MCAP file."""
     if not path.exists():
@@ -95,7 +100,7 @@ class RowChannel:
         return text.encode()
 
 
-class _Decoder:
+class JsonDecoder:
     """How one message type on one link and direction becomes JSON: a template for the common case
     (numbers and short strings), ``json.dumps`` of a cleaned dict for arrays and non-finite values."""
 
@@ -185,18 +190,18 @@ class FlightRecorder:
                  clock=time.time_ns, max_pending: int = 4096, backend=None):
         self.path = Path(path)
         self._w = backend if backend is not None else McapFile(self.path)
-        self._remote_frame = getattr(self._w, "frame", None)
-        """The backend's own frame writer (it decodes in its process), else None: decoded here."""
+        self._remote_decode = getattr(self._w, "decode", None)
+        """The backend's decoder (it decodes in its process, when this one is short of time), else None."""
+        self._decoded_ids: dict[tuple[str, str, str], int] = {}
         for name, data in metadata.items():
             self._w.add_metadata(name, {k: str(v) for k, v in data.items()})
         self._channels: dict[str, int] = {}
-        self._decoders: dict[tuple[str, str, str], _Decoder] = {}
+        self._decoders: dict[tuple[str, str, str], JsonDecoder] = {}
         self._derived: dict[int, object] = {}
         self._raw: dict[tuple[str, str], int] = {}
         self._seq: dict[int, int] = {}
         self._pending: deque = deque()
-        self._parser = mavlink.MAVLink(None)
-        self._parser.robust_parsing = True
+        self.decode = self.decoder()
         self.max_pending = max_pending
         self.flush_interval_s = flush_interval_s
         self._last_flush = time.monotonic()
@@ -258,15 +263,23 @@ class FlightRecorder:
         """
         t_ns = self.clock() if t_ns is None else t_ns
         # queued like every record, so the file keeps the order in which things happened
-        self._queue((self._remote_frame or self.write_frame, t_ns, link, direction, bytes(raw), msg is not None))
+        self._queue((self._frame_item, t_ns, link, direction, bytes(raw), msg is not None))
 
-    def decode(self, raw: bytes):
-        """The one message in ``raw`` (one whole frame, as the link cut it), or None."""
-        try:
-            msg = self._parser.decode(bytearray(raw))
-        except Exception:  # noqa: BLE001 - undecodable bytes are logged raw, never raised
-            return None
-        return None if msg.get_type() in ("BAD_DATA", "UNKNOWN") or msg.get_type().startswith("UNKNOWN") else msg
+    @staticmethod
+    def decoder():
+        """A function ``raw -> message or None`` for one whole frame, as the link cut it (its own parser)."""
+        parser = mavlink.MAVLink(None)
+        parser.robust_parsing = True
+
+        def decode(raw: bytes):
+            try:
+                msg = parser.decode(bytearray(raw))
+            except Exception:  # noqa: BLE001 - undecodable bytes are logged raw, never raised
+                return None
+            kind = msg.get_type()
+            return None if kind == "BAD_DATA" or kind.startswith("UNKNOWN") else msg
+
+        return decode
 
     def json(self, topic: str, schema_name: str, record: dict, t_ns: int | None = None,
              properties: dict | None = None) -> None:
@@ -336,6 +349,27 @@ class FlightRecorder:
             self.maybe_flush()
 
     # --- writers ----------------------------------------------------------------------------
+    #: With a backend in another process, a frame whose turn comes while more than this many records
+    #: wait is decoded there (this process is short of idle time); otherwise here.
+    decode_remote_above = 16
+
+    def _frame_item(self, t_ns: int, link: str, direction: str, raw: bytes, valid: bool) -> None:
+        remote = self._remote_decode
+        if remote is None or not valid or len(self._pending) <= self.decode_remote_above:
+            self.write_frame(t_ns, link, direction, raw, valid)
+            return
+        self._put(self._raw_channel(link, direction), t_ns, raw)
+        self.frames += 1
+        cls = mavlink.mavlink_map.get(_msg_id(raw))
+        if cls is None:
+            return
+        channel = self._decoded_ids.get((cls.msgname, link, direction))
+        if channel is None:
+            channel = self._decoded_ids[cls.msgname, link, direction] = self._decoded_channel(cls)
+        seq = self._seq.get(channel, 0)
+        self._seq[channel] = seq + 1
+        remote(channel, t_ns, seq, link, direction, raw)
+
     def write_frame(self, t_ns: int, link: str, direction: str, raw: bytes, valid: bool) -> None:
         """Write one frame now: the raw record, and its decoded JSON (``valid``: it parsed where it was received)."""
         if not valid:
@@ -349,12 +383,16 @@ class FlightRecorder:
         key = (msg.get_type(), link, direction)
         decoder = self._decoders.get(key)
         if decoder is None:
-            decoder = self._decoders[key] = _Decoder(self._decoded_channel(msg), msg, link, direction)
+            channel = self._decoded_ids.get(key)
+            if channel is None:
+                channel = self._decoded_ids[key] = self._decoded_channel(msg)
+            decoder = self._decoders[key] = JsonDecoder(channel, msg, link, direction)
         self._put(decoder.channel, t_ns, decoder.encode(msg))
 
     def _decoded_channel(self, msg) -> int:
-        kind = msg.get_type()
-        fields = msg.get_fieldnames()
+        """The channel of one message type (a message or its pymavlink class: only the field lists count)."""
+        kind = msg.msgname
+        fields = msg.fieldnames
         props = {f: {"type": _json_type(t)} for f, t in zip(fields, msg.fieldtypes)}
         for f, length in zip(fields, getattr(msg, "array_lengths", [0] * len(fields))):
             if length and props[f]["type"] != "string":
