@@ -3,12 +3,12 @@
 In lockstep the FC is the bottleneck, and it waits only the few tens of microseconds its peer takes to
 answer: too little for all of the log's work (decoding every frame, JSON, MCAP records, zstd chunks,
 about 20 µs a record, ten records a tick). So the work is split where the idle time is. The FC's
-:class:`~sr_mav.recorder.FlightRecorder` encodes its own records (state rows, events, the 3D view) in
-its waits and hands the finished ones to a :class:`FeedBackend` instead of a file, as the MCAP writer's
-calls packed into a pipe; each MAVLink frame goes on as its bytes, for the writer to decode. The
-companion, which spends most of each tick waiting for the FC's next datagram, runs a :class:`FeedSink`
-between its socket polls: it replays those calls on an :class:`~sr_mav.recorder.McapFile` and decodes
-the frames, one record per call. ``sr-mav fly`` connects the two.
+:class:`~sr_mav.recorder.FlightRecorder` encodes its records (state rows, events, the 3D view, and the
+frames' JSON while its queue is short) in its waits and hands the finished ones to a :class:`FeedBackend`
+instead of a file, as the MCAP writer's calls packed into a pipe; when its queue grows, frames go on
+as bytes for the writer to decode. The companion, which spends most of each tick waiting for the FC's
+next datagram, runs a :class:`FeedSink` between its socket polls: it replays those calls on an
+:class:`~sr_mav.recorder.McapFile`, one record per call. ``sr-mav fly`` connects the two.
 
 The pipe blocks the FC when it is full, so a slow writer slows the flight and never loses a record.
 Records travel as :mod:`marshal`-led lists of tuples, one length-prefixed batch per write: both ends
