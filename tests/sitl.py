@@ -34,6 +34,13 @@ def run_sr_mav(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     return subprocess.run(sr_mav_cmd(*args), capture_output=True, text=True, timeout=timeout, cwd=WORKDIR)
 
 
+def fly_with_log(path: Path, seed: int, governor: str = "baseline") -> dict:
+    """One full `sr-mav fly` over UDP that records to ``path``; returns its live summary."""
+    out = run_sr_mav("fly", "--governor", governor, "--seed", str(seed), "--log", str(path), "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout)
+
+
 @contextmanager
 def process(*args: str, stderr_path: Path | None = None):
     """A child ``sr-mav`` process that is always stopped (TERM, then KILL) when the block ends."""

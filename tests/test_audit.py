@@ -10,7 +10,7 @@ import time
 import matplotlib.image as mpimg
 import numpy as np
 import pytest
-from sitl import free_port, listener, process, run_sr_mav, wait_for
+from sitl import fly_with_log, free_port, listener, process, run_sr_mav, wait_for
 
 from sr_mav.audit import (
     CSV_COLUMNS,
@@ -45,9 +45,7 @@ def report_json(*args: str) -> dict:
 def flight(tmp_path_factory):
     """A full baseline mission over UDP, its live summary and its report."""
     path = tmp_path_factory.mktemp("audit") / "baseline-4.mcap"
-    out = run_sr_mav("fly", "--governor", "baseline", "--seed", "4", "--log", str(path), "--json")
-    assert out.returncode == 0, out.stderr[-2000:]
-    return path, json.loads(out.stdout), report_json(str(path))
+    return path, fly_with_log(path, seed=4), report_json(str(path))
 
 
 # --- a real flight -----------------------------------------------------------------------------------

@@ -8,7 +8,7 @@ import time
 
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
-from sitl import free_port, process, run_sr_mav
+from sitl import fly_with_log, free_port, process, run_sr_mav
 
 from sr_mav.protocol import mavlink
 
@@ -16,9 +16,7 @@ from sr_mav.protocol import mavlink
 @pytest.fixture(scope="module")
 def flight_log(tmp_path_factory):
     path = tmp_path_factory.mktemp("log") / "flight.mcap"
-    out = run_sr_mav("fly", "--governor", "baseline", "--seed", "2", "--log", str(path), "--json")
-    assert out.returncode == 0, out.stderr[-2000:]
-    return path, json.loads(out.stdout)
+    return path, fly_with_log(path, seed=2)
 
 
 def test_log_reads_back_with_crc_validation_and_every_raw_record_is_one_frame(flight_log):

@@ -21,7 +21,7 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
-from sitl import WORKDIR, run_sr_mav, sr_mav_cmd
+from sitl import WORKDIR, fly_with_log, sr_mav_cmd
 
 from sr_mav.config import SRMavConfig
 from sr_mav.protocol import mavlink
@@ -34,9 +34,7 @@ TX = "/mavlink/companion/tx"
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
     path = tmp_path_factory.mktemp("replay") / "flight.mcap"
-    out = run_sr_mav("fly", "--governor", "baseline", "--seed", "3", "--log", str(path), "--json")
-    assert out.returncode == 0, out.stderr[-2000:]
-    return path, json.loads(out.stdout)
+    return path, fly_with_log(path, seed=3)
 
 
 def recorded(path: Path, topic: str = TX, start_s: float = 0.0, end_s: float = math.inf) -> list[bytes]:
