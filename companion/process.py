@@ -28,6 +28,7 @@ from sr_mav.protocol import (
     CMD_SR_ROLLBACK,
     COMPANION_COMPONENT_ID,
     COMPANION_SYSTEM_ID,
+    CP_ALPHA_NAME,
     GUIDED,
     PX4_OFFBOARD_CUSTOM_MODE,
     SR_PROTOCOL_TAG,
@@ -309,11 +310,14 @@ class CompanionProcess:
             sp = cmd.setpoint
             self.recorder.json("/companion/sr_commands", "sr_mav.SRCommand",
                                {"fc_tick": self._fc_tick, "kind": cmd.kind, "cycle": cmd.cycle,
-                                "setpoint": [float(v) for v in sp[:3]] if sp is not None else None})
+                                "setpoint": [float(v) for v in sp[:3]] if sp is not None else None,
+                                "alpha": cmd.alpha})
         if cmd.kind == "checkpoint":
             sp = cmd.setpoint
             self.command(CMD_SR_CHECKPOINT,
                          [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION, sp[8], sp[0], sp[1], sp[2]], queue=True)
+            # the cycle's alpha, on the wire so the autopilot's log holds every decision
+            self.link.queue(mavlink.MAVLink_named_value_float_message(self._last_t_ms, CP_ALPHA_NAME, cmd.alpha))
         else:
             self.command(CMD_SR_ROLLBACK, [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION], queue=True)
 

@@ -41,6 +41,8 @@ SR_PROTOCOL_VERSION = 1.0
 SR_MODE_NAME = b"SR_MODE"
 SR_MODE_CODES = {"SC": 0, "MC": 2, "RB": 3}
 SR_EVENT_NAME = b"SR_EVENT"
+CP_ALPHA_NAME = b"CP_ALPHA"
+"""NAMED_VALUE_FLOAT the companion sends with each checkpoint: that cycle's governor alpha."""
 SR_EVENT_CODES = {"checkpoint": 1, "rollback": 2, "restored": 3, "protected_timer": 4, "failsafe": 5,
                   "attack_start": 6, "attack_end": 7}
 

@@ -23,6 +23,8 @@ class SRCommand:
     kind: str
     cycle: int
     setpoint: np.ndarray | None = None
+    alpha: float | None = None
+    """Checkpoint: the governor's alpha for this cycle (the companion reports it as ``CP_ALPHA``)."""
 
 
 def governed_step(governor: Governor, estimate: np.ndarray, setpoint: np.ndarray, goal: np.ndarray,
@@ -97,7 +99,7 @@ class Supervisor:
                                                  self._rho_s, self._rho_m)
             self.alphas.append(alpha)
             if self.sr_commands:
-                return [SRCommand("checkpoint", self.machine.cycle, self.setpoint)]
+                return [SRCommand("checkpoint", self.machine.cycle, self.setpoint, float(alpha))]
         elif action is SRAction.ROLLBACK and self.sr_commands:
             return [SRCommand("rollback", self.machine.cycle)]
         return []

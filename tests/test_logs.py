@@ -297,3 +297,17 @@ def test_a_fly_stopped_by_a_signal_leaves_no_process_and_a_finished_log(tmp_path
     with open(path, "rb") as fh:
         summary = make_reader(fh, validate_crcs=True).get_summary()
     assert summary is not None and summary.statistics.message_count > 1000
+
+
+def test_every_decisions_alpha_is_in_the_log(flight_log):
+    """The companion sends CP_ALPHA with each checkpoint: one per cycle, their mean the summary's alpha_mean."""
+    path, live = flight_log
+    alphas = []
+    with open(path, "rb") as fh:
+        for _schema, _channel, message in make_reader(fh).iter_messages(
+                topics=["/mavlink/decoded/NAMED_VALUE_FLOAT"], log_time_order=False):
+            rec = json.loads(message.data)
+            if rec["name"] == "CP_ALPHA" and rec["_dir"] == "rx":
+                alphas.append(rec["value"])
+    assert len(alphas) == live["cycles"] and all(0.0 <= a <= 1.0 for a in alphas)
+    assert sum(alphas) / len(alphas) == pytest.approx(live["alpha_mean"], abs=1e-6)
