@@ -240,10 +240,13 @@ class FlightRecorder:
             self._channels[topic] = self._w.register_channel(topic, "json", schema_id)
         return self._channels[topic]
 
-    def _put(self, channel: int, t_ns: int, data: bytes) -> None:
+    def _next_seq(self, channel: int) -> int:
         seq = self._seq.get(channel, 0)
         self._seq[channel] = seq + 1
-        self._w.add_message(channel, t_ns, data, time.time_ns(), seq)
+        return seq
+
+    def _put(self, channel: int, t_ns: int, data: bytes) -> None:
+        self._w.add_message(channel, t_ns, data, time.time_ns(), self._next_seq(channel))
 
     # --- records (queued) -------------------------------------------------------------------
     def _queue(self, item: tuple) -> None:
@@ -257,13 +260,13 @@ class FlightRecorder:
         """One MAVLink frame in its wire bytes (``msg`` None: bytes that did not parse, ``rx_invalid``).
 
         The JSON is decoded from the bytes when the record is written, in both directions, so it holds
-        what went on the wire (float32, not the float64 a sent message was built from). A backend that
-        writes in another process (:class:`sr_mav.log_feed.FeedBackend`) takes the bytes as they are and
-        does the decoding there.
+        what went on the wire (float32, not the float64 a sent message was built from). With a backend
+        in another process (:class:`sr_mav.log_feed.FeedBackend`) that process decodes the frames this
+        one has no time for (see :meth:`_write_frame`).
         """
         t_ns = self.clock() if t_ns is None else t_ns
         # queued like every record, so the file keeps the order in which things happened
-        self._queue((self._frame_item, t_ns, link, direction, bytes(raw), msg is not None))
+        self._queue((self._write_frame, t_ns, link, direction, bytes(raw), msg is not None))
 
     @staticmethod
     def decoder():
@@ -353,41 +356,37 @@ class FlightRecorder:
     #: wait is decoded there (this process is short of idle time); otherwise here.
     decode_remote_above = 16
 
-    def _frame_item(self, t_ns: int, link: str, direction: str, raw: bytes, valid: bool) -> None:
-        remote = self._remote_decode
-        if remote is None or not valid or len(self._pending) <= self.decode_remote_above:
-            self.write_frame(t_ns, link, direction, raw, valid)
-            return
-        self._put(self._raw_channel(link, direction), t_ns, raw)
-        self.frames += 1
-        cls = mavlink.mavlink_map.get(_msg_id(raw))
-        if cls is None:
-            return
-        channel = self._decoded_ids.get((cls.msgname, link, direction))
-        if channel is None:
-            channel = self._decoded_ids[cls.msgname, link, direction] = self._decoded_channel(cls)
-        seq = self._seq.get(channel, 0)
-        self._seq[channel] = seq + 1
-        remote(channel, t_ns, seq, link, direction, raw)
-
-    def write_frame(self, t_ns: int, link: str, direction: str, raw: bytes, valid: bool) -> None:
-        """Write one frame now: the raw record, and its decoded JSON (``valid``: it parsed where it was received)."""
+    def _write_frame(self, t_ns: int, link: str, direction: str, raw: bytes, valid: bool) -> None:
+        """One frame: the raw record, then its JSON (``valid``: it parsed where it was received), decoded
+        here, or by a backend in another process when more than :attr:`decode_remote_above` records wait."""
         if not valid:
             self._put(self._raw_channel(link, "rx_invalid"), t_ns, raw)
             return
         self._put(self._raw_channel(link, direction), t_ns, raw)
         self.frames += 1
+        remote = self._remote_decode
+        if remote is not None and len(self._pending) > self.decode_remote_above:
+            cls = mavlink.mavlink_map.get(_msg_id(raw))
+            if cls is not None:
+                channel = self._decoded_channel_id(cls, link, direction)
+                remote(channel, t_ns, self._next_seq(channel), link, direction, raw)
+            return
         msg = self.decode(raw)
         if msg is None:
             return  # it parsed at the link, so this does not happen; the raw record is kept regardless
         key = (msg.get_type(), link, direction)
         decoder = self._decoders.get(key)
         if decoder is None:
-            channel = self._decoded_ids.get(key)
-            if channel is None:
-                channel = self._decoded_ids[key] = self._decoded_channel(msg)
-            decoder = self._decoders[key] = JsonDecoder(channel, msg, link, direction)
+            decoder = self._decoders[key] = JsonDecoder(self._decoded_channel_id(msg, link, direction), msg, link,
+                                                        direction)
         self._put(decoder.channel, t_ns, decoder.encode(msg))
+
+    def _decoded_channel_id(self, msg, link: str, direction: str) -> int:
+        key = (msg.msgname, link, direction)
+        channel = self._decoded_ids.get(key)
+        if channel is None:
+            channel = self._decoded_ids[key] = self._decoded_channel(msg)
+        return channel
 
     def _decoded_channel(self, msg) -> int:
         """The channel of one message type (a message or its pymavlink class: only the field lists count)."""
