@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import operator
+import struct
 import time
 from collections import deque
 from pathlib import Path
@@ -34,8 +35,6 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 def _damage_errors() -> tuple[type[BaseException], ...]:
-    import struct
-
     import zstandard
     from mcap.exceptions import McapError
 
@@ -51,11 +50,6 @@ def _damage_errors() -> tuple[type[BaseException], ...]:
 LOG_DAMAGE_ERRORS = _damage_errors()
 """What reading a cut-off or damaged MCAP raises (a record cut short, a bad CRC, a chunk that does not
 decompress): the readers keep what came before and report the log as truncated."""
-
-
-def _msg_id(frame: bytes) -> int:
-    """The message id in a frame's header (MAVLink 2: three bytes at 7..9; MAVLink 1: byte 5)."""
-    return frame[7] | frame[8] << 8 | frame[9] << 16 if frame[0] == 0xFD else frame[5]
 
 
 def check_log_file(path: Path) -> None:
@@ -100,27 +94,58 @@ class RowChannel:
         return text.encode()
 
 
+def field_array_lengths(msg) -> dict[str, int]:
+    """Array length of each field (0: a scalar). pymavlink lists ``array_lengths`` in wire order
+    (``ordered_fieldnames``), not in the declared order of ``fieldnames``."""
+    return dict(zip(getattr(msg, "ordered_fieldnames", ()), getattr(msg, "array_lengths", ())))
+
+
 class JsonDecoder:
     """How one message type on one link and direction becomes JSON: a template for the common case
-    (numbers and short strings), ``json.dumps`` of a cleaned dict for arrays and non-finite values."""
+    (numbers and short strings), ``json.dumps`` of a cleaned dict for arrays and non-finite values.
+
+    :meth:`encode` takes a message decoded from the wire. :meth:`encode_sent` takes the message a frame
+    was packed from, for types whose fields are all scalar numbers (:attr:`sent_ok`): its ``float``
+    fields are rounded to float32 as the wire carries them, so the text is the one decoding the frame
+    gives, without decoding it again (a test checks this on every frame of a flight).
+    """
 
     def __init__(self, channel: int, msg, link: str, direction: str):
         self.channel = channel
         self.fields = tuple(msg.get_fieldnames())
-        lengths = getattr(msg, "array_lengths", [0] * len(self.fields))
-        self.chars = tuple(i for i, t in enumerate(msg.fieldtypes) if t == "char")
-        arrays = any(n and t != "char" for n, t in zip(lengths, msg.fieldtypes))
+        lengths = field_array_lengths(msg)
+        types = tuple(msg.fieldtypes)
+        self.chars = tuple(i for i, t in enumerate(types) if t == "char")
+        arrays = any(lengths.get(f) and t != "char" for f, t in zip(self.fields, types))
         self.get = (lambda m, f=self.fields[0]: (getattr(m, f),)) if len(self.fields) == 1 \
             else operator.attrgetter(*self.fields)
         self.suffix = {"_link": link, "_dir": direction}
-        self.template = ("{" + ", ".join(f'"{f}": %s' for f in self.fields)
+        slots = ("%s" if t in ("float", "double", "char") else "%d" for t in types)
+        self.template = ("{" + ", ".join(f'"{f}": {slot}' for f, slot in zip(self.fields, slots))
                          + f', "_link": {json.dumps(link)}, "_dir": {json.dumps(direction)}'
                            f', "_sysid": %d, "_compid": %d}}')
         self.fast = not arrays and "nan" not in self.template and "inf" not in self.template
+        self.sent_ok = self.fast and not self.chars
+        """Every field a scalar number: :meth:`encode_sent` applies."""
+        self._floats = tuple(i for i, t in enumerate(types) if t == "float")
+        self._f32 = struct.Struct(f"<{len(self._floats)}f")
 
     def encode(self, msg) -> bytes:
-        ids = (msg.get_srcSystem(), msg.get_srcComponent())
+        return self._text(msg, self.get(msg))
+
+    def encode_sent(self, msg) -> bytes:
+        """The JSON of the frame packed from ``msg`` (requires :attr:`sent_ok`; raises ``struct.error``
+        or ``OverflowError`` for a value the frame could not have carried)."""
         values = self.get(msg)
+        if self._floats:
+            values = list(values)
+            f32 = self._f32
+            for i, v in zip(self._floats, f32.unpack(f32.pack(*[values[i] for i in self._floats]))):
+                values[i] = v
+        return self._text(msg, values)
+
+    def _text(self, msg, values) -> bytes:
+        ids = (msg.get_srcSystem(), msg.get_srcComponent())
         if self.fast:
             if self.chars:
                 values = list(values)
@@ -257,16 +282,17 @@ class FlightRecorder:
             self.work(n)
 
     def frame(self, link: str, direction: str, raw: bytes, msg, t_ns: int | None = None) -> None:
-        """One MAVLink frame in its wire bytes (``msg`` None: bytes that did not parse, ``rx_invalid``).
+        """One MAVLink frame in its wire bytes: ``msg`` is the message parsed from them (rx) or packed
+        into them (tx), None for bytes that did not parse (``rx_invalid``).
 
-        The JSON is decoded from the bytes when the record is written, in both directions, so it holds
-        what went on the wire (float32, not the float64 a sent message was built from). With a backend
-        in another process (:class:`sr_mav.log_feed.FeedBackend`) that process decodes the frames this
-        one has no time for (see :meth:`_write_frame`).
+        The JSON holds what went on the wire: a received message is the parser's; a sent one's float
+        fields are rounded to float32 (:meth:`JsonDecoder.encode_sent`), or the frame is decoded again
+        when its type has strings or arrays. With a backend in another process
+        (:class:`sr_mav.log_feed.FeedBackend`), that process decodes those when this one has no time.
         """
         t_ns = self.clock() if t_ns is None else t_ns
         # queued like every record, so the file keeps the order in which things happened
-        self._queue((self._write_frame, t_ns, link, direction, bytes(raw), msg is not None))
+        self._queue((self._write_frame, t_ns, link, direction, bytes(raw), msg))
 
     @staticmethod
     def decoder():
@@ -356,30 +382,37 @@ class FlightRecorder:
     #: wait is decoded there (this process is short of idle time); otherwise here.
     decode_remote_above = 16
 
-    def _write_frame(self, t_ns: int, link: str, direction: str, raw: bytes, valid: bool) -> None:
-        """One frame: the raw record, then its JSON (``valid``: it parsed where it was received), decoded
-        here, or by a backend in another process when more than :attr:`decode_remote_above` records wait."""
-        if not valid:
+    def _write_frame(self, t_ns: int, link: str, direction: str, raw: bytes, msg) -> None:
+        """One frame: the raw record, then its JSON (see :meth:`frame`); a frame that must be decoded
+        again goes to a backend in another process when more than :attr:`decode_remote_above` records wait."""
+        if msg is None:
             self._put(self._raw_channel(link, "rx_invalid"), t_ns, raw)
             return
         self._put(self._raw_channel(link, direction), t_ns, raw)
         self.frames += 1
-        remote = self._remote_decode
-        if remote is not None and len(self._pending) > self.decode_remote_above:
-            cls = mavlink.mavlink_map.get(_msg_id(raw))
-            if cls is not None:
-                channel = self._decoded_channel_id(cls, link, direction)
-                remote(channel, t_ns, self._next_seq(channel), link, direction, raw)
-            return
-        msg = self.decode(raw)
-        if msg is None:
-            return  # it parsed at the link, so this does not happen; the raw record is kept regardless
-        key = (msg.get_type(), link, direction)
+        if msg.get_type().startswith("UNKNOWN"):
+            return  # a message id outside the dialect: kept raw, nothing to decode it with
+        key = (msg.msgname, link, direction)
         decoder = self._decoders.get(key)
         if decoder is None:
             decoder = self._decoders[key] = JsonDecoder(self._decoded_channel_id(msg, link, direction), msg, link,
                                                         direction)
-        self._put(decoder.channel, t_ns, decoder.encode(msg))
+        if direction != "tx":
+            self._put(decoder.channel, t_ns, decoder.encode(msg))
+            return
+        if decoder.sent_ok:
+            try:
+                self._put(decoder.channel, t_ns, decoder.encode_sent(msg))
+                return
+            except (struct.error, OverflowError, TypeError):
+                pass  # decoded from the frame below, which is what went out
+        remote = self._remote_decode
+        if remote is not None and len(self._pending) > self.decode_remote_above:
+            remote(decoder.channel, t_ns, self._next_seq(decoder.channel), link, direction, raw)
+            return
+        wire = self.decode(raw)
+        if wire is not None:  # it was packed by pymavlink, so it decodes; the raw record is kept regardless
+            self._put(decoder.channel, t_ns, decoder.encode(wire))
 
     def _decoded_channel_id(self, msg, link: str, direction: str) -> int:
         key = (msg.msgname, link, direction)
@@ -393,8 +426,9 @@ class FlightRecorder:
         kind = msg.msgname
         fields = msg.fieldnames
         props = {f: {"type": _json_type(t)} for f, t in zip(fields, msg.fieldtypes)}
-        for f, length in zip(fields, getattr(msg, "array_lengths", [0] * len(fields))):
-            if length and props[f]["type"] != "string":
+        lengths = field_array_lengths(msg)
+        for f in fields:
+            if lengths.get(f) and props[f]["type"] != "string":
                 props[f] = {"type": "array", "items": {"type": props[f]["type"]}}
         props.update({"_link": {"type": "string"}, "_dir": {"type": "string"}, "_sysid": {"type": "integer"},
                       "_compid": {"type": "integer"}})

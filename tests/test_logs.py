@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+import math
 import signal
 import time
+from collections import Counter
 
+import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
 from sitl import fly_with_log, free_port, process, run_sr_mav
@@ -39,6 +42,70 @@ def test_log_reads_back_with_crc_validation_and_every_raw_record_is_one_frame(fl
                 json.loads(message.data)
                 decoded += 1
     assert raw > 10_000 and decoded == raw
+
+
+_JSON_TYPES = {"number": (int, float, type(None)), "integer": (int,), "string": (str,), "array": (list,)}
+
+
+def _wire_value(value):
+    """A decoded field as the log's JSON holds it (no NaN in JSON: null)."""
+    if isinstance(value, list):
+        return [_wire_value(v) for v in value]
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
+def test_every_decoded_record_is_its_raw_frame_as_pymavlink_decodes_it(flight_log):
+    """The JSON next to each raw record has the values pymavlink decodes from those bytes (a sent frame's
+    floats as the float32 that went out, not the float64 it was built from), with field types its schema names."""
+    path, _ = flight_log
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    checked: Counter = Counter()
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        props = {sid: json.loads(s.data)["properties"] for sid, s in reader.get_summary().schemas.items()}
+        raw = None
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.message_encoding == "mavlink":
+                raw = (channel.metadata["direction"], channel.metadata["link"], message)
+                continue
+            if not channel.topic.startswith("/mavlink/decoded/"):
+                continue
+            assert raw is not None, "a decoded record with no raw frame before it"
+            direction, link, frame = raw
+            raw = None
+            msg = parser.decode(bytearray(frame.data))
+            record = json.loads(message.data)
+            assert channel.topic == f"/mavlink/decoded/{msg.get_type()}" and message.log_time == frame.log_time
+            assert (record["_dir"], record["_link"]) == (direction, link)
+            assert (record["_sysid"], record["_compid"]) == (msg.get_srcSystem(), msg.get_srcComponent())
+            types = props[channel.schema_id]
+            for field in msg.get_fieldnames():
+                assert record[field] == _wire_value(getattr(msg, field)), (channel.topic, field)
+                assert isinstance(record[field], _JSON_TYPES[types[field]["type"]]), (channel.topic, field)
+            checked[msg.get_type(), direction] += 1
+    assert checked["ATTITUDE", "tx"] > 1000 and checked["LOCAL_POSITION_NED", "tx"] > 1000
+    assert checked["SET_POSITION_TARGET_LOCAL_NED", "rx"] > 1000 and checked["NAMED_VALUE_FLOAT", "rx"] > 10
+
+
+def test_a_sent_frames_json_is_what_decoding_it_gives_for_any_value():
+    """encode_sent (the sender's message, floats rounded to float32) against a decode of the frame, on values
+    float32 cannot hold exactly, numpy scalars, non-finite floats, a bool in an integer field."""
+    from sr_mav.recorder import JsonDecoder
+
+    mav = mavlink.MAVLink(None, srcSystem=7, srcComponent=191)
+    parser = mavlink.MAVLink(None)
+    cases = [mavlink.MAVLink_attitude_message(12, 0.1, np.float64(-1.4), 1e-30, float("nan"), float("inf"), -0.0),
+             mavlink.MAVLink_local_position_ned_message(np.uint32(5), 1.4, 1.4, 1.4, 3.4e38, -1e-45, 2 / 3),
+             mavlink.MAVLink_heartbeat_message(2, 3, True, 4, 4, 3),
+             mavlink.MAVLink_system_time_message(2**63 + 1, 99)]
+    for msg in cases:
+        frame = msg.pack(mav)
+        decoder = JsonDecoder(1, msg, "gcs", "tx")
+        assert decoder.sent_ok
+        assert decoder.encode_sent(msg) == decoder.encode(parser.decode(bytearray(frame))), msg.get_type()
+    named = mavlink.MAVLink_named_value_float_message(1, b"CP_ALPHA", 0.3)
+    assert not JsonDecoder(1, named, "gcs", "tx").sent_ok  # a string field: decoded from the frame instead
 
 
 def test_log_holds_metadata_events_and_state(flight_log):
