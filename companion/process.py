@@ -22,7 +22,7 @@ from sr_mav.config import SRMavConfig
 from sr_mav.design import build_design
 from sr_mav.errors import SRMavError
 from sr_mav.governors import Governor
-from sr_mav.link import MavLink
+from sr_mav.link import MavLink, freeze_startup_objects
 from sr_mav.protocol import (
     CMD_SR_CHECKPOINT,
     CMD_SR_ROLLBACK,
@@ -345,6 +345,7 @@ class CompanionProcess:
     def run(self) -> dict:
         signal.signal(signal.SIGTERM, lambda *_: self.stop())
         try:
+            freeze_startup_objects()
             self.wait_for_autopilot()
             self.prepare()
             self.fly()

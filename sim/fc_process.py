@@ -24,7 +24,7 @@ from sr_mav.config import SRMavConfig
 from sr_mav.design import build_design
 from sr_mav.errors import UsageError
 from sr_mav.fc_core import ACCEPTED, DENIED, FlightControllerCore
-from sr_mav.link import MavLink
+from sr_mav.link import MavLink, freeze_startup_objects
 from sr_mav.mission import fc_summary
 from sr_mav.protocol import (
     CMD_SR_CHECKPOINT,
@@ -251,10 +251,11 @@ class FlightControllerProcess:
         est, truth = core.estimate, core.truth
         if name == "HEARTBEAT":
             return self.heartbeat()
+        # Python floats, not numpy scalars: packed (and logged) every tick, they are several times cheaper
         if name == "ATTITUDE":
-            return mavlink.MAVLink_attitude_message(t_ms, *est[6:12])
+            return mavlink.MAVLink_attitude_message(t_ms, *est[6:12].tolist())
         if name == "LOCAL_POSITION_NED":
-            return mavlink.MAVLink_local_position_ned_message(t_ms, *est[0:6])
+            return mavlink.MAVLink_local_position_ned_message(t_ms, *est[0:6].tolist())
         if name == "ODOMETRY":
             nan_cov = [float("nan")] + [0.0] * 20
             return mavlink.MAVLink_odometry_message(
@@ -295,9 +296,10 @@ class FlightControllerProcess:
             return mavlink.MAVLink_named_value_float_message(t_ms, b"SIM_PNORM", core.monitor.last)
         raise KeyError(name)
 
-    def publish(self) -> None:
+    def publish(self, after_estimate=None) -> None:
         """Telemetry due at the current tick: the estimate first, in a datagram of its own so the
-        companion can start on it at once, then everything else (heartbeat, streams, events)."""
+        companion can start on it at once, then ``after_estimate()`` if given (the tick's log rows, off
+        the lockstep critical path), then everything else (heartbeat, streams, events)."""
         tick = self.core.tick
         built: dict[str, object] = {}
         for name in ("LOCAL_POSITION_NED", "ATTITUDE"):
@@ -308,6 +310,8 @@ class FlightControllerProcess:
                         built[name] = self.telemetry(name)
                     link.queue(built[name])
         self.flush()
+        if after_estimate is not None:
+            after_estimate()
         wall = time.monotonic()
         if tick - self._last_heartbeat_tick >= DEFAULT_PERIODS["HEARTBEAT"] or wall - self._last_heartbeat_wall >= 1.0:
             self.broadcast(self.heartbeat())
@@ -562,6 +566,7 @@ class FlightControllerProcess:
         self.log(f"sr-mav sim {__version__}: {self.clock} clock, speed-up {self.speedup:g}, links: "
                  + ", ".join(f"{link.name} {link.url}" for link in self.links))
         dt_wall = self.design.ticks.dt_control_s / self.speedup
+        freeze_startup_objects()
         self.publish()
         self._next_wall = time.monotonic() + dt_wall
         try:
@@ -582,9 +587,7 @@ class FlightControllerProcess:
                     self.lateness_ms.append((time.monotonic() - self._next_wall) * 1000)
                     self._next_wall += dt_wall
                 self.core.step()
-                if self.recorder is not None:
-                    self._record_tick()
-                self.publish()
+                self.publish(self._record_tick if self.recorder is not None else None)
                 if self.core.monitor.terminated and not self._instability_reported:
                     # the paper's instability rule ends an SR mission, not the autopilot: a GCS may well
                     # command a far setpoint; the summary reports it and the FC flies on

@@ -182,7 +182,8 @@ def pose_in_frame(t_ns: int, frame_id: str, position_ned, euler_rpy) -> dict:
 
 
 _POSE_NED_TEMPLATE = ('{"timestamp": {"sec": %d, "nsec": %d}, "frame_id": "ned", "pose": {"position": '
-                      '{"x": %r, "y": %r, "z": %r}, "orientation": {"x": %r, "y": %r, "z": %r, "w": %r}}}')
+                      '{"x": %.17g, "y": %.17g, "z": %.17g}, "orientation": {"x": %.17g, "y": %.17g, "z": %.17g, '
+                      '"w": %.17g}}}')
 
 
 def pose_in_ned_json(t_ns: int, x: float, y: float, z: float, roll: float, pitch: float, yaw: float) -> bytes:

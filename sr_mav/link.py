@@ -6,12 +6,21 @@ every frame that fails to parse is counted and reported, never raised, and raw b
 
 from __future__ import annotations
 
+import gc
 import time
 
 from pymavlink import mavutil  # noqa: E402
 
 from sr_mav import protocol  # noqa: F401  (sets MAVLINK20 before pymavlink is imported)
 from sr_mav.errors import UsageError  # noqa: E402
+
+
+def freeze_startup_objects() -> None:
+    """Move everything built so far (modules, the design, pymavlink's dialect) out of the garbage
+    collector's reach (:func:`gc.freeze`): a full collection then scans only what the flight allocates,
+    instead of pausing a lockstep peer for tens of milliseconds several times a flight."""
+    gc.collect()
+    gc.freeze()
 
 
 class MavLink:
@@ -44,6 +53,8 @@ class MavLink:
         """A :class:`sr_mav.recorder.FlightRecorder` that gets every frame in and out, or None."""
         self._datagrams = url.startswith(("udp", "udpin", "udpout", "udpbcast"))
         self._queue: list[bytes] = []
+        self._queued_msgs: list = []
+        """The messages of ``_queue``: a recorder logs them after the datagram has left."""
         self._queued_bytes = 0
 
     def fileno(self) -> int:
@@ -64,28 +75,33 @@ class MavLink:
         wake-ups of both ends; frames keep their order.
         """
         buf = msg.pack(self.mav)
-        if self.recorder is not None:
-            self.recorder.frame(self.name, "tx", buf, msg)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
         self.mav.total_bytes_sent += len(buf)
         if self._queued_bytes + len(buf) > self.MAX_DATAGRAM:
             self.flush()
         self._queue.append(buf)
+        self._queued_msgs.append(msg)
         self._queued_bytes += len(buf)
         self.tx_frames += 1
 
     def flush(self) -> None:
+        """Send the queued frames in one datagram; then hand them to the recorder, so that recording
+        never delays a frame (the peer can start on it while we log it)."""
         if not self._queue:
             return
         data = b"".join(self._queue)
-        self._queue.clear()
-        self._queued_bytes = 0
         try:
             self.conn.write(data)
         except OSError:
             # a UDP peer that is not there yet (ECONNREFUSED) must not stop the sender
             self.bad_reasons["send_error"] = self.bad_reasons.get("send_error", 0) + 1
+        if self.recorder is not None:
+            for buf, msg in zip(self._queue, self._queued_msgs):
+                self.recorder.frame(self.name, "tx", buf, msg)
+        self._queue.clear()
+        self._queued_msgs.clear()
+        self._queued_bytes = 0
 
     def receive(self) -> list:
         """Every complete, valid message waiting on the socket (never blocks)."""

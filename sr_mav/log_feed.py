@@ -24,10 +24,10 @@ import struct
 import sys
 import time
 
-from sr_mav.recorder import FlightRecorder, JsonDecoder, McapFile
+from sr_mav.recorder import FlightRecorder, JsonDecoder, McapFile, RowChannel
 
 _LEN = struct.Struct("<I")
-OPEN, SCHEMA, CHANNEL, MESSAGE, METADATA, FLUSH, FINISH, DECODE = range(8)
+OPEN, SCHEMA, CHANNEL, MESSAGE, METADATA, FLUSH, FINISH, DECODE, ROWDEF, ROW = range(10)
 PIPE_BYTES = 1 << 20  # a megabyte of pipe: several hundred ticks of records
 
 
@@ -39,6 +39,16 @@ def make_pipe() -> tuple[int, int]:
     except OSError:
         pass  # a smaller pipe still works, with more back-pressure
     return r, w
+
+
+_PLAIN = (float, int, str, bool, type(None))
+
+
+def _plain(value):
+    """A value marshal can carry: numpy scalars and arrays as Python numbers and lists."""
+    if isinstance(value, (tuple, list)):
+        return type(value)(_plain(v) for v in value)
+    return value.tolist() if hasattr(value, "tolist") else value
 
 
 class FeedBackend:
@@ -59,6 +69,7 @@ class FeedBackend:
         self._size = 0
         self._schemas = 0
         self._channels = 0
+        self._rows: set[int] = set()
         self._put((OPEN, str(path)))
         self._send()
 
@@ -71,7 +82,10 @@ class FeedBackend:
     def _send(self) -> None:
         """One batch: a length, then the marshalled list of records (one marshal call per batch, not per record)."""
         if self._parts and not self.broken:
-            data = marshal.dumps(self._parts)
+            try:
+                data = marshal.dumps(self._parts)
+            except ValueError:  # a numpy scalar among the numbers: plain Python ones travel instead
+                data = marshal.dumps([tuple(_plain(v) for v in record) for record in self._parts])
             view = memoryview(_LEN.pack(len(data)) + data)
             try:
                 while view:
@@ -104,6 +118,16 @@ class FeedBackend:
         hands these over when it is short of idle time (its queue of records is long)."""
         self._put((DECODE, channel_id, t_ns, sequence, link, direction, raw))
 
+    def add_row(self, row: RowChannel, t_ns: int, sequence: int, values: tuple) -> None:
+        """A state row as numbers: the writer makes its JSON text (``row``'s template, sent once)."""
+        if row.channel not in self._rows:
+            self._rows.add(row.channel)
+            self._put((ROWDEF, row.channel, row.fields, row.strings))
+        if not all(type(v) in _PLAIN for v in values):
+            # marshal would write a numpy float64 (a float subclass with a buffer) as its raw bytes
+            values = tuple(_plain(v) for v in values)
+        self._put((ROW, row.channel, t_ns, sequence, values))
+
     def flush(self) -> None:
         self._put((FLUSH,))
         self._send()
@@ -130,14 +154,21 @@ class FeedSink:
         self.eof = False
         self.finished = False
         self.error: str | None = None
-        self._buf = b""
+        self._buf = bytearray()
+        self._pos = 0
+        """Where the next batch starts in ``_buf`` (consumed bytes are dropped at the next read)."""
         self._batch: list[tuple] = []
         self._next_index = 0
         self._schemas = {0: 0}
         self._channels: dict[int, int] = {}
         self._decoders: dict[tuple[str, str, str], JsonDecoder] = {}
+        self._rows: dict[int, RowChannel] = {}
 
     def _fill(self) -> bool:
+        """Read what the pipe holds into the buffer (after dropping the batches already taken from it)."""
+        if self._pos:
+            del self._buf[:self._pos]
+            self._pos = 0
         try:
             data = os.read(self.fd, 1 << 16)
         except BlockingIOError:
@@ -153,12 +184,13 @@ class FeedSink:
             self._next_index += 1
             return self._batch[self._next_index - 1]
         while True:
-            buf = self._buf
-            if len(buf) >= 4:
-                (n,) = _LEN.unpack_from(buf, 0)
-                if len(buf) - 4 >= n:
-                    self._batch = marshal.loads(buf[4:4 + n])
-                    self._buf = buf[4 + n:]
+            buf, pos = self._buf, self._pos
+            if len(buf) - pos >= 4:
+                (n,) = _LEN.unpack_from(buf, pos)
+                if len(buf) - pos - 4 >= n:
+                    with memoryview(buf) as view:
+                        self._batch = marshal.loads(view[pos + 4:pos + 4 + n])
+                    self._pos = pos + 4 + n
                     self._next_index = 1
                     return self._batch[0]
             if self.eof or not self._fill():
@@ -173,6 +205,10 @@ class FeedSink:
         if kind == MESSAGE:
             _, channel, log_time, data, publish_time, sequence = record
             f.add_message(self._channels[channel], log_time, data, publish_time, sequence)
+        elif kind == ROW:
+            _, channel, t_ns, sequence, values = record
+            row = self._rows[channel]
+            f.add_message(row.channel, t_ns, row.encode(values), time.time_ns(), sequence)
         elif kind == DECODE:
             _, channel, t_ns, sequence, link, direction, raw = record
             msg = self._decode(raw)
@@ -185,6 +221,9 @@ class FeedSink:
         elif kind == CHANNEL:
             _, remote, topic, encoding, schema, metadata = record
             self._channels[remote] = f.register_channel(topic, encoding, self._schemas[schema], metadata)
+        elif kind == ROWDEF:
+            _, remote, fields, strings = record
+            self._rows[remote] = RowChannel(self._channels[remote], tuple(fields), tuple(strings))
         elif kind == SCHEMA:
             _, remote, name, encoding, data = record
             self._schemas[remote] = f.register_schema(name, encoding, data)

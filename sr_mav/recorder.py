@@ -76,19 +76,28 @@ def _clean(value):
     return value
 
 
+NUMBER = "%.17g"
+"""How the templates write a float: 17 significant digits always read back as the same double (and a
+float32 as itself), and printf's fixed precision is about twice as fast as ``repr``'s shortest digits."""
+
+
 class RowChannel:
     """A JSON channel whose records all have the same fields (per-tick state): encoded from a template,
-    several times faster than ``json.dumps`` of a dict, with the same text."""
+    several times faster than ``json.dumps`` of a dict, with the same values."""
 
     def __init__(self, channel: int, fields: tuple[str, ...], strings: tuple[str, ...] = ()):
         self.channel = channel
         self.fields = fields
-        parts = [f'"{f}": "%s"' if f in strings else f'"{f}": %s' for f in fields]
+        self.strings = strings
+        parts = [f'"{f}": "%s"' if f in strings else f'"{f}": {NUMBER}' for f in fields]
         self.template = "{" + ", ".join(parts) + "}"
         self.fast = "nan" not in self.template and "inf" not in self.template
 
     def encode(self, values: tuple) -> bytes:
-        text = self.template % values if self.fast else ""
+        try:
+            text = self.template % values if self.fast else ""
+        except TypeError:  # not a number where one belongs (None, say): the dict path writes what it is
+            text = ""
         if not text or "nan" in text or "inf" in text:
             text = json.dumps({f: _clean(v) for f, v in zip(self.fields, values)})
         return text.encode()
@@ -120,7 +129,7 @@ class JsonDecoder:
         self.get = (lambda m, f=self.fields[0]: (getattr(m, f),)) if len(self.fields) == 1 \
             else operator.attrgetter(*self.fields)
         self.suffix = {"_link": link, "_dir": direction}
-        slots = ("%s" if t in ("float", "double", "char") else "%d" for t in types)
+        slots = (NUMBER if t in ("float", "double") else "%s" if t == "char" else "%d" for t in types)
         self.template = ("{" + ", ".join(f'"{f}": {slot}' for f, slot in zip(self.fields, slots))
                          + f', "_link": {json.dumps(link)}, "_dir": {json.dumps(direction)}'
                            f', "_sysid": %d, "_compid": %d}}')
@@ -217,6 +226,8 @@ class FlightRecorder:
         self._w = backend if backend is not None else McapFile(self.path)
         self._remote_decode = getattr(self._w, "decode", None)
         """The backend's decoder (it decodes in its process, when this one is short of time), else None."""
+        self._remote_row = getattr(self._w, "add_row", None)
+        """The backend's row encoder (it makes the rows' text in its process), else None."""
         self._decoded_ids: dict[tuple[str, str, str], int] = {}
         for name, data in metadata.items():
             self._w.add_metadata(name, {k: str(v) for k, v in data.items()})
@@ -443,7 +454,12 @@ class FlightRecorder:
         self._put(channel, t_ns, json.dumps({k: _clean(v) for k, v in record.items()}).encode())
 
     def _write_row(self, t_ns: int, channel: RowChannel, values: tuple) -> None:
-        self._put(channel.channel, t_ns, channel.encode(values))
+        """One state row, encoded here, or by a backend in another process that has more idle time
+        (:meth:`sr_mav.log_feed.FeedBackend.add_row`: the numbers travel, the text is made there)."""
+        if self._remote_row is not None:
+            self._remote_row(channel, t_ns, self._next_seq(channel.channel), values)
+        else:
+            self._put(channel.channel, t_ns, channel.encode(values))
         derived = self._derived.get(id(channel))
         if derived is not None:
             derived(t_ns, values)

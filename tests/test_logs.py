@@ -378,3 +378,39 @@ def test_every_decisions_alpha_is_in_the_log(flight_log):
                 alphas.append(rec["value"])
     assert len(alphas) == live["cycles"] and all(0.0 <= a <= 1.0 for a in alphas)
     assert sum(alphas) / len(alphas) == pytest.approx(live["alpha_mean"], abs=1e-6)
+
+
+def test_the_log_feed_carries_every_record_to_the_writing_process_in_order(tmp_path):
+    """FlightRecorder -> FeedBackend -> pipe -> FeedSink in another process -> MCAP: rows travel as numbers
+    (numpy scalars among them) and are written by the sink; frames, JSON and rows keep their order."""
+    import os
+    import subprocess
+    import sys
+
+    from sr_mav.log_feed import FeedBackend, make_pipe
+    from sr_mav.recorder import FlightRecorder
+
+    path = tmp_path / "fed.mcap"
+    read_end, write_end = make_pipe()
+    sink = subprocess.Popen([sys.executable, "-c", "import sys; from sr_mav.log_feed import FeedSink; "
+                             "FeedSink(int(sys.argv[1])).drain(10)", str(read_end)], pass_fds=(read_end,))
+    os.close(read_end)
+    recorder = FlightRecorder(path, {"run": {"format_version": "1"}}, clock=lambda: 0,
+                              backend=FeedBackend(write_end, str(path)))
+    rows = recorder.rows("/sim/truth", "sr_mav.State", {"t_s": {"type": "number"}, "x": {"type": "number"},
+                                                         "phase": {"type": "string"}}, strings=("phase",))
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    for i in range(300):
+        recorder.row(rows, i * 10_000_000, (i / 100, np.float64(0.1) * i, "MC"))
+        msg = mavlink.MAVLink_attitude_message(i, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+        recorder.frame("gcs", "tx", msg.pack(mav), msg, t_ns=i * 10_000_000)
+        recorder.work()
+    recorder.close()
+    assert sink.wait(timeout=30) == 0
+    with open(path, "rb") as fh:
+        seen = [(channel.topic, json.loads(m.data) if channel.message_encoding == "json" else m.data)
+                for _, channel, m in make_reader(fh, validate_crcs=True).iter_messages(log_time_order=False)]
+    assert [t for t, _ in seen[:3]] == ["/sim/truth", "/mavlink/gcs/tx", "/mavlink/decoded/ATTITUDE"]
+    truth = [v for t, v in seen if t == "/sim/truth"]
+    assert len(truth) == 300 and len(seen) == 900
+    assert truth[7] == {"t_s": 0.07, "x": 0.1 * 7, "phase": "MC"}  # the same doubles, read back
