@@ -124,7 +124,7 @@ class CompanionProcess:
                "dt_control_s": self.design.ticks.dt_control_s}
         return FlightRecorder(path, {"run": run, "config": {k: json.dumps(v) for k, v in config.to_dict().items()},
                                      "design": {k: json.dumps(v) for k, v in
-                                                to_jsonable(design_report(self.design)).items()}})
+                                                to_jsonable(design_report(self.design, reference_check=False)).items()}})
 
     def _idle_work(self) -> bool:
         """One piece of log writing while nothing has arrived; False when there is none."""

@@ -139,7 +139,7 @@ class FlightControllerProcess:
         from sr_mav.design_report import design_report, to_jsonable
         from sr_mav.recorder import LOG_FORMAT_VERSION, FlightRecorder
 
-        report = to_jsonable(design_report(self.design))
+        report = to_jsonable(design_report(self.design, reference_check=False))
         design = {k: json.dumps(v) for k, v in report.items()}
         run = {"format_version": LOG_FORMAT_VERSION, "sr_mav": __version__, "pymavlink": pymavlink.__version__,
                "seed": seed, "attack": attack or "none", "clock": self.clock, "speedup": self.speedup,

@@ -20,8 +20,11 @@ from sr_mav.reference import authors_design, compare_with_authors, rel_error
 from sr_mav.sets import support
 
 
-def design_report(design: Design) -> dict:
-    """Every number ``sr-mav design --json`` prints (keys of DESIGN.md plus the derived bounds)."""
+def design_report(design: Design, reference_check: bool = True) -> dict:
+    """Every number ``sr-mav design --json`` prints (keys of DESIGN.md plus the derived bounds).
+
+    ``reference_check=False`` leaves out the comparison with the paper authors' matrices (a semidefinite
+    program, about half the time of the whole report): a flight log does not need it to be reproduced."""
     cfg = design.config
     sr, ctl = cfg.sr, cfg.control
     rows, headroom = rotor_constraint_rows(design.airframe, design.k, 1.0)
@@ -60,7 +63,7 @@ def design_report(design: Design) -> dict:
         "t_est_required_s": t_est_req,
         "paper_defaults_safe": {"T_MC": bool(sr.t_mc_s <= t_mc_max), "T_est": bool(sr.t_est_s >= t_est_req)},
     }
-    if design.airframe.name == "jmavsim":
+    if reference_check and design.airframe.name == "jmavsim":
         k_ref, p_ref, _ = authors_design()
         same_model = compare_with_authors(design.airframe, ctl.q_weight, ctl.r_weight)
         report["reference_check"] = {
