@@ -7,12 +7,17 @@ every frame that fails to parse is counted and reported, never raised, and raw b
 from __future__ import annotations
 
 import gc
+import json
+import os
 import time
+from pathlib import Path
 
 from pymavlink import mavutil  # noqa: E402
 
 from sr_mav import protocol  # noqa: F401  (sets MAVLINK20 before pymavlink is imported)
 from sr_mav.errors import UsageError  # noqa: E402
+
+TIMELINE_ENV = "SR_MAV_TIMELINE"
 
 
 def freeze_startup_objects() -> None:
@@ -52,6 +57,9 @@ class MavLink:
         self.recorder = None
         """A :class:`sr_mav.recorder.FlightRecorder` that gets every frame in and out, or None."""
         self._datagrams = url.startswith(("udp", "udpin", "udpout", "udpbcast"))
+        self.timeline: list[tuple[float, int, str]] | None = [] if os.environ.get(TIMELINE_ENV) else None
+        """With ``$SR_MAV_TIMELINE`` set (a directory): (perf_counter, 1 sent / 0 received, first message
+        type) of every datagram, written there on :meth:`close` (``bench/bench_lockstep.py`` reads them)."""
         self._queue: list[bytes] = []
         self._queued_msgs: list = []
         """The messages of ``_queue``: a recorder logs them after the datagram has left."""
@@ -93,6 +101,8 @@ class MavLink:
         data = b"".join(self._queue)
         try:
             self.conn.write(data)
+            if self.timeline is not None:
+                self.timeline.append((time.perf_counter(), 1, self._queued_msgs[0].get_type()))
         except OSError:
             # a UDP peer that is not there yet (ECONNREFUSED) must not stop the sender
             self.bad_reasons["send_error"] = self.bad_reasons.get("send_error", 0) + 1
@@ -135,6 +145,8 @@ class MavLink:
                 self.rx_frames += 1
                 self.last_rx_wall = time.monotonic()
                 out.append(msg)
+        if out and self.timeline is not None:
+            self.timeline.append((time.perf_counter(), 0, out[0].get_type()))
         return out
 
     def receive_spin(self, spin_s: float, idle=None) -> list:
@@ -169,3 +181,7 @@ class MavLink:
             self.conn.close()
         except OSError:
             pass
+        if self.timeline:
+            path = Path(os.environ[TIMELINE_ENV]) / f"{self.name}-{os.getpid()}.json"
+            path.write_text(json.dumps(self.timeline))
+            self.timeline = None
