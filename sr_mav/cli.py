@@ -226,21 +226,27 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 def _cmd_report(args: argparse.Namespace) -> int:
     from sr_mav.report import (
+        FigureWorker,
         check_out_dir,
         format_audit,
         report_from_log,
         write_audit_csv,
-        write_figures,
     )
 
     files = check_out_dir(args.out, args.force) if args.out else None  # refuse before reading the log
-    summary, audit, traces, log = report_from_log(args.log, traces=args.out is not None)
+    painter = FigureWorker() if files is not None else None  # imports matplotlib while we read
+    try:
+        summary, audit, traces, log = report_from_log(args.log, traces=args.out is not None)
+    except BaseException:
+        if painter is not None:
+            painter.cancel()
+        raise
     result = {**summary, "audit": audit}
     if files is not None:
         out = Path(args.out)
         try:
             out.mkdir(parents=True, exist_ok=True)
-            figures = write_figures(out, summary, traces, log)
+            figures = painter.draw(out, summary, traces, log)
             write_audit_csv(files[-2], audit, args.force)
             result["files"] = [*figures, str(files[-2]), str(files[-1])]
             with open(files[-1], "w" if args.force else "x", encoding="utf-8") as fh:

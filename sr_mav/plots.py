@@ -21,14 +21,23 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from sr_mav.config import MissionConfig, SRMavConfig
+from sr_mav.frames import ned_to_paper
 
-from sr_mav.config import MissionConfig, SRMavConfig  # noqa: E402
-from sr_mav.frames import ned_to_paper  # noqa: E402
+
+def pyplot():
+    """matplotlib's pyplot on the Agg backend, imported at the first figure (a third of a second): the
+    trace helpers and :data:`FIGURES` need none of it, and ``report --out`` imports it in a child while
+    it reads the log (``sr_mav.report.FigureWorker``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
 
 FIGURES = ("trajectory_3d.png", "xyz_time.png", "pnorm_time.png", "pnorm_cycle.png")
 DPI = 100
@@ -224,7 +233,7 @@ def _caption(config: SRMavConfig, seed: int, attack: str | None) -> str:
 
 def plot_trajectory_3d(runs: list[Run], path: Path, config: SRMavConfig, seed: int,
                        attack: str | None = None) -> Path:
-    fig = plt.figure(figsize=(10.0, 8.0), dpi=DPI)
+    fig = pyplot().figure(figsize=(10.0, 8.0), dpi=DPI)
     ax = fig.add_subplot(projection="3d")
     for i, (run, (line_c, dot_c)) in enumerate(zip(runs, _styles(runs))):
         pos = ned_to_paper(np.array(run.trace.state)[:, :3])
@@ -246,14 +255,14 @@ def plot_trajectory_3d(runs: list[Run], path: Path, config: SRMavConfig, seed: i
     ax.legend(fontsize=8, loc="upper left", framealpha=0.9)
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    pyplot().close(fig)
     return path
 
 
 def plot_xyz_time(runs: list[Run], path: Path, config: SRMavConfig, seed: int,
                   attack: str | None = None) -> Path:
     dt = config.control.dt_control_s
-    fig, axes = plt.subplots(3, 1, figsize=(10.0, 7.5), dpi=DPI, sharex=True)
+    fig, axes = pyplot().subplots(3, 1, figsize=(10.0, 7.5), dpi=DPI, sharex=True)
     labels = ("x north (m)", "y east (m)", "altitude (m)")
     goal = config.mission.goal
     for i, (run, (line_c, _)) in enumerate(zip(runs, _styles(runs))):
@@ -275,7 +284,7 @@ def plot_xyz_time(runs: list[Run], path: Path, config: SRMavConfig, seed: int,
     fig.suptitle(f"Position over time: {_caption(config, seed, attack)}", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    pyplot().close(fig)
     return path
 
 
@@ -337,7 +346,7 @@ def _cycle_points_or_none(run: Run, dt: float) -> CyclePoints | None:
 def plot_pnorm_time(runs: list[Run], path: Path, config: SRMavConfig, seed: int,
                     attack: str | None = None) -> Path:
     dt = config.control.dt_control_s
-    fig, axes = plt.subplots(len(runs), 1, figsize=(10.0, 1.0 + 3.0 * len(runs)), dpi=DPI, sharex=True,
+    fig, axes = pyplot().subplots(len(runs), 1, figsize=(10.0, 1.0 + 3.0 * len(runs)), dpi=DPI, sharex=True,
                              squeeze=False)
     for i, (run, ax, (line_c, dot_c)) in enumerate(zip(runs, axes[:, 0], _styles(runs))):
         _pnorm_axes(ax, run, config, line_c, dot_c)
@@ -353,7 +362,7 @@ def plot_pnorm_time(runs: list[Run], path: Path, config: SRMavConfig, seed: int,
     fig.suptitle(rf"$\|x - x_{{sp}}\|_P^2$ on ground truth: {_caption(config, seed, attack)}", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    pyplot().close(fig)
     return path
 
 
@@ -366,7 +375,7 @@ def plot_pnorm_cycle(run: Run, path: Path, config: SRMavConfig, seed: int, attac
     if pts is not None and pts.next_a_tick is not None:
         t_max = max(window_s, run.trace.t_s[pts.next_a_tick] + 0.5)
     t_max = min(t_max, run.trace.t_s[-1])
-    fig, ax = plt.subplots(figsize=(10.0, 5.0), dpi=DPI)
+    fig, ax = pyplot().subplots(figsize=(10.0, 5.0), dpi=DPI)
     line_c, dot_c = _styles([run])[0]
     _pnorm_axes(ax, run, config, line_c, dot_c, t_max=t_max, legend=False)
     if pts is not None:
@@ -391,7 +400,7 @@ def plot_pnorm_cycle(run: Run, path: Path, config: SRMavConfig, seed: int, attac
     ax.set_title(rf"{run.name}, first {t_max:.1f} s: {_caption(config, seed, attack)}", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    pyplot().close(fig)
     return path
 
 

@@ -15,6 +15,11 @@ in flat arrays (16 doubles a tick, about 1.8 MB for a 140-s mission).
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
+import pickle
+import sys
+import traceback
 from array import array
 from pathlib import Path
 from types import SimpleNamespace
@@ -400,6 +405,74 @@ def write_audit_csv(path: Path, audit: dict, force: bool = False) -> None:
         w.writerow(CSV_COLUMNS)
         for row in audit["rows"]:
             w.writerow([csv_value(row[c]) for c in CSV_COLUMNS])
+
+
+class FigureWorker:
+    """``report --out``: a forked child imports matplotlib (a third of a second) while this process reads
+    the log, then draws the figures of what it is sent (:func:`write_figures`, two at a time). Without
+    fork or a second CPU, :meth:`draw` draws here."""
+
+    def __init__(self) -> None:
+        self.pid: int | None = None
+        if "fork" not in multiprocessing.get_all_start_methods() or (os.cpu_count() or 1) < 2:
+            return
+        job_r, self._job_w = os.pipe()
+        self._files_r, files_w = os.pipe()
+        pid = os.fork()
+        if pid == 0:
+            os.close(self._job_w)
+            os.close(self._files_r)
+            self._child(job_r, files_w)
+        os.close(job_r)
+        os.close(files_w)
+        self.pid = pid
+
+    @staticmethod
+    def _child(job_r: int, files_w: int) -> None:
+        code = 1
+        try:
+            from sr_mav.plots import pyplot
+
+            pyplot()  # what this child is for: the import, while the parent reads the log
+
+            with os.fdopen(job_r, "rb") as fh:
+                job = fh.read()
+            if job:  # empty: the parent gave up (a bad log)
+                files = write_figures(*pickle.loads(job))
+                with os.fdopen(files_w, "wb") as fh:
+                    fh.write(pickle.dumps(files))
+            code = 0
+        except BaseException:  # noqa: BLE001 - reported; the parent draws the figures itself then
+            traceback.print_exc()
+        finally:
+            sys.stderr.flush()
+            os._exit(code)
+
+    def draw(self, out_dir: Path, summary: dict, traces: LogTraces, log: dict) -> list[str]:
+        """The figures, drawn by the child (or here, if there is none or it failed: errors raise here)."""
+        if self.pid is None:
+            return write_figures(out_dir, summary, traces, log)
+        slim = {k: log[k] for k in ("metadata", "companion", "events")}
+        try:
+            with os.fdopen(self._job_w, "wb") as fh:
+                fh.write(pickle.dumps((out_dir, summary, traces, slim)))
+        except BrokenPipeError:
+            pass  # the child died; drawn here below
+        with os.fdopen(self._files_r, "rb") as fh:
+            files = fh.read()
+        _, status = os.waitpid(self.pid, 0)
+        self.pid = None
+        if status == 0 and files:
+            return pickle.loads(files)
+        return write_figures(out_dir, summary, traces, log)
+
+    def cancel(self) -> None:
+        """No figures after all (the log was refused): the child sees the pipe close and exits."""
+        if self.pid is not None:
+            os.close(self._job_w)
+            os.close(self._files_r)
+            os.waitpid(self.pid, 0)
+            self.pid = None
 
 
 def write_figures(out_dir: Path, summary: dict, traces: LogTraces, log: dict) -> list[str]:

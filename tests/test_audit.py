@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import inspect
 import json
+import os
+import signal
 import time
 
 import matplotlib.image as mpimg
@@ -382,3 +384,29 @@ def test_a_margin_reported_by_the_fc_is_used():
     _stream(audit, _cycle(170, mc=25), 300)
     result = audit.finish(mission_start_tick=0)
     assert result["ok"] and result["notices"] == {"mc_late": 1} and result["timing"]["protected_margin_ticks"] == 6
+
+
+def test_out_on_a_bad_log_stops_the_figure_child_and_says_why(tmp_path):
+    """--out forks a child that imports matplotlib while the log is read; a refused log ends it too."""
+    bad = tmp_path / "notes.mcap"
+    bad.write_text("not a log")
+    started = time.monotonic()
+    out = run_sr_mav("report", str(bad), "--out", str(tmp_path / "r"))
+    assert out.returncode == 2 and "not an MCAP file" in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and time.monotonic() - started < 30
+    assert not (tmp_path / "r" / FIGURES[0]).exists()
+
+
+def test_the_figure_child_failing_leaves_the_figures_to_the_parent(flight, tmp_path):
+    """If the forked child dies (here: killed before it is sent anything), the parent draws them itself."""
+    from sr_mav import plots, report
+
+    path, _, _ = flight
+    worker = report.FigureWorker()
+    if worker.pid is None:
+        pytest.skip("no fork or a single CPU: there is no child")
+    summary, _, traces, log = report.report_from_log(path, traces=True)
+    os.kill(worker.pid, signal.SIGKILL)
+    files = worker.draw(tmp_path, summary, traces, log)
+    assert [f.rsplit("/", 1)[-1] for f in files] == list(plots.FIGURES)
+    assert all((tmp_path / name).read_bytes()[:8] == PNG_SIGNATURE for name in plots.FIGURES)
