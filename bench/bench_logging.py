@@ -9,7 +9,8 @@ One run measures, interleaved so both see the same machine state (baseline gover
   until the file is complete) and the whole command's wall time, medians, and the ratios log / none.
   **Target: recording adds <= 10 %** to the lockstep wall time.
 * ``sr-mav report LOG --json`` on one of those full-mission logs, ``--repeats`` times (whole command,
-  interpreter start-up included) and, in this process, ``summary_from_log`` alone. **Target: <= 2 s.**
+  interpreter start-up included), the same with ``--out DIR`` (the figures too), and, in this process,
+  ``summary_from_log`` alone. **Target: <= 2 s.**
   Its summary must equal the live one (the keys of ``fly``, ``alpha_mean`` to 1e-6).
 
 Each phase reports the CPU other processes used meanwhile (see ``bench_sitl.CpuWatch``): a busy
@@ -82,6 +83,10 @@ def bench_report(repeats: int, path: Path, live: dict, log, quiet_s: float) -> d
     for _ in range(repeats):
         summary, wall = run_cli("report", str(path), "--json")
         cmd_walls.append(wall)
+    out_walls = []
+    for i in range(repeats):  # with the figures, audit.csv and summary.json
+        _, wall = run_cli("report", str(path), "--out", str(path.parent / f"report-{i}"))
+        out_walls.append(wall)
     t0 = time.perf_counter()
     summary_from_log(path)
     in_process = time.perf_counter() - t0
@@ -89,11 +94,13 @@ def bench_report(repeats: int, path: Path, live: dict, log, quiet_s: float) -> d
     mismatched = [k for k in keys if summary[k] != live[k]]
     if abs(summary["alpha_mean"] - live["alpha_mean"]) > 1e-6:
         mismatched.append("alpha_mean")
-    log(f"report: command median {statistics.median(cmd_walls):.2f} s, summary_from_log {in_process:.2f} s; "
+    log(f"report: command median {statistics.median(cmd_walls):.2f} s, with --out "
+        f"{statistics.median(out_walls):.2f} s, summary_from_log {in_process:.2f} s; "
         f"summary {'equals' if not mismatched else 'differs from'} the live one")
     return {"cmd_wall_s_median": statistics.median(cmd_walls), "cmd_wall_s": cmd_walls,
+            "out_wall_s_median": statistics.median(out_walls), "out_wall_s": out_walls,
             "summary_from_log_s": in_process, "keys_compared": len(keys) + 1, "mismatched": mismatched,
-            "met": statistics.median(cmd_walls) <= TARGET_REPORT_S}
+            "met": max(statistics.median(cmd_walls), statistics.median(out_walls)) <= TARGET_REPORT_S}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -129,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| pairs (wall_s) | | | {', '.join(f'{o * 100:+.1f} %' for o in r['wall_s']['pair_overheads'])} | |")
     print(f"log size {r['log_bytes'] / 1e6:.1f} MB; same flight with and without log: {r['same_flight']}; "
           f"other processes used {r['cpu']['foreign_cpu_share'] * 100:.0f} % of a CPU")
-    print(f"report: command median {p['cmd_wall_s_median']:.2f} s (target <= {TARGET_REPORT_S:g} s), "
+    print(f"report: command median {p['cmd_wall_s_median']:.2f} s, with --out (4 PNGs, audit.csv, summary.json) "
+          f"{p['out_wall_s_median']:.2f} s (target <= {TARGET_REPORT_S:g} s), "
           f"summary_from_log in process {p['summary_from_log_s']:.2f} s; summary equals live: {not p['mismatched']}")
     return 0 if r["met"] and p["met"] and not p["mismatched"] else 1
 
