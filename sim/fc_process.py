@@ -659,6 +659,8 @@ class FlightControllerProcess:
             "fc_ticks": self.core.tick,
             "fc_events": [[e.tick, e.kind, e.detail] for e in self.core.events],
             "counters": {**self.counters, "bad_frames": sum(link.bad_frames for link in self.links),
+                         # records written at once, on the tick's path, because the idle time did not suffice
+                         "log_forced_records": self.recorder.forced if self.recorder is not None else 0,
                          "bad_frame_reasons": {k: v for link in self.links for k, v in link.bad_reasons.items()}},
             "log": str(self.recorder.path) if self.recorder is not None else None,
             "tick_lateness_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),

@@ -196,6 +196,11 @@ def pose_in_ned_json(t_ns: int, x: float, y: float, z: float, roll: float, pitch
     return json.dumps(pose_in_frame(t_ns, NED_FRAME, (x, y, z), (roll, pitch, yaw))).encode()
 
 
+def pose_from_state_row(t_ns: int, values) -> bytes:
+    """``/viz/pose`` of one ``sr_mav.State`` row (``t_s``, ``x y z vx vy vz``, ``roll pitch yaw p q r``)."""
+    return pose_in_ned_json(t_ns, *values[1:4], *values[7:10])
+
+
 def frame_transform(t_ns: int, parent_frame_id: str, child_frame_id: str, translation, rotation_xyzw) -> dict:
     """``foxglove.FrameTransform``: the child frame's origin and orientation in the parent frame."""
     return {"timestamp": timestamp(t_ns), "parent_frame_id": parent_frame_id, "child_frame_id": child_frame_id,

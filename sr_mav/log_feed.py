@@ -27,7 +27,7 @@ import time
 from sr_mav.recorder import FlightRecorder, JsonDecoder, McapFile, RowChannel
 
 _LEN = struct.Struct("<I")
-OPEN, SCHEMA, CHANNEL, MESSAGE, METADATA, FLUSH, FINISH, DECODE, ROWDEF, ROW = range(10)
+OPEN, SCHEMA, CHANNEL, MESSAGE, METADATA, FLUSH, FINISH, DECODE, ROWDEF, ROW, POSE = range(11)
 PIPE_BYTES = 1 << 20  # a megabyte of pipe: several hundred ticks of records
 
 
@@ -118,15 +118,24 @@ class FeedBackend:
         hands these over when it is short of idle time (its queue of records is long)."""
         self._put((DECODE, channel_id, t_ns, sequence, link, direction, raw))
 
-    def add_row(self, row: RowChannel, t_ns: int, sequence: int, values: tuple) -> None:
-        """A state row as numbers: the writer makes its JSON text (``row``'s template, sent once)."""
+    def _define_row(self, row: RowChannel) -> None:
         if row.channel not in self._rows:
             self._rows.add(row.channel)
             self._put((ROWDEF, row.channel, row.fields, row.strings))
+
+    def add_row(self, row: RowChannel, t_ns: int, sequence: int, values: tuple) -> None:
+        """A state row as numbers: the writer makes its JSON text (``row``'s template, sent once)."""
+        self._define_row(row)
         if not all(type(v) in _PLAIN for v in values):
             # marshal would write a numpy float64 (a float subclass with a buffer) as its raw bytes
             values = tuple(_plain(v) for v in values)
         self._put((ROW, row.channel, t_ns, sequence, values))
+
+    def derive_pose(self, row: RowChannel, pose_channel: int) -> None:
+        """From now on the writer also writes, after each row of ``row`` (``sr_mav.State``), its
+        ``/viz/pose`` on ``pose_channel`` (:func:`sr_mav.foxglove.pose_from_state_row`)."""
+        self._define_row(row)
+        self._put((POSE, row.channel, pose_channel))
 
     def flush(self) -> None:
         self._put((FLUSH,))
@@ -163,6 +172,8 @@ class FeedSink:
         self._channels: dict[int, int] = {}
         self._decoders: dict[tuple[str, str, str], JsonDecoder] = {}
         self._rows: dict[int, RowChannel] = {}
+        self._poses: dict[int, list[int]] = {}
+        """Row channel -> [its /viz/pose channel, next sequence] (:meth:`FeedBackend.derive_pose`)."""
 
     def _fill(self) -> bool:
         """Read what the pipe holds into the buffer (after dropping the batches already taken from it)."""
@@ -209,6 +220,10 @@ class FeedSink:
             _, channel, t_ns, sequence, values = record
             row = self._rows[channel]
             f.add_message(row.channel, t_ns, row.encode(values), time.time_ns(), sequence)
+            pose = self._poses.get(channel)
+            if pose is not None:
+                f.add_message(pose[0], t_ns, self._pose_json(t_ns, values), time.time_ns(), pose[1])
+                pose[1] += 1
         elif kind == DECODE:
             _, channel, t_ns, sequence, link, direction, raw = record
             msg = self._decode(raw)
@@ -221,6 +236,11 @@ class FeedSink:
         elif kind == CHANNEL:
             _, remote, topic, encoding, schema, metadata = record
             self._channels[remote] = f.register_channel(topic, encoding, self._schemas[schema], metadata)
+        elif kind == POSE:
+            from sr_mav.foxglove import pose_from_state_row
+
+            self._pose_json = pose_from_state_row
+            self._poses[record[1]] = [self._channels[record[2]], 0]  # its channel, its next sequence
         elif kind == ROWDEF:
             _, remote, fields, strings = record
             self._rows[remote] = RowChannel(self._channels[remote], tuple(fields), tuple(strings))

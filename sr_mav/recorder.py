@@ -355,10 +355,10 @@ class FlightRecorder:
         sp_idx = [setpoint_rows.fields.index(f) for f in ("sp_x", "sp_y", "sp_z")]
         path: list[tuple[float, float, float]] = []
 
-        pose_json = foxglove.pose_in_ned_json
+        pose_json = foxglove.pose_from_state_row
 
         def pose(t: int, values: tuple) -> None:
-            self._put(pose_ch, t, pose_json(t, *values[1:4], *values[7:10]))
+            self._put(pose_ch, t, pose_json(t, values))
 
         def scene(t: int, values: tuple) -> None:
             sp = tuple(values[i] for i in sp_idx)
@@ -366,7 +366,11 @@ class FlightRecorder:
                 path.append(sp)
                 self._put(scene_ch, t, json.dumps(foxglove.setpoint_scene(t, sp, goal_ned, shadow, path)).encode())
 
-        self._derived[id(pose_rows)] = pose
+        remote_pose = getattr(self._w, "derive_pose", None)
+        if remote_pose is not None and self._remote_row is not None:
+            remote_pose(pose_rows, pose_ch)  # the rows are written there: so is the pose of each
+        else:
+            self._derived[id(pose_rows)] = pose
         self._derived[id(setpoint_rows)] = scene
 
     @property
