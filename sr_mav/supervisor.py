@@ -12,7 +12,7 @@ import numpy as np
 
 from sr_mav.design import Design
 from sr_mav.governors import Governor, GovernorInput, governor_input, next_setpoint
-from sr_mav.protocol import wire_round_toward
+from sr_mav.protocol import wire_round, wire_round_toward
 from sr_mav.sr import SRAction, SRMode, SRStateMachine
 
 
@@ -35,6 +35,7 @@ def governed_step(governor: Governor, estimate: np.ndarray, setpoint: np.ndarray
     The supervisor and ``sr-mav replay --governor`` (the what-if on a log) both decide through this one
     function, so a what-if with the flight's own governor reproduces the recorded setpoints bit for bit.
     """
+    goal = wire_round(goal)  # the goal as a setpoint can reach it (see Supervisor.goal)
     inp = governor_input(estimate, setpoint, goal, p, rho_s, rho_m)
     new, alpha = next_setpoint(setpoint, goal, float(governor.alpha(inp)), p)
     return wire_round_toward(new, setpoint), alpha  # what the FC will receive, bit for bit
@@ -55,7 +56,10 @@ class Supervisor:
         self.sr_commands = sr_commands
         self.machine = SRStateMachine(design.ticks)
         self.setpoint = design.start_state
-        self.goal = design.goal_state
+        self.goal = wire_round(design.goal_state)
+        """The goal as the wire carries it (its nearest float32). Setpoints go out as float32 rounded never
+        past the governor's step, so a goal float32 cannot hold (1.4 m, say) would stay one float32 step
+        away for ever and the mission would never finish; the difference is below 1e-7 m."""
         self.start_tick: int | None = None
         self.finish_tick: int | None = None
         self.last_tick: int | None = None

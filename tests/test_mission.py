@@ -71,3 +71,15 @@ def test_compiled_sc_ticks_equal_the_per_tick_path(seed, attack):
     a.pop("wall_s"), b.pop("wall_s")
     assert a == b
     assert len(trace.t_s) == round(slow.mission_time_s / 0.01)  # every tick went through the slow path
+
+
+def test_a_goal_float32_cannot_hold_is_still_reached():
+    """Setpoints go out as float32 rounded never past the step: a 1.4 m goal used to stay one float32 step
+    away for ever (the mission ran to its time limit). The goal is now the float32 the wire carries."""
+    from sr_mav.protocol import wire_round
+
+    assert float(wire_round([1.4])[0]) != 1.4  # the point of the test: 1.4 is not a float32
+    config = SRMavConfig().replace(mission={"start": [1.0, 1.0, 1.0], "goal": [1.4, 1.4, 1.4], "max_time_s": 30.0})
+    summary, _ = run_mission("baseline", 0, config)
+    assert summary.reached_goal and summary.mission_time_s < 30.0
+    assert abs(summary.final_error_m) < 0.2
