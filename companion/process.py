@@ -122,9 +122,9 @@ class CompanionProcess:
                "pymavlink": pymavlink.__version__, "governor": self.supervisor.governor.name,
                "autopilot_url": self.link.url, "profile": self.profile,
                "dt_control_s": self.design.ticks.dt_control_s}
+        design = to_jsonable(design_report(self.design, reference_check=False))
         return FlightRecorder(path, {"run": run, "config": {k: json.dumps(v) for k, v in config.to_dict().items()},
-                                     "design": {k: json.dumps(v) for k, v in
-                                                to_jsonable(design_report(self.design, reference_check=False)).items()}})
+                                     "design": {k: json.dumps(v) for k, v in design.items()}})
 
     def _idle_work(self) -> bool:
         """One piece of log writing while nothing has arrived; False when there is none."""

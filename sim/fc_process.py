@@ -143,7 +143,8 @@ class FlightControllerProcess:
         design = {k: json.dumps(v) for k, v in report.items()}
         run = {"format_version": LOG_FORMAT_VERSION, "sr_mav": __version__, "pymavlink": pymavlink.__version__,
                "seed": seed, "attack": attack or "none", "clock": self.clock, "speedup": self.speedup,
-               "dt_control_s": self.design.ticks.dt_control_s, "home_lat_deg": HOME_LAT_DEG,
+               "dt_control_s": self.design.ticks.dt_control_s,
+               "protected_margin_ticks": self.core.protected_margin_ticks, "home_lat_deg": HOME_LAT_DEG,
                "home_lon_deg": HOME_LON_DEG, "home_alt_m": HOME_ALT_M}
         cfg = {k: json.dumps(v) for k, v in config.to_dict().items()}
         self._boot_epoch_ns = time.time_ns()

@@ -33,9 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-DEFAULT_PROTECTED_MARGIN_TICKS = 2
-"""``FlightControllerCore``'s default protected-timer margin (the ``SR_PROT_MARGIN`` parameter); the
-log's metadata does not carry it, a ``PARAM_VALUE`` the FC sent does (:meth:`SRAudit.parameter`)."""
+from sr_mav.protocol import DEFAULT_PROTECTED_MARGIN_TICKS
 
 REORDER_TICKS = 8
 """Samples are held back this many ticks so that the events of their tick, written later, come first."""
@@ -124,9 +122,12 @@ class AuditTiming:
         dt_s = float(run["dt_control_s"])
         dt_ms = _ticks_of(dt_s, 0.001, "dt_control_s")
         get = {k: json.loads(design[k]) for k in ("T_est", "T_MC", "T_RB", "rho_s", "rho_m")}
+        # the flight's protected-timer margin at take-off (logs before it was recorded: the default);
+        # a change in flight comes as a PARAM_VALUE the FC sent (SRAudit.parameter)
+        margin = int(run.get("protected_margin_ticks", DEFAULT_PROTECTED_MARGIN_TICKS))
         return cls(dt_ms=dt_ms, n_est=_ticks_of(get["T_est"], dt_s, "T_est"),
                    n_mc=_ticks_of(get["T_MC"], dt_s, "T_MC"), n_rb=_ticks_of(get["T_RB"], dt_s, "T_RB"),
-                   rho_s=float(get["rho_s"]), rho_m=float(get["rho_m"]))
+                   rho_s=float(get["rho_s"]), rho_m=float(get["rho_m"]), protected_margin_ticks=margin)
 
     def seconds(self, ticks: int | None) -> float | None:
         """Ticks as seconds, exact to the millisecond grid (170 ticks of 10 ms -> 1.7)."""

@@ -16,7 +16,7 @@ from sr_mav.design import Design
 from sr_mav.flight_software import FlightSoftware
 from sr_mav.monitor import SafetyMonitor
 from sr_mav.plant import QuadrotorPlant
-from sr_mav.protocol import GUIDED, MODE_NAMES, mavlink
+from sr_mav.protocol import DEFAULT_PROTECTED_MARGIN_TICKS, GUIDED, MODE_NAMES, mavlink
 from sr_mav.sensors import Sensors
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
@@ -46,7 +46,8 @@ class FlightControllerCore:
     """
 
     def __init__(self, design: Design, seed: int, attack: Attack | None = None,
-                 protected_margin_ticks: int = 2, companion_timeout_ticks: int | None = 100):
+                 protected_margin_ticks: int = DEFAULT_PROTECTED_MARGIN_TICKS,
+                 companion_timeout_ticks: int | None = 100):
         self.design = design
         cfg = design.config
         self.plant = QuadrotorPlant(design.airframe, cfg.control.dt_plant_s, design.start_state)

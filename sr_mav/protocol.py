@@ -56,6 +56,10 @@ _YAW_BIT = 0x0400
 SUPPORTED_FRAMES = {mavlink.MAV_FRAME_LOCAL_NED: "LOCAL_NED", mavlink.MAV_FRAME_LOCAL_OFFSET_NED: "LOCAL_OFFSET_NED",
                     mavlink.MAV_FRAME_BODY_NED: "BODY_NED", mavlink.MAV_FRAME_BODY_OFFSET_NED: "BODY_OFFSET_NED"}
 
+#: The FC's protected timer rolls back on its own this many control ticks after T_MC if no rollback
+#: command has come (parameter ``SR_PROT_MARGIN``; the log's ``run`` metadata records the flight's value).
+DEFAULT_PROTECTED_MARGIN_TICKS = 2
+
 #: Setpoints farther than this from home (m) are refused as out of range.
 MAX_SETPOINT_RANGE_M = 1000.0
 

@@ -410,3 +410,18 @@ def test_the_figure_child_failing_leaves_the_figures_to_the_parent(flight, tmp_p
     files = worker.draw(tmp_path, summary, traces, log)
     assert [f.rsplit("/", 1)[-1] for f in files] == list(plots.FIGURES)
     assert all((tmp_path / name).read_bytes()[:8] == PNG_SIGNATURE for name in plots.FIGURES)
+
+
+def test_the_protected_timer_margin_comes_from_the_log(flight):
+    """The FC records its protected-timer margin in the run metadata; the audit checks against it."""
+    from sr_mav.audit import AuditTiming
+    from sr_mav.report import read_log
+
+    path, _, report = flight
+    meta = read_log(path)["metadata"]
+    assert meta["run"]["protected_margin_ticks"] == "2"
+    assert report["audit"]["timing"]["protected_margin_ticks"] == 2
+    run = {**meta["run"], "protected_margin_ticks": "5"}
+    assert AuditTiming.from_metadata(run, meta["design"]).protected_margin_ticks == 5
+    del run["protected_margin_ticks"]  # a log from before it was recorded: the FC's default
+    assert AuditTiming.from_metadata(run, meta["design"]).protected_margin_ticks == 2
