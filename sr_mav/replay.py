@@ -92,6 +92,21 @@ class LogStream:
             check_run_metadata(self.path, self.metadata)
 
 
+    def messages_from(self, topic: str, start_ns: int) -> Iterator[tuple[str, Message]]:
+        """The messages of ``topic`` from ``start_ns`` on, in file order, read through the chunk index of a
+        finished log: the chunks that end before ``start_ns`` are never read (``--start`` late in a long
+        flight starts at once). A damaged chunk ends the stream and sets ``truncated``, as in :meth:`messages`."""
+        from mcap.reader import SeekingReader
+
+        with open(self.path, "rb") as fh:
+            try:
+                for _, channel, msg in SeekingReader(fh, validate_crcs=True).iter_messages(
+                        topics=[topic], start_time=start_ns, log_time_order=False):
+                    yield channel.topic, msg
+            except _CUT:
+                self.truncated = True
+
+
 def check_run_metadata(path: Path, metadata: dict) -> None:
     """A one-line error unless the log is an sr-mav flight log of the format this version reads."""
     if "run" not in metadata:
@@ -429,8 +444,11 @@ def replay(path: str | Path, to: str = DEFAULT_TO, speed: float = 1.0, start_s: 
     end_ns = None if end_s is None else t0 + round(end_s * 1e9)
     span = {"first": None, "last": None}
 
+    # a finished log has a chunk index: from --start on, only the chunks from there are read
+    seek = start_ns > t0 and info.end_ns is not None
+
     def frames() -> Iterator[tuple[int, bytes]]:
-        for name, msg in stream.messages():
+        for name, msg in stream.messages_from(topic, start_ns) if seek else stream.messages():
             if name != topic:
                 continue
             span["first"] = msg.log_time if span["first"] is None else span["first"]
@@ -462,6 +480,8 @@ def replay(path: str | Path, to: str = DEFAULT_TO, speed: float = 1.0, start_s: 
             progress.done()
         conn.close()
     if player.frames == 0 and not (interrupted or player.quit):
+        if span["first"] is None and seek:
+            raise UsageError(f"no frames on {topic} after --start {start_s:g} s")
         if span["first"] is None:
             raise UsageError(f"{path} has no frames on {topic}" + (" before its cut" if stream.truncated else ""))
         window = f"after --start {start_s:g} s" + ("" if end_s is None else f" up to --end {end_s:g} s")

@@ -370,3 +370,30 @@ def test_mavproxy_sees_the_replayed_vehicle(flight, tmp_path):
             mp.wait()
     text = "".join(lines)
     assert "Detected vehicle 1:1" in text and "GUIDED" in text and "ARMED" in text, text[-2000:]
+
+
+def test_start_reads_only_the_chunks_from_there(flight, receiver, tmp_path):
+    """With --start, a finished log is read through its chunk index: a damaged chunk before the start is
+    never read (the replay is complete, not truncated); from the beginning, the same log stops at it."""
+    from mcap.reader import make_reader
+
+    path, _ = flight
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        t0 = int(next(m for m in reader.iter_metadata() if m.name == "run").metadata["boot_epoch_ns"])
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    chunk = chunks[len(chunks) // 3]
+    data = bytearray(path.read_bytes())
+    middle = chunk.chunk_start_offset + chunk.chunk_length // 2
+    data[middle:middle + 64] = bytes(b ^ 0xFF for b in data[middle:middle + 64])
+    bad = tmp_path / "damaged-early.mcap"
+    bad.write_bytes(bytes(data))
+    start_s = math.ceil((chunk.message_end_time - t0) / 1e9) + 1.0
+    out = replay(str(bad), "--to", receiver.url, "--speed", "max", "--start", str(start_s), "--json", "--quiet")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert not result["truncated"] and receiver.settle() == recorded(path, start_s=start_s) != []
+    receiver.datagrams.clear()
+    out = replay(str(bad), "--to", receiver.url, "--speed", "max", "--json", "--quiet")
+    assert out.returncode == 0 and json.loads(out.stdout)["truncated"]
