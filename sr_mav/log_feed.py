@@ -82,10 +82,7 @@ class FeedBackend:
     def _send(self) -> None:
         """One batch: a length, then the marshalled list of records (one marshal call per batch, not per record)."""
         if self._parts and not self.broken:
-            try:
-                data = marshal.dumps(self._parts)
-            except ValueError:  # a numpy scalar among the numbers: plain Python ones travel instead
-                data = marshal.dumps([tuple(_plain(v) for v in record) for record in self._parts])
+            data = marshal.dumps(self._parts)  # plain values only: add_row converts numpy's
             view = memoryview(_LEN.pack(len(data)) + data)
             try:
                 while view:
