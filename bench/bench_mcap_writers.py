@@ -38,7 +38,7 @@ def with_mcap(path: Path, data: list[bytes]) -> float:
 
     with open(path, "xb") as fh:
         w = Writer(fh, chunk_size=512 * 1024, compression=CompressionType.ZSTD, enable_crcs=True,
-                   enable_data_crcs=True, index_types=IndexType.CHUNK | IndexType.METADATA | IndexType.ATTACHMENT)
+                   enable_data_crcs=True, index_types=IndexType.ALL)  # as sr_mav.recorder.McapFile
         w.start()
         schema = w.register_schema("sr_mav.State", "jsonschema", SCHEMA)
         channels = [w.register_channel(f"/t{k}", "json", schema) for k in range(CHANNELS)]

@@ -171,7 +171,7 @@ class JsonDecoder:
 class McapFile:
     """The MCAP file itself: mcap's :class:`~mcap.writer.Writer` on a new file, which is never an existing one.
 
-    zstd chunks of 512 KiB, chunk and data-section CRCs on, a chunk index (no per-chunk message indexes).
+    zstd chunks of 512 KiB, chunk and data-section CRCs on, chunk and message indexes.
     :class:`FlightRecorder` writes through this interface; :class:`sr_mav.log_feed.FeedBackend` offers the
     same one across a pipe.
     """
@@ -185,10 +185,9 @@ class McapFile:
             raise UsageError(f"log {self.path} exists; sr-mav never overwrites a log (choose another --log)") from None
         except OSError as exc:
             raise UsageError(f"cannot create log {self.path}: {exc.strerror or exc}") from None
-        # no per-chunk message indexes: every chunk holds every per-tick topic, so they would let a reader
-        # skip nothing, and they cost the writer ~8 % a message and a reader a sixth of its pass
+        # every index, message indexes included: Foxglove's indexed reader refuses a chunk without them
         self._w = Writer(self._fh, chunk_size=512 * 1024, compression=CompressionType.ZSTD, enable_crcs=True,
-                         enable_data_crcs=True, index_types=IndexType.CHUNK | IndexType.METADATA | IndexType.ATTACHMENT)
+                         enable_data_crcs=True, index_types=IndexType.ALL)
         self._w.start(profile="", library=f"sr-mav {__version__}")
         self.register_schema = self._w.register_schema
         self.register_channel = self._w.register_channel

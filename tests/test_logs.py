@@ -108,6 +108,18 @@ def test_a_sent_frames_json_is_what_decoding_it_gives_for_any_value():
     assert not JsonDecoder(1, named, "gcs", "tx").sent_ok  # a string field: decoded from the frame instead
 
 
+def test_every_chunk_has_its_message_indexes(flight_log):
+    """Foxglove's indexed reader (foxglove/mcap TypeScript, ChunkCursor) refuses a chunk index with
+    messages but no message indexes: every chunk of a flight log has them, for each of its channels."""
+    path, _ = flight_log
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert len(summary.chunk_indexes) > 5
+    for chunk in summary.chunk_indexes:
+        assert chunk.message_index_length > 0 and chunk.message_index_offsets, chunk.chunk_start_offset
+        assert {"/sim/truth", "/viz/pose"} <= {summary.channels[c].topic for c in chunk.message_index_offsets}
+
+
 def test_log_holds_metadata_events_and_state(flight_log):
     path, summary = flight_log
     with open(path, "rb") as fh:
