@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""MCAP writers on a flight's worth of records: mcap's pure-Python ``Writer`` (what sr-mav uses) against
+"""MCAP writers on a flight's worth of records: mcap's pure-Python ``Writer`` (as ``sr_mav.recorder.McapFile``) against
 Foxglove's Rust-backed ``foxglove-sdk`` (not a dependency: measured to size the option, skipped when
 it is not installed: ``pip install foxglove-sdk==0.30.3``).
 
@@ -34,20 +34,17 @@ def records(n: int) -> list[bytes]:
 
 
 def with_mcap(path: Path, data: list[bytes]) -> float:
-    from mcap.writer import CompressionType, IndexType, Writer
+    from sr_mav.recorder import McapFile  # the file sr-mav writes: same writer, chunks, CRCs and indexes
 
-    with open(path, "xb") as fh:
-        w = Writer(fh, chunk_size=512 * 1024, compression=CompressionType.ZSTD, enable_crcs=True,
-                   enable_data_crcs=True, index_types=IndexType.ALL)  # as sr_mav.recorder.McapFile
-        w.start()
-        schema = w.register_schema("sr_mav.State", "jsonschema", SCHEMA)
-        channels = [w.register_channel(f"/t{k}", "json", schema) for k in range(CHANNELS)]
-        t0 = time.perf_counter()
-        for i, d in enumerate(data):
-            t = 1_000_000_000 + i * 1_000_000
-            w.add_message(channels[i % CHANNELS], t, d, t, 0)
-        w.finish()
-        return time.perf_counter() - t0
+    f = McapFile(path)
+    schema = f.register_schema("sr_mav.State", "jsonschema", SCHEMA)
+    channels = [f.register_channel(f"/t{k}", "json", schema) for k in range(CHANNELS)]
+    t0 = time.perf_counter()
+    for i, d in enumerate(data):
+        t = 1_000_000_000 + i * 1_000_000
+        f.add_message(channels[i % CHANNELS], t, d, t, 0)
+    f.finish()
+    return time.perf_counter() - t0
 
 
 def with_foxglove_sdk(path: Path, data: list[bytes]) -> float:

@@ -1,14 +1,15 @@
-"""The MCAP file written by another process: the FC encodes its records, a pipe carries them to the writer.
+"""The MCAP file written by another process: the FC queues its records, a pipe carries them to the writer.
 
-In lockstep the FC is the bottleneck, and it waits only the few tens of microseconds its peer takes to
-answer: too little for all of the log's work (decoding every frame, JSON, MCAP records, zstd chunks,
-about 20 µs a record, ten records a tick). So the work is split where the idle time is. The FC's
-:class:`~sr_mav.recorder.FlightRecorder` encodes its records (state rows, events, the 3D view, and the
-frames' JSON while its queue is short) in its waits and hands the finished ones to a :class:`FeedBackend`
-instead of a file, as the MCAP writer's calls packed into a pipe; when its queue grows, frames go on
-as bytes for the writer to decode. The companion, which spends most of each tick waiting for the FC's
+In lockstep neither peer has much time between its datagrams: the log's work (MCAP records, JSON text,
+zstd chunks, about ten records a tick) has to fit in the tens of microseconds each waits for the other.
+So the work is split where the idle time is. The FC's :class:`~sr_mav.recorder.FlightRecorder` writes,
+in its waits, the frames' JSON (from the message in hand) and its events, and hands everything to a
+:class:`FeedBackend` instead of a file, as the MCAP writer's calls packed into a pipe; the state rows
+travel as numbers (:meth:`FeedBackend.add_row`), and a frame that would need decoding again goes on as
+bytes when the FC's queue is long. The companion, which spends most of each tick waiting for the FC's
 next datagram, runs a :class:`FeedSink` between its socket polls: it replays those calls on an
-:class:`~sr_mav.recorder.McapFile`, one record per call. ``sr-mav fly`` connects the two.
+:class:`~sr_mav.recorder.McapFile`, one record per call, makes the rows' text and derives ``/viz/pose``
+from each truth row. ``sr-mav fly`` connects the two.
 
 The pipe blocks the FC when it is full, so a slow writer slows the flight and never loses a record.
 Records travel as :mod:`marshal`-led lists of tuples, one length-prefixed batch per write: both ends

@@ -39,6 +39,11 @@ def pyplot():
     return plt
 
 
+def can_fork_helpers() -> bool:
+    """A forked helper process can draw beside this one: fork exists and there is a second CPU."""
+    return (os.cpu_count() or 1) > 1 and "fork" in multiprocessing.get_all_start_methods()
+
+
 FIGURES = ("trajectory_3d.png", "xyz_time.png", "pnorm_time.png", "pnorm_cycle.png")
 DPI = 100
 MARKED_CYCLE = 1
@@ -442,7 +447,7 @@ def write_figures(out_dir, runs: list[Run], config: SRMavConfig, seed: int, atta
             plot(data, out / name, config, seed, attack)
 
     child = None
-    if parallel and (os.cpu_count() or 1) > 1 and "fork" in multiprocessing.get_all_start_methods():
+    if parallel and can_fork_helpers():
         child = multiprocessing.get_context("fork").Process(target=draw, args=([jobs[0], jobs[3]],))
         child.start()
         draw([jobs[1], jobs[2]])

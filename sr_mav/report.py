@@ -15,7 +15,6 @@ in flat arrays (16 doubles a tick, about 1.8 MB for a 140-s mission).
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import pickle
 import sys
@@ -413,8 +412,10 @@ class FigureWorker:
     fork or a second CPU, :meth:`draw` draws here."""
 
     def __init__(self) -> None:
+        from sr_mav.plots import can_fork_helpers  # plots imports matplotlib only to draw
+
         self.pid: int | None = None
-        if "fork" not in multiprocessing.get_all_start_methods() or (os.cpu_count() or 1) < 2:
+        if not can_fork_helpers():
             return
         job_r, self._job_w = os.pipe()
         self._files_r, files_w = os.pipe()
