@@ -2,7 +2,7 @@
 """Where a lockstep tick goes: the ping-pong of ``sr-mav fly --clock lockstep``, cut into its four legs.
 
 Each endpoint stamps every datagram it sends and every batch it receives (``$SR_MAV_TIMELINE``, see
-``sr_mav.link.MavLink.timeline``; ``perf_counter`` is one clock for all processes of the machine). A tick
+``sr_mav.mavlink.link.MavLink.timeline``; ``perf_counter`` is one clock for all processes of the machine). A tick
 is then: FC tick (setpoint noticed -> estimate sent), FC -> companion (sent -> noticed), companion tick
 (noticed -> setpoint sent), companion -> FC. A leg's "transit" includes the time the receiver takes to
 notice the datagram, so work done between socket polls (the flight log) shows up there.

@@ -76,7 +76,7 @@ def bench_recording(repeats: int, workdir: Path, log, quiet_s: float) -> dict:
 
 
 def bench_report(repeats: int, path: Path, live: dict, log, quiet_s: float) -> dict:
-    from sr_mav.report import summary_from_log
+    from sr_mav.logs.report import summary_from_log
 
     wait_quiet(quiet_s, log)
     cmd_walls, summary = [], None

@@ -22,7 +22,7 @@ import numpy as np
 
 
 def bench_env(decisions: int) -> dict:
-    from sr_mav.envs import SRMavEnv
+    from sr_mav.rl.env import SRMavEnv
 
     env = SRMavEnv()
     rng = np.random.default_rng(0)

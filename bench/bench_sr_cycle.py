@@ -9,7 +9,7 @@ One run measures:
   :class:`FlightSoftware` and :meth:`QuadrotorPlant.advance` (numba RK4, 10 x 1 ms per tick).
 * the same closed loop with the plant integrated by straightforward references, per 10 ms tick under a
   zero-order-hold, rotor-saturated wrench: ``scipy.integrate.solve_ivp`` (RK45, rtol 1e-6, atol 1e-9) on
-  :func:`sr_mav.dynamics.derivatives`, and a numpy fixed-step RK4 at 1 ms (with the compiled and with the
+  :func:`sr_mav.vehicle.dynamics.derivatives`, and a numpy fixed-step RK4 at 1 ms (with the compiled and with the
   uncompiled right-hand side).
 
 Every path flies the same cycle from the same state with the same sensor-noise sequence, and the table
@@ -36,13 +36,13 @@ import numpy as np
 import scipy
 from scipy.integrate import solve_ivp
 
-from sr_mav.design import Design, build_design
-from sr_mav.dynamics import N_STATES, _derivatives, derivatives
-from sr_mav.flight_software import FlightSoftware
-from sr_mav.governors import BaselineGovernor, governor_input, next_setpoint
-from sr_mav.mission import run_mission
-from sr_mav.plant import QuadrotorPlant
-from sr_mav.sensors import Sensors
+from sr_mav.control.design import Design, build_design
+from sr_mav.control.flight_software import FlightSoftware
+from sr_mav.sr.governors import BaselineGovernor, governor_input, next_setpoint
+from sr_mav.sr.mission import run_mission
+from sr_mav.vehicle.dynamics import N_STATES, _derivatives, derivatives
+from sr_mav.vehicle.plant import QuadrotorPlant
+from sr_mav.vehicle.sensors import Sensors
 
 TARGET_RTF = 200.0
 TARGET_MS = 10.0

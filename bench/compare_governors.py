@@ -13,8 +13,8 @@ import json
 import numpy as np
 
 from sr_mav.config import SRMavConfig
-from sr_mav.design import build_design, min_mission_time_s
-from sr_mav.mission import run_mission
+from sr_mav.control.design import build_design, min_mission_time_s
+from sr_mav.sr.mission import run_mission
 
 GOVERNORS = ("conservative", "baseline", "analytic")
 PAPER = {"baseline": {"mission_time_s": 116.0, "b_point_mean": 0.0075},

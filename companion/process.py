@@ -1,6 +1,6 @@
 """``sr-mav companion``: the SR supervisor and governor on a companion computer, over MAVLink.
 
-A thin shell around :class:`sr_mav.supervisor.Supervisor`: connect, wait for the autopilot's heartbeat,
+A thin shell around :class:`sr_mav.sr.supervisor.Supervisor`: connect, wait for the autopilot's heartbeat,
 switch to GUIDED (ArduCopter) or OFFBOARD (PX4), arm, hold the start, then run the SR cycle on the
 autopilot's clock (``time_boot_ms`` of its telemetry). Every command's ACK is checked; an autopilot that
 answers UNSUPPORTED to checkpoint/rollback gets governor-only operation.
@@ -19,17 +19,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from sr_mav.config import SRMavConfig
-from sr_mav.design import build_design
+from sr_mav.control.design import build_design
 from sr_mav.errors import SRMavError
-from sr_mav.governors import Governor
-from sr_mav.link import MavLink, freeze_startup_objects
-from sr_mav.protocol import (
+from sr_mav.mavlink.link import MavLink, freeze_startup_objects
+from sr_mav.mavlink.protocol import (
     CMD_SR_CHECKPOINT,
     CMD_SR_ROLLBACK,
     COMPANION_COMPONENT_ID,
     COMPANION_SYSTEM_ID,
     CP_ALPHA_NAME,
-    GUIDED,
     PX4_OFFBOARD_CUSTOM_MODE,
     SR_PROTOCOL_TAG,
     SR_PROTOCOL_VERSION,
@@ -37,7 +35,9 @@ from sr_mav.protocol import (
     estimate_from_messages,
     mavlink,
 )
-from sr_mav.supervisor import SRCommand, Supervisor
+from sr_mav.sr.governors import Governor
+from sr_mav.sr.supervisor import SRCommand, Supervisor
+from sr_mav.sr.wire import GUIDED
 
 PROFILES = ("ardupilot", "px4")
 #: Message intervals the companion asks for on its link (0 = one per autopilot tick, -1 = off): the
@@ -101,9 +101,9 @@ class CompanionProcess:
         self._last_timesync = 0.0
         self._fc_tick = 0
         self.sink = None
-        """``sr-mav fly``: the FC's flight log, written here while we wait for the FC (:mod:`sr_mav.log_feed`)."""
+        """``sr-mav fly``: the FC's flight log, written here while we wait for the FC (:mod:`sr_mav.logs.feed`)."""
         if log_feed_fd is not None:
-            from sr_mav.log_feed import FeedSink
+            from sr_mav.logs.feed import FeedSink
 
             self.sink = FeedSink(log_feed_fd)
         self.recorder = self._open_log(log_path, config) if log_path else None
@@ -115,8 +115,8 @@ class CompanionProcess:
         import pymavlink
 
         from sr_mav import __version__
-        from sr_mav.design_report import design_report, to_jsonable
-        from sr_mav.recorder import LOG_FORMAT_VERSION, FlightRecorder
+        from sr_mav.control.design_report import design_report, to_jsonable
+        from sr_mav.logs.recorder import LOG_FORMAT_VERSION, FlightRecorder
 
         run = {"format_version": LOG_FORMAT_VERSION, "role": "companion", "sr_mav": __version__,
                "pymavlink": pymavlink.__version__, "governor": self.supervisor.governor.name,

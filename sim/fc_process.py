@@ -1,6 +1,6 @@
 """``sr-mav sim``: the simulated flight controller as a MAVLink 2 autopilot on UDP.
 
-A thin shell around :class:`sr_mav.fc_core.FlightControllerCore`: it decodes commands, answers the
+A thin shell around :class:`sr_mav.sr.fc_core.FlightControllerCore`: it decodes commands, answers the
 protocols ground stations expect (heartbeat, parameters, missions, FTP, timesync, message intervals),
 streams telemetry on the simulation clock, and advances the core either in real time or in lockstep
 with the companion. The wire surface is written down in ``docs/protocol.md``.
@@ -19,19 +19,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from sr_mav import __version__
-from sr_mav.attacks import make_attack
 from sr_mav.config import SRMavConfig
-from sr_mav.design import build_design
+from sr_mav.control.design import build_design
 from sr_mav.errors import UsageError
-from sr_mav.fc_core import ACCEPTED, DENIED, FlightControllerCore
-from sr_mav.link import MavLink, freeze_startup_objects
-from sr_mav.mission import fc_summary
-from sr_mav.protocol import (
+from sr_mav.mavlink.link import MavLink, freeze_startup_objects
+from sr_mav.mavlink.protocol import (
     CMD_SR_CHECKPOINT,
     CMD_SR_ROLLBACK,
     FC_COMPONENT_ID,
     FC_SYSTEM_ID,
-    GUIDED,
     SR_EVENT_CODES,
     SR_EVENT_NAME,
     SR_MODE_CODES,
@@ -44,6 +40,10 @@ from sr_mav.protocol import (
     setpoint_state,
     uses_yaw,
 )
+from sr_mav.sr.attacks import make_attack
+from sr_mav.sr.fc_core import ACCEPTED, DENIED, FlightControllerCore
+from sr_mav.sr.mission import fc_summary
+from sr_mav.sr.wire import GUIDED
 
 #: Home of the local NED frame (Carnegie Mellon University, the authors' lab), ground level.
 HOME_LAT_DEG = 40.4433
@@ -60,7 +60,7 @@ DEFAULT_PERIODS = {
 }
 MESSAGE_IDS = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in DEFAULT_PERIODS}
 MESSAGE_NAMES = {msg_id: name for name, msg_id in MESSAGE_IDS.items()}
-#: Field names of the logged state (sr_mav.dynamics order, Euler angles named as in MAVLink's ATTITUDE).
+#: Field names of the logged state (sr_mav.vehicle.dynamics order, Euler angles named as in MAVLink's ATTITUDE).
 LOG_STATE_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "p", "q", "r")
 
 
@@ -133,11 +133,11 @@ class FlightControllerProcess:
 
     def _open_log(self, path: str, config: SRMavConfig, seed: int, attack: str | None, feed_fd: int | None):
         """The flight log: written here, or (``feed_fd``, from ``sr-mav fly``) streamed to the process
-        that writes it in its idle time (:mod:`sr_mav.log_feed`)."""
+        that writes it in its idle time (:mod:`sr_mav.logs.feed`)."""
         import pymavlink
 
-        from sr_mav.design_report import design_report, to_jsonable
-        from sr_mav.recorder import LOG_FORMAT_VERSION, FlightRecorder
+        from sr_mav.control.design_report import design_report, to_jsonable
+        from sr_mav.logs.recorder import LOG_FORMAT_VERSION, FlightRecorder
 
         report = to_jsonable(design_report(self.design, reference_check=False))
         design = {k: json.dumps(v) for k, v in report.items()}
@@ -153,7 +153,7 @@ class FlightControllerProcess:
         metadata = {"run": run, "config": cfg, "design": design}
         clock = lambda: self._boot_epoch_ns + core.time_boot_ms * 1_000_000  # noqa: E731
         if feed_fd is not None:
-            from sr_mav.log_feed import FeedBackend
+            from sr_mav.logs.feed import FeedBackend
 
             return FlightRecorder(path, metadata, clock=clock, backend=FeedBackend(feed_fd, path))
         return FlightRecorder(path, metadata, clock=clock)
@@ -169,7 +169,7 @@ class FlightControllerProcess:
             self._rows = (rec.rows("/sim/truth", "sr_mav.State", state),
                           rec.rows("/fc/estimate", "sr_mav.State", state),
                           rec.rows("/sr/pnorm", "sr_mav.PNorm", pnorm, strings=("phase",)))
-            from sr_mav.foxglove import ellipsoid_axes
+            from sr_mav.logs.foxglove import ellipsoid_axes
 
             shadow = ellipsoid_axes(self.design.p, self.design.config.sr.rho_m)
             rec.viz(rec.clock(), {"rho": shadow.rho, "semi_axes_m": shadow.semi_axes_m.tolist(),

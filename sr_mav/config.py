@@ -45,7 +45,7 @@ class SafetyBox:
     rate_rad_s: float = 5.0
 
     def half_widths(self) -> list[float]:
-        """Per-state bounds in the state order of :mod:`sr_mav.dynamics`."""
+        """Per-state bounds in the state order of :mod:`sr_mav.vehicle.dynamics`."""
         return (
             [self.position_xy_m, self.position_xy_m, self.position_z_m]
             + [self.velocity_m_s] * 3
@@ -125,7 +125,7 @@ class SRMavConfig:
     """Everything a flight needs; ``SRMavConfig()`` is the paper's reference configuration."""
 
     airframe: str = "jmavsim"
-    """Name of a bundled airframe (``sr_mav/airframes/NAME.json``) or a path to one."""
+    """Name of a bundled airframe (``sr_mav/vehicle/airframes/NAME.json``) or a path to one."""
     sr: SRConfig = field(default_factory=SRConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)

@@ -1,6 +1,6 @@
 import pytest
 
-from sr_mav.design import build_design
+from sr_mav.control.design import build_design
 
 
 @pytest.fixture(scope="session")

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from sr_mav.attacks import FreezeAttack, HijackAttack, SpoofAttack, make_attack
-from sr_mav.design import attack_input_vertices, certified_attack_authority, reach_bound_curve
+from sr_mav.control.design import attack_input_vertices, certified_attack_authority, reach_bound_curve
 from sr_mav.errors import UsageError
-from sr_mav.mission import run_mission
+from sr_mav.sr.attacks import FreezeAttack, HijackAttack, SpoofAttack, make_attack
+from sr_mav.sr.mission import run_mission
 
 
 @pytest.fixture(scope="module")

@@ -86,7 +86,7 @@ def test_bad_config_is_one_line_exit_2(tmp_path, text, fragment):
 def test_airframe_that_cannot_hover_is_refused(tmp_path):
     from importlib import resources
 
-    frame = json.loads(resources.files("sr_mav.airframes").joinpath("jmavsim.json").read_text())
+    frame = json.loads(resources.files("sr_mav.vehicle.airframes").joinpath("jmavsim.json").read_text())
     frame["mass_kg"] = 2.0  # needs 4.9 N per rotor, the rotors give 4 N
     (tmp_path / "heavy.json").write_text(json.dumps(frame))
     (tmp_path / "c.json").write_text(json.dumps({"airframe": str(tmp_path / "heavy.json")}))

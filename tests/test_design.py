@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from sr_mav.config import SRMavConfig
-from sr_mav.design import (
+from sr_mav.control.design import (
     build_design,
     longest_safe_t_mc_s,
     min_mission_cycles,
@@ -11,9 +11,9 @@ from sr_mav.design import (
     required_t_est_s,
     rotor_constraint_rows,
 )
+from sr_mav.control.reference import authors_design, compare_with_authors
+from sr_mav.control.sets import support
 from sr_mav.errors import ConfigError
-from sr_mav.reference import authors_design, compare_with_authors
-from sr_mav.sets import support
 
 
 def test_closed_loop_and_observer_are_stable(design):

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from sr_mav.airframe import load_airframe
-from sr_mav.dynamics import derivatives, hover_input, linearize_hover, rk4_integrate
-from sr_mav.frames import ned_to_paper, paper_to_ned
-from sr_mav.plant import QuadrotorPlant
+from sr_mav.vehicle.airframe import load_airframe
+from sr_mav.vehicle.dynamics import derivatives, hover_input, linearize_hover, rk4_integrate
+from sr_mav.vehicle.frames import ned_to_paper, paper_to_ned
+from sr_mav.vehicle.plant import QuadrotorPlant
 
 
 @pytest.fixture(params=["jmavsim", "iris"])

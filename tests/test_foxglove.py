@@ -13,8 +13,8 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 from scipy.spatial.transform import Rotation
 
-from sr_mav import foxglove as fg
-from sr_mav.foxglove_schemas import SOURCES, TEXTS
+from sr_mav.logs import foxglove as fg
+from sr_mav.logs.foxglove_schemas import SOURCES, TEXTS
 
 # --- a small JSON Schema checker (jsonschema is not a dependency) -----------------------------------------
 # It knows every keyword the Foxglove texts use (checked below, so none is silently ignored) and is stricter

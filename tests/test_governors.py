@@ -3,8 +3,9 @@ import math
 import numpy as np
 import pytest
 
+from sr_mav.control.sets import pnorm, pnorm2
 from sr_mav.errors import UsageError
-from sr_mav.governors import (
+from sr_mav.sr.governors import (
     AnalyticGovernor,
     BaselineGovernor,
     ConservativeGovernor,
@@ -12,7 +13,6 @@ from sr_mav.governors import (
     make_governor,
     next_setpoint,
 )
-from sr_mav.sets import pnorm, pnorm2
 
 RHO_S, RHO_M = 0.0012, 0.01
 

@@ -13,7 +13,7 @@ import pytest
 from mcap.reader import NonSeekingReader, make_reader
 from sitl import fly_with_log, free_port, process, run_sr_mav
 
-from sr_mav.protocol import mavlink
+from sr_mav.mavlink.protocol import mavlink
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +91,7 @@ def test_every_decoded_record_is_its_raw_frame_as_pymavlink_decodes_it(flight_lo
 def test_a_sent_frames_json_is_what_decoding_it_gives_for_any_value():
     """encode_sent (the sender's message, floats rounded to float32) against a decode of the frame, on values
     float32 cannot hold exactly, numpy scalars, non-finite floats, a bool in an integer field."""
-    from sr_mav.recorder import JsonDecoder
+    from sr_mav.logs.recorder import JsonDecoder
 
     mav = mavlink.MAVLink(None, srcSystem=7, srcComponent=191)
     parser = mavlink.MAVLink(None)
@@ -244,7 +244,7 @@ def test_the_log_holds_foxglove_3d_view_channels_that_match_the_flight(flight_lo
     each with the verbatim Foxglove schema, each message valid against it."""
     from test_foxglove import assert_valid
 
-    from sr_mav import foxglove as fg
+    from sr_mav.logs import foxglove as fg
 
     path, summary = flight_log
     seen: dict[str, int] = {}
@@ -278,7 +278,7 @@ def test_the_log_holds_foxglove_3d_view_channels_that_match_the_flight(flight_lo
 
 def test_a_log_of_another_format_version_gets_a_clear_message_and_its_frames_still_export(tmp_path):
     """report and replay refuse it in one line that says what still works; export-tlog recovers every frame."""
-    from sr_mav.recorder import FlightRecorder
+    from sr_mav.logs.recorder import FlightRecorder
 
     path = tmp_path / "old.mcap"
     recorder = FlightRecorder(path, {"run": {"format_version": "0", "boot_epoch_ns": 0}}, clock=lambda: 0)
@@ -399,12 +399,12 @@ def test_the_log_feed_carries_every_record_to_the_writing_process_in_order(tmp_p
     import subprocess
     import sys
 
-    from sr_mav.log_feed import FeedBackend, make_pipe
-    from sr_mav.recorder import FlightRecorder
+    from sr_mav.logs.feed import FeedBackend, make_pipe
+    from sr_mav.logs.recorder import FlightRecorder
 
     path = tmp_path / "fed.mcap"
     read_end, write_end = make_pipe()
-    sink = subprocess.Popen([sys.executable, "-c", "import sys; from sr_mav.log_feed import FeedSink; "
+    sink = subprocess.Popen([sys.executable, "-c", "import sys; from sr_mav.logs.feed import FeedSink; "
                              "FeedSink(int(sys.argv[1])).drain(10)", str(read_end)], pass_fds=(read_end,))
     os.close(read_end)
     recorder = FlightRecorder(path, {"run": {"format_version": "1"}}, clock=lambda: 0,

@@ -1,9 +1,9 @@
 import pytest
 
 from sr_mav.config import SRMavConfig
-from sr_mav.design import min_mission_time_s
+from sr_mav.control.design import min_mission_time_s
 from sr_mav.errors import UsageError
-from sr_mav.mission import run_mission
+from sr_mav.sr.mission import run_mission
 
 SEEDS = (0, 1, 2)
 
@@ -76,7 +76,7 @@ def test_compiled_sc_ticks_equal_the_per_tick_path(seed, attack):
 def test_a_goal_float32_cannot_hold_is_still_reached():
     """Setpoints go out as float32 rounded never past the step: a 1.4 m goal used to stay one float32 step
     away for ever (the mission ran to its time limit). The goal is now the float32 the wire carries."""
-    from sr_mav.protocol import wire_round
+    from sr_mav.sr.wire import wire_round
 
     assert float(wire_round([1.4])[0]) != 1.4  # the point of the test: 1.4 is not a float32
     config = SRMavConfig().replace(mission={"start": [1.0, 1.0, 1.0], "goal": [1.4, 1.4, 1.4], "max_time_s": 30.0})

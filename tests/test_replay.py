@@ -24,9 +24,9 @@ from mcap.stream_reader import StreamReader
 from sitl import WORKDIR, fly_with_log, sr_mav_cmd
 
 from sr_mav.config import SRMavConfig
-from sr_mav.protocol import mavlink
-from sr_mav.recorder import LOG_FORMAT_VERSION, FlightRecorder
-from sr_mav.replay import Player
+from sr_mav.logs.recorder import LOG_FORMAT_VERSION, FlightRecorder
+from sr_mav.logs.replay import Player
+from sr_mav.mavlink.protocol import mavlink
 
 TX = "/mavlink/companion/tx"
 

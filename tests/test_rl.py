@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 import sr_mav  # noqa: F401  (registers SRMav-v0)
-from sr_mav.envs import SRMavEnv
 from sr_mav.errors import UsageError
-from sr_mav.evaluate import evaluate, parse_seeds
-from sr_mav.governors import AnalyticGovernor, Shield, governor_input
+from sr_mav.rl.env import SRMavEnv
+from sr_mav.rl.evaluate import evaluate, parse_seeds
 from sr_mav.rl.policy import FORMAT, NumpyActor, RLGovernor, export_actor, load_actor
+from sr_mav.sr.governors import AnalyticGovernor, Shield, governor_input
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +102,7 @@ def test_numpy_actor_equals_sb3_deterministic_predict(tiny_model):
 
 
 def test_rl_governor_flies_a_mission_without_sb3(tiny_model):
-    from sr_mav.mission import run_mission
+    from sr_mav.sr.mission import run_mission
 
     governor = RLGovernor(tiny_model[1])
     summary, _ = run_mission(governor, 0)
@@ -142,7 +142,7 @@ def test_eval_aggregates_per_governor(tiny_model):
 
 
 def test_shipped_policy_loads_and_flies_safely():
-    from sr_mav.mission import run_mission
+    from sr_mav.sr.mission import run_mission
 
     governor = RLGovernor()  # the policy inside the package, no training step
     assert governor.actor.meta["trained_decisions"] == 20000

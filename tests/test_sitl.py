@@ -12,7 +12,7 @@ import time
 import pytest
 from sitl import WORKDIR, free_port, listener, process, read_json, run_sr_mav, sr_mav_cmd, wait_for
 
-from sr_mav.protocol import CMD_SR_CHECKPOINT, SR_EVENT_CODES, mavlink
+from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, SR_EVENT_CODES, mavlink
 
 
 def summary_of(*args):

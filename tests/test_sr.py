@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from sr_mav.design import SRTicks
-from sr_mav.flight_software import FlightSoftware
-from sr_mav.image import ImageStore, SoftwareImage
-from sr_mav.mission import run_mission
-from sr_mav.sr import SRAction, SRMode, SRStateMachine
+from sr_mav.control.design import SRTicks
+from sr_mav.control.flight_software import FlightSoftware
+from sr_mav.control.image import ImageStore, SoftwareImage
+from sr_mav.sr.mission import run_mission
+from sr_mav.sr.state_machine import SRAction, SRMode, SRStateMachine
 
 TICKS = SRTicks(dt_control_s=0.01, n_mc=20, n_rb=1, n_est=170)
 

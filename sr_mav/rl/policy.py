@@ -12,8 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
+from sr_mav.control.sets import max_step_p
 from sr_mav.errors import UsageError
-from sr_mav.governors import Governor, GovernorInput, Shield, alpha_from_action, max_step_p
+from sr_mav.sr.governors import Governor, GovernorInput, Shield, alpha_from_action
 
 FORMAT = "sr-mav-actor/1"
 SHIPPED = "sac_default.npz"
@@ -53,7 +54,7 @@ def load_actor(path: str | Path | None = None) -> NumpyActor:
     """Load an exported actor (the shipped one if ``path`` is None); bad files are a one-line error."""
     try:
         if path is None:
-            source = resources.files("sr_mav.policies").joinpath(SHIPPED)
+            source = resources.files("sr_mav.rl.policies").joinpath(SHIPPED)
             with resources.as_file(source) as real:
                 return _read(real)
         return _read(Path(path))

@@ -44,7 +44,7 @@ class TrainOptions:
 
 def _evaluate(model, env_kwargs: dict, episodes: int, seed0: int = 10_000) -> dict:
     """Deterministic missions on fixed seeds: mission time, reach, safety."""
-    from sr_mav.envs import SRMavEnv
+    from sr_mav.rl.env import SRMavEnv
 
     env = SRMavEnv(**env_kwargs)
     times, reached, violations, rewards = [], 0, 0, []
@@ -71,7 +71,7 @@ def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.monitor import Monitor
 
-    from sr_mav.envs import SRMavEnv
+    from sr_mav.rl.env import SRMavEnv
     from sr_mav.rl.policy import export_actor
 
     if options.decisions <= 0:

@@ -1,0 +1,215 @@
+"""``sr-mav fly``: the FC and the companion as two OS processes on localhost UDP, one summary.
+
+The launcher owns both children: it picks a free port for the companion link, starts the FC, then the
+companion, waits for the mission, stops the FC, merges the two halves of the summary, and never leaves a
+process behind (Ctrl-C included). A child that fails is reported with its own last words.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from sr_mav.errors import SRMavError
+from sr_mav.logs.feed import make_pipe
+from sr_mav.sr.mission import MissionSummary, summarize
+
+
+class FlightError(SRMavError):
+    """A child process failed; the message carries its reason."""
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class FlyOptions:
+    governor: str = "baseline"
+    policy: str | None = None
+    seed: int = 0
+    clock: str = "lockstep"
+    speedup: float = 1.0
+    attack: str | None = None
+    noise: float | None = None
+    config_path: str | None = None
+    companion_port: int | None = None
+    gcs_url: str | None = None
+    timeout_s: float | None = None
+    verbose: bool = False
+    log_path: str | None = None
+    """The MCAP log; None: ``logs/<timestamp>-<governor>-<seed>.mcap``."""
+
+
+def _child_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "sr_mav.cli", *args]
+
+
+def _last_line(text: str) -> str:
+    lines = [line for line in text.strip().splitlines() if line.strip()]
+    return lines[-1] if lines else "(no output)"
+
+
+class Flight:
+    """One `fly` run; use :meth:`run`."""
+
+    def __init__(self, options: FlyOptions, mission_time_hint_s: float):
+        self.o = options
+        self.tmp = Path(tempfile.mkdtemp(prefix="sr-mav-fly-"))
+        self.port = options.companion_port or free_udp_port()
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Path] = {}
+        self.timeout_s = options.timeout_s or (120.0 + mission_time_hint_s / (
+            options.speedup if options.clock == "realtime" else 20.0))
+
+    def _common(self) -> list[str]:
+        out = []
+        if self.o.config_path:
+            out += ["--config", self.o.config_path]
+        if self.o.verbose:
+            out += ["--verbose"]
+        return out
+
+    def _start(self, name: str, cmd: list[str], pass_fds: tuple[int, ...] = ()) -> None:
+        log = self.tmp / f"{name}.stderr"
+        self.logs[name] = log
+        fh = open(log, "w", encoding="utf-8")
+        self.procs[name] = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=fh, stdin=subprocess.DEVNULL,
+                                            start_new_session=True, pass_fds=pass_fds)
+        fh.close()
+
+    def run(self) -> MissionSummary:
+        wall0 = time.perf_counter()
+        fc_out, comp_out = self.tmp / "fc.json", self.tmp / "companion.json"
+        record = self.o.log_path != "none"  # "none": no log, the baseline of the recording benchmark
+        log = Path(self.o.log_path) if self.o.log_path and record else Path("logs") / (
+            f"{time.strftime('%Y%m%d-%H%M%S')}-{self.o.governor}-{self.o.seed}.mcap")
+        if record and log.exists():
+            raise FlightError(f"log {log} exists; sr-mav never overwrites a log (choose another --log)")
+        gcs = self.o.gcs_url or "none"
+        fc_cmd = _child_cmd("sim", "--clock", self.o.clock, "--speedup", repr(self.o.speedup),
+                            "--seed", str(self.o.seed), "--companion", f"udpout:127.0.0.1:{self.port}",
+                            "--gcs", gcs, "--summary-out", str(fc_out), *self._common())
+        feed = make_pipe() if record else None
+        if record:
+            # the FC streams its records; the companion writes the MCAP while it waits for the FC, the
+            # one idle core in lockstep (sr_mav.logs.feed)
+            fc_cmd += ["--log", str(log.resolve()), "--log-feed", str(feed[1])]
+        if self.o.noise is not None:
+            fc_cmd += ["--noise", repr(self.o.noise)]
+
+        if self.o.attack:
+            fc_cmd += ["--attack", self.o.attack]
+        comp_cmd = _child_cmd("companion", "--connect", f"udpin:127.0.0.1:{self.port}", "--governor",
+                              self.o.governor, "--summary-out", str(comp_out), "--clock", self.o.clock,
+                              *self._common())
+        if self.o.policy:
+            comp_cmd += ["--policy", str(Path(self.o.policy).resolve())]
+        if record:
+            comp_cmd += ["--log-feed", str(feed[0])]
+        try:
+            # the companion listens first, so the FC's first datagrams are not lost
+            self._start("companion", comp_cmd, (feed[0],) if record else ())
+            self._start("fc", fc_cmd, (feed[1],) if record else ())
+            if feed:
+                os.close(feed[0])
+                os.close(feed[1])
+                feed = None
+            self._wait_companion(wall0, comp_out if record else None)
+            self._stop("fc")
+            fc_rc = self.procs["fc"].wait(timeout=15)
+            if fc_rc != 0:
+                raise FlightError(f"flight controller failed (exit {fc_rc}): {_last_line(self.logs['fc'].read_text())}")
+            if record:  # the companion finishes the log once the FC has closed the feed
+                self._wait_exit("companion", 120.0)
+            sup, fc = self._read(comp_out, "companion"), self._read(fc_out, "fc")
+        finally:
+            if feed:
+                os.close(feed[0])
+                os.close(feed[1])
+            self._cleanup()
+        summary = summarize(sup, fc, self.o.seed, time.perf_counter() - wall0, log=fc.get("log"))
+        self.extra = {"clock": self.o.clock, "fc": {k: fc[k] for k in ("counters", "tick_lateness_ms", "fc_ticks")},
+                      "companion": {k: sup[k] for k in ("acks", "ack_failures", "ack_retries", "reaction_latency_ms",
+                                                        "timesync_rtt_ms", "bad_frames")}}
+        return summary
+
+    def _wait_companion(self, wall0: float, summary: Path | None = None) -> None:
+        """Until the mission is over: the companion has exited, or (while it writes the log) its summary is out."""
+        comp, fc = self.procs["companion"], self.procs["fc"]
+        while True:
+            rc = comp.poll()
+            if rc is not None:
+                if rc != 0:
+                    raise FlightError(f"companion failed (exit {rc}): {_last_line(self.logs['companion'].read_text())}")
+                return
+            if summary is not None and summary.exists():
+                return
+            if fc.poll() is not None:
+                raise FlightError(f"flight controller exited early (exit {fc.returncode}): "
+                                  f"{_last_line(self.logs['fc'].read_text())}")
+            if time.perf_counter() - wall0 > self.timeout_s:
+                raise FlightError(f"mission did not finish within {self.timeout_s:.0f} s of wall time")
+            time.sleep(0.02)
+
+    def _wait_exit(self, name: str, timeout_s: float) -> None:
+        try:
+            rc = self.procs[name].wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise FlightError(f"{name} did not finish the flight log within {timeout_s:.0f} s") from None
+        if rc not in (0, 1):  # 1: the mission ended without reaching the goal, which the summary reports
+            raise FlightError(f"{name} failed (exit {rc}): {_last_line(self.logs[name].read_text())}")
+
+    def _read(self, path: Path, who: str) -> dict:
+        try:
+            return json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            raise FlightError(f"{who} left no summary: {_last_line(self.logs[who].read_text())}") from None
+
+    def _stop(self, name: str) -> None:
+        proc = self.procs.get(name)
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+
+    def _cleanup(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 5
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        if self.o.verbose:
+            for log in self.logs.values():
+                sys.stderr.write(log.read_text())
+        for path in self.tmp.iterdir():
+            path.unlink()
+        self.tmp.rmdir()
+
+
+def fly(options: FlyOptions, mission_time_hint_s: float = 300.0) -> tuple[MissionSummary, dict]:
+    """Run the two-process mission; returns the merged summary and the transport figures."""
+    flight = Flight(options, mission_time_hint_s)
+
+    def terminate(signum, frame):
+        raise KeyboardInterrupt  # a `kill` ends the flight like Ctrl-C: children stopped, the log finished
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        summary = flight.run()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return summary, flight.extra

@@ -1,0 +1,483 @@
+"""MCAP flight logs: every MAVLink frame as it crossed the wire, decoded JSON channels, SR state.
+
+One file per flight. Channels (``docs/logs.md`` is the reference):
+
+* ``/mavlink/<link>/<rx|tx>``: raw frames, ``message_encoding`` ``mavlink``, no schema; link, direction,
+  dialect and version in the channel metadata. ``/mavlink/<link>/rx_invalid``: bytes that did not parse.
+* ``/mavlink/decoded/<MSG>``: each frame decoded as JSON (JSON Schema per message type, so Foxglove
+  plots ``/mavlink/decoded/ATTITUDE.roll``), with ``_link`` and ``_dir``.
+* ``/sr/events``, ``/sim/truth``, ``/fc/estimate``, ``/sr/pnorm``: SR events and per-tick state.
+* metadata ``run`` (seed, attack, versions, clock), ``config`` and ``design`` (K, L, P, timing).
+
+Chunked, zstd-compressed, chunk and data CRCs on, flushed at least once a second, so a killed run
+leaves a file readable up to its last flush. An existing file is never overwritten.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import operator
+import struct
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+from mcap.writer import CompressionType, IndexType, Writer
+
+from sr_mav import __version__
+from sr_mav.errors import UsageError
+from sr_mav.mavlink.protocol import mavlink
+
+LOG_FORMAT_VERSION = "1"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _damage_errors() -> tuple[type[BaseException], ...]:
+    import zstandard
+    from mcap.exceptions import McapError
+
+    errors: list[type[BaseException]] = [McapError, EOFError, ValueError, struct.error, zstandard.ZstdError]
+    try:
+        import lz4.frame  # noqa: F401 - lz4 reports a damaged frame as RuntimeError
+        errors.append(RuntimeError)
+    except ImportError:
+        pass
+    return tuple(errors)
+
+
+LOG_DAMAGE_ERRORS = _damage_errors()
+"""What reading a cut-off or damaged MCAP raises (a record cut short, a bad CRC, a chunk that does not
+decompress): the readers keep what came before and report the log as truncated."""
+
+
+def check_log_file(path: Path) -> None:
+    """A one-line error unless ``path`` exists and starts like an MCAP file."""
+    if not path.exists():
+        raise UsageError(f"log {path} not found")
+    with open(path, "rb") as fh:
+        if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise UsageError(f"{path} is not an MCAP file")
+_JSON_TYPES = {"float": "number", "double": "number", "char": "string"}
+
+
+def _json_type(fieldtype: str) -> str:
+    return _JSON_TYPES.get(fieldtype, "integer")
+
+
+def _clean(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # JSON has no NaN; the raw frame keeps the exact bits
+    if isinstance(value, (bytes, bytearray)):
+        return value.decode("ascii", "replace")
+    if isinstance(value, list):
+        return [_clean(v) for v in value]
+    return value
+
+
+NUMBER = "%.17g"
+"""How the templates write a float: 17 significant digits always read back as the same double (and a
+float32 as itself), and printf's fixed precision is about twice as fast as ``repr``'s shortest digits."""
+
+
+class RowChannel:
+    """A JSON channel whose records all have the same fields (per-tick state): encoded from a template,
+    several times faster than ``json.dumps`` of a dict, with the same values."""
+
+    def __init__(self, channel: int, fields: tuple[str, ...], strings: tuple[str, ...] = ()):
+        self.channel = channel
+        self.fields = fields
+        self.strings = strings
+        parts = [f'"{f}": "%s"' if f in strings else f'"{f}": {NUMBER}' for f in fields]
+        self.template = "{" + ", ".join(parts) + "}"
+        self.fast = "nan" not in self.template and "inf" not in self.template
+
+    def encode(self, values: tuple) -> bytes:
+        try:
+            text = self.template % values if self.fast else ""
+        except TypeError:  # not a number where one belongs (None, say): the dict path writes what it is
+            text = ""
+        if not text or "nan" in text or "inf" in text:
+            text = json.dumps({f: _clean(v) for f, v in zip(self.fields, values)})
+        return text.encode()
+
+
+def field_array_lengths(msg) -> dict[str, int]:
+    """Array length of each field (0: a scalar). pymavlink lists ``array_lengths`` in wire order
+    (``ordered_fieldnames``), not in the declared order of ``fieldnames``."""
+    return dict(zip(getattr(msg, "ordered_fieldnames", ()), getattr(msg, "array_lengths", ())))
+
+
+class JsonDecoder:
+    """How one message type on one link and direction becomes JSON: a template for the common case
+    (numbers and short strings), ``json.dumps`` of a cleaned dict for arrays and non-finite values.
+
+    :meth:`encode` takes a message decoded from the wire. :meth:`encode_sent` takes the message a frame
+    was packed from, for types whose fields are all scalar numbers (:attr:`sent_ok`): its ``float``
+    fields are rounded to float32 as the wire carries them, so the text is the one decoding the frame
+    gives, without decoding it again (a test checks this on every frame of a flight).
+    """
+
+    def __init__(self, channel: int, msg, link: str, direction: str):
+        self.channel = channel
+        self.fields = tuple(msg.get_fieldnames())
+        lengths = field_array_lengths(msg)
+        types = tuple(msg.fieldtypes)
+        self.chars = tuple(i for i, t in enumerate(types) if t == "char")
+        arrays = any(lengths.get(f) and t != "char" for f, t in zip(self.fields, types))
+        self.get = (lambda m, f=self.fields[0]: (getattr(m, f),)) if len(self.fields) == 1 \
+            else operator.attrgetter(*self.fields)
+        self.suffix = {"_link": link, "_dir": direction}
+        slots = (NUMBER if t in ("float", "double") else "%s" if t == "char" else "%d" for t in types)
+        self.template = ("{" + ", ".join(f'"{f}": {slot}' for f, slot in zip(self.fields, slots))
+                         + f', "_link": {json.dumps(link)}, "_dir": {json.dumps(direction)}'
+                           f', "_sysid": %d, "_compid": %d}}')
+        self.fast = not arrays and "nan" not in self.template and "inf" not in self.template
+        self.sent_ok = self.fast and not self.chars
+        """Every field a scalar number: :meth:`encode_sent` applies."""
+        self._floats = tuple(i for i, t in enumerate(types) if t == "float")
+        self._f32 = struct.Struct(f"<{len(self._floats)}f")
+
+    def encode(self, msg) -> bytes:
+        return self._text(msg, self.get(msg))
+
+    def encode_sent(self, msg) -> bytes:
+        """The JSON of the frame packed from ``msg`` (requires :attr:`sent_ok`; raises ``struct.error``
+        or ``OverflowError`` for a value the frame could not have carried)."""
+        values = self.get(msg)
+        if self._floats:
+            values = list(values)
+            f32 = self._f32
+            for i, v in zip(self._floats, f32.unpack(f32.pack(*[values[i] for i in self._floats]))):
+                values[i] = v
+        return self._text(msg, values)
+
+    def _text(self, msg, values) -> bytes:
+        ids = (msg.get_srcSystem(), msg.get_srcComponent())
+        if self.fast:
+            if self.chars:
+                values = list(values)
+                for i in self.chars:
+                    values[i] = json.dumps(_clean(values[i]))
+            text = self.template % (*values, *ids)
+            if "nan" not in text and "inf" not in text:
+                return text.encode()
+        record = {f: _clean(v) for f, v in zip(self.fields, values)}
+        record.update(self.suffix, _sysid=ids[0], _compid=ids[1])
+        return json.dumps(record).encode()
+
+
+class McapFile:
+    """The MCAP file itself: mcap's :class:`~mcap.writer.Writer` on a new file, which is never an existing one.
+
+    zstd chunks of 512 KiB, chunk and data-section CRCs on, chunk and message indexes.
+    :class:`FlightRecorder` writes through this interface; :class:`sr_mav.logs.feed.FeedBackend` offers the
+    same one across a pipe.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.path, "xb")
+        except FileExistsError:
+            raise UsageError(f"log {self.path} exists; sr-mav never overwrites a log (choose another --log)") from None
+        except OSError as exc:
+            raise UsageError(f"cannot create log {self.path}: {exc.strerror or exc}") from None
+        # every index, message indexes included: Foxglove's indexed reader refuses a chunk without them
+        self._w = Writer(self._fh, chunk_size=512 * 1024, compression=CompressionType.ZSTD, enable_crcs=True,
+                         enable_data_crcs=True, index_types=IndexType.ALL)
+        self._w.start(profile="", library=f"sr-mav {__version__}")
+        self.register_schema = self._w.register_schema
+        self.register_channel = self._w.register_channel
+        self.add_message = self._w.add_message
+        self.add_metadata = self._w.add_metadata
+
+    def flush(self) -> None:
+        """Close the open chunk and push it to disk: what a killed run leaves readable."""
+        self._w.flush()
+        self._fh.flush()
+
+    def finish(self) -> None:
+        self._w.finish()
+        self._fh.close()
+
+
+class FlightRecorder:
+    """Writes one flight's MCAP log; call :meth:`close` at the end (a crash leaves the last flush).
+
+    Records are queued, cheaply, where they happen and written by :meth:`work`, which the owner calls
+    when it would otherwise wait (the FC between ticks, or while its lockstep peer computes): encoding
+    and compression then stay off the critical path. The queue is bounded (``max_pending``): past it,
+    records are written at once, so nothing is ever dropped.
+
+    :param path: the new file (refused if it exists)
+    :param metadata: name -> flat dict of strings, stored as MCAP metadata records
+    :param flush_interval_s: close the chunk and flush at least this often (wall clock)
+    :param clock: log time in ns for records stamped "now" (the FC passes its simulated clock, boot epoch +
+        ``time_boot_ms``); ``publish_time`` is always the wall clock
+    :param max_pending: queued records beyond which the queue is worked down at once
+    :param backend: where the encoded records go: an :class:`McapFile` on ``path`` (the default), or a
+        :class:`sr_mav.logs.feed.FeedBackend` that has another process write that file
+    """
+
+    def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]], flush_interval_s: float = 1.0,
+                 clock=time.time_ns, max_pending: int = 4096, backend=None):
+        self.path = Path(path)
+        self._w = backend if backend is not None else McapFile(self.path)
+        self._remote_decode = getattr(self._w, "decode", None)
+        """The backend's decoder (it decodes in its process, when this one is short of time), else None."""
+        self._remote_row = getattr(self._w, "add_row", None)
+        """The backend's row encoder (it makes the rows' text in its process), else None."""
+        self._decoded_ids: dict[tuple[str, str, str], int] = {}
+        for name, data in metadata.items():
+            self._w.add_metadata(name, {k: str(v) for k, v in data.items()})
+        self._channels: dict[str, int] = {}
+        self._decoders: dict[tuple[str, str, str], JsonDecoder] = {}
+        self._derived: dict[int, object] = {}
+        self._raw: dict[tuple[str, str], int] = {}
+        self._seq: dict[int, int] = {}
+        self._pending: deque = deque()
+        self.decode = self.decoder()
+        self.max_pending = max_pending
+        self.flush_interval_s = flush_interval_s
+        self._last_flush = time.monotonic()
+        self.frames = 0
+        self.forced = 0
+        """Records written at once because the queue was full (the owner did not call :meth:`work` enough)."""
+        self.closed = False
+        self.clock = clock
+
+    # --- channels ---------------------------------------------------------------------------
+    def _raw_channel(self, link: str, direction: str) -> int:
+        channel = self._raw.get((link, direction))
+        if channel is None:
+            topic = f"/mavlink/{link}/{direction}"
+            channel = self._raw[link, direction] = self._channels[topic] = self._w.register_channel(
+                topic, "mavlink", 0, {"link": link, "direction": direction, "dialect": "common", "mavlink": "2"})
+        return channel
+
+    def _json_channel(self, topic: str, schema_name: str, properties: dict) -> int:
+        if topic not in self._channels:
+            schema = {"type": "object", "title": schema_name, "properties": properties}
+            schema_id = self._w.register_schema(schema_name, "jsonschema", json.dumps(schema).encode())
+            self._channels[topic] = self._w.register_channel(topic, "json", schema_id)
+        return self._channels[topic]
+
+    def rows(self, topic: str, schema_name: str, properties: dict, strings: tuple[str, ...] = ()) -> RowChannel:
+        """A channel for fixed-field records (``properties``: field -> JSON Schema), for :meth:`row`."""
+        return RowChannel(self._json_channel(topic, schema_name, properties), tuple(properties), strings)
+
+    def _foxglove_channel(self, topic: str, schema_name: str) -> int:
+        """A channel with one of Foxglove's well-known schemas (verbatim text, the name its panels look for)."""
+        if topic not in self._channels:
+            from sr_mav.logs import foxglove
+
+            schema_id = self._w.register_schema(schema_name, "jsonschema", foxglove.schema_data(schema_name))
+            self._channels[topic] = self._w.register_channel(topic, "json", schema_id)
+        return self._channels[topic]
+
+    def _next_seq(self, channel: int) -> int:
+        seq = self._seq.get(channel, 0)
+        self._seq[channel] = seq + 1
+        return seq
+
+    def _put(self, channel: int, t_ns: int, data: bytes) -> None:
+        self._w.add_message(channel, t_ns, data, time.time_ns(), self._next_seq(channel))
+
+    # --- records (queued) -------------------------------------------------------------------
+    def _queue(self, item: tuple) -> None:
+        self._pending.append(item)
+        if len(self._pending) > self.max_pending:
+            n = len(self._pending) - self.max_pending // 2
+            self.forced += n
+            self.work(n)
+
+    def frame(self, link: str, direction: str, raw: bytes, msg, t_ns: int | None = None) -> None:
+        """One MAVLink frame in its wire bytes: ``msg`` is the message parsed from them (rx) or packed
+        into them (tx), None for bytes that did not parse (``rx_invalid``).
+
+        The JSON holds what went on the wire: a received message is the parser's; a sent one's float
+        fields are rounded to float32 (:meth:`JsonDecoder.encode_sent`), or the frame is decoded again
+        when its type has strings or arrays. With a backend in another process
+        (:class:`sr_mav.logs.feed.FeedBackend`), that process decodes those when this one has no time.
+        """
+        t_ns = self.clock() if t_ns is None else t_ns
+        # queued like every record, so the file keeps the order in which things happened
+        self._queue((self._write_frame, t_ns, link, direction, bytes(raw), msg))
+
+    @staticmethod
+    def decoder():
+        """A function ``raw -> message or None`` for one whole frame, as the link cut it (its own parser)."""
+        parser = mavlink.MAVLink(None)
+        parser.robust_parsing = True
+
+        def decode(raw: bytes):
+            try:
+                msg = parser.decode(bytearray(raw))
+            except Exception:  # noqa: BLE001 - undecodable bytes are logged raw, never raised
+                return None
+            kind = msg.get_type()
+            return None if kind == "BAD_DATA" or kind.startswith("UNKNOWN") else msg
+
+        return decode
+
+    def json(self, topic: str, schema_name: str, record: dict, t_ns: int | None = None,
+             properties: dict | None = None) -> None:
+        """A JSON record on a topic of its own; the schema is ``properties``, or inferred from the first record."""
+        self._queue((self._write_json, self.clock() if t_ns is None else t_ns, topic, schema_name, dict(record),
+                     properties))
+
+    def row(self, channel: RowChannel, t_ns: int, values: tuple) -> None:
+        """One fixed-field record: ``values`` in the channel's field order (copied numbers, not live arrays)."""
+        self._queue((self._write_row, t_ns, channel, values))
+
+    def viz(self, t_ns: int, ellipsoid: dict, goal_ned: list, pose_rows: RowChannel, setpoint_rows: RowChannel) -> None:
+        """The Foxglove 3D view, derived here from the state rows (no extra work for the caller per tick):
+        ``/viz/pose`` from each ``pose_rows`` record (``t_s`` then x y z ... roll pitch yaw), ``/viz/scene``
+        whenever the setpoint in ``setpoint_rows`` (fields ``sp_x sp_y sp_z``) changes, ``/tf`` once.
+        ``ellipsoid``: ``rho``, ``semi_axes_m``, ``orientation`` of :func:`sr_mav.logs.foxglove.ellipsoid_axes`."""
+        self._queue((self._write_viz, t_ns, ellipsoid, goal_ned, pose_rows, setpoint_rows))
+
+    def _write_viz(self, t_ns: int, ellipsoid: dict, goal_ned: list, pose_rows: RowChannel,
+                   setpoint_rows: RowChannel) -> None:
+        from sr_mav.logs import foxglove
+
+        shadow = foxglove.EllipsoidAxes(rho=float(ellipsoid["rho"]), shape=np.zeros((3, 3)),
+                                        semi_axes_m=np.asarray(ellipsoid["semi_axes_m"], dtype=float),
+                                        axes=np.eye(3), orientation=tuple(ellipsoid["orientation"]))
+        self._put(self._foxglove_channel("/tf", foxglove.FRAME_TRANSFORM), t_ns,
+                  json.dumps(foxglove.world_to_ned(t_ns)).encode())
+        pose_ch = self._foxglove_channel("/viz/pose", foxglove.POSE_IN_FRAME)
+        scene_ch = self._foxglove_channel("/viz/scene", foxglove.SCENE_UPDATE)
+        sp_idx = [setpoint_rows.fields.index(f) for f in ("sp_x", "sp_y", "sp_z")]
+        path: list[tuple[float, float, float]] = []
+
+        pose_json = foxglove.pose_from_state_row
+
+        def pose(t: int, values: tuple) -> None:
+            self._put(pose_ch, t, pose_json(t, values))
+
+        def scene(t: int, values: tuple) -> None:
+            sp = tuple(values[i] for i in sp_idx)
+            if not path or sp != path[-1]:
+                path.append(sp)
+                self._put(scene_ch, t, json.dumps(foxglove.setpoint_scene(t, sp, goal_ned, shadow, path)).encode())
+
+        remote_pose = getattr(self._w, "derive_pose", None)
+        if remote_pose is not None and self._remote_row is not None:
+            remote_pose(pose_rows, pose_ch)  # the rows are written there: so is the pose of each
+        else:
+            self._derived[id(pose_rows)] = pose
+        self._derived[id(setpoint_rows)] = scene
+
+    @property
+    def pending(self) -> int:
+        """Records queued and not yet written."""
+        return len(self._pending)
+
+    def work(self, max_records: int | None = None) -> int:
+        """Write up to ``max_records`` queued records (all when None); returns how many are left."""
+        pending = self._pending
+        n = len(pending) if max_records is None else min(max_records, len(pending))
+        for _ in range(n):
+            item = pending.popleft()
+            item[0](*item[1:])
+        self.maybe_flush()
+        return len(pending)
+
+    def work_one(self) -> None:
+        """One queued record, for a caller that polls a socket between records."""
+        if self._pending:
+            item = self._pending.popleft()
+            item[0](*item[1:])
+            self.maybe_flush()
+
+    # --- writers ----------------------------------------------------------------------------
+    #: With a backend in another process, a frame whose turn comes while more than this many records
+    #: wait is decoded there (this process is short of idle time); otherwise here.
+    decode_remote_above = 16
+
+    def _write_frame(self, t_ns: int, link: str, direction: str, raw: bytes, msg) -> None:
+        """One frame: the raw record, then its JSON (see :meth:`frame`); a frame that must be decoded
+        again goes to a backend in another process when more than :attr:`decode_remote_above` records wait."""
+        if msg is None:
+            self._put(self._raw_channel(link, "rx_invalid"), t_ns, raw)
+            return
+        self._put(self._raw_channel(link, direction), t_ns, raw)
+        self.frames += 1
+        if msg.get_type().startswith("UNKNOWN"):
+            return  # a message id outside the dialect: kept raw, nothing to decode it with
+        key = (msg.msgname, link, direction)
+        decoder = self._decoders.get(key)
+        if decoder is None:
+            decoder = self._decoders[key] = JsonDecoder(self._decoded_channel_id(msg, link, direction), msg, link,
+                                                        direction)
+        if direction != "tx":
+            self._put(decoder.channel, t_ns, decoder.encode(msg))
+            return
+        if decoder.sent_ok:
+            try:
+                self._put(decoder.channel, t_ns, decoder.encode_sent(msg))
+                return
+            except (struct.error, OverflowError, TypeError):
+                pass  # decoded from the frame below, which is what went out
+        remote = self._remote_decode
+        if remote is not None and len(self._pending) > self.decode_remote_above:
+            remote(decoder.channel, t_ns, self._next_seq(decoder.channel), link, direction, raw)
+            return
+        wire = self.decode(raw)
+        if wire is not None:  # it was packed by pymavlink, so it decodes; the raw record is kept regardless
+            self._put(decoder.channel, t_ns, decoder.encode(wire))
+
+    def _decoded_channel_id(self, msg, link: str, direction: str) -> int:
+        key = (msg.msgname, link, direction)
+        channel = self._decoded_ids.get(key)
+        if channel is None:
+            channel = self._decoded_ids[key] = self._decoded_channel(msg)
+        return channel
+
+    def _decoded_channel(self, msg) -> int:
+        """The channel of one message type (a message or its pymavlink class: only the field lists count)."""
+        kind = msg.msgname
+        fields = msg.fieldnames
+        props = {f: {"type": _json_type(t)} for f, t in zip(fields, msg.fieldtypes)}
+        lengths = field_array_lengths(msg)
+        for f in fields:
+            if lengths.get(f) and props[f]["type"] != "string":
+                props[f] = {"type": "array", "items": {"type": props[f]["type"]}}
+        props.update({"_link": {"type": "string"}, "_dir": {"type": "string"}, "_sysid": {"type": "integer"},
+                      "_compid": {"type": "integer"}})
+        return self._json_channel(f"/mavlink/decoded/{kind}", f"mavlink.{kind}", props)
+
+    def _write_json(self, t_ns: int, topic: str, schema_name: str, record: dict, properties: dict | None) -> None:
+        channel = self._channels.get(topic)
+        if channel is None:
+            props = properties or {k: {"type": "number" if isinstance(v, float) else "integer" if isinstance(v, int)
+                                       else "array" if isinstance(v, list) else "string"} for k, v in record.items()}
+            channel = self._json_channel(topic, schema_name, props)
+        self._put(channel, t_ns, json.dumps({k: _clean(v) for k, v in record.items()}).encode())
+
+    def _write_row(self, t_ns: int, channel: RowChannel, values: tuple) -> None:
+        """One state row, encoded here, or by a backend in another process that has more idle time
+        (:meth:`sr_mav.logs.feed.FeedBackend.add_row`: the numbers travel, the text is made there)."""
+        if self._remote_row is not None:
+            self._remote_row(channel, t_ns, self._next_seq(channel.channel), values)
+        else:
+            self._put(channel.channel, t_ns, channel.encode(values))
+        derived = self._derived.get(id(channel))
+        if derived is not None:
+            derived(t_ns, values)
+
+    def maybe_flush(self) -> None:
+        now = time.monotonic()
+        if now - self._last_flush >= self.flush_interval_s:
+            self._w.flush()
+            self._last_flush = now
+
+    def close(self) -> None:
+        if not self.closed:
+            self.work()
+            self.closed = True
+            self._w.finish()

@@ -1,0 +1,187 @@
+"""A MAVLink 2 endpoint over pymavlink: non-blocking receive of whole datagrams, counted errors.
+
+pymavlink does the framing, CRC and encoding; this class only adds the bookkeeping a simulator needs:
+every frame that fails to parse is counted and reported, never raised, and raw bytes stay available.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import os
+import time
+from pathlib import Path
+
+from pymavlink import mavutil  # noqa: E402
+
+from sr_mav.errors import UsageError  # noqa: E402
+from sr_mav.mavlink import protocol  # noqa: F401  (sets MAVLINK20 before pymavlink is imported)
+
+TIMELINE_ENV = "SR_MAV_TIMELINE"
+
+
+def freeze_startup_objects() -> None:
+    """Move everything built so far (modules, the design, pymavlink's dialect) out of the garbage
+    collector's reach (:func:`gc.freeze`): a full collection then scans only what the flight allocates,
+    instead of pausing a lockstep peer for tens of milliseconds several times a flight."""
+    gc.collect()
+    gc.freeze()
+
+
+class MavLink:
+    """One MAVLink endpoint (``udpin:``, ``udpout:``, ``tcp:`` ... as pymavlink spells them).
+
+    :param url: pymavlink connection string
+    :param system_id: our MAVLink system id
+    :param component_id: our component id
+    :param name: a label for logs and counters (``gcs``, ``companion``, ``fc``)
+    """
+
+    def __init__(self, url: str, system_id: int, component_id: int, name: str):
+        self.url = url
+        self.name = name
+        try:
+            self.conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id,
+                                                   dialect="common", autoreconnect=False)
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"cannot open MAVLink endpoint {url!r}: {exc}") from None
+        except Exception as exc:  # pymavlink raises bare Exceptions for unknown schemes
+            raise UsageError(f"cannot open MAVLink endpoint {url!r}: {exc}") from None
+        self.mav = self.conn.mav
+        self.mav.robust_parsing = True
+        self.rx_frames = 0
+        self.tx_frames = 0
+        self.bad_frames = 0
+        self.bad_reasons: dict[str, int] = {}
+        self.last_rx_wall = 0.0
+        self.recorder = None
+        """A :class:`sr_mav.logs.recorder.FlightRecorder` that gets every frame in and out, or None."""
+        self._datagrams = url.startswith(("udp", "udpin", "udpout", "udpbcast"))
+        self.timeline: list[tuple[float, int, str]] | None = [] if os.environ.get(TIMELINE_ENV) else None
+        """With ``$SR_MAV_TIMELINE`` set (a directory): (perf_counter, 1 sent / 0 received, first message
+        type) of every datagram, written there on :meth:`close` (``bench/bench_lockstep.py`` reads them)."""
+        self._queue: list[bytes] = []
+        self._queued_msgs: list = []
+        """The messages of ``_queue``: a recorder logs them after the datagram has left."""
+        self._queued_bytes = 0
+
+    def fileno(self) -> int:
+        return self.conn.fd
+
+    #: Frames queued with :meth:`queue` go out together, in datagrams of at most this many bytes.
+    MAX_DATAGRAM = 1200
+
+    def send(self, msg) -> None:
+        """Send one message now, in a datagram of its own."""
+        self.queue(msg)
+        self.flush()
+
+    def queue(self, msg) -> None:
+        """Pack ``msg`` (with this link's sequence number) for the next :meth:`flush`.
+
+        Several MAVLink frames in one UDP datagram are valid and cut the per-tick system calls and
+        wake-ups of both ends; frames keep their order.
+        """
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.mav.total_packets_sent += 1
+        self.mav.total_bytes_sent += len(buf)
+        if self._queued_bytes + len(buf) > self.MAX_DATAGRAM:
+            self.flush()
+        self._queue.append(buf)
+        self._queued_msgs.append(msg)
+        self._queued_bytes += len(buf)
+        self.tx_frames += 1
+
+    def flush(self) -> None:
+        """Send the queued frames in one datagram; then hand them to the recorder, so that recording
+        never delays a frame (the peer can start on it while we log it)."""
+        if not self._queue:
+            return
+        data = b"".join(self._queue)
+        try:
+            self.conn.write(data)
+            if self.timeline is not None:
+                self.timeline.append((time.perf_counter(), 1, self._queued_msgs[0].get_type()))
+        except OSError:
+            # a UDP peer that is not there yet (ECONNREFUSED) must not stop the sender
+            self.bad_reasons["send_error"] = self.bad_reasons.get("send_error", 0) + 1
+        if self.recorder is not None:
+            for buf, msg in zip(self._queue, self._queued_msgs):
+                self.recorder.frame(self.name, "tx", buf, msg)
+        self._queue.clear()
+        self._queued_msgs.clear()
+        self._queued_bytes = 0
+
+    def receive(self) -> list:
+        """Every complete, valid message waiting on the socket (never blocks)."""
+        out = []
+        while True:
+            try:
+                data = self.conn.recv()
+            except OSError:
+                break
+            if not data:
+                break
+            if self._datagrams:
+                self._reset_parser()
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except Exception as exc:  # noqa: BLE001 - malformed input must never crash the endpoint
+                self._bad(type(exc).__name__)
+                if self.recorder is not None:
+                    self.recorder.frame(self.name, "rx", data, None)
+                continue
+            if self._datagrams and self.mav.buf_len() > 0:
+                self._bad("truncated frame")  # a frame never spans UDP datagrams
+            for msg in msgs:
+                if msg.get_type() == "BAD_DATA":
+                    self._bad(getattr(msg, "reason", "bad data").split(",")[0][:40])
+                    if self.recorder is not None:
+                        self.recorder.frame(self.name, "rx", bytes(msg.data), None)
+                    continue
+                if self.recorder is not None:
+                    self.recorder.frame(self.name, "rx", msg.get_msgbuf(), msg)
+                self.rx_frames += 1
+                self.last_rx_wall = time.monotonic()
+                out.append(msg)
+        if out and self.timeline is not None:
+            self.timeline.append((time.perf_counter(), 0, out[0].get_type()))
+        return out
+
+    def receive_spin(self, spin_s: float, idle=None) -> list:
+        """Like :meth:`receive`, but keep polling the socket for up to ``spin_s`` until a message comes.
+
+        Spinning keeps the lockstep ping-pong off the scheduler's sleep/wake path, which costs more
+        than the work itself on small virtual machines; it only runs while a peer's answer is due.
+        ``idle``, if given, is called between polls: a short piece of deferred work (the flight log).
+        """
+        deadline = time.perf_counter() + spin_s
+        while True:
+            msgs = self.receive()
+            if msgs or time.perf_counter() >= deadline:
+                return msgs
+            if idle is not None:
+                idle()
+
+    def _reset_parser(self) -> None:
+        """Forget any partial frame: on UDP the next datagram starts afresh, so junk at the end of one
+        datagram (a stray 0xFD start byte, say) can never swallow the frames of the next."""
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        self.mav.expected_length = 8  # HEADER_LEN_V1 + 2, pymavlink's initial value
+        self.mav.have_prefix_error = False
+
+    def _bad(self, reason: str) -> None:
+        self.bad_frames += 1
+        self.bad_reasons[reason] = self.bad_reasons.get(reason, 0) + 1
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+        if self.timeline:
+            path = Path(os.environ[TIMELINE_ENV]) / f"{self.name}-{os.getpid()}.json"
+            path.write_text(json.dumps(self.timeline))
+            self.timeline = None

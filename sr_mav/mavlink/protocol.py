@@ -1,0 +1,99 @@
+"""The MAVLink surface of sr-mav as pure data: ids, modes, masks, and the codecs of state vectors.
+
+No sockets here. ``docs/protocol.md`` is the prose version of this file. Everything that crosses the
+wire as float32 goes through :func:`sr_mav.sr.wire.wire_round`, which the in-process mission applies
+too, so a lockstep flight over UDP and an in-process mission see bit-identical numbers.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")  # must precede the first pymavlink import
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+# --- identities -----------------------------------------------------------------------------------
+FC_SYSTEM_ID = 1
+FC_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
+COMPANION_SYSTEM_ID = 1
+COMPANION_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+DEFAULT_GCS_URL = "udpout:127.0.0.1:14550"
+DEFAULT_COMPANION_URL = "udpout:127.0.0.1:14540"
+
+# --- flight modes: ArduCopter's numbers are sr_mav.sr.wire.COPTER_MODES ---------------------------
+PX4_OFFBOARD_CUSTOM_MODE = 6 << 16
+
+# --- SR commands: COMMAND_LONG with MAV_CMD_USER_1/2 ----------------------------------------------
+CMD_SR_CHECKPOINT = mavlink.MAV_CMD_USER_1  # 31010
+"""param1 tag, param2 cycle id, param3 protocol version, param4 yaw (rad), param5-7 new setpoint x, y, z (NED m)."""
+CMD_SR_ROLLBACK = mavlink.MAV_CMD_USER_2  # 31011
+"""param1 tag, param2 cycle id, param3 protocol version."""
+SR_PROTOCOL_TAG = 21330.0  # 0x5352, "SR"
+SR_PROTOCOL_VERSION = 1.0
+
+# --- SR mode on the wire: NAMED_VALUE_INT "SR_MODE" --------------------------------------------------
+SR_MODE_NAME = b"SR_MODE"
+SR_MODE_CODES = {"SC": 0, "MC": 2, "RB": 3}
+SR_EVENT_NAME = b"SR_EVENT"
+CP_ALPHA_NAME = b"CP_ALPHA"
+"""NAMED_VALUE_FLOAT the companion sends with each checkpoint: that cycle's governor alpha."""
+SR_EVENT_CODES = {"checkpoint": 1, "rollback": 2, "restored": 3, "protected_timer": 4, "failsafe": 5,
+                  "attack_start": 6, "attack_end": 7}
+
+# --- SET_POSITION_TARGET_LOCAL_NED -----------------------------------------------------------------
+TYPE_MASK_POSITION_ONLY = 0x0DF8  # 3576: ignore velocity, acceleration, yaw, yaw rate
+TYPE_MASK_POSITION_YAW = 0x09F8  # 2552: position and yaw
+_POSITION_BITS = 0x0007
+_VEL_ACC_BITS = 0x01F8  # velocity x3, acceleration x3 must be ignored
+_FORCE_BIT = 0x0200
+_YAW_BIT = 0x0400
+SUPPORTED_FRAMES = {mavlink.MAV_FRAME_LOCAL_NED: "LOCAL_NED", mavlink.MAV_FRAME_LOCAL_OFFSET_NED: "LOCAL_OFFSET_NED",
+                    mavlink.MAV_FRAME_BODY_NED: "BODY_NED", mavlink.MAV_FRAME_BODY_OFFSET_NED: "BODY_OFFSET_NED"}
+
+#: Setpoints farther than this from home (m) are refused as out of range.
+MAX_SETPOINT_RANGE_M = 1000.0
+
+
+def check_position_target(coordinate_frame: int, type_mask: int, position: np.ndarray, yaw: float) -> str | None:
+    """Why a SET_POSITION_TARGET_LOCAL_NED cannot be followed, or None if it can."""
+    if coordinate_frame not in SUPPORTED_FRAMES:
+        return (f"frame {coordinate_frame} unsupported "
+                "(use LOCAL_NED=1, LOCAL_OFFSET_NED=7, BODY_NED=8, BODY_OFFSET_NED=9)")
+    if type_mask & _POSITION_BITS:
+        return f"type_mask {type_mask:#06x} ignores position; only position targets are supported"
+    if (type_mask & _VEL_ACC_BITS) != _VEL_ACC_BITS or type_mask & _FORCE_BIT:
+        return f"type_mask {type_mask:#06x} asks for velocity/acceleration/force control; only position is supported"
+    if not np.all(np.isfinite(position)) or (not type_mask & _YAW_BIT and not np.isfinite(yaw)):
+        return "setpoint has NaN or infinite values"
+    if np.linalg.norm(position) > MAX_SETPOINT_RANGE_M:
+        return f"setpoint {np.round(position, 1).tolist()} m is beyond {MAX_SETPOINT_RANGE_M:g} m from home"
+    return None
+
+
+def uses_yaw(type_mask: int) -> bool:
+    return not type_mask & _YAW_BIT
+
+
+def setpoint_state(position_ned: np.ndarray, yaw_rad: float = 0.0) -> np.ndarray:
+    """The 12-state setpoint of a position target: at rest, level, at ``yaw_rad``."""
+    x = np.zeros(12)
+    x[:3] = position_ned
+    x[8] = yaw_rad
+    return x
+
+
+def estimate_from_messages(lpos, att) -> np.ndarray:
+    """x_hat from a LOCAL_POSITION_NED and an ATTITUDE of the same ``time_boot_ms``."""
+    return np.array([lpos.x, lpos.y, lpos.z, lpos.vx, lpos.vy, lpos.vz,
+                     att.roll, att.pitch, att.yaw, att.rollspeed, att.pitchspeed, att.yawspeed], dtype=np.float64)
+
+
+def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> list[float]:
+    """ZYX Euler angles to the MAVLink quaternion order [w, x, y, z]."""
+    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
+    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
+    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
+    return [float(cr * cp * cy + sr * sp * sy), float(sr * cp * cy - cr * sp * sy),
+            float(cr * sp * cy + sr * cp * sy), float(cr * cp * sy - sr * sp * cy)]

@@ -1,0 +1,116 @@
+"""``SRMav-v0``: the paper's MDP, one step per SR cycle, over the same loop the FC and companion run.
+
+* observation: ``x_hat - x_sp`` at the decision (the estimate the companion sees), each component
+  divided by its extent on E(rho_m), so |obs_i| <= 1 while the estimate is inside E(rho_m);
+* action: a in [-1, 1], mapped linearly onto ``alpha in [0, sqrt(rho_s) + sqrt(rho_m)]`` (the largest
+  step any safe governor can take), then clipped by the safety shield (:class:`sr_mav.sr.governors.Shield`);
+* reward (paper): ``-r_mpn - ||x_k - x_goal||_P^2``, r_mpn the largest ``||x - x_sp||_P^2`` on ground
+  truth during the cycle, x_k the true state when the cycle ends; ``r_mpn = 10`` if the vehicle became
+  unstable (``||x - x_sp||_P^2 > 10``), which terminates the episode; an optional ``time_weight`` adds
+  ``-time_weight * cycle seconds``;
+* termination: instability or the goal reached; truncation: ``max_cycles`` decisions or the mission
+  time limit.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+
+from sr_mav.config import SRMavConfig
+from sr_mav.control.design import build_design
+from sr_mav.control.sets import max_step_p
+from sr_mav.sr.attacks import make_attack
+from sr_mav.sr.governors import Shield, alpha_from_action
+from sr_mav.sr.mission import MissionLoop
+from sr_mav.sr.wire import wire_round
+
+#: Observation bound: a state still inside the termination level 10 is within sqrt(10 / rho_m) ~ 32.
+OBS_LIMIT = 1000.0
+
+
+def observation_scale(p: np.ndarray, rho_m: float) -> np.ndarray:
+    """Per-component divisor of ``x_hat - x_sp``: its extent ``sqrt(rho_m (P^-1)_ii)`` on E(rho_m)."""
+    return np.sqrt(rho_m * np.diag(np.linalg.inv(p)))
+
+
+class SRMavEnv(gym.Env):
+    """One episode = one mission (1,1,1) -> (5,5,5); one step = one SR cycle.
+
+    :param config: configuration (reference by default)
+    :param attack: attack during MC windows (``hijack``, ``freeze``, ``spoof``) or None
+    :param noise: position noise std (m), overriding the config
+    :param max_cycles: truncation limit in decisions
+    :param shield: clip unsafe steps (on by default; off only to study the raw policy)
+    :param shield_margin: the shield keeps the estimate in E((1 - margin) rho_m)
+    :param time_weight: extra reward ``-time_weight * cycle seconds`` (0 = the paper's reward)
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, config: SRMavConfig | None = None, attack: str | None = None, noise: float | None = None,
+                 max_cycles: int = 150, shield: bool = True, shield_margin: float = 0.15, time_weight: float = 0.0):
+        config = config or SRMavConfig()
+        if noise is not None:
+            config = config.replace(noise={"sigma": float(noise)})
+        self.design = build_design(config)
+        sr = config.sr
+        self.attack_name = attack
+        make_attack(attack, self.design)  # validate the name now
+        self.max_cycles = int(max_cycles)
+        self.shield = Shield(shield_margin) if shield else None
+        self.time_weight = float(time_weight)
+        self.alpha_max = max_step_p(sr.rho_s, sr.rho_m)
+        self.obs_scale = observation_scale(self.design.p, sr.rho_m)
+        self.rho_terminate = sr.rho_terminate
+        self.observation_space = gym.spaces.Box(-OBS_LIMIT, OBS_LIMIT, shape=(12,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.loop: MissionLoop | None = None
+        self._cycles = 0
+        self._last_tick = 0
+
+    def _observation(self) -> np.ndarray:
+        error = wire_round(self.loop.fc.estimate) - self.loop.sup.setpoint
+        return np.clip(error / self.obs_scale, -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        mission_seed = int(self.np_random.integers(0, 2**31 - 1))
+        attack = make_attack(self.attack_name, self.design)
+        self.loop = MissionLoop(self.design, mission_seed, attack, "rl")
+        self._cycles = 0
+        if self.shield is not None:
+            self.shield.interventions = self.shield.decisions = 0
+        status = self.loop.advance()
+        self._last_tick = self.loop.fc.tick
+        if status != "decision":  # cannot happen with a sane config: the first CP comes after T_est
+            raise RuntimeError(f"mission ended before its first decision ({status})")
+        return self._observation(), {"mission_seed": mission_seed}
+
+    def step(self, action):
+        loop = self.loop
+        requested = alpha_from_action(np.asarray(action, dtype=np.float64).reshape(-1)[0], self.alpha_max)
+        alpha = self.shield(requested, loop.pending) if self.shield is not None else requested
+        loop.decide(alpha)
+        status = loop.advance()
+        self._cycles += 1
+        fc = loop.fc
+        r_mpn = self.rho_terminate if status == "terminated" else loop.cycle_max_pnorm
+        dist = fc.monitor.pnorm2(fc.truth, self.design.goal_state)
+        cycle_s = (fc.tick - self._last_tick) * self.design.ticks.dt_control_s
+        self._last_tick = fc.tick
+        reward = -r_mpn - dist - self.time_weight * cycle_s
+        terminated = status in ("done", "terminated")
+        truncated = not terminated and (status == "timeout" or self._cycles >= self.max_cycles)
+        info = {"alpha": alpha, "alpha_requested": requested, "shielded": alpha < requested,
+                "r_mpn": r_mpn, "cycle_s": cycle_s, "status": status}
+        if terminated or truncated:
+            summary = loop.summary(0.0)
+            info.update(reached_goal=summary.reached_goal, mission_time_s=summary.mission_time_s,
+                        cycles=summary.cycles, safety_violations=summary.safety_violations,
+                        left_safe_set=summary.left_safe_set,
+                        shield_interventions=self.shield.interventions if self.shield else 0)
+        obs = self._observation() if math.isfinite(reward) else np.zeros(12, np.float32)
+        return obs, float(reward), terminated, truncated, info

@@ -1,0 +1,100 @@
+"""``sr-mav eval``: Monte-Carlo comparison of governors on the same missions, in parallel on all cores."""
+
+from __future__ import annotations
+
+import os
+import re
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from sr_mav.config import SRMavConfig
+from sr_mav.control.design import build_design, min_mission_time_s
+from sr_mav.errors import UsageError
+from sr_mav.sr.governors import make_governor
+from sr_mav.sr.mission import run_mission
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``A-B`` (inclusive) or a single ``N``; an empty or malformed range is a one-line error."""
+    match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", text)
+    if not match:
+        raise UsageError(f"--seeds wants A-B or N with non-negative integers, got {text!r}")
+    first = int(match.group(1))
+    last = int(match.group(2)) if match.group(2) is not None else first
+    if last < first:
+        raise UsageError(f"--seeds {text} is an empty range (the last seed is below the first)")
+    return list(range(first, last + 1))
+
+
+def _one(task: tuple) -> dict:
+    governor, policy, seed, config, attack = task
+    summary, _ = run_mission(make_governor(governor, policy if governor == "rl" else None), seed, config,
+                             attack=attack)
+    return summary.to_dict()
+
+
+def aggregate(runs: list[dict]) -> dict:
+    """The per-governor figures of ``sr-mav eval --json``."""
+    times = np.array([r["mission_time_s"] for r in runs if r["reached_goal"]])
+    return {
+        "missions": len(runs),
+        "reached": sum(r["reached_goal"] for r in runs),
+        "mission_time_mean_s": float(times.mean()) if times.size else None,
+        "mission_time_std_s": float(times.std()) if times.size else None,
+        "cycles_mean": float(np.mean([r["cycles"] for r in runs])),
+        "b_point_mean": float(np.mean([r["b_point_mean"] for r in runs])),
+        "max_pnorm_mc": float(max(r["max_pnorm_mc"] for r in runs)),
+        "safety_violations": int(sum(r["safety_violations"] for r in runs)),
+        "left_safe_set": int(sum(r["left_safe_set"] for r in runs)),
+        "shield_interventions": int(sum(r.get("shield_interventions", 0) for r in runs)),
+    }
+
+
+def evaluate(governors: list[str], seeds: list[int], config: SRMavConfig | None = None, attack: str | None = None,
+             policy: str | None = None, workers: int | None = None, progress: bool = True) -> dict:
+    config = config or SRMavConfig()
+    for name in governors:  # fail fast, before any worker starts
+        make_governor(name, policy if name == "rl" else None)
+    if not governors:
+        raise UsageError("--governors is empty")
+    tasks = [(g, policy, s, config, attack) for g in governors for s in seeds]
+    workers = workers or min(os.cpu_count() or 1, len(tasks))
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            iterator = pool.map(_one, tasks, chunksize=max(1, len(tasks) // (4 * workers)))
+            runs = list(_progress(iterator, len(tasks), progress))
+    else:
+        runs = list(_progress(map(_one, tasks), len(tasks), progress))
+    result = {
+        "governors": {g: aggregate([r for r in runs if r["governor"] == g]) for g in governors},
+        "min_mission_time_s": min_mission_time_s(build_design(config)),
+        "attack": attack or "none",
+        "noise_sigma": config.noise.sigma,
+        "seeds": [seeds[0], seeds[-1]],
+        "runs": runs,
+    }
+    return result
+
+
+def _progress(iterator, total: int, enabled: bool):
+    from tqdm import tqdm
+
+    yield from tqdm(iterator, total=total, unit="mission", disable=not enabled, dynamic_ncols=True)
+
+
+def format_eval(result: dict) -> str:
+    head = (f"{'governor':<13} {'reached':>8} {'time mean (s)':>13} {'std':>5} {'cycles':>6} {'B mean':>8} "
+            f"{'max MC':>8} {'viol.':>5} {'left E1':>7} {'shield':>6}")
+    lines = [f"seeds {result['seeds'][0]}-{result['seeds'][1]}, noise {result['noise_sigma']:g} m, "
+             f"attack {result['attack']}; bound for any safe governor {result['min_mission_time_s']:.2f} s", head]
+    base = result["governors"].get("baseline", {}).get("mission_time_mean_s")
+    for name, g in result["governors"].items():
+        t = g["mission_time_mean_s"]
+        t_txt = f"{t:13.2f}" if t is not None else f"{'-':>13}"
+        lines.append(f"{name:<13} {g['reached']:>4}/{g['missions']:<3} {t_txt} {g['mission_time_std_s'] or 0:5.2f} "
+                     f"{g['cycles_mean']:6.1f} {g['b_point_mean']:8.5f} {g['max_pnorm_mc']:8.5f} "
+                     f"{g['safety_violations']:5d} {g['left_safe_set']:7d} {g['shield_interventions']:6d}"
+                     + (f"   {100 * (t - base) / base:+.1f} % vs baseline"
+                        if base and t and name != "baseline" else ""))
+    return "\n".join(lines)

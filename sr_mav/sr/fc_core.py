@@ -1,0 +1,199 @@
+"""The simulated flight controller without its radio: vehicle, sensors, flight software, SR image,
+protected timer, failsafe and attacks, advanced one control tick at a time.
+
+``sim/`` wraps it in MAVLink over UDP; the in-process mission calls it directly. Every command returns
+a MAV_RESULT so the MAVLink shell only has to put it in a COMMAND_ACK.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from sr_mav.control.design import Design
+from sr_mav.control.flight_software import FlightSoftware
+from sr_mav.sr.attacks import Attack
+from sr_mav.sr.monitor import SafetyMonitor
+from sr_mav.sr.wire import GUIDED, MODE_NAMES
+from sr_mav.vehicle.plant import QuadrotorPlant
+from sr_mav.vehicle.sensors import Sensors
+
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+DENIED = mavlink.MAV_RESULT_DENIED
+TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+
+#: The protected timer rolls back on its own this many control ticks after T_MC if no rollback command
+#: has come (parameter ``SR_PROT_MARGIN``; the log's ``run`` metadata records the flight's value).
+DEFAULT_PROTECTED_MARGIN_TICKS = 2
+
+
+@dataclass(frozen=True)
+class FCEvent:
+    tick: int
+    kind: str
+    detail: str = ""
+    value: float | None = None
+    """checkpoint: the B point; rollback / protected_timer: the largest ||x - x_sp||_P^2 of the MC window."""
+
+
+class FlightControllerCore:
+    """One simulated autopilot.
+
+    :param design: the configuration's matrices
+    :param seed: seeds the sensor noise
+    :param attack: active during every MC window, or None
+    :param protected_margin_ticks: the protected timer rolls back on its own if no rollback command has
+        come ``T_MC`` plus this many ticks after a checkpoint (default 2 ticks = 20 ms)
+    :param companion_timeout_ticks: after this long without a word from the companion the FC holds the
+        last checkpointed (clean) setpoint (default 100 ticks = 1 s; None: no companion, no failsafe)
+    """
+
+    def __init__(self, design: Design, seed: int, attack: Attack | None = None,
+                 protected_margin_ticks: int = DEFAULT_PROTECTED_MARGIN_TICKS,
+                 companion_timeout_ticks: int | None = 100):
+        self.design = design
+        cfg = design.config
+        self.plant = QuadrotorPlant(design.airframe, cfg.control.dt_plant_s, design.start_state)
+        self.sensors = Sensors(cfg.noise, np.random.default_rng(seed))
+        self.fsw = FlightSoftware(design, design.start_state)
+        self.monitor = SafetyMonitor(design.p, cfg.sr.rho_m, cfg.sr.rho_terminate)
+        self.attack = attack
+        self.protected_margin_ticks = protected_margin_ticks
+        self.companion_timeout_ticks = companion_timeout_ticks
+        self.dt_ms = int(round(design.ticks.dt_control_s * 1000))
+        self.tick = 0
+        self.armed = False
+        self.mode = 0  # STABILIZE, as ArduCopter boots
+        self.legit_setpoint = self.fsw.setpoint.copy()
+        self.sr_mode = "SC"
+        self.cp_tick = -1
+        self.last_checkpoint_id = -1
+        self.last_rollback_id = -1
+        self.last_companion_tick = 0
+        self.failsafe = False
+        self.events: list[FCEvent] = []
+        self.last_output = design.u_hover.copy()
+
+    # --- state --------------------------------------------------------------------------------
+    @property
+    def time_boot_ms(self) -> int:
+        return self.tick * self.dt_ms
+
+    @property
+    def truth(self) -> np.ndarray:
+        return self.plant.state
+
+    @property
+    def estimate(self) -> np.ndarray:
+        return self.fsw.estimate
+
+    @property
+    def mode_name(self) -> str:
+        return MODE_NAMES.get(self.mode, str(self.mode))
+
+    def _event(self, kind: str, detail: str = "", value: float | None = None) -> FCEvent:
+        event = FCEvent(self.tick, kind, detail, value)
+        self.events.append(event)
+        return event
+
+    # --- commands -----------------------------------------------------------------------------
+    def arm(self, arm: bool, force: bool = False) -> int:
+        if arm == self.armed:
+            return ACCEPTED  # idempotent
+        if not arm and not force and self.truth[2] < -0.05:
+            self._event("refused", "disarm refused: vehicle is flying (use force)")
+            return DENIED
+        self.armed = arm
+        self._event("armed" if arm else "disarmed")
+        return ACCEPTED
+
+    def set_mode(self, custom_mode: int) -> int:
+        if custom_mode not in MODE_NAMES:
+            self._event("refused", f"mode {custom_mode} unsupported")
+            return DENIED
+        if custom_mode != self.mode:
+            self.mode = custom_mode
+            if custom_mode != GUIDED:  # every other mode holds where the vehicle is told to be now
+                self.position_target(self.legit_setpoint)
+            self._event("mode", self.mode_name)
+        return ACCEPTED
+
+    def position_target(self, setpoint: np.ndarray) -> None:
+        """A new legitimate setpoint (already checked by the caller)."""
+        self.legit_setpoint = np.array(setpoint, dtype=float)
+        if not self.fsw.in_rollback:
+            self.fsw.set_setpoint(self.legit_setpoint)
+
+    def heard_from_companion(self) -> None:
+        self.last_companion_tick = self.tick
+        if self.failsafe:
+            self.failsafe = False
+            self._event("failsafe_cleared", "companion back")
+
+    def sr_checkpoint(self, cycle_id: int, setpoint: np.ndarray) -> int:
+        """CP: take the cycle's setpoint and save the clean image; the MC window (and any attack) begins."""
+        if cycle_id == self.last_checkpoint_id:
+            return ACCEPTED  # a retry of a command already carried out
+        if not self.armed or self.mode != GUIDED:
+            self._event("refused", "checkpoint refused: not armed in GUIDED")
+            return DENIED
+        if self.sr_mode != "SC":
+            self._event("refused", f"checkpoint refused during {self.sr_mode}")
+            return TEMPORARILY_REJECTED
+        self.position_target(setpoint)
+        self.fsw.checkpoint()
+        self.last_checkpoint_id = cycle_id
+        self.sr_mode = "MC"
+        self.cp_tick = self.tick
+        b = self.monitor.checkpoint(self.truth, self.legit_setpoint)
+        self._event("checkpoint", f"cycle {cycle_id}, B {b:.5f}", b)
+        if self.attack is not None:
+            self.attack.begin(self.fsw.last_input)
+            self._event("attack_start", self.attack.name)
+        return ACCEPTED
+
+    def sr_rollback(self, cycle_id: int) -> int:
+        """RB: hold the output for T_RB and restore the clean image."""
+        if cycle_id == self.last_rollback_id or (cycle_id == self.last_checkpoint_id and self.sr_mode != "MC"):
+            return ACCEPTED  # retried, or the protected timer already did it
+        if cycle_id != self.last_checkpoint_id or self.sr_mode != "MC":
+            self._event("refused", f"rollback {cycle_id} refused: no such checkpoint")
+            return DENIED
+        self._begin_rollback(cycle_id, "rollback")
+        return ACCEPTED
+
+    def _begin_rollback(self, cycle_id: int, kind: str) -> None:
+        if self.attack is not None:
+            self._event("attack_end", self.attack.name)
+        self.fsw.begin_rollback()
+        self.last_rollback_id = cycle_id
+        self.sr_mode = "RB"
+        self._event(kind, f"cycle {cycle_id}", self.monitor.mc_max[-1] if self.monitor.mc_max else None)
+
+    # --- time ---------------------------------------------------------------------------------
+    def step(self) -> None:
+        """Advance one control tick: timers, flight software (maybe attacked), vehicle, monitor."""
+        if self.sr_mode == "MC" and self.tick - self.cp_tick >= self.design.ticks.n_mc + self.protected_margin_ticks:
+            self._begin_rollback(self.last_checkpoint_id, "protected_timer")
+        if (self.armed and not self.failsafe and self.companion_timeout_ticks is not None
+                and self.tick - self.last_companion_tick > self.companion_timeout_ticks):
+            self.failsafe = True
+            safe = self.fsw.store.load().setpoint if self.fsw.store.has_image else self.legit_setpoint
+            self.position_target(safe)
+            self._event("failsafe", "companion silent: holding the last checkpointed setpoint")
+        if self.armed:
+            override = None
+            if self.sr_mode == "MC" and self.attack is not None:
+                self.fsw.set_setpoint(self.attack.setpoint(self.legit_setpoint))
+                attack, fsw = self.attack, self.fsw
+                override = lambda u: attack.output(u, fsw.estimate, fsw.setpoint)  # noqa: E731
+            phase = self.sr_mode
+            self.last_output = self.fsw.tick(self.sensors.measure(self.plant.state), override)
+            self.plant.advance(self.last_output, self.design.plant_steps_per_tick)
+            if self.sr_mode == "RB" and not self.fsw.in_rollback:
+                self.sr_mode = "SC"
+                self._event("restored")
+            self.monitor.sample(self.plant.state, self.legit_setpoint, phase)
+        self.tick += 1

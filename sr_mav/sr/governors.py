@@ -1,0 +1,195 @@
+"""Setpoint governors: at each CP they choose alpha, the P-norm length of the next setpoint step.
+
+``x_sp' = x_sp + alpha v`` (eq. ``update_NN``), v the P-unit direction from the setpoint to the goal;
+the step is clamped at the goal. Every governor implements :class:`Governor` and is registered by name
+(:func:`register_governor`); the SAC policy's governor is ``sr_mav.rl.policy.RLGovernor``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from sr_mav.control.sets import p_unit, pnorm
+from sr_mav.errors import UsageError
+
+
+@dataclass(frozen=True)
+class GovernorInput:
+    """What a governor may look at when it decides (all on the estimate, never on ground truth)."""
+
+    error: np.ndarray
+    """``x_hat - x_sp`` at CP (12, NED)."""
+    direction: np.ndarray
+    """P-unit direction v from the setpoint toward the goal."""
+    remaining_p: float
+    """``||x_goal - x_sp||_P``: how much path is left."""
+    p: np.ndarray
+    rho_s: float
+    rho_m: float
+
+
+class Governor(ABC):
+    """Chooses ``alpha >= 0`` (P-norm units) from a :class:`GovernorInput`."""
+
+    name: ClassVar[str]
+
+    @abstractmethod
+    def alpha(self, inp: GovernorInput) -> float:
+        """The step length; the caller clamps it at the goal."""
+
+
+class ConservativeGovernor(Governor):
+    """Eq. ``update_formula``: ``alpha = sqrt(rho_m) - sqrt(rho_s)``, safe for any state in E(rho_s)."""
+
+    name = "conservative"
+
+    def alpha(self, inp: GovernorInput) -> float:
+        return math.sqrt(inp.rho_m) - math.sqrt(inp.rho_s)
+
+
+class BaselineGovernor(Governor):
+    """Eq. ``alpha_contr``: ``alpha = sqrt(rho_m) - ||x_hat - x_sp||_P``, the paper's baseline.
+
+    By the triangle inequality it keeps ``||x_hat - x_sp'||_P <= sqrt(rho_m)`` whatever the direction of
+    the error; since the SC condition bounds ``||x_hat - x_sp||_P`` by ``sqrt(rho_s)``, it is never below
+    the conservative step.
+    """
+
+    name = "baseline"
+
+    def alpha(self, inp: GovernorInput) -> float:
+        return max(math.sqrt(inp.rho_m) - pnorm(inp.error, inp.p), 0.0)
+
+
+class AnalyticGovernor(Governor):
+    """The largest alpha with ``||x_hat - x_sp'||_P^2 <= rho_m``, in closed form.
+
+    With ``e = x_hat - x_sp`` the new error is ``e - alpha v`` and
+    ``||e - alpha v||_P^2 = e'Pe - 2 alpha e'Pv + alpha^2``, so the largest admissible step is
+    ``alpha = e'Pv + sqrt((e'Pv)^2 - e'Pe + rho_m)``. The baseline is its worst case (e against v), so it
+    is never smaller than the baseline step when both see the same state.
+
+    ``margin`` shrinks the target level to ``(1 - margin) rho_m``: the step is computed on the estimate,
+    and the truth differs from it by the estimation error. Measured with ``sr-mav mission`` at the
+    default noise on seeds 0-9: margin 0.02 -> 97 MC windows above rho_m, 0.05 -> 25, 0.10 -> 1,
+    0.15 -> 0 (the default).
+    """
+
+    name = "analytic"
+
+    def __init__(self, margin: float = 0.15):
+        if not 0.0 <= margin < 1.0:
+            raise UsageError(f"analytic governor margin must be in [0, 1), got {margin}")
+        self.margin = margin
+
+    def alpha(self, inp: GovernorInput) -> float:
+        e_pv = float(inp.error @ inp.p @ inp.direction)
+        e_pe = float(inp.error @ inp.p @ inp.error)
+        disc = e_pv * e_pv - e_pe + (1.0 - self.margin) * inp.rho_m
+        if disc < 0.0:  # already outside E(rho_m): no step is safe
+            return 0.0
+        return max(e_pv + math.sqrt(disc), 0.0)
+
+
+class Shield:
+    """Clips a requested alpha to the largest step that keeps the estimate in E((1 - margin) rho_m).
+
+    The rule is the analytic governor's bound, so a shielded policy can never step farther than the
+    SR safety condition allows on the estimate; ``interventions`` counts the clipped requests.
+    """
+
+    def __init__(self, margin: float = 0.15):
+        self._bound = AnalyticGovernor(margin)
+        self.margin = margin
+        self.interventions = 0
+        self.decisions = 0
+
+    def __call__(self, alpha: float, inp: GovernorInput) -> float:
+        self.decisions += 1
+        limit = self._bound.alpha(inp)
+        if alpha > limit:
+            self.interventions += 1
+            return limit
+        return max(alpha, 0.0)
+
+
+def alpha_from_action(action: float, alpha_max: float) -> float:
+    """The RL action in [-1, 1] mapped linearly onto [0, alpha_max]."""
+    return (min(max(float(action), -1.0), 1.0) + 1.0) * 0.5 * alpha_max
+
+
+@dataclass(frozen=True)
+class GovernorSpec:
+    """How to build a registered governor: a class, or ``"module:Class"`` imported on first use."""
+
+    entry_point: type[Governor] | str
+    takes_policy: bool = False
+    """True if the governor loads a trained policy (``--policy``)."""
+
+    def load(self) -> type[Governor]:
+        if not isinstance(self.entry_point, str):
+            return self.entry_point
+        module, _, attr = self.entry_point.partition(":")
+        return getattr(importlib.import_module(module), attr)
+
+
+_REGISTRY: dict[str, GovernorSpec] = {}
+
+
+def register_governor(name: str, entry_point: type[Governor] | str, takes_policy: bool = False) -> None:
+    """Make a governor available by name to ``make_governor`` and every ``--governor`` option.
+
+    A string entry point (``"package.module:Class"``) is imported only when the governor is made, the way
+    Gymnasium registers environments: this module never imports the packages that build on it.
+    """
+    if name in _REGISTRY:
+        raise ValueError(f"governor {name!r} is already registered")
+    _REGISTRY[name] = GovernorSpec(entry_point, takes_policy)
+
+
+register_governor("conservative", ConservativeGovernor)
+register_governor("baseline", BaselineGovernor)
+register_governor("analytic", AnalyticGovernor)
+# The SAC policy's numpy actor lives with its training in sr_mav.rl.
+register_governor("rl", "sr_mav.rl.policy:RLGovernor", takes_policy=True)
+
+
+def governor_names() -> tuple[str, ...]:
+    """The registered governor names, in registration order."""
+    return tuple(_REGISTRY)
+
+
+def make_governor(name: str, policy: str | None = None) -> Governor:
+    """A governor by its CLI name (``rl`` loads ``policy`` or the shipped one); an unknown name is a
+    one-line :class:`UsageError`."""
+    spec = _REGISTRY.get(name)
+    if spec is None:
+        raise UsageError(f"unknown governor {name!r} (choose from: {', '.join(_REGISTRY)})")
+    if spec.takes_policy:
+        return spec.load()(policy)
+    if policy is not None:
+        raise UsageError("--policy applies to --governor rl only")
+    return spec.load()()
+
+
+def governor_input(estimate: np.ndarray, setpoint: np.ndarray, goal: np.ndarray, p: np.ndarray,
+                   rho_s: float, rho_m: float) -> GovernorInput:
+    to_goal = goal - setpoint
+    return GovernorInput(estimate - setpoint, p_unit(to_goal, p), pnorm(to_goal, p), p, rho_s, rho_m)
+
+
+def next_setpoint(setpoint: np.ndarray, goal: np.ndarray, alpha: float, p: np.ndarray) -> tuple[np.ndarray, float]:
+    """``x_sp + alpha v`` clamped at the goal; returns the new setpoint and the alpha actually applied."""
+    if not math.isfinite(alpha) or alpha < 0:
+        raise ValueError(f"governor returned an invalid alpha {alpha!r}")
+    to_goal = goal - setpoint
+    remaining = pnorm(to_goal, p)
+    if alpha >= remaining:
+        return goal.copy(), remaining
+    return setpoint + alpha * p_unit(to_goal, p), alpha

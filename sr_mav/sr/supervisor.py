@@ -1,0 +1,124 @@
+"""The companion's brain: the SR supervisor and the setpoint governor, fed with estimates on FC ticks.
+
+Pure logic. The companion process feeds it telemetry decoded from MAVLink; the in-process mission feeds
+it the FC core's estimate rounded as the wire would round it. It answers with the commands to send.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sr_mav.control.design import Design
+from sr_mav.sr.governors import Governor, GovernorInput, governor_input, next_setpoint
+from sr_mav.sr.state_machine import SRAction, SRMode, SRStateMachine
+from sr_mav.sr.wire import wire_round, wire_round_toward
+
+
+@dataclass(frozen=True)
+class SRCommand:
+    """A command for the FC: ``checkpoint`` (with the cycle's new setpoint) or ``rollback``."""
+
+    kind: str
+    cycle: int
+    setpoint: np.ndarray | None = None
+    alpha: float | None = None
+    """Checkpoint: the governor's alpha for this cycle (the companion reports it as ``CP_ALPHA``)."""
+
+
+def governed_step(governor: Governor, estimate: np.ndarray, setpoint: np.ndarray, goal: np.ndarray,
+                  p: np.ndarray, rho_s: float, rho_m: float) -> tuple[np.ndarray, float]:
+    """One CP decision: the governor's alpha on the estimate, the step clamped at the goal and rounded
+    for the wire; returns the new setpoint and the alpha applied.
+
+    The supervisor and ``sr-mav replay --governor`` (the what-if on a log) both decide through this one
+    function, so a what-if with the flight's own governor reproduces the recorded setpoints bit for bit.
+    """
+    goal = wire_round(goal)  # the goal as a setpoint can reach it (see Supervisor.goal)
+    inp = governor_input(estimate, setpoint, goal, p, rho_s, rho_m)
+    new, alpha = next_setpoint(setpoint, goal, float(governor.alpha(inp)), p)
+    return wire_round_toward(new, setpoint), alpha  # what the FC will receive, bit for bit
+
+
+class Supervisor:
+    """SR timeline plus governor.
+
+    :param design: the configuration
+    :param governor: decides alpha at each CP
+    :param sr_commands: send checkpoint/rollback; False for governor-only operation against an
+        autopilot without SR support (the timeline and the SC condition still gate every step)
+    """
+
+    def __init__(self, design: Design, governor: Governor, sr_commands: bool = True):
+        self.design = design
+        self.governor = governor
+        self.sr_commands = sr_commands
+        self.machine = SRStateMachine(design.ticks)
+        self.setpoint = design.start_state
+        self.goal = wire_round(design.goal_state)
+        """The goal as the wire carries it (its nearest float32). Setpoints go out as float32 rounded never
+        past the governor's step, so a goal float32 cannot hold (1.4 m, say) would stay one float32 step
+        away for ever and the mission would never finish; the difference is below 1e-7 m."""
+        self.start_tick: int | None = None
+        self.finish_tick: int | None = None
+        self.last_tick: int | None = None
+        self.alphas: list[float] = []
+        self._p = design.p
+        sr = design.config.sr
+        self._rho_s, self._rho_m = sr.rho_s, sr.rho_m
+
+    @property
+    def done(self) -> bool:
+        return self.finish_tick is not None
+
+    @property
+    def mode(self) -> SRMode:
+        return self.machine.mode
+
+    def _sc_condition(self, estimate: np.ndarray) -> bool:
+        """Eq. ``setpoint_condition`` on the estimate."""
+        err = estimate - self.setpoint
+        return float(err @ self._p @ err) <= self._rho_s
+
+    def decision_input(self, tick: int, estimate: np.ndarray) -> GovernorInput | None:
+        """If :meth:`update` at ``tick`` would ask the governor for a step, what the governor will see."""
+        rel = tick - (tick if self.start_tick is None else self.start_tick)
+        if np.array_equal(self.setpoint, self.goal) or not self.machine.sc_exit_due(rel, self._sc_condition(estimate)):
+            return None
+        return governor_input(estimate, self.setpoint, self.goal, self._p, self._rho_s, self._rho_m)
+
+    def update(self, tick: int, estimate: np.ndarray) -> list[SRCommand]:
+        """Called once per FC tick with the estimate of that tick; returns the commands to send now."""
+        if self.start_tick is None:
+            self.start_tick = tick
+        self.last_tick = tick
+        rel = tick - self.start_tick
+        at_goal = bool(np.array_equal(self.setpoint, self.goal))
+        action = self.machine.update(rel, self._sc_condition(estimate), at_goal)
+        if action is SRAction.FINISH:
+            self.finish_tick = tick
+        elif action is SRAction.CHECKPOINT:
+            self.setpoint, alpha = governed_step(self.governor, estimate, self.setpoint, self.goal, self._p,
+                                                 self._rho_s, self._rho_m)
+            self.alphas.append(alpha)
+            if self.sr_commands:
+                return [SRCommand("checkpoint", self.machine.cycle, self.setpoint, float(alpha))]
+        elif action is SRAction.ROLLBACK and self.sr_commands:
+            return [SRCommand("rollback", self.machine.cycle)]
+        return []
+
+    def summary(self) -> dict:
+        """The supervisor's half of the mission summary (ground-truth figures come from the FC)."""
+        dt = self.design.ticks.dt_control_s
+        end = self.finish_tick if self.finish_tick is not None else self.last_tick
+        elapsed = 0 if end is None or self.start_tick is None else end - self.start_tick
+        return {
+            "governor": self.governor.name,
+            "reached_goal": self.done,
+            "mission_time_s": round(elapsed * dt, 9),
+            "cycles": self.machine.cycle,
+            "alpha_mean": float(np.mean(self.alphas)) if self.alphas else 0.0,
+            "sr_commands": self.sr_commands,
+            "shield_interventions": getattr(getattr(self.governor, "shield", None), "interventions", 0),
+        }

@@ -1,0 +1,1 @@
+"""Airframes as JSON data (``load_airframe`` reads them by name)."""
