@@ -14,15 +14,8 @@ import numpy as np
 import pytest
 from sitl import fly_with_log, free_port, listener, process, run_sr_mav, wait_for
 
-from sr_mav.logs.audit import (
-    CSV_COLUMNS,
-    DEFAULT_PROTECTED_MARGIN_TICKS,
-    NOTICES,
-    REORDER_TICKS,
-    VIOLATIONS,
-    AuditTiming,
-    SRAudit,
-)
+from sr_mav.logs.audit import REORDER_TICKS, SRAudit
+from sr_mav.logs.audit_rows import CSV_COLUMNS, NOTICES, VIOLATIONS, AuditTiming
 from sr_mav.logs.plots import FIGURES
 from sr_mav.mavlink.protocol import (
     CMD_SR_CHECKPOINT,
@@ -30,7 +23,7 @@ from sr_mav.mavlink.protocol import (
     SR_PROTOCOL_VERSION,
     mavlink,
 )
-from sr_mav.sr.fc_core import FlightControllerCore
+from sr_mav.sr.fc_core import DEFAULT_PROTECTED_MARGIN_TICKS, FlightControllerCore
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 TIMING = AuditTiming(dt_ms=10, n_est=170, n_mc=20, n_rb=1, rho_s=0.0012, rho_m=0.01)
@@ -399,10 +392,10 @@ def test_out_on_a_bad_log_stops_the_figure_child_and_says_why(tmp_path):
 
 def test_the_figure_child_failing_leaves_the_figures_to_the_parent(flight, tmp_path):
     """If the forked child dies (here: killed before it is sent anything), the parent draws them itself."""
-    from sr_mav.logs import plots, report
+    from sr_mav.logs import plots, report, report_output
 
     path, _, _ = flight
-    worker = report.FigureWorker()
+    worker = report_output.FigureWorker()
     if worker.pid is None:
         pytest.skip("no fork or a single CPU: there is no child")
     summary, _, traces, log = report.report_from_log(path, traces=True)
@@ -414,7 +407,7 @@ def test_the_figure_child_failing_leaves_the_figures_to_the_parent(flight, tmp_p
 
 def test_the_protected_timer_margin_comes_from_the_log(flight):
     """The FC records its protected-timer margin in the run metadata; the audit checks against it."""
-    from sr_mav.logs.audit import AuditTiming
+    from sr_mav.logs.audit_rows import AuditTiming
     from sr_mav.logs.report import read_log
 
     path, _, report = flight

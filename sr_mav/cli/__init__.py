@@ -225,13 +225,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from sr_mav.logs.report import (
-        FigureWorker,
-        check_out_dir,
-        format_audit,
-        report_from_log,
-        write_audit_csv,
-    )
+    from sr_mav.logs.report import report_from_log
+    from sr_mav.logs.report_output import FigureWorker, check_out_dir, format_audit, write_audit_csv
 
     files = check_out_dir(args.out, args.force) if args.out else None  # refuse before reading the log
     painter = FigureWorker() if files is not None else None  # imports matplotlib while we read

@@ -10,15 +10,14 @@ A truncated log is read up to its cut and the report says so.
 One streaming pass in file order; only the topics used are decoded. Memory stays flat (events and one
 row per SR cycle), except with ``--out``: the figures need the per-tick traces, which are then kept
 in flat arrays (16 doubles a tick, about 1.8 MB for a 140-s mission).
+
+This module reads; what the report prints and writes (the audit as text, ``--out``'s figures,
+``audit.csv`` and ``summary.json``) is :mod:`sr_mav.logs.report_output`.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import pickle
-import sys
-import traceback
 from array import array
 from pathlib import Path
 from types import SimpleNamespace
@@ -28,7 +27,8 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from sr_mav.errors import UsageError
-from sr_mav.logs.audit import CSV_COLUMNS, AuditTiming, SRAudit, csv_value
+from sr_mav.logs.audit import SRAudit
+from sr_mav.logs.audit_rows import AuditTiming
 from sr_mav.logs.recorder import LOG_DAMAGE_ERRORS, LOG_FORMAT_VERSION, check_log_file
 from sr_mav.vehicle.frames import paper_to_ned
 
@@ -38,8 +38,6 @@ STATE_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "p", "q
 _COMPANION_TOPICS = ("/mavlink/decoded/NAMED_VALUE_INT", "/mavlink/decoded/NAMED_VALUE_FLOAT",
                      "/mavlink/decoded/STATUSTEXT")
 _PHASE_CODES = {"SC": 0, "MC": 1, "RB": 2}
-AUDIT_CSV = "audit.csv"
-SUMMARY_JSON = "summary.json"
 
 
 class LogTraces:
@@ -297,202 +295,3 @@ def report_from_log(path: str | Path, traces: bool = False) -> tuple[dict, dict,
     result = audit.finish(truncated=log["truncated"], mission_start_tick=comp.get("SR_START"),
                           mission_end_tick=comp.get("SR_END"), reached_goal=bool(comp.get("SR_DONE", 0)))
     return summary, result, log["traces"], log
-
-
-# --- output -----------------------------------------------------------------------------------------
-
-
-def _num(value, spec: str = ".5f") -> str:
-    return "-" if value is None else format(value, spec)
-
-
-def _flag(ok) -> str:
-    return "-" if ok is None else ("ok" if ok else "NO")
-
-
-def format_audit(audit: dict, max_rows: int = 12) -> str:
-    """The audit as text: the timing checked against, one row per cycle (the first ``max_rows`` and
-    every cycle with a finding), the findings, and a one-line verdict."""
-    t = audit["timing"]
-    lines = [(f"SR audit: {audit['cycles']} cycles ({audit['complete_cycles']} complete); checked against "
-              f"T_est {t['n_est']}, T_MC {t['n_mc']}, T_RB {t['n_rb']} ticks of {t['dt_control_s'] * 1000:g} ms, "
-              f"protected margin {t['protected_margin_ticks']} ticks, rho_s {t['rho_s']:g}, rho_m {t['rho_m']:g}; "
-              f"first SC from tick {audit['mission_start_tick']} ({audit['mission_start_from']})")]
-    head = (f"{'cycle':>5} {'t_start':>8} {'SC s':>6} {'MC s':>5} {'RB s':>5} {'T_est':>5} {'SC test':>8} "
-            f"{'cond':>4} {'B':>8} {'MC max':>8} {'<=rho_m':>7} {'rollback':>9}  findings")
-    lines.append(head)
-    rows = audit["rows"]
-    skipped = 0
-
-    def more(n: int) -> None:
-        if n:
-            lines.append(f"  ... {n} more cycle{'s' if n > 1 else ''} without findings (all in --json and audit.csv)")
-
-    for i, r in enumerate(rows):
-        if i >= max_rows and not r["findings"] and r["complete"]:
-            skipped += 1
-            continue
-        more(skipped)
-        skipped = 0
-        safe = None if r["b_ok"] is None and r["mc_ok"] is None else bool(r["b_ok"] is not False and r["mc_ok"])
-        extra = ",".join(r["findings"]) or "-"
-        if not r["complete"]:
-            cut = "" if r["cut_at_tick"] is None else f" (log cut at tick {r['cut_at_tick']})"
-            extra = "incomplete" + cut + ("" if extra == "-" else ", " + extra)
-        lines.append(f"{r['cycle']:>5} {_num(r['t_start_s'], '.2f'):>8} {_num(r['sc_s'], '.2f'):>6} "
-                     f"{_num(r['mc_s'], '.2f'):>5} {_num(r['rb_s'], '.2f'):>5} {_flag(r['t_est_ok']):>5} "
-                     f"{_num(r['sc_test_pnorm']):>8} {_flag(r['sc_condition_ok']):>4} {_num(r['b_point']):>8} "
-                     f"{_num(r['mc_max']):>8} {_flag(safe):>7} {r['rollback_by'] or '-':>9}  {extra}")
-    more(skipped)
-    if audit["finish"] is not None:
-        f = audit["finish"]
-        lines.append(f"finish at tick {f['tick']}: SC {f['sc_ticks']} ticks ({_flag(f['t_est_ok'])}), "
-                     f"SC test {_num(f['sc_test_pnorm'])} ({_flag(f['sc_condition_ok'])})")
-    for f in audit["findings"]:
-        lines.append(f"  {f['severity']:<9} tick {f['tick']} (t {f['t_s']:.2f} s)"
-                     + (f", cycle {f['cycle']}" if f["cycle"] is not None else "") + f": {f['kind']}"
-                     + (f" ({f['detail']})" if f["detail"] else ""))
-    if audit["findings_total"] > len(audit["findings"]):
-        lines.append(f"  ... {audit['findings_total'] - len(audit['findings'])} more findings (counted below)")
-
-    def counts(d: dict) -> str:
-        return ", ".join(f"{k} x{v}" for k, v in sorted(d.items())) or "none"
-
-    lines.append(f"violations: {counts(audit['violations'])}; notices: {counts(audit['notices'])}; "
-                 f"protected-timer firings: {audit['protected_timer_firings']}")
-    if audit["clean"]:
-        verdict = "CLEAN: every cycle followed the SR protocol"
-    elif audit["ok"]:
-        verdict = "OK: no violation (notices only)"
-    else:
-        broken = [what for what, ok in (("the SR protocol", audit["protocol_ok"]),
-                                        ("the safety levels", audit["safety_ok"])) if not ok]
-        verdict = "VIOLATIONS: " + " and ".join(broken) + " broken (see above)"
-    if audit["truncated"]:
-        verdict += ("; the log is TRUNCATED"
-                    + (": the last cycle is incomplete" if audit["last_cycle_incomplete"] else ""))
-    lines.append(verdict)
-    return "\n".join(lines)
-
-
-def output_files(out_dir: str | Path) -> list[Path]:
-    """The files ``--out`` writes: the paper's figures, ``audit.csv``, ``summary.json``."""
-    from sr_mav.logs.plots import FIGURES
-
-    out = Path(out_dir)
-    return [out / name for name in (*FIGURES, AUDIT_CSV, SUMMARY_JSON)]
-
-
-def check_out_dir(out_dir: str | Path, force: bool) -> list[Path]:
-    """The target files; a one-line error if ``out_dir`` is a file or, without ``force``, a target exists."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out} is not a folder")
-    files = output_files(out)
-    existing = [p.name for p in files if p.exists()]
-    if existing and not force:
-        raise UsageError(f"{out} already holds {', '.join(existing)}; sr-mav report never overwrites "
-                         f"(use --force or another --out)")
-    return files
-
-
-def write_audit_csv(path: Path, audit: dict, force: bool = False) -> None:
-    import csv
-
-    with open(path, "w" if force else "x", newline="", encoding="utf-8") as fh:
-        w = csv.writer(fh)
-        w.writerow(CSV_COLUMNS)
-        for row in audit["rows"]:
-            w.writerow([csv_value(row[c]) for c in CSV_COLUMNS])
-
-
-class FigureWorker:
-    """``report --out``: a forked child imports matplotlib (a third of a second) while this process reads
-    the log, then draws the figures of what it is sent (:func:`write_figures`, two at a time). Without
-    fork or a second CPU, :meth:`draw` draws here."""
-
-    def __init__(self) -> None:
-        from sr_mav.logs.plots import can_fork_helpers  # plots imports matplotlib only to draw
-
-        self.pid: int | None = None
-        if not can_fork_helpers():
-            return
-        job_r, self._job_w = os.pipe()
-        self._files_r, files_w = os.pipe()
-        pid = os.fork()
-        if pid == 0:
-            os.close(self._job_w)
-            os.close(self._files_r)
-            self._child(job_r, files_w)
-        os.close(job_r)
-        os.close(files_w)
-        self.pid = pid
-
-    @staticmethod
-    def _child(job_r: int, files_w: int) -> None:
-        code = 1
-        try:
-            from sr_mav.logs.plots import pyplot
-
-            pyplot()  # what this child is for: the import, while the parent reads the log
-
-            with os.fdopen(job_r, "rb") as fh:
-                job = fh.read()
-            if job:  # empty: the parent gave up (a bad log)
-                files = write_figures(*pickle.loads(job))
-                with os.fdopen(files_w, "wb") as fh:
-                    fh.write(pickle.dumps(files))
-            code = 0
-        except BaseException:  # noqa: BLE001 - reported; the parent draws the figures itself then
-            traceback.print_exc()
-        finally:
-            sys.stderr.flush()
-            os._exit(code)
-
-    def draw(self, out_dir: Path, summary: dict, traces: LogTraces, log: dict) -> list[str]:
-        """The figures, drawn by the child (or here, if there is none or it failed: errors raise here)."""
-        if self.pid is None:
-            return write_figures(out_dir, summary, traces, log)
-        slim = {k: log[k] for k in ("metadata", "companion", "events")}
-        try:
-            with os.fdopen(self._job_w, "wb") as fh:
-                fh.write(pickle.dumps((out_dir, summary, traces, slim)))
-        except BrokenPipeError:
-            pass  # the child died; drawn here below
-        with os.fdopen(self._files_r, "rb") as fh:
-            files = fh.read()
-        _, status = os.waitpid(self.pid, 0)
-        self.pid = None
-        if status == 0 and files:
-            return pickle.loads(files)
-        return write_figures(out_dir, summary, traces, log)
-
-    def cancel(self) -> None:
-        """No figures after all (the log was refused): the child sees the pipe close and exits."""
-        if self.pid is not None:
-            os.close(self._job_w)
-            os.close(self._files_r)
-            os.waitpid(self.pid, 0)
-            self.pid = None
-
-
-def write_figures(out_dir: Path, summary: dict, traces: LogTraces, log: dict) -> list[str]:
-    """The paper's figures (:mod:`sr_mav.logs.plots`) of the logged flight; none without per-tick samples."""
-    if len(traces) < 2:
-        return []
-    from sr_mav.config import SRMavConfig
-    from sr_mav.logs.plots import Run
-    from sr_mav.logs.plots import write_figures as draw
-
-    meta = log["metadata"]
-    config = SRMavConfig().replace(**{k: json.loads(v) for k, v in meta["config"].items()})
-    dt = config.control.dt_control_s
-    comp = log["companion"]
-    finish = comp.get("SR_END") if comp.get("SR_DONE") else None
-    trace = traces.mission_trace(log["events"], dt, finish)
-    mission_time = summary["mission_time_s"] if summary["mission_time_s"] is not None else len(trace.pnorm) * dt
-    outcome = SimpleNamespace(mission_time_s=mission_time, cycles=summary["cycles"], terminated=summary["terminated"],
-                              reached_goal=summary["reached_goal"], b_point_mean=summary["b_point_mean"])
-    run = Run(summary["governor"] or "flight", outcome, trace)
-    attack = summary["attack"] if summary["attack"] != "none" else None
-    return draw(out_dir, [run], config, summary["seed"], attack)
