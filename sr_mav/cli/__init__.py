@@ -284,13 +284,15 @@ def _cmd_export_tlog(args: argparse.Namespace) -> int:
 
 def _cmd_replay(args: argparse.Namespace) -> int:
     from sr_mav.logs import replay as rp
+    from sr_mav.logs import what_if as wi
+    from sr_mav.logs.log_reader import parse_seconds
 
-    start, end = rp.parse_seconds(args.start, "--start") or 0.0, rp.parse_seconds(args.end, "--end")
+    start, end = parse_seconds(args.start, "--start") or 0.0, parse_seconds(args.end, "--end")
     if args.governor is not None:
         if args.to is not None:
             raise UsageError("--governor runs the offline what-if and sends nothing; drop --to (replay separately)")
-        result = rp.what_if(args.log, args.governor, args.policy, args.tol, start, end)
-        print(json.dumps(result) if args.json else rp.format_what_if(result))
+        result = wi.what_if(args.log, args.governor, args.policy, args.tol, start, end)
+        print(json.dumps(result) if args.json else wi.format_what_if(result))
         return 0
     result = rp.replay(args.log, args.to or rp.DEFAULT_TO, rp.parse_speed(args.speed), start, end, args.link,
                        args.quiet)
