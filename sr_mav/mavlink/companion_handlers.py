@@ -1,0 +1,121 @@
+"""What the companion does with each message from the autopilot: tables of small functions, one per type.
+
+Every handler takes the :class:`~sr_mav.mavlink.companion_link.CompanionLink` and one received pymavlink
+message, and answers through the link's state and sends, so each works without a socket. The process
+(``companion/process.py``) picks the table for its phase and calls :func:`dispatch` on every batch:
+
+* :data:`MESSAGE_HANDLERS` on arrival, in every phase, and before anything else in the batch: an ACK in
+  the same datagram as an estimate clears its command before that estimate can send the next of its kind;
+* :data:`CONNECT_HANDLERS` while it waits for the autopilot;
+* :data:`FLIGHT_HANDLERS` in the SR loop: the estimate, one supervisor update per autopilot tick.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from sr_mav.mavlink.companion_link import COMMAND_NAMES, CompanionError, CompanionLink
+from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK, estimate_from_messages, mavlink
+
+Handler = Callable[[CompanionLink, object], None]
+
+#: Commands the flight cannot go on without: refusing them ends the companion.
+REQUIRED_COMMANDS = (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+
+
+def on_command_ack(c: CompanionLink, msg) -> None:
+    """The answer to a pending command clears it; an ACK for nothing pending is ignored (not counted)."""
+    if c.pending.pop(msg.command, None) is None:
+        return
+    c.acks += 1
+    if msg.result == mavlink.MAV_RESULT_ACCEPTED:
+        return
+    if msg.command in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK) and msg.result == mavlink.MAV_RESULT_UNSUPPORTED:
+        _fly_governor_only(c)
+        return
+    c.ack_failures += 1
+    name = COMMAND_NAMES.get(msg.command, str(msg.command))
+    result = (mavlink.enums["MAV_RESULT"][msg.result].name if msg.result in mavlink.enums["MAV_RESULT"]
+              else msg.result)
+    c.log(f"{name} refused by the autopilot: {result}")
+    if msg.command in REQUIRED_COMMANDS:
+        raise CompanionError(f"{name} refused by the autopilot ({result})")
+
+
+def _fly_governor_only(c: CompanionLink) -> None:
+    """A stock autopilot: the governor still steps the setpoint, without checkpoints or rollbacks."""
+    if c.supervisor.sr_commands:
+        c.log("the autopilot does not support SR checkpoint/rollback (MAV_CMD_USER_1/2 answered "
+              "UNSUPPORTED): running governor-only, no rejuvenation")
+        c.supervisor.sr_commands = False
+
+
+def on_timesync(c: CompanionLink, msg) -> None:
+    """The autopilot's answer to our TIMESYNC (``tc1`` set, our ``ts1`` echoed): one round trip."""
+    if msg.tc1 != 0 and msg.ts1 > 0:
+        c.rtt_ms.append((time.monotonic_ns() - msg.ts1) / 1e6)
+
+
+def on_statustext(c: CompanionLink, msg) -> None:
+    if c.verbose:
+        c.log(f"autopilot: {msg.text}")
+
+
+def on_heartbeat(c: CompanionLink, msg) -> None:
+    """The first heartbeat of an autopilot (not of a ground station or another companion) is our target."""
+    if c.autopilot_found or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+        return
+    c.target = (msg.get_srcSystem(), msg.get_srcComponent())
+    c.autopilot_found = True
+    c.log(f"autopilot system {c.target[0]} component {c.target[1]} on {c.link.url}")
+
+
+def on_local_position_ned(c: CompanionLink, msg) -> None:
+    c.lpos = msg
+
+
+def on_attitude(c: CompanionLink, msg) -> None:
+    """With the LOCAL_POSITION_NED of the same ``time_boot_ms``, the tick's estimate is complete."""
+    if c.lpos is not None and c.lpos.time_boot_ms == msg.time_boot_ms:
+        on_estimate(c, c.lpos, msg)
+
+
+def on_estimate(c: CompanionLink, lpos, att) -> None:
+    """One supervisor update on the autopilot's tick: its SR commands, then the setpoint that answers the tick."""
+    t_ms = att.time_boot_ms
+    if t_ms == c.last_t_ms:
+        c.send_setpoint(t_ms)  # a repeat: our answer may have been lost, answer again
+        return
+    if t_ms < c.last_t_ms:
+        return  # stale telemetry
+    c.last_t_ms = t_ms
+    c.fc_tick = t_ms // c.dt_ms
+    sup = c.supervisor
+    for cmd in sup.update(c.fc_tick, estimate_from_messages(lpos, att)):
+        c.send_sr(cmd)
+    c.send_setpoint(t_ms)
+    c.latency_ms.append((time.monotonic() - c.received_at) * 1000)
+    if sup.start_tick is not None and c.fc_tick - sup.start_tick >= c.max_ticks:
+        c.log("mission time limit reached")
+        c.time_limit_reached = True
+
+
+MESSAGE_HANDLERS: dict[str, Handler] = {
+    "COMMAND_ACK": on_command_ack,
+    "TIMESYNC": on_timesync,
+    "STATUSTEXT": on_statustext,
+}
+CONNECT_HANDLERS: dict[str, Handler] = {"HEARTBEAT": on_heartbeat}
+FLIGHT_HANDLERS: dict[str, Handler] = {
+    "LOCAL_POSITION_NED": on_local_position_ned,
+    "ATTITUDE": on_attitude,
+}
+
+
+def dispatch(c: CompanionLink, msgs: list, handlers: dict[str, Handler]) -> None:
+    """Each message, in arrival order, to its handler in ``handlers``; the types not in it are skipped."""
+    for msg in msgs:
+        handler = handlers.get(msg.get_type())
+        if handler is not None:
+            handler(c, msg)

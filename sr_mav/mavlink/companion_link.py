@@ -1,0 +1,233 @@
+"""The companion's end of the autopilot link: what it sends, and the state its message handlers keep.
+
+Commands wait in :attr:`CompanionLink.pending` until their COMMAND_ACK (:mod:`sr_mav.mavlink.companion_handlers`)
+and are sent again when it is late; the SR decisions go out as checkpoint/rollback commands queued ahead of
+the tick's setpoint. No socket and no loop here: the link is anything with ``send``/``queue``/``flush`` (a
+:class:`~sr_mav.mavlink.link.MavLink` in ``companion/process.py``, an in-memory list in a test).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from sr_mav.errors import SRMavError
+from sr_mav.mavlink.protocol import (
+    CMD_SR_CHECKPOINT,
+    CMD_SR_ROLLBACK,
+    CP_ALPHA_NAME,
+    PX4_OFFBOARD_CUSTOM_MODE,
+    SR_PROTOCOL_TAG,
+    SR_PROTOCOL_VERSION,
+    TYPE_MASK_POSITION_YAW,
+    mavlink,
+)
+from sr_mav.sr.supervisor import SRCommand, Supervisor
+from sr_mav.sr.wire import GUIDED
+
+
+# --- autopilot profiles ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class AutopilotProfile:
+    """What differs between autopilots when the companion takes over the flight."""
+
+    mode: str
+    """The flight mode that follows position targets, as the log line names it."""
+    set_mode_params: tuple[float, ...]
+    """MAV_CMD_DO_SET_MODE's params for that mode."""
+    setpoints_before_mode_s: float = 0.0
+    """How long the setpoint stream must already run when the mode is asked for."""
+
+
+PROFILES = {
+    "ardupilot": AutopilotProfile("GUIDED", (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)),
+    # PX4 wants a setpoint stream > 2 Hz for >= 1 s before OFFBOARD
+    "px4": AutopilotProfile("OFFBOARD", (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_OFFBOARD_CUSTOM_MODE >> 16, 0),
+                            setpoints_before_mode_s=1.2),
+}
+
+#: Message intervals the companion asks for on its link (0 = one per autopilot tick, -1 = off): the
+#: estimate every tick, and no ground-station streams it does not read.
+STREAMS = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0), (mavlink.MAVLINK_MSG_ID_ATTITUDE, 0),
+           (mavlink.MAVLINK_MSG_ID_ODOMETRY, -1), (mavlink.MAVLINK_MSG_ID_SIM_STATE, -1),
+           (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, -1))
+COMMAND_NAMES = {CMD_SR_CHECKPOINT: "checkpoint", CMD_SR_ROLLBACK: "rollback",
+                 mavlink.MAV_CMD_DO_SET_MODE: "set mode", mavlink.MAV_CMD_COMPONENT_ARM_DISARM: "arm",
+                 mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: "set message interval"}
+"""How the companion's messages to the user name its commands."""
+
+#: A command is sent again after this many autopilot ticks or seconds without its ACK ...
+RETRY_AFTER_TICKS = 10
+RETRY_AFTER_S = 0.5
+#: ... at most this many times (``confirmation`` counts the resends, as COMMAND_LONG wants).
+MAX_RESENDS = 3
+
+
+class CompanionError(SRMavError):
+    """The autopilot refused or vanished: one line for the user, exit code 1."""
+
+
+@dataclass
+class PendingCommand:
+    """A COMMAND_LONG sent and not acknowledged yet."""
+
+    command: int
+    params: list
+    sent_tick: int
+    sent_wall: float
+    confirmation: int = 0
+
+
+class CompanionLink:
+    """The supervisor's side of the MAVLink conversation with one autopilot.
+
+    :param link: where messages go (``send`` now, ``queue`` for the next ``flush``)
+    :param supervisor: the SR supervisor and governor the estimates feed
+    :param dt_ms: the autopilot's tick (ms): ``time_boot_ms // dt_ms`` is the FC tick
+    :param max_ticks: the mission's time limit in FC ticks after its start
+    :param log: prints one line for the user
+    :param verbose: also print the autopilot's STATUSTEXT
+    :param recorder: the companion's flight log (each SR command goes to ``/companion/sr_commands``), or None
+    """
+
+    def __init__(self, link, supervisor: Supervisor, dt_ms: int, max_ticks: int, log: Callable[[str], None],
+                 verbose: bool = False, recorder=None):
+        self.link = link
+        self.supervisor = supervisor
+        self.dt_ms = dt_ms
+        self.max_ticks = max_ticks
+        self.log = log
+        self.verbose = verbose
+        self.recorder = recorder
+        self.target = (1, 1)
+        """The autopilot's (system, component), from its first HEARTBEAT."""
+        self.autopilot_found = False
+        self.pending: dict[int, PendingCommand] = {}
+        self.acks = 0
+        self.ack_failures = 0
+        self.ack_retries = 0
+        self.latency_ms: list[float] = []
+        self.rtt_ms: list[float] = []
+        self.lpos = None
+        """The last LOCAL_POSITION_NED, waiting for the ATTITUDE of its ``time_boot_ms``."""
+        self.last_t_ms = -1
+        """``time_boot_ms`` of the last estimate the supervisor got."""
+        self.fc_tick = 0
+        self.received_at = 0.0
+        """When the messages being handled arrived (``time.monotonic``): where the reaction latency starts."""
+        self.time_limit_reached = False
+
+    # --- commands -----------------------------------------------------------------------------
+    def command(self, command: int, params: list[float], queue: bool = False) -> None:
+        """Send a COMMAND_LONG (or queue it for the next datagram) and remember it until its ACK."""
+        params = [float(v) for v in params] + [0.0] * (7 - len(params))
+        self.pending[command] = p = PendingCommand(command, params, self.fc_tick, time.monotonic())
+        msg = mavlink.MAVLink_command_long_message(*self.target, p.command, p.confirmation, *p.params)
+        if queue:
+            self.link.queue(msg)
+        else:
+            self.link.send(msg)
+
+    def _resend(self, p: PendingCommand) -> None:
+        self.link.send(mavlink.MAVLink_command_long_message(*self.target, p.command, p.confirmation, *p.params))
+
+    def check_timeouts(self) -> None:
+        """Send again what waited too long for its ACK; give up (one ACK failure) after the last resend."""
+        now = time.monotonic()
+        for cmd, p in list(self.pending.items()):
+            if self.fc_tick - p.sent_tick < RETRY_AFTER_TICKS and now - p.sent_wall < RETRY_AFTER_S:
+                continue
+            if p.confirmation >= MAX_RESENDS:
+                self.pending.pop(cmd)
+                self.ack_failures += 1
+                self.log(f"no ACK for {COMMAND_NAMES.get(cmd, cmd)} after {MAX_RESENDS + 1} tries")
+                continue
+            p.confirmation += 1
+            p.sent_tick, p.sent_wall = self.fc_tick, now
+            self.ack_retries += 1
+            self._resend(p)
+
+    def request_stream(self, msg_id: int, interval_us: int) -> None:
+        """One of :data:`STREAMS`: 0 asks for the message every autopilot tick."""
+        self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                     [msg_id, self.dt_ms * 1000 if interval_us == 0 else interval_us])
+
+    def set_mode(self, profile: AutopilotProfile) -> None:
+        self.command(mavlink.MAV_CMD_DO_SET_MODE, list(profile.set_mode_params))
+
+    def arm(self) -> None:
+        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1])
+
+    # --- streams ------------------------------------------------------------------------------
+    def send_setpoint(self, t_ms: int) -> None:
+        """The setpoint stream; in lockstep its ``time_boot_ms`` tells the FC which tick we consumed.
+        Queued SR commands go out in the same datagram, before it."""
+        sp = self.supervisor.setpoint
+        self.link.send(mavlink.MAVLink_set_position_target_local_ned_message(
+            t_ms, *self.target, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_YAW, sp[0], sp[1], sp[2],
+            0, 0, 0, 0, 0, 0, sp[8], 0))
+
+    def heartbeat(self) -> None:
+        self.link.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                         mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                         mavlink.MAV_STATE_ACTIVE, 3))
+
+    def keepalive(self) -> None:
+        """TIMESYNC (its answer measures the round trip) and HEARTBEAT: the loop sends them once a second."""
+        self.link.send(mavlink.MAVLink_timesync_message(0, time.monotonic_ns()))
+        self.heartbeat()
+
+    # --- SR -----------------------------------------------------------------------------------
+    def send_sr(self, cmd: SRCommand) -> None:
+        """Checkpoint (with the cycle's setpoint) or rollback, queued ahead of this tick's setpoint."""
+        if self.recorder is not None:
+            sp = cmd.setpoint
+            self.recorder.json("/companion/sr_commands", "sr_mav.SRCommand",
+                               {"fc_tick": self.fc_tick, "kind": cmd.kind, "cycle": cmd.cycle,
+                                "setpoint": [float(v) for v in sp[:3]] if sp is not None else None,
+                                "alpha": cmd.alpha})
+        if cmd.kind == "checkpoint":
+            sp = cmd.setpoint
+            self.command(CMD_SR_CHECKPOINT,
+                         [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION, sp[8], sp[0], sp[1], sp[2]], queue=True)
+            # the cycle's alpha, on the wire so the autopilot's log holds every decision
+            self.link.queue(mavlink.MAVLink_named_value_float_message(self.last_t_ms, CP_ALPHA_NAME, cmd.alpha))
+        else:
+            self.command(CMD_SR_ROLLBACK, [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION], queue=True)
+
+    def report_mission(self) -> None:
+        """Tell the autopilot (and so its log) how the mission went: the companion's half of the summary.
+
+        STATUSTEXT ``governor: NAME``, then NAMED_VALUE_INT ``SR_START`` / ``SR_END`` (first and last
+        FC tick of the mission), ``SR_DONE`` (1 if the goal was reached), ``SR_CYCLES``, ``SR_SHIELD``
+        (shield interventions) and NAMED_VALUE_FLOAT ``SR_ALPHA`` (mean alpha), all at the last tick.
+        """
+        sup = self.supervisor
+        if sup.start_tick is None:
+            return
+        s = sup.summary()
+        t_ms = self.last_t_ms
+        self.link.queue(mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_INFO,
+                                                           f"governor: {sup.governor.name}".encode()))
+        end = sup.finish_tick if sup.finish_tick is not None else sup.last_tick
+        for name, value in (("SR_START", sup.start_tick), ("SR_END", end), ("SR_DONE", int(sup.done)),
+                            ("SR_CYCLES", s["cycles"]), ("SR_SHIELD", s["shield_interventions"])):
+            self.link.queue(mavlink.MAVLink_named_value_int_message(t_ms, name.encode(), int(value)))
+        self.link.queue(mavlink.MAVLink_named_value_float_message(t_ms, b"SR_ALPHA", s["alpha_mean"]))
+        self.link.flush()
+
+    def summary(self) -> dict:
+        """The companion's mission summary: the supervisor's, the link's counters, the reaction latency."""
+        lat = np.array(self.latency_ms) if self.latency_ms else np.zeros(1)
+        rtt = np.array(self.rtt_ms) if self.rtt_ms else np.zeros(1)
+        return {
+            **self.supervisor.summary(),
+            "acks": self.acks, "ack_failures": self.ack_failures, "ack_retries": self.ack_retries,
+            "bad_frames": self.link.bad_frames,
+            "reaction_latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                                    "max": float(lat.max()), "n": len(self.latency_ms)},
+            "timesync_rtt_ms": {"p50": float(np.percentile(rtt, 50)), "n": len(self.rtt_ms)},
+        }

@@ -1,0 +1,298 @@
+"""The companion's message handlers and sends without a socket: real pymavlink messages in, datagrams in memory."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sr_mav.mavlink.companion_handlers import (
+    CONNECT_HANDLERS,
+    FLIGHT_HANDLERS,
+    MESSAGE_HANDLERS,
+    dispatch,
+    on_attitude,
+    on_command_ack,
+    on_heartbeat,
+    on_local_position_ned,
+    on_statustext,
+    on_timesync,
+)
+from sr_mav.mavlink.companion_link import PROFILES, CompanionError, CompanionLink
+from sr_mav.mavlink.protocol import (
+    CMD_SR_CHECKPOINT,
+    CMD_SR_ROLLBACK,
+    CP_ALPHA_NAME,
+    SR_PROTOCOL_TAG,
+    SR_PROTOCOL_VERSION,
+    mavlink,
+)
+from sr_mav.sr.governors import make_governor
+from sr_mav.sr.supervisor import SRCommand, Supervisor
+
+DT_MS = 10
+
+
+class MemoryLink:
+    """Stands in for :class:`~sr_mav.mavlink.link.MavLink`: every datagram that would have gone out, as the
+    autopilot would decode its messages."""
+
+    url = "memory"
+    bad_frames = 0
+
+    def __init__(self):
+        self.datagrams: list[list] = []
+        self._queued: list = []
+        self._mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
+
+    def queue(self, msg) -> None:
+        self._queued.append(mavlink.MAVLink(None).decode(bytearray(msg.pack(self._mav))))
+
+    def flush(self) -> None:
+        if self._queued:
+            self.datagrams.append(self._queued)
+            self._queued = []
+
+    def send(self, msg) -> None:
+        self.queue(msg)
+        self.flush()
+
+    def sent(self) -> list:
+        return [msg for datagram in self.datagrams for msg in datagram]
+
+
+class ListRecorder:
+    """Stands in for the companion's flight log: the JSON records it was given."""
+
+    def __init__(self):
+        self.records: list[tuple[str, str, dict]] = []
+
+    def json(self, topic: str, schema: str, data: dict) -> None:
+        self.records.append((topic, schema, data))
+
+
+def received(msg, system: int = 1, component: int = 1):
+    """``msg`` as the companion's parser hands it over: packed by the sender's endpoint, decoded again."""
+    sender = mavlink.MAVLink(None, srcSystem=system, srcComponent=component)
+    return mavlink.MAVLink(None).decode(bytearray(msg.pack(sender)))
+
+
+def ack(command: int, result: int = mavlink.MAV_RESULT_ACCEPTED):
+    return received(mavlink.MAVLink_command_ack_message(command, result))
+
+
+def local_position(t_ms: int, x: float = 1.0, y: float = 1.0, z: float = 1.0):
+    return received(mavlink.MAVLink_local_position_ned_message(t_ms, x, y, z, 0.1, 0.2, 0.3))
+
+
+def attitude(t_ms: int):
+    return received(mavlink.MAVLink_attitude_message(t_ms, 0.01, 0.02, 0.03, 0.4, 0.5, 0.6))
+
+
+@pytest.fixture
+def lines() -> list[str]:
+    """What the companion printed for the user."""
+    return []
+
+
+@pytest.fixture
+def companion(design, lines) -> CompanionLink:
+    supervisor = Supervisor(design, make_governor("baseline"))
+    return CompanionLink(MemoryLink(), supervisor, DT_MS, max_ticks=100_000, log=lines.append)
+
+
+# --- COMMAND_ACK ---------------------------------------------------------------------------------
+def test_an_ack_for_a_pending_command_clears_it(companion, lines):
+    companion.arm()
+    (sent,) = companion.link.sent()
+    assert sent.get_type() == "COMMAND_LONG" and sent.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+    assert [sent.param1, sent.param7, sent.confirmation] == [1.0, 0.0, 0]
+    assert set(companion.pending) == {mavlink.MAV_CMD_COMPONENT_ARM_DISARM}
+    on_command_ack(companion, ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM))
+    assert companion.pending == {} and companion.acks == 1 and companion.ack_failures == 0 and lines == []
+
+
+def test_an_ack_for_nothing_pending_is_ignored(companion, lines):
+    on_command_ack(companion, ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_RESULT_DENIED))
+    companion.arm()
+    on_command_ack(companion, ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM))
+    on_command_ack(companion, ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM))  # a duplicate
+    assert companion.acks == 1 and companion.ack_failures == 0 and lines == []
+
+
+def test_unsupported_sr_commands_leave_the_governor_flying_alone(companion, lines):
+    companion.fc_tick, companion.last_t_ms = 12, 120  # the tick whose estimate decided them
+    companion.send_sr(SRCommand("rollback", 3))
+    companion.send_sr(SRCommand("checkpoint", 4, companion.supervisor.setpoint, 0.1))
+    on_command_ack(companion, ack(CMD_SR_ROLLBACK, mavlink.MAV_RESULT_UNSUPPORTED))
+    assert companion.supervisor.sr_commands is False
+    on_command_ack(companion, ack(CMD_SR_CHECKPOINT, mavlink.MAV_RESULT_UNSUPPORTED))
+    assert companion.acks == 2 and companion.ack_failures == 0 and companion.pending == {}
+    assert len(lines) == 1 and "governor-only" in lines[0]  # said once
+
+
+def test_a_refused_sr_command_is_a_failure_not_the_end(companion, lines):
+    companion.send_sr(SRCommand("rollback", 3))
+    on_command_ack(companion, ack(CMD_SR_ROLLBACK, mavlink.MAV_RESULT_DENIED))
+    assert companion.supervisor.sr_commands is True and companion.ack_failures == 1 and companion.acks == 1
+    assert lines == ["rollback refused by the autopilot: MAV_RESULT_DENIED"]
+
+
+@pytest.mark.parametrize("command, name", [(mavlink.MAV_CMD_DO_SET_MODE, "set mode"),
+                                           (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, "arm")])
+def test_a_refused_mode_or_arming_ends_the_companion(companion, lines, command, name):
+    companion.command(command, [1])
+    with pytest.raises(CompanionError, match=f"{name} refused by the autopilot \\(MAV_RESULT_FAILED\\)"):
+        on_command_ack(companion, ack(command, mavlink.MAV_RESULT_FAILED))
+    assert companion.ack_failures == 1 and lines == [f"{name} refused by the autopilot: MAV_RESULT_FAILED"]
+
+
+# --- retries ---------------------------------------------------------------------------------------
+def test_a_late_ack_gets_three_resends_then_a_failure(companion, lines):
+    companion.arm()
+    companion.check_timeouts()  # not due yet
+    assert len(companion.link.sent()) == 1 and companion.ack_retries == 0
+    for tries in (1, 2, 3):
+        companion.fc_tick += 10  # ten autopilot ticks without an answer
+        companion.check_timeouts()
+        assert companion.link.sent()[-1].confirmation == tries and companion.ack_retries == tries
+    companion.pending[mavlink.MAV_CMD_COMPONENT_ARM_DISARM].sent_wall -= 0.5  # or half a second
+    companion.check_timeouts()
+    assert len(companion.link.sent()) == 4 and companion.pending == {} and companion.ack_failures == 1
+    assert lines == ["no ACK for arm after 4 tries"]
+
+
+# --- the estimate ----------------------------------------------------------------------------------
+@pytest.fixture
+def updates(companion, monkeypatch) -> list[tuple[int, np.ndarray]]:
+    """The supervisor's updates (tick, estimate), which answer no commands."""
+    calls: list[tuple[int, np.ndarray]] = []
+    monkeypatch.setattr(companion.supervisor, "update", lambda tick, estimate: calls.append((tick, estimate)) or [])
+    return calls
+
+
+def test_the_estimate_needs_position_and_attitude_of_one_tick(companion, updates):
+    on_attitude(companion, attitude(120))  # no position yet
+    on_local_position_ned(companion, local_position(110))
+    on_attitude(companion, attitude(120))  # another tick's position
+    assert updates == [] and companion.link.sent() == []
+    dispatch(companion, [local_position(120, 2.0, 3.0, -4.0), attitude(120)], FLIGHT_HANDLERS)
+    ((tick, estimate),) = updates
+    lpos, att = local_position(120, 2.0, 3.0, -4.0), attitude(120)
+    assert tick == 12 == companion.fc_tick and companion.last_t_ms == 120
+    assert estimate.tolist() == [lpos.x, lpos.y, lpos.z, lpos.vx, lpos.vy, lpos.vz,
+                                 att.roll, att.pitch, att.yaw, att.rollspeed, att.pitchspeed, att.yawspeed]
+    (setpoint,) = companion.link.sent()
+    assert setpoint.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and setpoint.time_boot_ms == 120
+    assert len(companion.latency_ms) == 1
+
+
+def test_a_repeated_tick_is_answered_again_and_a_stale_one_not_at_all(companion, updates):
+    dispatch(companion, [local_position(120), attitude(120)], FLIGHT_HANDLERS)
+    dispatch(companion, [local_position(120), attitude(120)], FLIGHT_HANDLERS)
+    assert len(updates) == 1 and [m.time_boot_ms for m in companion.link.sent()] == [120, 120]
+    dispatch(companion, [local_position(110), attitude(110)], FLIGHT_HANDLERS)
+    assert len(updates) == 1 and len(companion.link.sent()) == 2
+
+
+def test_the_time_limit_counts_from_the_first_estimate(design, lines):
+    companion = CompanionLink(MemoryLink(), Supervisor(design, make_governor("baseline")), DT_MS, max_ticks=3,
+                              log=lines.append)
+    for t_ms in (100, 110, 120):
+        dispatch(companion, [local_position(t_ms), attitude(t_ms)], FLIGHT_HANDLERS)
+    assert not companion.time_limit_reached and companion.supervisor.start_tick == 10
+    dispatch(companion, [local_position(130), attitude(130)], FLIGHT_HANDLERS)
+    assert companion.time_limit_reached and lines == ["mission time limit reached"]
+
+
+# --- SR commands on the wire -----------------------------------------------------------------------
+def test_a_checkpoint_and_its_alpha_go_ahead_of_the_setpoint_in_one_datagram(companion):
+    companion.recorder = ListRecorder()
+    companion.fc_tick, companion.last_t_ms = 12, 120
+    setpoint = np.arange(12, dtype=float)
+    companion.send_sr(SRCommand("checkpoint", 5, setpoint, 0.25))
+    assert companion.link.datagrams == []  # queued for the setpoint's datagram
+    companion.send_setpoint(120)
+    ((checkpoint, alpha, target),) = companion.link.datagrams
+    assert checkpoint.command == CMD_SR_CHECKPOINT and checkpoint.confirmation == 0
+    assert [checkpoint.param1, checkpoint.param2, checkpoint.param3, checkpoint.param4, checkpoint.param5,
+            checkpoint.param6, checkpoint.param7] == [SR_PROTOCOL_TAG, 5, SR_PROTOCOL_VERSION, 8.0, 0.0, 1.0, 2.0]
+    assert (alpha.get_type(), alpha.name, alpha.value, alpha.time_boot_ms) == ("NAMED_VALUE_FLOAT",
+                                                                              CP_ALPHA_NAME.decode(), 0.25, 120)
+    assert target.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    assert companion.recorder.records == [("/companion/sr_commands", "sr_mav.SRCommand",
+                                           {"fc_tick": 12, "kind": "checkpoint", "cycle": 5,
+                                            "setpoint": [0.0, 1.0, 2.0], "alpha": 0.25})]
+    assert set(companion.pending) == {CMD_SR_CHECKPOINT}
+
+
+def test_a_rollback_carries_tag_cycle_and_version(companion):
+    companion.send_sr(SRCommand("rollback", 7))
+    companion.link.flush()
+    ((rollback,),) = companion.link.datagrams
+    assert rollback.command == CMD_SR_ROLLBACK
+    assert [rollback.param1, rollback.param2, rollback.param3, rollback.param4] == [SR_PROTOCOL_TAG, 7,
+                                                                                    SR_PROTOCOL_VERSION, 0.0]
+
+
+# --- the other messages ----------------------------------------------------------------------------
+def test_only_an_answered_timesync_is_a_round_trip(companion):
+    on_timesync(companion, received(mavlink.MAVLink_timesync_message(0, 12345)))  # the autopilot asks
+    assert companion.rtt_ms == []
+    companion.keepalive()
+    ours = companion.link.sent()[0]
+    on_timesync(companion, received(mavlink.MAVLink_timesync_message(987, ours.ts1)))
+    assert len(companion.rtt_ms) == 1 and companion.rtt_ms[0] >= 0
+
+
+def test_statustext_is_shown_only_when_verbose(companion, lines):
+    text = received(mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_INFO, b"EKF ok"))
+    on_statustext(companion, text)
+    companion.verbose = True
+    on_statustext(companion, text)
+    assert lines == ["autopilot: EKF ok"]
+
+
+def test_the_first_autopilot_heartbeat_picks_the_target(companion, lines):
+    def heartbeat(autopilot: int, system: int, component: int):
+        return received(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, autopilot, 0, 0,
+                                                          mavlink.MAV_STATE_ACTIVE, 3), system, component)
+
+    dispatch(companion, [heartbeat(mavlink.MAV_AUTOPILOT_INVALID, 255, 190)], CONNECT_HANDLERS)  # a GCS
+    assert not companion.autopilot_found
+    on_heartbeat(companion, heartbeat(mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 7, 1))
+    on_heartbeat(companion, heartbeat(mavlink.MAV_AUTOPILOT_PX4, 8, 1))
+    assert companion.autopilot_found and companion.target == (7, 1)
+    assert lines == ["autopilot system 7 component 1 on memory"]
+
+
+def test_each_phase_handles_its_own_messages():
+    assert set(MESSAGE_HANDLERS) == {"COMMAND_ACK", "TIMESYNC", "STATUSTEXT"}
+    assert set(CONNECT_HANDLERS) == {"HEARTBEAT"}
+    assert set(FLIGHT_HANDLERS) == {"LOCAL_POSITION_NED", "ATTITUDE"}
+
+
+# --- set-up commands -------------------------------------------------------------------------------
+def test_streams_mode_and_arming(companion):
+    companion.request_stream(mavlink.MAVLINK_MSG_ID_ATTITUDE, 0)
+    companion.request_stream(mavlink.MAVLINK_MSG_ID_ODOMETRY, -1)
+    companion.set_mode(PROFILES["ardupilot"])
+    companion.set_mode(PROFILES["px4"])
+    streams = companion.link.sent()[:2]
+    assert [(m.param1, m.param2) for m in streams] == [(mavlink.MAVLINK_MSG_ID_ATTITUDE, DT_MS * 1000),
+                                                       (mavlink.MAVLINK_MSG_ID_ODOMETRY, -1)]
+    guided, offboard = companion.link.sent()[2:]
+    assert [guided.param1, guided.param2, guided.param3] == [mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 0]
+    assert [offboard.param1, offboard.param2, offboard.param3] == [mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0]
+    assert PROFILES["px4"].setpoints_before_mode_s > 1.0 and PROFILES["ardupilot"].setpoints_before_mode_s == 0
+
+
+def test_the_mission_report_is_one_datagram_after_the_flight(companion):
+    companion.report_mission()  # never started: nothing to report
+    assert companion.link.datagrams == []
+    dispatch(companion, [local_position(100), attitude(100)], FLIGHT_HANDLERS)
+    companion.report_mission()
+    report = companion.link.datagrams[-1]
+    assert [m.get_type() for m in report] == ["STATUSTEXT"] + ["NAMED_VALUE_INT"] * 5 + ["NAMED_VALUE_FLOAT"]
+    assert report[0].text == "governor: baseline"
+    assert {m.name: m.value for m in report[1:6]} == {"SR_START": 10, "SR_END": 10, "SR_DONE": 0, "SR_CYCLES": 0,
+                                                      "SR_SHIELD": 0}
