@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """MCAP writers on a flight's worth of records: mcap's pure-Python ``Writer`` (as
-``sr_mav.logs.recorder.McapFile``) against Foxglove's Rust-backed ``foxglove-sdk`` (not a dependency:
+``sr_mav.logs.mcap_records.McapFile``) against Foxglove's Rust-backed ``foxglove-sdk`` (not a dependency:
 measured to size the option, skipped when it is not installed: ``pip install foxglove-sdk==0.30.3``).
 
 Both write the same 146,000 JSON records of about 200 bytes on 10 channels, zstd chunks of 512 KiB, in
@@ -34,7 +34,7 @@ def records(n: int) -> list[bytes]:
 
 
 def with_mcap(path: Path, data: list[bytes]) -> float:
-    from sr_mav.logs.recorder import McapFile  # the file sr-mav writes: same writer, chunks, CRCs and indexes
+    from sr_mav.logs.mcap_records import McapFile  # the file sr-mav writes: same writer, chunks, CRCs and indexes
 
     f = McapFile(path)
     schema = f.register_schema("sr_mav.State", "jsonschema", SCHEMA)

@@ -4,7 +4,7 @@ Flies the paper's mission in one process (``sr_mav.sr.mission.run_mission``, see
 with the baseline and the analytic governor. Left: 3D trajectories in the paper's frame (x north, y east,
 altitude up = -z NED), setpoints as dots. Right: ``||x - x_sp||_P^2`` on ground truth over the first 12 s
 of the baseline mission, with rho_s and rho_m and the MC windows shaded. The helpers live in
-``sr_mav.logs.plots``, which also draws the paper's figures (``paper_figures``).
+``sr_mav.logs.plot_traces``; ``sr_mav.logs.plots`` draws the paper's figures (``paper_figures``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 from sr_mav.config import SRMavConfig  # noqa: E402
 from sr_mav.vehicle.frames import ned_to_paper  # noqa: E402
 from sr_mav.sr.mission import run_mission  # noqa: E402
-from sr_mav.logs.plots import line_distance, mc_windows, pnorm_with_b_points, setpoints_paper  # noqa: E402
+from sr_mav.logs.plot_traces import line_distance, mc_windows, pnorm_with_b_points, setpoints_paper  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "figures" / "mission.png"
 SEED = 0

@@ -91,7 +91,7 @@ def test_every_decoded_record_is_its_raw_frame_as_pymavlink_decodes_it(flight_lo
 def test_a_sent_frames_json_is_what_decoding_it_gives_for_any_value():
     """encode_sent (the sender's message, floats rounded to float32) against a decode of the frame, on values
     float32 cannot hold exactly, numpy scalars, non-finite floats, a bool in an integer field."""
-    from sr_mav.logs.recorder import JsonDecoder
+    from sr_mav.logs.mcap_records import JsonDecoder
 
     mav = mavlink.MAVLink(None, srcSystem=7, srcComponent=191)
     parser = mavlink.MAVLink(None)

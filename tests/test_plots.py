@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from sr_mav.config import SRMavConfig
-from sr_mav.logs.plots import FIGURES, event_ticks, mc_windows, paper_figures, pnorm_with_b_points, sr_cycle_points
+from sr_mav.logs.plot_traces import event_ticks, mc_windows, pnorm_with_b_points, sr_cycle_points
+from sr_mav.logs.plots import FIGURES, paper_figures
 from sr_mav.sr.mission import run_mission
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -25,7 +25,8 @@ import struct
 import sys
 import time
 
-from sr_mav.logs.recorder import FlightRecorder, JsonDecoder, McapFile, RowChannel
+from sr_mav.logs.mcap_records import JsonDecoder, McapFile, RowChannel
+from sr_mav.logs.recorder import FlightRecorder
 
 _LEN = struct.Struct("<I")
 OPEN, SCHEMA, CHANNEL, MESSAGE, METADATA, FLUSH, FINISH, DECODE, ROWDEF, ROW, POSE = range(11)

@@ -1,0 +1,255 @@
+"""What each ``sr-mav`` sub-command does with its parsed arguments: one ``_cmd_*`` function per command.
+
+Each imports the subsystems it needs inside its body, so ``sr-mav design`` does not pay for matplotlib or
+pymavlink, and returns the process's exit code. The arguments are built in :mod:`sr_mav.cli.parser`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from sr_mav.errors import UsageError
+
+
+def _load(args: argparse.Namespace):
+    from sr_mav.config import load_config
+
+    config = load_config(args.config)
+    if getattr(args, "noise", None) is not None:
+        config = config.replace(noise={"sigma": args.noise})
+    return config
+
+
+def _cmd_design(args: argparse.Namespace) -> int:
+    from sr_mav.control.design import build_design
+    from sr_mav.control.design_report import design_report, format_design, to_jsonable
+
+    report = design_report(build_design(_load(args)))
+    if args.json:
+        print(json.dumps(to_jsonable(report)))
+    else:
+        print(format_design(report))
+    return 0
+
+
+def _cmd_mission(args: argparse.Namespace) -> int:
+    from sr_mav.control.design import build_design, min_mission_time_s
+    from sr_mav.sr.governors import make_governor
+    from sr_mav.sr.mission import run_mission
+
+    config = _load(args)
+    governor = make_governor(args.governor, args.policy)
+    summary, _ = run_mission(governor, args.seed, config, attack=args.attack)
+    result = summary.to_dict()
+    result["min_mission_time_s"] = min_mission_time_s(build_design(config))
+    _print_summary(result, args.json)
+    return 0
+
+
+def _print_summary(result: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(result))
+    else:
+        print(format_summary(result))
+
+
+def _url(text: str) -> str | None:
+    return None if text.lower() == "none" else text
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from sim.fc_process import run_fc
+    from sr_mav.sr.attacks import ATTACKS
+
+    if args.attack not in (None, "none", *ATTACKS):
+        raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
+    return run_fc(_load(args), args.seed, args.attack, _url(args.gcs), _url(args.companion), args.clock,
+                  args.speedup, args.summary_out, args.duration, args.lockstep_timeout, args.verbose,
+                  not args.no_sr, args.log, args.log_feed)
+
+
+def _cmd_companion(args: argparse.Namespace) -> int:
+    from companion.process import run_companion
+    from sr_mav.sr.governors import make_governor
+
+    governor = make_governor(args.governor, args.policy)  # fails before connecting
+    return run_companion(_load(args), governor, args.connect, args.profile, args.summary_out, args.json,
+                         args.connect_timeout, args.verbose, args.clock, args.log_feed, args.log)
+
+
+def _cmd_fly(args: argparse.Namespace) -> int:
+    from sr_mav.cli.launch import FlyOptions, fly
+    from sr_mav.control.design import build_design, min_mission_time_s
+    from sr_mav.sr.attacks import ATTACKS
+    from sr_mav.sr.governors import make_governor
+
+    config = _load(args)
+    make_governor(args.governor, args.policy)  # fails before anything starts
+    if args.attack not in (None, "none", *ATTACKS):
+        raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
+    options = FlyOptions(governor=args.governor, policy=args.policy, seed=args.seed, clock=args.clock,
+                         speedup=args.speedup, attack=args.attack, noise=args.noise, config_path=args.config,
+                         gcs_url=args.gcs, companion_port=args.port, timeout_s=args.timeout, verbose=args.verbose,
+                         log_path=args.log)
+    summary, extra = fly(options, config.mission.max_time_s)
+    result = summary.to_dict()
+    result["min_mission_time_s"] = min_mission_time_s(build_design(config))
+    result.update(extra)
+    _print_summary(result, args.json)
+    return 0 if summary.reached_goal else 1
+
+
+def format_summary(s: dict) -> str:
+    """The mission summary as a two-column table."""
+    rows = [
+        ("governor", s["governor"]),
+        ("seed", s["seed"]),
+        ("noise sigma", f"{s['noise_sigma']:g} m"),
+        ("attack", s.get("attack", "none")),
+        ("reached goal", "yes" if s["reached_goal"] else "NO"),
+        ("mission time", f"{s['mission_time_s']:.2f} s"),
+        ("bound (any safe governor)", f"{s['min_mission_time_s']:.2f} s" if "min_mission_time_s" in s else "-"),
+        ("SR cycles", s["cycles"]),
+        ("mean alpha", f"{s['alpha_mean']:.4f}"),
+        ("B points mean / max", f"{s['b_point_mean']:.5f} / {s['b_point_max']:.5f}"),
+        ("max ||x-x_sp||_P^2 in MC", f"{s['max_pnorm_mc']:.5f}"),
+        ("max ||x-x_sp||_P^2", f"{s['max_pnorm']:.5f}"),
+        ("MC windows above rho_m", s["safety_violations"]),
+        ("left E(1)", "YES" if s["left_safe_set"] else "no"),
+        ("terminated", "YES" if s["terminated"] else "no"),
+        ("final position error", f"{s['final_error_m']:.4f} m"),
+        ("wall time", f"{s['wall_s']:.2f} s"),
+    ]
+    if s.get("protected_timer_rollbacks"):
+        rows.insert(-1, ("protected-timer rollbacks", s["protected_timer_rollbacks"]))
+    if s.get("max_pnorm_by_phase"):
+        rows.insert(-3, ("max ||x-x_sp||_P^2 SC/MC/RB", " / ".join(f"{s['max_pnorm_by_phase'][k]:.4f}"
+                                                                    for k in ("SC", "MC", "RB"))))
+    if "clock" in s:
+        rows.append(("clock", s["clock"]))
+        lat = s["companion"]["reaction_latency_ms"]
+        rows.append(("companion reaction p50/p99", f"{lat['p50']:.3f} / {lat['p99']:.3f} ms"))
+        if s["clock"] == "realtime":
+            late = s["fc"]["tick_lateness_ms"]
+            rows.append(("FC tick lateness p50/p99", f"{late['p50']:.3f} / {late['p99']:.3f} ms"))
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    import shutil
+
+    from sr_mav.rl.train import TrainOptions, train
+
+    options = TrainOptions(decisions=args.decisions, seed=args.seed, out_dir=args.out, noise=args.noise,
+                           attack=args.attack, resume=args.resume, eval_every=args.eval_every,
+                           time_weight=args.time_weight, progress=not args.json)
+    report = train(options, _load(args))
+    if args.export:
+        source = report["best_policy"] or report["policy"]
+        shutil.copyfile(source, args.export)
+        report["exported"] = args.export
+    if args.json:
+        print(json.dumps(report))
+    else:
+        best = report["best"]
+        print(f"trained {args.decisions} decisions in {report['wall_s']:.0f} s "
+              f"({report['decisions_per_s']:.1f}/s); best evaluation "
+              f"{best.get('mission_time_mean_s', float('nan')):.2f} s; policy {report['policy']}"
+              + (f", exported to {args.export}" if args.export else ""))
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from sr_mav.rl.evaluate import evaluate, format_eval, parse_seeds
+
+    seeds = parse_seeds(args.seeds)
+    governors = [g.strip() for g in args.governors.split(",") if g.strip()]
+    result = evaluate(governors, seeds, _load(args), args.attack, args.policy, args.workers, progress=not args.json)
+    if args.plots:
+        from sr_mav.logs.plots import paper_figures
+
+        result["plots"] = paper_figures(args.plots, governors, seeds[0], _load(args), args.policy, args.attack)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(format_eval(result))
+        if args.plots:
+            print("figures: " + ", ".join(result["plots"]))
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from sr_mav.logs.report import (
+        FigureWorker,
+        check_out_dir,
+        format_audit,
+        report_from_log,
+        write_audit_csv,
+    )
+
+    files = check_out_dir(args.out, args.force) if args.out else None  # refuse before reading the log
+    painter = FigureWorker() if files is not None else None  # imports matplotlib while we read
+    try:
+        summary, audit, traces, log = report_from_log(args.log, traces=args.out is not None)
+    except BaseException:
+        if painter is not None:
+            painter.cancel()
+        raise
+    result = {**summary, "audit": audit}
+    if files is not None:
+        out = Path(args.out)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            figures = painter.draw(out, summary, traces, log)
+            write_audit_csv(files[-2], audit, args.force)
+            result["files"] = [*figures, str(files[-2]), str(files[-1])]
+            with open(files[-1], "w" if args.force else "x", encoding="utf-8") as fh:
+                json.dump(result, fh, indent=1)
+        except FileExistsError as exc:  # appeared since the check
+            raise UsageError(f"{exc.filename} exists; sr-mav report never overwrites (use --force)") from None
+        except OSError as exc:
+            raise UsageError(f"cannot write to {out}: {exc.strerror or exc}") from None
+    if args.json:
+        print(json.dumps(result))
+    else:
+        rows = [(k, v) for k, v in summary.items()]
+        width = max(len(k) for k, _ in rows)
+        print("\n".join(f"{k:<{width}}  {v}" for k, v in rows))
+        print()
+        print(format_audit(audit))
+        if summary["truncated"]:
+            print("note: the log is truncated; the summary and the audit cover what was recorded before the cut")
+        if files is not None:
+            print("wrote: " + ", ".join(result["files"]))
+    return 0
+
+
+def _cmd_export_tlog(args: argparse.Namespace) -> int:
+    from sr_mav.logs.tlog import export_tlog
+
+    result = export_tlog(args.log, args.out)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"wrote {result['frames']} frames to {result['out']}"
+              + (" (the log was truncated: everything before the cut is exported)" if result["truncated"] else ""))
+    return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from sr_mav.logs import replay as rp
+
+    start, end = rp.parse_seconds(args.start, "--start") or 0.0, rp.parse_seconds(args.end, "--end")
+    if args.governor is not None:
+        if args.to is not None:
+            raise UsageError("--governor runs the offline what-if and sends nothing; drop --to (replay separately)")
+        result = rp.what_if(args.log, args.governor, args.policy, args.tol, start, end)
+        print(json.dumps(result) if args.json else rp.format_what_if(result))
+        return 0
+    result = rp.replay(args.log, args.to or rp.DEFAULT_TO, rp.parse_speed(args.speed), start, end, args.link,
+                       args.quiet)
+    print(json.dumps(result) if args.json else rp.format_replay(result))
+    return 130 if result["interrupted"] else 0

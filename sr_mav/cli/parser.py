@@ -1,0 +1,253 @@
+"""The ``sr-mav`` command line: every sub-command's options, help text and argument checks.
+
+The argument types turn a bad value into argparse's one-line error (``_Parser``), before any command
+runs; each sub-command's ``func`` is its ``_cmd_*`` function in :mod:`sr_mav.cli.commands`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from sr_mav.cli.commands import (
+    _cmd_companion,
+    _cmd_design,
+    _cmd_eval,
+    _cmd_export_tlog,
+    _cmd_fly,
+    _cmd_mission,
+    _cmd_replay,
+    _cmd_report,
+    _cmd_sim,
+    _cmd_train,
+)
+from sr_mav.errors import UsageError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error instead of usage + error."""
+
+    def error(self, message: str):  # type: ignore[override]
+        raise UsageError(f"{message} (see '{self.prog} --help')")
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {value}")
+    return value
+
+
+def _noise(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"noise must be a number of metres, got {text!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"noise must be a finite sigma >= 0 (metres), got {text}")
+    return value
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from sr_mav.sr.governors import governor_names
+
+    GOVERNORS = governor_names()
+
+    parser = _Parser(
+        prog="sr-mav",
+        description="MAVLink SITL bridge for quadrotor navigation under software rejuvenation (SR).",
+        epilog="Run 'sr-mav COMMAND --help' for the options of a command.",
+    )
+    from sr_mav import __version__
+
+    parser.add_argument("--version", action="version", version=f"sr-mav {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    common = _Parser(add_help=False)
+    common.add_argument("--config", metavar="PATH", help="TOML or JSON file overriding the reference configuration")
+    common.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    # option groups shared by several commands, defined once
+    governed = _Parser(add_help=False)
+    governed.add_argument("--governor", default="baseline", metavar="NAME",
+                          help=f"setpoint governor: {', '.join(GOVERNORS)} (default: baseline)")
+    governed.add_argument("--policy", default=None, metavar="NPZ",
+                          help="with --governor rl: an exported policy (default: the shipped one)")
+    seeded = _Parser(add_help=False)
+    seeded.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (default: 0)")
+    flown = _Parser(add_help=False)
+    flown.add_argument("--noise", type=_noise, default=None, metavar="SIGMA",
+                       help="position measurement std in metres (attitude and gyro scale with it; default 0.005)")
+    flown.add_argument("--attack", default=None, metavar="NAME",
+                       help="attack during every MC window: none, hijack, freeze, spoof (default: none)")
+
+    p = sub.add_parser("design", parents=[common], help="model, gains K and L, safe set P, SR timing and bounds",
+                       description="Print the linear model, the LQR gain K, the observer gain L, the safe set P, "
+                                   "the input bounds, the SR timing, and the bounds that follow: the best mission "
+                                   "time any safe governor could reach, the longest safe T_MC and the observer "
+                                   "time T_est.")
+    p.set_defaults(func=_cmd_design)
+
+    p = sub.add_parser("mission", parents=[common, governed, seeded, flown],
+                       help="fly the mission in one process (no sockets)",
+                       description="Fly (1,1,1) -> (5,5,5) through the SR cycle in one process and print the "
+                                   "mission summary. The same seed gives the same result.")
+    p.set_defaults(func=_cmd_mission)
+
+    from sr_mav.mavlink.protocol import DEFAULT_COMPANION_URL, DEFAULT_GCS_URL
+
+    p = sub.add_parser("sim", parents=[common, seeded, flown],
+                       help="the simulated flight controller alone (MAVLink on UDP)",
+                       description="Run the simulated flight controller: plant, sensors, observer, LQR and the SR "
+                                   "software image, speaking MAVLink 2 like an ArduCopter in GUIDED. It sends to "
+                                   "the GCS and the companion endpoints and answers whoever talks to it. "
+                                   "Stop with Ctrl-C.")
+    p.add_argument("--gcs", default=DEFAULT_GCS_URL, metavar="URL",
+                   help=f"ground-station link, a pymavlink URL or 'none' (default {DEFAULT_GCS_URL})")
+    p.add_argument("--companion", default=DEFAULT_COMPANION_URL, metavar="URL",
+                   help=f"companion link, a pymavlink URL or 'none' (default {DEFAULT_COMPANION_URL})")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
+                   help="realtime (wall clock, --speedup) or lockstep (a tick advances only once the companion "
+                        "has answered the previous one; default realtime)")
+    p.add_argument("--speedup", type=_positive, default=1.0, metavar="N", help="real time N times faster")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S simulated seconds")
+    p.add_argument("--lockstep-timeout", type=_positive, default=1.0, metavar="S",
+                   help="lockstep: after S wall seconds without the companion, run on in real time (default 1)")
+    p.add_argument("--no-sr", action="store_true",
+                   help="behave like a stock autopilot: answer UNSUPPORTED to the SR checkpoint/rollback commands")
+    p.add_argument("--log", default=None, metavar="PATH",
+                   help="record the flight to this MCAP file (never overwritten)")
+    p.add_argument("--log-feed", type=int, default=None, metavar="FD", help=argparse.SUPPRESS)  # set by `fly`
+    p.add_argument("--summary-out", default=None, metavar="PATH", help="write the FC's summary JSON here on exit")
+    p.add_argument("--verbose", action="store_true", help="log every SR event")
+    p.set_defaults(func=_cmd_sim)
+
+    p = sub.add_parser("companion", parents=[common, governed], help="the companion computer alone (SR supervisor)",
+                       description="Connect to an autopilot, set GUIDED (or PX4 OFFBOARD), arm, and fly the SR "
+                                   "mission with a governor on the autopilot's clock.")
+    p.add_argument("--connect", default="udpin:127.0.0.1:14540", metavar="URL",
+                   help="the autopilot, a pymavlink URL (default udpin:127.0.0.1:14540)")
+    p.add_argument("--profile", choices=("ardupilot", "px4"), default="ardupilot",
+                   help="ardupilot: GUIDED mode; px4: stream setpoints, then OFFBOARD (default ardupilot)")
+    p.add_argument("--connect-timeout", type=_positive, default=30.0, metavar="S",
+                   help="give up if no autopilot heartbeat comes within S seconds (default 30)")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
+                   help="the autopilot's clock; with lockstep the companion polls instead of sleeping between "
+                        "ticks (faster, uses a core)")
+    p.add_argument("--summary-out", default=None, metavar="PATH", help="write the summary JSON here")
+    p.add_argument("--log", default=None, metavar="PATH",
+                   help="record the companion's view (its link's frames both ways, the SR commands it sends) to "
+                        "this MCAP file (never overwritten); `sr-mav fly` records the FC's log instead")
+    p.add_argument("--log-feed", type=int, default=None, metavar="FD", help=argparse.SUPPRESS)  # set by `fly`
+    p.add_argument("--verbose", action="store_true", help="print the autopilot's status texts")
+    p.set_defaults(func=_cmd_companion)
+
+    p = sub.add_parser("train", parents=[common, seeded, flown], help="train the SAC governor (stable-baselines3)",
+                       description="Train Soft Actor-Critic on SRMav-v0 (one decision per SR cycle) with 2 x 256 "
+                                   "networks, as the paper. Logs (CSV, TensorBoard if installed), evaluations, "
+                                   "checkpoints with replay buffer, policy.npz and report.json go to --out.")
+    p.add_argument("--decisions", type=int, default=20_000, help="training decisions (SR cycles; default 20000)")
+    p.add_argument("--out", default="runs/sac", metavar="DIR", help="output folder (default runs/sac)")
+    p.add_argument("--eval-every", type=int, default=2_000, metavar="N", help="evaluate every N decisions")
+    p.add_argument("--time-weight", type=float, default=0.0, metavar="W",
+                   help="extra reward -W * cycle seconds (0 = the paper's reward)")
+    p.add_argument("--resume", default=None, metavar="ZIP", help="continue from a checkpoint or model.zip")
+    p.add_argument("--export", default=None, metavar="NPZ", help="copy the best (else final) policy here")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("eval", parents=[common, flown], help="Monte-Carlo comparison of governors",
+                       description="Fly every governor on the same seeds (in parallel on all cores) and compare "
+                                   "mission time, cycles, B points and safety; --plots writes the paper's figures.")
+    p.add_argument("--governors", default="conservative,baseline,analytic,rl", metavar="LIST",
+                   help="comma-separated governors (default conservative,baseline,analytic,rl)")
+    p.add_argument("--seeds", default="0-19", metavar="A-B", help="seed range, inclusive (default 0-19)")
+    p.add_argument("--policy", default=None, metavar="NPZ", help="policy for the rl governor (default: shipped)")
+    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    p.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures (PNG) here")
+    p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("report", parents=[common], help="summary, SR audit and figures from a flight log",
+                       description="Recompute the mission summary (the keys of sr-mav fly) from an MCAP flight log "
+                                   "alone, and audit every SR cycle: SC, MC and RB durations, T_est and the SC "
+                                   "condition at each setpoint update, B points and MC maxima against rho_m, "
+                                   "protected-timer firings and protocol breaks. Works on a truncated log and "
+                                   "says so.")
+    p.add_argument("log", help="the MCAP flight log")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="also write the paper's figures (PNG), audit.csv and summary.json here (created if needed; "
+                        "existing files are never overwritten)")
+    p.add_argument("--force", action="store_true", help="with --out: overwrite the files of an earlier report")
+    p.set_defaults(func=_cmd_report)
+
+    p = sub.add_parser("export-tlog", parents=[common], help="an MCAP log's raw MAVLink frames as a .tlog",
+                       description="Write the standard telemetry log (8-byte big-endian microsecond stamp before each "
+                                   "raw frame) that MAVProxy, MAVExplorer and mavlogdump.py read; one record per "
+                                   "raw frame of the log, both directions.")
+    p.add_argument("log", help="the MCAP flight log")
+    p.add_argument("out", help="the .tlog to write (never overwritten)")
+    p.set_defaults(func=_cmd_export_tlog)
+
+    p = sub.add_parser(
+        "replay", help="stream a flight log's FC telemetry over UDP to a ground station, or a governor what-if",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Send the MAVLink frames the FC sent during a recorded flight (the gcs link if it had one,\n"
+                    "else the companion link) to a ground station, byte for byte, paced by the flight's clock.\n"
+                    "On a terminal: space pauses and resumes, s (or .) steps one frame while paused, q quits.\n"
+                    "Streams from disk; a truncated log replays up to its cut. Ctrl-C stops with a summary.\n\n"
+                    "With --governor NAME nothing is sent: at each recorded decision NAME is asked what it would\n"
+                    "have commanded from the recorded estimate and setpoint, and its setpoints are compared with\n"
+                    "the recorded ones. An open-loop what-if on the recorded estimates: the flight is not\n"
+                    "re-simulated, so each decision starts from where the recorded flight was.",
+        epilog="examples:\n"
+               "  mavproxy.py --master udpin:0.0.0.0:14550        # or QGroundControl: it listens on 14550\n"
+               "  sr-mav replay logs/X.mcap --to udpout:127.0.0.1:14550 --speed 4\n"
+               "  sr-mav replay logs/X.mcap --start 30 --end 45 --speed 0.5\n"
+               "  sr-mav replay logs/X.mcap --governor analytic    # what would analytic have done?")
+    p.add_argument("log", help="the MCAP flight log")
+    p.add_argument("--to", default=None, metavar="URL",
+                   help="where to send, udpout:HOST:PORT or udpbcast:HOST:PORT (default udpout:127.0.0.1:14550)")
+    p.add_argument("--speed", default="1", metavar="N", help="N times the flight's speed; 0 or max = as fast as "
+                                                             "possible (default 1)")
+    p.add_argument("--start", default=None, metavar="S", help="begin S seconds into the flight (default 0)")
+    p.add_argument("--end", default=None, metavar="S", help="stop S seconds into the flight (default: the end)")
+    p.add_argument("--link", default=None, metavar="NAME", help="the FC link to replay: gcs or companion")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--governor", default=None, metavar="NAME",
+                   help=f"what-if instead of replay: {', '.join(GOVERNORS)}")
+    p.add_argument("--policy", default=None, metavar="NPZ", help="with --governor rl: the policy (default: shipped)")
+    p.add_argument("--tol", type=float, default=1e-6, metavar="M",
+                   help="what-if: setpoints farther apart than M metres differ (default 1e-6)")
+    p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    p.set_defaults(func=_cmd_replay)
+
+    p = sub.add_parser("fly", parents=[common, governed, seeded, flown],
+                       help="the main job: FC and companion as two processes over UDP",
+                       description="Start the flight controller and the companion as two processes on localhost "
+                                   "UDP (free ports), fly the mission, print the summary and exit cleanly.")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="lockstep",
+                   help="lockstep (deterministic, as fast as the link allows; default) or realtime")
+    p.add_argument("--speedup", type=_positive, default=1.0, metavar="N", help="realtime: N times faster")
+    p.add_argument("--gcs", default=None, metavar="URL",
+                   help="also stream to a ground station, e.g. udpout:127.0.0.1:14550 (default: none)")
+    p.add_argument("--port", type=int, default=None, help="UDP port of the companion link (default: a free one)")
+    p.add_argument("--timeout", type=_positive, default=None, metavar="S", help="wall-time limit of the flight")
+    p.add_argument("--log", default=None, metavar="PATH",
+                   help="MCAP log of the flight (default logs/<timestamp>-<governor>-<seed>.mcap; never overwritten; "
+                        "'none' records nothing, for benchmarks)")
+    p.add_argument("--verbose", action="store_true", help="show both processes' logs")
+    p.set_defaults(func=_cmd_fly)
+    return parser
+
