@@ -1,0 +1,133 @@
+"""The FC's COMMAND_LONG / COMMAND_INT commands: one function each, found in :data:`COMMAND_HANDLERS`.
+
+A handler gets the endpoint, the link the command came on, the command number and its seven
+parameters (COMMAND_INT's x, y, z as params 5-7) and returns the MAV_RESULT for the COMMAND_ACK, which
+:mod:`.fc_messages` sends. A command not in the table is UNSUPPORTED, and counted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from sr_mav.mavlink.fc_endpoint import DEFAULT_PERIODS, MESSAGE_NAMES, FlightControllerEndpoint
+from sr_mav.mavlink.fc_telemetry import requested_message
+from sr_mav.mavlink.link import MavLink
+from sr_mav.mavlink.protocol import (
+    CMD_SR_CHECKPOINT,
+    CMD_SR_ROLLBACK,
+    SR_PROTOCOL_TAG,
+    TYPE_MASK_POSITION_ONLY,
+    check_position_target,
+    mavlink,
+    setpoint_state,
+)
+from sr_mav.sr.fc_core import ACCEPTED, DENIED
+from sr_mav.sr.wire import GUIDED
+
+CommandHandler = Callable[[FlightControllerEndpoint, MavLink, int, list], int]
+
+#: param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in flight (ArduPilot's magic number).
+_FORCE_DISARM = 21196.0
+
+
+def _arm_disarm(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
+    return ep.core.arm(p[0] > 0.5, force=abs(p[1] - _FORCE_DISARM) < 0.5)
+
+
+def _set_mode(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
+    return ep.core.set_mode(int(p[1]))
+
+
+def _takeoff(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
+    """Climb to param7 metres above where the vehicle is told to be; armed in GUIDED only."""
+    core = ep.core
+    if not core.armed or core.mode != GUIDED or not math.isfinite(p[6]) or not 0 < p[6] <= 100:
+        return DENIED
+    core.position_target(setpoint_state([core.legit_setpoint[0], core.legit_setpoint[1], -p[6]],
+                                        core.legit_setpoint[8]))
+    return ACCEPTED
+
+
+def _not_ours(ep: FlightControllerEndpoint, p: list) -> bool:
+    """An SR command number without the SR tag (some other protocol on MAV_CMD_USER_n), or SR commands off:
+    counted as unsupported."""
+    if abs(p[0] - SR_PROTOCOL_TAG) > 0.5 or not ep.sr_commands:
+        ep.counters["unsupported_commands"] += 1
+        return True
+    return False
+
+
+def _sr_checkpoint(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
+    """CP of cycle param2 with the cycle's setpoint (param5-7, yaw param4); the setpoint is checked first."""
+    if _not_ours(ep, p):
+        return mavlink.MAV_RESULT_UNSUPPORTED
+    cycle = int(p[1])
+    position = np.array(p[4:7], dtype=float)
+    yaw = float(p[3]) if math.isfinite(p[3]) else 0.0
+    problem = check_position_target(mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_ONLY, position, 0.0)
+    if problem:
+        ep.counters["refused_setpoints"] += 1
+        ep.statustext(f"checkpoint refused: {problem}", mavlink.MAV_SEVERITY_WARNING)
+        return DENIED
+    return ep.core.sr_checkpoint(cycle, setpoint_state(position, yaw))
+
+
+def _sr_rollback(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
+    """RB of cycle param2."""
+    if _not_ours(ep, p):
+        return mavlink.MAV_RESULT_UNSUPPORTED
+    return ep.core.sr_rollback(int(p[1]))
+
+
+def _request_message(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
+    """REQUEST_MESSAGE (id in param1) and the two older commands that ask for one message: the answer goes
+    to the requesting link only."""
+    msg_id = {mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+              mavlink.MAV_CMD_GET_HOME_POSITION: mavlink.MAVLINK_MSG_ID_HOME_POSITION}.get(command, int(p[0]))
+    reply = requested_message(ep, msg_id)
+    if reply is None:
+        return DENIED
+    link.send(reply)
+    return ACCEPTED
+
+
+def _set_message_interval(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
+    """Stream param1 every param2 microseconds on the requesting link (-1 off, 0 default), in whole ticks."""
+    name = MESSAGE_NAMES.get(int(p[0]))
+    if name is None:
+        return DENIED
+    interval_us, periods = p[1], ep.periods[link.name]
+    if interval_us < 0:
+        periods[name] = 0
+    elif interval_us == 0:
+        periods[name] = DEFAULT_PERIODS[name]
+    else:
+        periods[name] = max(1, int(round(interval_us / 1e6 / ep.design.ticks.dt_control_s)))
+    return ACCEPTED
+
+
+COMMAND_HANDLERS: dict[int, CommandHandler] = {
+    mavlink.MAV_CMD_COMPONENT_ARM_DISARM: _arm_disarm,
+    mavlink.MAV_CMD_DO_SET_MODE: _set_mode,
+    mavlink.MAV_CMD_NAV_TAKEOFF: _takeoff,
+    CMD_SR_CHECKPOINT: _sr_checkpoint,
+    CMD_SR_ROLLBACK: _sr_rollback,
+    mavlink.MAV_CMD_REQUEST_MESSAGE: _request_message,
+    mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _request_message,
+    mavlink.MAV_CMD_GET_HOME_POSITION: _request_message,
+    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: _set_message_interval,
+}
+
+
+def run_command(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
+    """Carry out one COMMAND_LONG/COMMAND_INT; the MAV_RESULT goes into its COMMAND_ACK."""
+    handler = COMMAND_HANDLERS.get(command)
+    if handler is not None:
+        return handler(ep, link, command, p)
+    ep.counters["unsupported_commands"] += 1
+    if ep.counters["unsupported_commands"] <= 10 or ep.verbose:
+        ep.log(f"command {command} unsupported")
+    return mavlink.MAV_RESULT_UNSUPPORTED
