@@ -157,3 +157,9 @@ def test_every_subpackage_says_what_it_may_import(package):
         return
     assert doc and "May import" in doc, f"sr_mav/{package}/__init__.py needs a docstring with 'May import'"
 
+
+
+def test_no_file_is_too_long():
+    long = {str(p.relative_to(ROOT)): n for p in python_files()
+            if (n := len(p.read_text().splitlines())) > MAX_LINES and str(p.relative_to(ROOT)) not in DATA_FILES}
+    assert not long, f"files over {MAX_LINES} lines: {long}"

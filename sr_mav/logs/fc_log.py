@@ -17,12 +17,9 @@ from sr_mav import __version__
 from sr_mav.config import SRMavConfig
 from sr_mav.control.design import Design
 from sr_mav.control.design_report import design_report, to_jsonable
-from sr_mav.logs.recorder import LOG_FORMAT_VERSION, FlightRecorder
+from sr_mav.logs.recorder import LOG_FORMAT_VERSION, STATE_FIELDS, FlightRecorder
 from sr_mav.mavlink.fc_telemetry import HOME_ALT_M, HOME_LAT_DEG, HOME_LON_DEG
 from sr_mav.sr.fc_core import FCEvent, FlightControllerCore
-
-#: Field names of the logged state (sr_mav.vehicle.dynamics order, Euler angles named as in MAVLink's ATTITUDE).
-LOG_STATE_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "p", "q", "r")
 
 EVENT_SCHEMA = {"tick": {"type": "integer"}, "t_s": {"type": "number"}, "kind": {"type": "string"},
                 "detail": {"type": "string"}, "value": {"type": ["number", "null"]}}
@@ -70,7 +67,7 @@ class FlightControllerLog:
         core, rec = self.core, self.recorder
         if self._rows is None:
             number = {"type": "number"}
-            state = {"t_s": number, **{f: number for f in LOG_STATE_FIELDS}}
+            state = {"t_s": number, **{f: number for f in STATE_FIELDS}}
             pnorm = {"t_s": number, "pnorm": number, "phase": {"type": "string"}, "sp_x": number, "sp_y": number,
                      "sp_z": number, "rho_s": number, "rho_m": number}
             self._rows = (rec.rows("/sim/truth", "sr_mav.State", state),

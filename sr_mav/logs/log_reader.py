@@ -20,8 +20,6 @@ from mcap.stream_reader import StreamReader
 from sr_mav.errors import UsageError
 from sr_mav.logs.recorder import LOG_DAMAGE_ERRORS, LOG_FORMAT_VERSION, check_log_file
 
-STATE_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "p", "q", "r")
-"""``/fc/estimate`` fields in state order (``docs/logs.md``)."""
 _CUT = LOG_DAMAGE_ERRORS  # what a cut-off or damaged tail raises
 _HEAD_MESSAGES = 5000  # enough to see every channel a flight opens at boot (both links send at tick 0)
 
@@ -58,7 +56,6 @@ class LogStream:
                 self.truncated = True
         if not checked:
             check_run_metadata(self.path, self.metadata)
-
 
     def messages_from(self, topic: str, start_ns: int) -> Iterator[tuple[str, Message]]:
         """The messages of ``topic`` from ``start_ns`` on, in file order, read through the chunk index of a

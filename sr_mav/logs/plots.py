@@ -38,7 +38,7 @@ from sr_mav.vehicle.frames import ned_to_paper
 def pyplot():
     """matplotlib's pyplot on the Agg backend, imported at the first figure (a third of a second): the
     trace helpers (:mod:`sr_mav.logs.plot_traces`) and :data:`FIGURES` need none of it, and ``report --out``
-    imports it in a child while it reads the log (``sr_mav.logs.report.FigureWorker``)."""
+    imports it in a child while it reads the log (``sr_mav.logs.report_output.FigureWorker``)."""
     import matplotlib
 
     matplotlib.use("Agg")

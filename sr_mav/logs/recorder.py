@@ -28,6 +28,10 @@ from sr_mav.logs.mcap_records import JsonDecoder, McapFile, RowChannel, decoded_
 from sr_mav.mavlink.protocol import mavlink
 
 LOG_FORMAT_VERSION = "1"
+
+#: Fields of the ``/sim/truth`` and ``/fc/estimate`` rows: the state in sr_mav.vehicle.dynamics order, NED,
+#: Euler angles named as in MAVLink's ATTITUDE.
+STATE_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "p", "q", "r")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 

@@ -29,11 +29,9 @@ from mcap.stream_reader import StreamReader
 from sr_mav.errors import UsageError
 from sr_mav.logs.audit import SRAudit
 from sr_mav.logs.audit_rows import AuditTiming
-from sr_mav.logs.recorder import LOG_DAMAGE_ERRORS, LOG_FORMAT_VERSION, check_log_file
+from sr_mav.logs.log_reader import check_run_metadata
+from sr_mav.logs.recorder import LOG_DAMAGE_ERRORS, STATE_FIELDS, check_log_file
 from sr_mav.vehicle.frames import paper_to_ned
-
-STATE_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "p", "q", "r")
-"""The fields of ``/sim/truth`` and ``/fc/estimate`` in state order (``docs/logs.md``)."""
 
 _COMPANION_TOPICS = ("/mavlink/decoded/NAMED_VALUE_INT", "/mavlink/decoded/NAMED_VALUE_FLOAT",
                      "/mavlink/decoded/STATUSTEXT")
@@ -223,14 +221,8 @@ def read_log(path: str | Path, audit: bool = False, traces: bool = False) -> dic
         except LOG_DAMAGE_ERRORS:
             state.out["truncated"] = True  # a cut-off or damaged tail: everything before it counts
     state.close()
-    out = state.out
-    if "run" not in out["metadata"]:
-        raise UsageError(f"{path} has no sr-mav run metadata (not an sr-mav flight log, or cut before it)")
-    version = out["metadata"]["run"].get("format_version")
-    if version != LOG_FORMAT_VERSION:
-        raise UsageError(f"{path} is log format {version!r}; this sr-mav reads format {LOG_FORMAT_VERSION!r} "
-                         f"(its raw MAVLink frames do not depend on it: `sr-mav export-tlog` still exports them)")
-    return out
+    check_run_metadata(path, state.out["metadata"])
+    return state.out
 
 
 def _summary(log: dict, path: Path) -> dict:

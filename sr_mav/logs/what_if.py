@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from sr_mav.errors import UsageError
-from sr_mav.logs.log_reader import STATE_FIELDS, LogStream, check_run_metadata, check_window
+from sr_mav.logs.log_reader import LogStream, check_run_metadata, check_window
+from sr_mav.logs.recorder import STATE_FIELDS
 from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, SR_PROTOCOL_TAG, mavlink, setpoint_state
 from sr_mav.sr.wire import wire_round
 
