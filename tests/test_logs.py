@@ -111,13 +111,23 @@ def test_a_sent_frames_json_is_what_decoding_it_gives_for_any_value():
 def test_every_chunk_has_its_message_indexes(flight_log):
     """Foxglove's indexed reader (foxglove/mcap TypeScript, ChunkCursor) refuses a chunk index with
     messages but no message indexes: every chunk of a flight log has them, for each of its channels."""
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
     path, _ = flight_log
     with open(path, "rb") as fh:
         summary = make_reader(fh).get_summary()
     assert len(summary.chunk_indexes) > 5
-    for chunk in summary.chunk_indexes:
-        assert chunk.message_index_length > 0 and chunk.message_index_offsets, chunk.chunk_start_offset
-        assert {"/sim/truth", "/viz/pose"} <= {summary.channels[c].topic for c in chunk.message_index_offsets}
+    with open(path, "rb") as fh:
+        chunks = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert len(chunks) == len(summary.chunk_indexes)
+    truth_chunks = 0
+    for chunk, index in zip(chunks, summary.chunk_indexes):
+        in_chunk = {r.channel_id for r in breakup_chunk(chunk, validate_crc=True) if isinstance(r, Message)}
+        assert index.message_index_length > 0 and in_chunk, index.chunk_start_offset
+        assert in_chunk == set(index.message_index_offsets), index.chunk_start_offset
+        truth_chunks += {"/sim/truth", "/viz/pose"} <= {summary.channels[c].topic for c in in_chunk}
+    assert truth_chunks > len(chunks) // 2  # a flush can close a chunk that holds link frames only
 
 
 def test_log_holds_metadata_events_and_state(flight_log):
@@ -146,6 +156,9 @@ def test_an_existing_log_is_never_overwritten(flight_log):
 def test_a_killed_run_leaves_a_log_readable_up_to_its_last_flush(tmp_path):
     path = tmp_path / "killed.mcap"
     with process("sim", "--companion", f"udpout:127.0.0.1:{free_port()}", "--gcs", "none", "--log", str(path)) as fc:
+        deadline = time.monotonic() + 60.0  # start-up (imports, design) takes seconds on a loaded machine
+        while not path.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
         time.sleep(4.0)  # the FC streams telemetry to a silent companion port; flushes once a second
         fc.send_signal(signal.SIGKILL)
         fc.wait()
