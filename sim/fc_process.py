@@ -200,11 +200,35 @@ class FlightControllerProcess:
             "counters": {**ep.counters, "bad_frames": sum(link.bad_frames for link in ep.links),
                          # records written at once, on the tick's path, because the idle time did not suffice
                          "log_forced_records": self.recorder.forced if self.recorder is not None else 0,
-                         "bad_frame_reasons": {k: v for link in ep.links for k, v in link.bad_reasons.items()}},
+                         "bad_frame_reasons": _merged(link.bad_reasons for link in ep.links),
+                         **_input_counters(ep)},
             "log": str(self.recorder.path) if self.recorder is not None else None,
             "tick_lateness_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                  "max": float(lat.max()), "n": len(self.lateness_ms)},
         }
+
+
+def _merged(counts) -> dict[str, int]:
+    """Per-link counters by key, summed over the links (the keys are bounded classes)."""
+    out: dict[str, int] = {}
+    for per_link in counts:
+        for key, n in per_link.items():
+            out[key] = out.get(key, 0) + n
+    return out
+
+
+def _input_counters(ep: FlightControllerEndpoint) -> dict:
+    """The hostile-input counters, only once they are non-zero (a clean flight's summary is unchanged):
+    ``refused`` by reason class, STATUSTEXTs dropped by the rate cap, frames sent saturated."""
+    out: dict = {}
+    if ep.refusals:
+        out["refused"] = dict(sorted(ep.refusals.items()))
+    if ep.text_cap.dropped_total:
+        out["statustext_dropped"] = ep.text_cap.dropped_total
+    saturated = sum(link.saturated_frames for link in ep.links)
+    if saturated:
+        out["saturated_frames"] = saturated
+    return out
 
 
 def run_fc(config: SRMavConfig, seed: int, attack: str | None, gcs_url: str | None, companion_url: str | None,

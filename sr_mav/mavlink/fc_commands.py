@@ -1,8 +1,11 @@
 """The FC's COMMAND_LONG / COMMAND_INT commands: one function each, found in :data:`COMMAND_HANDLERS`.
 
 A handler gets the endpoint, the link the command came on, the command number and its seven
-parameters (COMMAND_INT's x, y, z as params 5-7) and returns the MAV_RESULT for the COMMAND_ACK, which
-:mod:`.fc_messages` sends. A command not in the table is UNSUPPORTED, and counted.
+parameters (COMMAND_INT's x, y, z as params 5-7; numbers, possibly NaN or infinite) and returns the
+MAV_RESULT for the COMMAND_ACK, which :mod:`.fc_messages` sends. A command not in the table is
+UNSUPPORTED, and counted. Every param a handler reads goes through :mod:`.validate` first; a
+:class:`~.validate.Refused` raised there is answered by :func:`run_command` (DENIED, counted, a capped
+``refused:`` STATUSTEXT) before anything changed.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from sr_mav.mavlink import validate as v
 from sr_mav.mavlink.fc_endpoint import DEFAULT_PERIODS, MESSAGE_NAMES, FlightControllerEndpoint
 from sr_mav.mavlink.fc_telemetry import requested_message
 from sr_mav.mavlink.link import MavLink
@@ -34,17 +38,21 @@ _FORCE_DISARM = 21196.0
 
 
 def _arm_disarm(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
-    return ep.core.arm(p[0] > 0.5, force=abs(p[1] - _FORCE_DISARM) < 0.5)
+    """param1 > 0.5 arms (a non-finite one is refused, not read as a disarm); param2 21196 forces (NaN: no)."""
+    arm = v.finite(p[0], "param1") > 0.5
+    return ep.core.arm(arm, force=abs(p[1] - _FORCE_DISARM) < 0.5)
 
 
 def _set_mode(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
-    return ep.core.set_mode(int(p[1]))
+    return ep.core.set_mode(v.integer(p[1], "param2", v.UINT32))
 
 
 def _takeoff(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
     """Climb to param7 metres above where the vehicle is told to be; armed in GUIDED only."""
     core = ep.core
-    if not core.armed or core.mode != GUIDED or not math.isfinite(p[6]) or not 0 < p[6] <= 100:
+    if not math.isfinite(p[6]):
+        raise v.Refused(v.NON_FINITE, "param7", p[6])
+    if not core.armed or core.mode != GUIDED or not 0 < p[6] <= 100:
         return DENIED
     core.position_target(setpoint_state([core.legit_setpoint[0], core.legit_setpoint[1], -p[6]],
                                         core.legit_setpoint[8]))
@@ -52,9 +60,9 @@ def _takeoff(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list)
 
 
 def _not_ours(ep: FlightControllerEndpoint, p: list) -> bool:
-    """An SR command number without the SR tag (some other protocol on MAV_CMD_USER_n), or SR commands off:
-    counted as unsupported."""
-    if abs(p[0] - SR_PROTOCOL_TAG) > 0.5 or not ep.sr_commands:
+    """An SR command number without the SR tag (some other protocol on MAV_CMD_USER_n; a NaN tag is no tag),
+    or SR commands off: counted as unsupported."""
+    if not abs(p[0] - SR_PROTOCOL_TAG) <= 0.5 or not ep.sr_commands:
         ep.counters["unsupported_commands"] += 1
         return True
     return False
@@ -64,9 +72,9 @@ def _sr_checkpoint(ep: FlightControllerEndpoint, link: MavLink, command: int, p:
     """CP of cycle param2 with the cycle's setpoint (param5-7, yaw param4); the setpoint is checked first."""
     if _not_ours(ep, p):
         return mavlink.MAV_RESULT_UNSUPPORTED
-    cycle = int(p[1])
+    cycle = v.integer(p[1], "cycle id", v.SR_CYCLE_ID)
     position = np.array(p[4:7], dtype=float)
-    yaw = float(p[3]) if math.isfinite(p[3]) else 0.0
+    yaw = v.yaw(p[3], "param4") if math.isfinite(p[3]) else 0.0
     problem = check_position_target(mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_ONLY, position, 0.0)
     if problem:
         ep.counters["refused_setpoints"] += 1
@@ -79,14 +87,16 @@ def _sr_rollback(ep: FlightControllerEndpoint, link: MavLink, command: int, p: l
     """RB of cycle param2."""
     if _not_ours(ep, p):
         return mavlink.MAV_RESULT_UNSUPPORTED
-    return ep.core.sr_rollback(int(p[1]))
+    return ep.core.sr_rollback(v.integer(p[1], "cycle id", v.SR_CYCLE_ID))
 
 
 def _request_message(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
     """REQUEST_MESSAGE (id in param1) and the two older commands that ask for one message: the answer goes
     to the requesting link only."""
     msg_id = {mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
-              mavlink.MAV_CMD_GET_HOME_POSITION: mavlink.MAVLINK_MSG_ID_HOME_POSITION}.get(command, int(p[0]))
+              mavlink.MAV_CMD_GET_HOME_POSITION: mavlink.MAVLINK_MSG_ID_HOME_POSITION}.get(command)
+    if msg_id is None:  # the two older commands take no param; REQUEST_MESSAGE names the id in param1
+        msg_id = v.integer(p[0], "param1", v.MSG_ID)
     reply = requested_message(ep, msg_id)
     if reply is None:
         return DENIED
@@ -95,11 +105,16 @@ def _request_message(ep: FlightControllerEndpoint, link: MavLink, command: int, 
 
 
 def _set_message_interval(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
-    """Stream param1 every param2 microseconds on the requesting link (-1 off, 0 default), in whole ticks."""
-    name = MESSAGE_NAMES.get(int(p[0]))
+    """Stream param1 every param2 microseconds on the requesting link (-1 off, 0 default), in whole ticks.
+
+    param2 is an int32 in ArduPilot: finite, at most INT32_MAX us, and (as ArduCopter) DENIED at -2 or below;
+    a value in (-2, 0) is -1 (off)."""
+    name = MESSAGE_NAMES.get(v.integer(p[0], "param1", v.MSG_ID))
     if name is None:
         return DENIED
-    interval_us, periods = p[1], ep.periods[link.name]
+    interval_us, periods = v.finite(p[1], "param2", -2.0, v.INT32[1]), ep.periods[link.name]
+    if interval_us <= -2.0:
+        raise v.Refused(v.OUT_OF_RANGE, "param2", interval_us)
     if interval_us < 0:
         periods[name] = 0
     elif interval_us == 0:
@@ -126,7 +141,11 @@ def run_command(ep: FlightControllerEndpoint, link: MavLink, command: int, p: li
     """Carry out one COMMAND_LONG/COMMAND_INT; the MAV_RESULT goes into its COMMAND_ACK."""
     handler = COMMAND_HANDLERS.get(command)
     if handler is not None:
-        return handler(ep, link, command, p)
+        try:
+            return handler(ep, link, command, v.command_params(p))
+        except v.Refused as refusal:
+            ep.refuse(refusal, f"cmd {command}")
+            return refusal.result
     ep.counters["unsupported_commands"] += 1
     if ep.counters["unsupported_commands"] <= 10 or ep.verbose:
         ep.log(f"command {command} unsupported")

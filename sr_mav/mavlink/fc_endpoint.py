@@ -14,6 +14,8 @@ from sr_mav.control.design import Design
 from sr_mav.mavlink.fc_params import Param
 from sr_mav.mavlink.link import MavLink
 from sr_mav.mavlink.protocol import FC_COMPONENT_ID, FC_SYSTEM_ID, mavlink
+from sr_mav.mavlink.rate_cap import RateCap
+from sr_mav.mavlink.validate import Refused
 from sr_mav.sr.fc_core import FlightControllerCore
 
 #: Default telemetry periods in control ticks (10 ms); SET_MESSAGE_INTERVAL changes them, 0 = off.
@@ -59,6 +61,10 @@ class FlightControllerEndpoint:
         """Telemetry periods per link: SET_MESSAGE_INTERVAL changes the requesting link's, as ArduPilot does."""
         self.counters = {"bad_frames": 0, "foreign_target": 0, "refused_setpoints": 0, "unsupported_commands": 0,
                          "lockstep_fallbacks": 0}
+        self.refusals: dict[str, int] = {}
+        """Fields refused by :mod:`.validate`, by reason class (so at most ``len(validate.REASONS)`` keys)."""
+        self.text_cap = RateCap()
+        """Caps the STATUSTEXTs of each kind (:mod:`.rate_cap`)."""
         self.ack_tick = -1
         """The last tick the companion answered with its setpoint (stamped with that tick's time): lockstep waits
         on it."""
@@ -87,10 +93,24 @@ class FlightControllerEndpoint:
         for link in self.links:
             link.flush()
 
-    def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
-        self.broadcast(mavlink.MAVLink_statustext_message(severity, text[:50].encode()))
+    def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO, kind: str | None = None) -> None:
+        """Broadcast ``text`` (cut at 50 characters) unless its kind is over the rate cap (then only counted).
+
+        ``kind`` defaults to the text before its first colon; a text that starts with peer data (a
+        parameter name) passes a fixed kind, so the number of kinds stays bounded."""
+        kind = kind if kind is not None else text.split(":", 1)[0]
+        if not self.text_cap.allow(kind, self.core.tick):
+            return
+        self.broadcast(mavlink.MAVLink_statustext_message(severity, text[:50].encode("ascii", "replace")))
         self.flush()
-        self.log(text)
+        dropped = self.text_cap.take_dropped(kind)
+        self.log(text if not dropped else f"{text} ({dropped} more '{kind}' text(s) dropped by the rate cap)")
+
+    def refuse(self, refusal: Refused, context: str) -> None:
+        """Count a refused field by its reason class and tell the peers (``refused: CONTEXT FIELD VALUE: REASON``,
+        rate-capped with the other ``refused`` texts)."""
+        self.refusals[refusal.reason] = self.refusals.get(refusal.reason, 0) + 1
+        self.statustext(f"refused: {context} {refusal.text}", mavlink.MAV_SEVERITY_WARNING, kind="refused")
 
     def log(self, text: str) -> None:
         print(f"[fc {self.core.tick * self.design.ticks.dt_control_s:8.2f} s] {text}", file=sys.stderr, flush=True)

@@ -4,6 +4,10 @@
 as validation or signing, goes there). Messages of other types are ignored. Handlers addressed to a
 system get the target check (:func:`_for_us`) first: a message for another system id is counted, not
 followed.
+
+Every field a handler reads is checked by :mod:`.validate` before any ``int()``, index or state change;
+a :class:`~.validate.Refused` raised there ends the handler and is counted and told (a capped ``refused:``
+STATUSTEXT) by :func:`handle`. Commands are answered with their COMMAND_ACK by :mod:`.fc_commands`.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from sr_mav.mavlink import validate as v
 from sr_mav.mavlink.fc_commands import run_command
 from sr_mav.mavlink.fc_endpoint import FlightControllerEndpoint
 from sr_mav.mavlink.fc_params import param_value, write_param
@@ -30,7 +35,10 @@ def handle(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
         ep.core.heard_from_companion()
     handler = MESSAGE_HANDLERS.get(msg.get_type())
     if handler is not None:
-        handler(ep, link, msg)
+        try:
+            handler(ep, link, msg)
+        except v.Refused as refusal:
+            ep.refuse(refusal, msg.get_type())
 
 
 def _for_us(ep: FlightControllerEndpoint, msg, kind: str) -> bool:
@@ -53,6 +61,7 @@ def _ack(link: MavLink, msg, result: int) -> None:
 def _on_command_long(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
     if not _for_us(ep, msg, "COMMAND_LONG"):
         return
+    v.integer(msg.command, "command", v.UINT16)
     _ack(link, msg, run_command(ep, link, msg.command, [msg.param1, msg.param2, msg.param3, msg.param4,
                                                         msg.param5, msg.param6, msg.param7]))
 
@@ -60,13 +69,14 @@ def _on_command_long(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
 def _on_command_int(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
     if not _for_us(ep, msg, "COMMAND_INT"):
         return
+    v.integer(msg.command, "command", v.UINT16)
     _ack(link, msg, run_command(ep, link, msg.command, [msg.param1, msg.param2, msg.param3, msg.param4,
                                                         msg.x, msg.y, msg.z]))
 
 
 def _on_set_mode(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
     if _for_us(ep, msg, "SET_MODE"):
-        ep.core.set_mode(int(msg.custom_mode))
+        ep.core.set_mode(v.integer(msg.custom_mode, "custom_mode", v.UINT32))
 
 
 def _on_set_position_target_local_ned(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
@@ -75,25 +85,41 @@ def _on_set_position_target_local_ned(ep: FlightControllerEndpoint, link: MavLin
     if not _for_us(ep, msg, "SET_POSITION_TARGET_LOCAL_NED"):
         return
     core = ep.core
-    position = np.array([msg.x, msg.y, msg.z], dtype=float)
-    if msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_OFFSET_NED:
-        position = position + core.estimate[:3]
-    elif msg.coordinate_frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED):
-        # as ArduCopter: an offset from the current position, x forward / y right rotated by yaw
-        c, s_ = math.cos(core.estimate[8]), math.sin(core.estimate[8])
-        position = core.estimate[:3] + np.array([c * msg.x - s_ * msg.y, s_ * msg.x + c * msg.y, msg.z])
-    problem = check_position_target(msg.coordinate_frame, msg.type_mask, position, msg.yaw)
-    if problem is None and core.mode != GUIDED:
-        problem = f"position targets need GUIDED, mode is {core.mode_name}"
+    try:
+        problem, setpoint = _checked_setpoint(core, msg)
+    except v.Refused as refusal:
+        ep.refusals[refusal.reason] = ep.refusals.get(refusal.reason, 0) + 1
+        problem, setpoint = refusal.text, None
     if problem is not None:
         ep.counters["refused_setpoints"] += 1
         if ep.counters["refused_setpoints"] <= 20 or ep.verbose:
             ep.statustext(f"setpoint refused: {problem}", mavlink.MAV_SEVERITY_WARNING)
     else:
-        yaw = float(msg.yaw) if uses_yaw(msg.type_mask) else core.legit_setpoint[8]
-        core.position_target(setpoint_state(position, yaw))
+        core.position_target(setpoint)
     if link is ep.companion and msg.time_boot_ms == core.time_boot_ms:
         ep.ack_tick = core.tick
+
+
+def _checked_setpoint(core, msg) -> tuple[str | None, np.ndarray | None]:
+    """(why a SET_POSITION_TARGET_LOCAL_NED cannot be followed, None) or (None, the 12-state setpoint);
+    :class:`~.validate.Refused` for a field of the wrong type or out of its range."""
+    frame = v.integer(msg.coordinate_frame, "coordinate_frame", v.UINT8)
+    mask = v.integer(msg.type_mask, "type_mask", v.UINT16)
+    x, y, z, yaw_in = (v.real(getattr(msg, f), f) for f in ("x", "y", "z", "yaw"))
+    position = np.array([x, y, z], dtype=float)
+    if frame == mavlink.MAV_FRAME_LOCAL_OFFSET_NED:
+        position = position + core.estimate[:3]
+    elif frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED):
+        # as ArduCopter: an offset from the current position, x forward / y right rotated by yaw
+        c, s_ = math.cos(core.estimate[8]), math.sin(core.estimate[8])
+        position = core.estimate[:3] + np.array([c * x - s_ * y, s_ * x + c * y, z])
+    problem = check_position_target(frame, mask, position, yaw_in)
+    if problem is not None:
+        return problem, None
+    yaw = v.yaw(yaw_in) if uses_yaw(mask) else core.legit_setpoint[8]
+    if core.mode != GUIDED:
+        return f"position targets need GUIDED, mode is {core.mode_name}", None
+    return None, setpoint_state(position, yaw)
 
 
 def _on_param_request_list(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
@@ -107,7 +133,8 @@ def _on_param_request_read(ep: FlightControllerEndpoint, link: MavLink, msg) -> 
     if not _for_us(ep, msg, "PARAM_REQUEST_READ"):
         return
     names = list(ep.params)
-    name = msg.param_id if msg.param_index < 0 else (names[msg.param_index] if msg.param_index < len(names) else "")
+    index = v.integer(msg.param_index, "param_index", v.INT16)
+    name = v.text(msg.param_id, "param_id") if index < 0 else (names[index] if index < len(names) else "")
     if name in ep.params:
         link.send(param_value(ep.params, name, names.index(name)))
 
@@ -116,31 +143,35 @@ def _on_param_set(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
     """Writable parameters take finite values >= 0; a known parameter is echoed, changed or not."""
     if not _for_us(ep, msg, "PARAM_SET"):
         return
-    name = msg.param_id
+    name = v.text(msg.param_id, "param_id")
     if name not in ep.params:
-        ep.statustext(f"unknown parameter {name}", mavlink.MAV_SEVERITY_WARNING)
+        ep.statustext(f"unknown parameter {name}", mavlink.MAV_SEVERITY_WARNING, kind="param")
         return
     p = ep.params[name]
+    value = v.real(msg.param_value, "param_value")
     if not p.writable:
-        ep.statustext(f"{name} is read-only", mavlink.MAV_SEVERITY_WARNING)
-    elif not math.isfinite(msg.param_value) or msg.param_value < 0:
-        ep.statustext(f"{name}: bad value {msg.param_value}", mavlink.MAV_SEVERITY_WARNING)
+        ep.statustext(f"{name} is read-only", mavlink.MAV_SEVERITY_WARNING, kind="param")
     else:
-        write_param(ep.core, name, p, msg.param_value)
+        try:
+            write_param(ep.core, name, p, value)
+        except v.Refused as refusal:
+            ep.refusals[refusal.reason] = ep.refusals.get(refusal.reason, 0) + 1
+            ep.statustext(f"{name}: bad value {value}", mavlink.MAV_SEVERITY_WARNING, kind="param")
     link.send(param_value(ep.params, name, list(ep.params).index(name)))
 
 
 def _on_mission_request_list(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
     """No missions on board: a count of 0, so a ground station's mission download ends at once."""
     if _for_us(ep, msg, "MISSION_REQUEST_LIST"):
+        mission_type = v.integer(msg.mission_type, "mission_type", v.UINT8)
         link.send(mavlink.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0,
-                                                        msg.mission_type))
+                                                        mission_type))
 
 
 def _on_file_transfer_protocol(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
     if not _for_us(ep, msg, "FILE_TRANSFER_PROTOCOL"):
         return
-    req = bytes(msg.payload)
+    req = v.byte_array(msg.payload, "payload", 4)
     # NAK (opcode 129) of the request's opcode with error FileNotFound (10): no MAVFTP here;
     # a reply carries the request's sequence number + 1
     seq = (int.from_bytes(req[0:2], "little") + 1) % 65536
@@ -151,9 +182,9 @@ def _on_file_transfer_protocol(ep: FlightControllerEndpoint, link: MavLink, msg)
 
 def _on_timesync(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
     """A request (tc1 0) is answered with our clock; answers to requests are not ours to take."""
-    if msg.tc1 == 0:
+    if v.integer(msg.tc1, "tc1", v.INT64) == 0:
         now_ns = int((time.monotonic() - ep.boot_wall) * 1e9)
-        link.send(mavlink.MAVLink_timesync_message(now_ns, msg.ts1))
+        link.send(mavlink.MAVLink_timesync_message(now_ns, v.integer(msg.ts1, "ts1", v.INT64)))
 
 
 MESSAGE_HANDLERS: dict[str, MessageHandler] = {

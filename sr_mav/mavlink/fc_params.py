@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from sr_mav.config import SRMavConfig
+from sr_mav.mavlink import validate as v
 from sr_mav.mavlink.protocol import FC_SYSTEM_ID, mavlink
 from sr_mav.sr.fc_core import FlightControllerCore
 
@@ -52,8 +53,12 @@ def param_value(params: dict[str, Param], name: str, index: int):
 
 
 def write_param(core: FlightControllerCore, name: str, p: Param, value: float) -> None:
-    """Store an accepted PARAM_SET value, in the parameter's type, and hand the live ones to the core."""
-    p.value = int(value) if p.ptype == mavlink.MAV_PARAM_TYPE_INT32 else float(value)
+    """Store a PARAM_SET value (finite, >= 0, an INT32's within int32) in the parameter's type, and hand the
+    live ones to the core; :class:`~.validate.Refused` (nothing stored) for any other value."""
+    if p.ptype == mavlink.MAV_PARAM_TYPE_INT32:
+        p.value = v.integer(v.finite(value, name, 0.0), name, v.INT32)
+    else:
+        p.value = v.finite(value, name, 0.0)
     if name == "SR_PROT_MARGIN":
         core.protected_margin_ticks = int(p.value)
     elif name == "SR_COMP_TMO":

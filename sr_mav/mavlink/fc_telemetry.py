@@ -3,6 +3,8 @@
 One builder per telemetry message (:data:`TELEMETRY`), the per-tick schedule (:func:`publish`: the
 estimate first, in a datagram of its own, then the rest) and the core's events as STATUSTEXT and
 NAMED_VALUE_INT (:func:`publish_events`). All take the :class:`.fc_endpoint.FlightControllerEndpoint`.
+Integer fields are converted with :func:`.saturate.sat_int` (clamped to the field's C type, NaN to 0 or the
+field's "unknown"): no estimate or truth the plant can reach makes a builder raise.
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ from sr_mav.mavlink.protocol import (
     euler_to_quaternion,
     mavlink,
 )
+from sr_mav.mavlink.saturate import sat_int
+from sr_mav.mavlink.validate import INT16, INT32, UINT16
 
 #: Home of the local NED frame (Carnegie Mellon University, the authors' lab), ground level.
 HOME_LAT_DEG = 40.4433
@@ -75,10 +79,18 @@ def _odometry(ep: FlightControllerEndpoint):
 def _global_position_int(ep: FlightControllerEndpoint):
     est = ep.core.estimate
     lat, lon, alt = to_global(est[:3])
-    hdg = int(math.degrees(est[8]) % 360 * 100)
+    hdg = sat_int(math.degrees(est[8]) % 360 * 100, 0, 35999, nan=UINT16[1])  # UINT16_MAX: unknown
     return mavlink.MAVLink_global_position_int_message(
-        ep.core.time_boot_ms, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int(-est[2] * 1000),
-        int(est[3] * 100), int(est[4] * 100), int(est[5] * 100), hdg)
+        ep.core.time_boot_ms, _i32(lat * 1e7), _i32(lon * 1e7), _i32(alt * 1000), _i32(-est[2] * 1000),
+        _i16(est[3] * 100), _i16(est[4] * 100), _i16(est[5] * 100), hdg)
+
+
+def _i32(value: float) -> int:
+    return sat_int(value, *INT32)
+
+
+def _i16(value: float) -> int:
+    return sat_int(value, *INT16)
 
 
 def _sim_state(ep: FlightControllerEndpoint):
@@ -87,15 +99,15 @@ def _sim_state(ep: FlightControllerEndpoint):
     q = euler_to_quaternion(*truth[6:9])
     return mavlink.MAVLink_sim_state_message(
         *q, *truth[6:9], 0.0, 0.0, -ep.design.airframe.gravity_m_s2, *truth[9:12], lat, lon, alt,
-        0.0, 0.0, *truth[3:6], int(lat * 1e7), int(lon * 1e7))
+        0.0, 0.0, *truth[3:6], _i32(lat * 1e7), _i32(lon * 1e7))
 
 
 def _hil_state_quaternion(ep: FlightControllerEndpoint):
     truth = ep.core.truth
     lat, lon, alt = to_global(truth[:3])
     return mavlink.MAVLink_hil_state_quaternion_message(
-        ep.core.time_boot_ms * 1000, euler_to_quaternion(*truth[6:9]), *truth[9:12], int(lat * 1e7),
-        int(lon * 1e7), int(alt * 1000), *(int(v * 100) for v in truth[3:6]), 0, 0, 0, 0, 0)
+        ep.core.time_boot_ms * 1000, euler_to_quaternion(*truth[6:9]), *truth[9:12], _i32(lat * 1e7),
+        _i32(lon * 1e7), _i32(alt * 1000), *(_i16(v * 100) for v in truth[3:6]), 0, 0, 0, 0, 0)
 
 
 def _sys_status(ep: FlightControllerEndpoint):

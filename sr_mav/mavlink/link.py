@@ -9,6 +9,7 @@ from __future__ import annotations
 import gc
 import json
 import os
+import struct
 import time
 from pathlib import Path
 
@@ -16,6 +17,8 @@ from pymavlink import mavutil  # noqa: E402
 
 from sr_mav.errors import UsageError  # noqa: E402
 from sr_mav.mavlink import protocol  # noqa: F401  (sets MAVLINK20 before pymavlink is imported)
+from sr_mav.mavlink.saturate import saturated_copy
+from sr_mav.mavlink.validate import frame_error_class
 
 TIMELINE_ENV = "SR_MAV_TIMELINE"
 
@@ -52,6 +55,8 @@ class MavLink:
         self.rx_frames = 0
         self.tx_frames = 0
         self.bad_frames = 0
+        self.saturated_frames = 0
+        """Frames sent with fields clamped to their type (:func:`.saturate.saturated_copy`)."""
         self.bad_reasons: dict[str, int] = {}
         self.last_rx_wall = 0.0
         self.recorder = None
@@ -82,7 +87,13 @@ class MavLink:
         Several MAVLink frames in one UDP datagram are valid and cut the per-tick system calls and
         wake-ups of both ends; frames keep their order.
         """
-        buf = msg.pack(self.mav)
+        try:
+            buf = msg.pack(self.mav)
+        except (struct.error, OverflowError, ValueError, TypeError):
+            # a value beyond its field's C type (a float64 past float32, an int too wide): clamp, never raise
+            msg = saturated_copy(msg)
+            buf = msg.pack(self.mav)
+            self.saturated_frames += 1
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
         self.mav.total_bytes_sent += len(buf)
@@ -127,8 +138,8 @@ class MavLink:
                 self._reset_parser()
             try:
                 msgs = self.mav.parse_buffer(data) or []
-            except Exception as exc:  # noqa: BLE001 - malformed input must never crash the endpoint
-                self._bad(type(exc).__name__)
+            except Exception:  # noqa: BLE001 - malformed input must never crash the endpoint
+                self._bad("undecodable")
                 if self.recorder is not None:
                     self.recorder.frame(self.name, "rx", data, None)
                 continue
@@ -136,7 +147,7 @@ class MavLink:
                 self._bad("truncated frame")  # a frame never spans UDP datagrams
             for msg in msgs:
                 if msg.get_type() == "BAD_DATA":
-                    self._bad(getattr(msg, "reason", "bad data").split(",")[0][:40])
+                    self._bad(frame_error_class(getattr(msg, "reason", "")))
                     if self.recorder is not None:
                         self.recorder.frame(self.name, "rx", bytes(msg.data), None)
                     continue
@@ -173,6 +184,8 @@ class MavLink:
         self.mav.have_prefix_error = False
 
     def _bad(self, reason: str) -> None:
+        """Count a dropped frame under ``reason``, one of :data:`.validate.FRAME_ERRORS` (a bounded set: the
+        parser's own text embeds CRC values, so keying by it grew a key per bad frame)."""
         self.bad_frames += 1
         self.bad_reasons[reason] = self.bad_reasons.get(reason, 0) + 1
 
