@@ -8,6 +8,11 @@ message, and answers through the link's state and sends, so each works without a
   the same datagram as an estimate clears its command before that estimate can send the next of its kind;
 * :data:`CONNECT_HANDLERS` while it waits for the autopilot;
 * :data:`FLIGHT_HANDLERS` in the SR loop: the estimate, one supervisor update per autopilot tick.
+
+What arrives is checked before use (:mod:`.validate`): ACKs and estimates count only from the autopilot
+we fly with (its system and component), a non-finite or absurd estimate is refused instead of reaching the
+supervisor, a TIMESYNC answer only if it echoes our own request. :func:`dispatch` counts each refusal by
+reason class (:attr:`.CompanionLink.refusals`) and goes on with the next message.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
+from sr_mav.mavlink import validate as v
 from sr_mav.mavlink.companion_link import COMMAND_NAMES, CompanionError, CompanionLink
 from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK, estimate_from_messages, mavlink
 
@@ -23,10 +29,25 @@ Handler = Callable[[CompanionLink, object], None]
 #: Commands the flight cannot go on without: refusing them ends the companion.
 REQUIRED_COMMANDS = (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
 
+#: An estimate component beyond this (m, m/s, rad, rad/s) is no estimate of a quadrotor: refused.
+ESTIMATE_LIMIT = 1e6
+
+
+def _from_autopilot(c: CompanionLink, msg) -> bool:
+    """True for a message of the autopilot we fly with; another sender's is counted and ignored."""
+    if (msg.get_srcSystem(), msg.get_srcComponent()) == c.target:
+        return True
+    c.foreign_source += 1
+    return False
+
 
 def on_command_ack(c: CompanionLink, msg) -> None:
-    """The answer to a pending command clears it; an ACK for nothing pending is ignored (not counted)."""
-    if c.pending.pop(msg.command, None) is None:
+    """The autopilot's answer to a pending command clears it; an ACK for nothing pending is ignored (not counted)."""
+    if not _from_autopilot(c, msg):
+        return
+    command = v.integer(msg.command, "command", v.UINT16)
+    v.integer(msg.result, "result", v.UINT8)
+    if c.pending.pop(command, None) is None:
         return
     c.acks += 1
     if msg.result == mavlink.MAV_RESULT_ACCEPTED:
@@ -52,9 +73,12 @@ def _fly_governor_only(c: CompanionLink) -> None:
 
 
 def on_timesync(c: CompanionLink, msg) -> None:
-    """The autopilot's answer to our TIMESYNC (``tc1`` set, our ``ts1`` echoed): one round trip."""
-    if msg.tc1 != 0 and msg.ts1 > 0:
-        c.rtt_ms.append((time.monotonic_ns() - msg.ts1) / 1e6)
+    """The autopilot's answer to our last TIMESYNC (``tc1`` set, our ``ts1`` echoed): one round trip. Only the
+    first answer to a request counts (another sender could make up any round trip)."""
+    tc1, ts1 = v.integer(msg.tc1, "tc1", v.INT64), v.integer(msg.ts1, "ts1", v.INT64)
+    if tc1 != 0 and ts1 > 0 and ts1 == c.timesync_sent:
+        c.timesync_sent = None
+        c.rtt_ms.append((time.monotonic_ns() - ts1) / 1e6)
 
 
 def on_statustext(c: CompanionLink, msg) -> None:
@@ -72,27 +96,43 @@ def on_heartbeat(c: CompanionLink, msg) -> None:
 
 
 def on_local_position_ned(c: CompanionLink, msg) -> None:
-    c.lpos = msg
+    if _from_autopilot(c, msg):
+        c.lpos = msg
 
 
 def on_attitude(c: CompanionLink, msg) -> None:
     """With the LOCAL_POSITION_NED of the same ``time_boot_ms``, the tick's estimate is complete."""
-    if c.lpos is not None and c.lpos.time_boot_ms == msg.time_boot_ms:
+    if not _from_autopilot(c, msg):
+        return
+    t_ms = v.integer(msg.time_boot_ms, "time_boot_ms", v.UINT32)
+    if c.lpos is not None and c.lpos.time_boot_ms == t_ms:
         on_estimate(c, c.lpos, msg)
 
 
+def checked_estimate(lpos, att):
+    """x_hat of the two messages, every component finite and within :data:`ESTIMATE_LIMIT` (else Refused)."""
+    fields = ("x", "y", "z", "vx", "vy", "vz"), ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")
+    for msg, names in zip((lpos, att), fields):
+        for name in names:
+            v.finite(getattr(msg, name), name, -ESTIMATE_LIMIT, ESTIMATE_LIMIT)
+    return estimate_from_messages(lpos, att)
+
+
 def on_estimate(c: CompanionLink, lpos, att) -> None:
-    """One supervisor update on the autopilot's tick: its SR commands, then the setpoint that answers the tick."""
+    """One supervisor update on the autopilot's tick: its SR commands, then the setpoint that answers the tick.
+    An estimate that is not finite or out of range is refused before the supervisor sees it (the tick is
+    not answered: the FC re-sends it, or the failsafe holds the last clean setpoint)."""
     t_ms = att.time_boot_ms
     if t_ms == c.last_t_ms:
         c.send_setpoint(t_ms)  # a repeat: our answer may have been lost, answer again
         return
     if t_ms < c.last_t_ms:
         return  # stale telemetry
+    estimate = checked_estimate(lpos, att)
     c.last_t_ms = t_ms
     c.fc_tick = t_ms // c.dt_ms
     sup = c.supervisor
-    for cmd in sup.update(c.fc_tick, estimate_from_messages(lpos, att)):
+    for cmd in sup.update(c.fc_tick, estimate):
         c.send_sr(cmd)
     c.send_setpoint(t_ms)
     c.latency_ms.append((time.monotonic() - c.received_at) * 1000)
@@ -118,4 +158,9 @@ def dispatch(c: CompanionLink, msgs: list, handlers: dict[str, Handler]) -> None
     for msg in msgs:
         handler = handlers.get(msg.get_type())
         if handler is not None:
-            handler(c, msg)
+            try:
+                handler(c, msg)
+            except v.Refused as refusal:
+                c.refusals[refusal.reason] = n = c.refusals.get(refusal.reason, 0) + 1
+                if n in (1, 10, 100) or n % 1000 == 0:
+                    c.log(f"refused {msg.get_type()} {refusal.text} ({n} {refusal.reason} so far)")

@@ -119,6 +119,12 @@ class CompanionLink:
         self.received_at = 0.0
         """When the messages being handled arrived (``time.monotonic``): where the reaction latency starts."""
         self.time_limit_reached = False
+        self.refusals: dict[str, int] = {}
+        """Messages refused by :mod:`.validate`, by reason class."""
+        self.foreign_source = 0
+        """ACKs, estimates and answers from another sender than the autopilot, ignored."""
+        self.timesync_sent: int | None = None
+        """``ts1`` of our last TIMESYNC request until its answer."""
 
     # --- commands -----------------------------------------------------------------------------
     def command(self, command: int, params: list[float], queue: bool = False) -> None:
@@ -177,7 +183,8 @@ class CompanionLink:
 
     def keepalive(self) -> None:
         """TIMESYNC (its answer measures the round trip) and HEARTBEAT: the loop sends them once a second."""
-        self.link.send(mavlink.MAVLink_timesync_message(0, time.monotonic_ns()))
+        self.timesync_sent = time.monotonic_ns()
+        self.link.send(mavlink.MAVLink_timesync_message(0, self.timesync_sent))
         self.heartbeat()
 
     # --- SR -----------------------------------------------------------------------------------
@@ -230,4 +237,7 @@ class CompanionLink:
             "reaction_latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                     "max": float(lat.max()), "n": len(self.latency_ms)},
             "timesync_rtt_ms": {"p50": float(np.percentile(rtt, 50)), "n": len(self.rtt_ms)},
+            # only once non-zero: a clean flight's summary is unchanged
+            **({"refused": dict(sorted(self.refusals.items()))} if self.refusals else {}),
+            **({"foreign_source": self.foreign_source} if self.foreign_source else {}),
         }
