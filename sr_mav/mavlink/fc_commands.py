@@ -38,8 +38,9 @@ _FORCE_DISARM = 21196.0
 
 
 def _arm_disarm(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
-    """param1 > 0.5 arms (a non-finite one is refused, not read as a disarm); param2 21196 forces (NaN: no)."""
-    arm = v.finite(p[0], "param1") > 0.5
+    """param1 1 arms, 0 disarms (> 0.5 arms; outside [0, 1], NaN included, refused rather than read as a
+    disarm); param2 21196 forces (NaN: no)."""
+    arm = v.finite(p[0], "param1", 0.0, 1.0) > 0.5
     return ep.core.arm(arm, force=abs(p[1] - _FORCE_DISARM) < 0.5)
 
 

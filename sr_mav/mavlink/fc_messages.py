@@ -44,7 +44,7 @@ def handle(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
 def _for_us(ep: FlightControllerEndpoint, msg, kind: str) -> bool:
     """True if ``msg`` is for our system id or for all (0); else counted, and logged now and then."""
     target = getattr(msg, "target_system", 0)
-    if target not in (0, FC_SYSTEM_ID):
+    if isinstance(target, bool) or target not in (0, FC_SYSTEM_ID):  # a bool is no system id (True == 1)
         ep.counters["foreign_target"] += 1
         if ep.counters["foreign_target"] in (1, 10, 100) or ep.counters["foreign_target"] % 1000 == 0:
             ep.log(f"ignored {kind} for system {target} (we are {FC_SYSTEM_ID}); "

@@ -9,7 +9,6 @@ from __future__ import annotations
 import gc
 import json
 import os
-import struct
 import time
 from pathlib import Path
 
@@ -17,7 +16,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from sr_mav.errors import UsageError  # noqa: E402
 from sr_mav.mavlink import protocol  # noqa: F401  (sets MAVLINK20 before pymavlink is imported)
-from sr_mav.mavlink.saturate import saturated_copy
+from sr_mav.mavlink.saturate import pack_saturating
 from sr_mav.mavlink.validate import frame_error_class
 
 TIMELINE_ENV = "SR_MAV_TIMELINE"
@@ -87,13 +86,8 @@ class MavLink:
         Several MAVLink frames in one UDP datagram are valid and cut the per-tick system calls and
         wake-ups of both ends; frames keep their order.
         """
-        try:
-            buf = msg.pack(self.mav)
-        except (struct.error, OverflowError, ValueError, TypeError):
-            # a value beyond its field's C type (a float64 past float32, an int too wide): clamp, never raise
-            msg = saturated_copy(msg)
-            buf = msg.pack(self.mav)
-            self.saturated_frames += 1
+        buf, saturated = pack_saturating(msg, self.mav)  # a field beyond its C type is clamped, never raised
+        self.saturated_frames += saturated
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
         self.mav.total_bytes_sent += len(buf)

@@ -67,7 +67,7 @@ def check_position_target(coordinate_frame: int, type_mask: int, position: np.nd
         return f"type_mask {type_mask:#06x} asks for velocity/acceleration/force control; only position is supported"
     if not np.all(np.isfinite(position)) or (not type_mask & _YAW_BIT and not np.isfinite(yaw)):
         return "setpoint has NaN or infinite values"
-    if np.linalg.norm(position) > MAX_SETPOINT_RANGE_M:
+    if np.max(np.abs(position)) > MAX_SETPOINT_RANGE_M or np.linalg.norm(position) > MAX_SETPOINT_RANGE_M:
         return f"setpoint {np.round(position, 1).tolist()} m is beyond {MAX_SETPOINT_RANGE_M:g} m from home"
     return None
 

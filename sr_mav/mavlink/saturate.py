@@ -4,14 +4,15 @@ A MAVLink field has a fixed C type. ``struct`` raises on an integer outside it (
 overflows GLOBAL_POSITION_INT's int16 cm/s), ``int()`` raises on NaN, and a float64 beyond float32's range
 cannot be packed as a ``float`` either. A flight controller must go on reporting whatever its estimate
 says, so the builders convert with :func:`sat_int`, and :func:`saturated_copy` is the fallback
-:class:`~sr_mav.mavlink.link.MavLink` packs with when a message still does not fit: every field clamped
-to its type. Values that fit are never changed, so valid traffic packs bit for bit as before.
+:class:`~sr_mav.mavlink.link.MavLink` packs with (:func:`pack_saturating`) when a message still does not
+fit: every field clamped to its type. Values that fit are never changed, so valid traffic packs bit for bit as before.
 """
 
 from __future__ import annotations
 
 import copy
 import math
+import struct
 
 _F32_MAX = 3.4028234663852886e38
 
@@ -66,3 +67,12 @@ def saturated_copy(msg):
         else:
             setattr(out, name, _sat_field(value, ftype))
     return out
+
+
+def pack_saturating(msg, mav) -> tuple[bytes, bool]:
+    """``msg.pack(mav)``, or, if a field does not fit its type, the pack of :func:`saturated_copy`; and
+    whether it had to be clamped. The first attempt is the plain pack, so valid traffic costs nothing more."""
+    try:
+        return msg.pack(mav), False
+    except (struct.error, OverflowError, ValueError, TypeError):
+        return saturated_copy(msg).pack(mav), True

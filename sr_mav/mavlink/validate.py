@@ -120,13 +120,15 @@ def text(value: object, field: str, max_len: int = 16) -> str:
 
 
 def byte_array(value: object, field: str, min_len: int) -> bytes:
-    """A uint8 array of at least ``min_len`` bytes."""
+    """A uint8 array of at least ``min_len`` bytes (a list of ints 0-255, as pymavlink decodes one)."""
+    if not isinstance(value, (list, tuple, bytes, bytearray)):  # bytes(n) of an int would allocate n bytes
+        raise Refused(WRONG_TYPE, field, value)
     try:
-        data = bytes(value)  # type: ignore[arg-type]
+        data = bytes(value)
     except (TypeError, ValueError):
         raise Refused(WRONG_TYPE, field, value) from None
-    if isinstance(value, (str, int)) or len(data) < min_len:
-        raise Refused(WRONG_TYPE, field, value)
+    if len(data) < min_len:
+        raise Refused(OUT_OF_RANGE, field, value)
     return data
 
 
