@@ -196,7 +196,7 @@ def test_telemetry_saturates_whatever_the_estimate_and_the_truth(design, value):
     ep = make_endpoint(design)
     ep.core.fsw.estimate[:] = value
     ep.core.plant.state[:] = value
-    for name, build in TELEMETRY.items():
+    for build in TELEMETRY.values():
         ep.gcs.queue(build(ep))
     ep.gcs.queue(autopilot_version())
     gpi = ep.gcs.only("GLOBAL_POSITION_INT")[0]
