@@ -5,7 +5,9 @@ pymavlink endpoint with counted errors (``link``). The FC side: its MAVLink stat
 handler per received message (``fc_messages.MESSAGE_HANDLERS``, the single dispatch point) and per
 command (``fc_commands.COMMAND_HANDLERS``), its telemetry (``fc_telemetry``) and parameters
 (``fc_params``). The companion side: commands with retries, streams, setpoints and SR commands
-(``companion_link``) and its handler tables (``companion_handlers``). The processes in ``sim/`` and
+(``companion_link``) and its handler tables (``companion_handlers``). Shared by both: every wire field
+checked before use, with bounded refusal classes (``validate``), telemetry that saturates instead of
+raising (``saturate``), the per-kind STATUSTEXT rate cap (``rate_cap``). The processes in ``sim/`` and
 ``companion/`` are thin shells around what lives here and in ``sr_mav.sr``.
 
 May import: ``sr_mav.sr``, ``sr_mav.control``, ``sr_mav.vehicle``, ``sr_mav.config``, ``sr_mav.errors``.
