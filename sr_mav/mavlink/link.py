@@ -16,6 +16,8 @@ from pymavlink import mavutil  # noqa: E402
 
 from sr_mav.errors import UsageError  # noqa: E402
 from sr_mav.mavlink import protocol  # noqa: F401  (sets MAVLINK20 before pymavlink is imported)
+from sr_mav.mavlink.saturate import pack_saturating
+from sr_mav.mavlink.validate import frame_error_class
 
 TIMELINE_ENV = "SR_MAV_TIMELINE"
 
@@ -52,6 +54,8 @@ class MavLink:
         self.rx_frames = 0
         self.tx_frames = 0
         self.bad_frames = 0
+        self.saturated_frames = 0
+        """Frames sent with fields clamped to their type (:func:`.saturate.saturated_copy`)."""
         self.bad_reasons: dict[str, int] = {}
         self.last_rx_wall = 0.0
         self.recorder = None
@@ -82,7 +86,8 @@ class MavLink:
         Several MAVLink frames in one UDP datagram are valid and cut the per-tick system calls and
         wake-ups of both ends; frames keep their order.
         """
-        buf = msg.pack(self.mav)
+        buf, saturated = pack_saturating(msg, self.mav)  # a field beyond its C type is clamped, never raised
+        self.saturated_frames += saturated
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
         self.mav.total_bytes_sent += len(buf)
@@ -127,8 +132,8 @@ class MavLink:
                 self._reset_parser()
             try:
                 msgs = self.mav.parse_buffer(data) or []
-            except Exception as exc:  # noqa: BLE001 - malformed input must never crash the endpoint
-                self._bad(type(exc).__name__)
+            except Exception:  # noqa: BLE001 - malformed input must never crash the endpoint
+                self._bad("undecodable")
                 if self.recorder is not None:
                     self.recorder.frame(self.name, "rx", data, None)
                 continue
@@ -136,7 +141,7 @@ class MavLink:
                 self._bad("truncated frame")  # a frame never spans UDP datagrams
             for msg in msgs:
                 if msg.get_type() == "BAD_DATA":
-                    self._bad(getattr(msg, "reason", "bad data").split(",")[0][:40])
+                    self._bad(frame_error_class(getattr(msg, "reason", "")))
                     if self.recorder is not None:
                         self.recorder.frame(self.name, "rx", bytes(msg.data), None)
                     continue
@@ -173,6 +178,8 @@ class MavLink:
         self.mav.have_prefix_error = False
 
     def _bad(self, reason: str) -> None:
+        """Count a dropped frame under ``reason``, one of :data:`.validate.FRAME_ERRORS` (a bounded set: the
+        parser's own text embeds CRC values, so keying by it grew a key per bad frame)."""
         self.bad_frames += 1
         self.bad_reasons[reason] = self.bad_reasons.get(reason, 0) + 1
 
