@@ -24,6 +24,7 @@ from sr_mav.mavlink.companion_handlers import CONNECT_HANDLERS, FLIGHT_HANDLERS,
 from sr_mav.mavlink.companion_link import PROFILES, STREAMS, CompanionError, CompanionLink
 from sr_mav.mavlink.link import MavLink, freeze_startup_objects
 from sr_mav.mavlink.protocol import COMPANION_COMPONENT_ID, COMPANION_SYSTEM_ID
+from sr_mav.mavlink.signing import LinkSigning, refused_frames
 from sr_mav.sr.governors import Governor
 from sr_mav.sr.supervisor import Supervisor
 
@@ -35,16 +36,20 @@ class CompanionProcess:
     :param governor: the setpoint governor
     :param url: pymavlink URL of the autopilot (``udpin:127.0.0.1:14540`` listens like an offboard API)
     :param profile: ``ardupilot`` (GUIDED) or ``px4`` (OFFBOARD, setpoints streamed before the switch)
+    :param key: the MAVLink 2 signing secret: everything sent is signed, and only frames signed with it are
+        taken from the autopilot (the estimate steers the governor: a forged one must not); None: unsigned
     """
 
     def __init__(self, config: SRMavConfig, governor: Governor, url: str, profile: str = "ardupilot",
                  connect_timeout_s: float = 30.0, link_timeout_s: float = 5.0, verbose: bool = False,
-                 clock: str = "realtime", log_feed_fd: int | None = None, log_path: str | None = None):
+                 clock: str = "realtime", log_feed_fd: int | None = None, log_path: str | None = None,
+                 key: bytes | None = None):
         if profile not in PROFILES:
             raise SRMavError(f"unknown profile {profile!r} (choose from: {', '.join(PROFILES)})")
         self.design = build_design(config)
         self.supervisor = Supervisor(self.design, governor)
-        self.link = MavLink(url, COMPANION_SYSTEM_ID, COMPANION_COMPONENT_ID, "fc")
+        self.link = MavLink(url, COMPANION_SYSTEM_ID, COMPANION_COMPONENT_ID, "fc",
+                            LinkSigning(key) if key is not None else None)
         self.profile = PROFILES[profile]
         self.connect_timeout_s = connect_timeout_s
         self.link_timeout_s = link_timeout_s
@@ -105,7 +110,10 @@ class CompanionProcess:
             dispatch(self.autopilot, self._receive(0.2), CONNECT_HANDLERS)
             if self.autopilot.autopilot_found:
                 return
-        raise CompanionError(f"no autopilot heartbeat on {self.link.url} within {self.connect_timeout_s:g} s")
+        refused = refused_frames(self.link.conn) if self.link.signed else 0
+        hint = (f" ({refused} frames refused for a missing or wrong signature: is the autopilot using the same key?)"
+                if refused else "")
+        raise CompanionError(f"no autopilot heartbeat on {self.link.url} within {self.connect_timeout_s:g} s{hint}")
 
     def _await_acks(self, what: str, timeout_s: float = 5.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -164,7 +172,10 @@ class CompanionProcess:
             self.link.close()
             if self.recorder is not None:
                 self.recorder.close()
-        return self.autopilot.summary()
+        summary = self.autopilot.summary()
+        if self.link.signed:
+            summary["signature_refused"] = refused_frames(self.link.conn)
+        return summary
 
     def stop(self) -> None:
         self._stop = True
@@ -181,11 +192,12 @@ def _write_summary(summary: dict, path: str | None) -> None:
 
 def run_companion(config: SRMavConfig, governor: Governor, url: str, profile: str, summary_out: str | None,
                   as_json: bool, connect_timeout_s: float = 30.0, verbose: bool = False,
-                  clock: str = "realtime", log_feed_fd: int | None = None, log_path: str | None = None) -> int:
+                  clock: str = "realtime", log_feed_fd: int | None = None, log_path: str | None = None,
+                  key: bytes | None = None) -> int:
     """Entry point of ``sr-mav companion``. With a log feed, the FC's log is finished after the summary
     is out: the launcher then stops the FC, whose last records close the feed."""
     process = CompanionProcess(config, governor, url, profile, connect_timeout_s, verbose=verbose, clock=clock,
-                               log_feed_fd=log_feed_fd, log_path=log_path)
+                               log_feed_fd=log_feed_fd, log_path=log_path, key=key)
     try:
         summary = process.run()
     except CompanionError as exc:

@@ -26,6 +26,7 @@ from sr_mav.mavlink.fc_params import make_params
 from sr_mav.mavlink.fc_telemetry import publish, publish_events, publish_heartbeat, telemetry
 from sr_mav.mavlink.link import MavLink, freeze_startup_objects
 from sr_mav.mavlink.protocol import mavlink
+from sr_mav.mavlink.signing import LinkSigning
 from sr_mav.sr.attacks import make_attack
 from sr_mav.sr.fc_core import FlightControllerCore
 from sr_mav.sr.mission import fc_summary
@@ -41,12 +42,14 @@ class FlightControllerProcess:
     :param companion_url: pymavlink URL of the companion link, or None
     :param clock: ``realtime`` or ``lockstep``
     :param speedup: simulation seconds per wall second in real time
+    :param key: the MAVLink 2 signing secret (:mod:`sr_mav.mavlink.signing`), or None for unsigned links
     """
 
     def __init__(self, config: SRMavConfig, seed: int, attack: str | None, gcs_url: str | None,
                  companion_url: str | None, clock: str = "realtime", speedup: float = 1.0,
                  lockstep_timeout_s: float = 1.0, duration_s: float | None = None, verbose: bool = False,
-                 sr_commands: bool = True, log_path: str | None = None, log_feed_fd: int | None = None):
+                 sr_commands: bool = True, log_path: str | None = None, log_feed_fd: int | None = None,
+                 key: bytes | None = None):
         if clock == "lockstep" and companion_url in (None, "", "none"):
             raise UsageError("--clock lockstep needs a companion link: the FC advances only when it answers")
         self.design = design = build_design(config)
@@ -58,9 +61,11 @@ class FlightControllerProcess:
         self.speedup = speedup
         self.lockstep_timeout_s = lockstep_timeout_s
         self.max_ticks = None if duration_s is None else int(round(duration_s / design.ticks.dt_control_s))
-        gcs, companion = open_fc_link(gcs_url, "gcs"), open_fc_link(companion_url, "companion")
+        # one signing state for both links: a frame captured on one is a replay on the other
+        signing = LinkSigning(key, accept_unsigned=True) if key is not None else None
+        gcs, companion = open_fc_link(gcs_url, "gcs", signing), open_fc_link(companion_url, "companion", signing)
         self.endpoint = FlightControllerEndpoint(core, design, make_params(config, core, seed, attack, speedup),
-                                                 gcs, companion, verbose, sr_commands)
+                                                 gcs, companion, verbose, sr_commands, signed=key is not None)
         self.recorder = None
         if log_path:
             from sr_mav.logs.fc_log import FlightControllerLog  # only a logged flight pays for its imports
@@ -104,7 +109,8 @@ class FlightControllerProcess:
         ep, core = self.endpoint, self.core
         signal.signal(signal.SIGTERM, lambda *_: self.stop())
         signal.signal(signal.SIGINT, lambda *_: self.stop())
-        ep.log(f"sr-mav sim {__version__}: {self.clock} clock, speed-up {self.speedup:g}, links: "
+        ep.log(f"sr-mav sim {__version__}: {self.clock} clock, speed-up {self.speedup:g}, "
+               f"{'signed' if ep.signing is not None else 'unsigned'} links: "
                + ", ".join(f"{link.name} {link.url}" for link in ep.links))
         dt_wall = self.design.ticks.dt_control_s / self.speedup
         freeze_startup_objects()
@@ -210,10 +216,11 @@ class FlightControllerProcess:
 def run_fc(config: SRMavConfig, seed: int, attack: str | None, gcs_url: str | None, companion_url: str | None,
            clock: str, speedup: float, summary_out: str | None, duration_s: float | None = None,
            lockstep_timeout_s: float = 1.0, verbose: bool = False, sr_commands: bool = True,
-           log_path: str | None = None, log_feed_fd: int | None = None) -> int:
+           log_path: str | None = None, log_feed_fd: int | None = None, key: bytes | None = None) -> int:
     """Entry point of ``sr-mav sim``."""
     process = FlightControllerProcess(config, seed, attack, gcs_url, companion_url, clock, speedup,
-                                      lockstep_timeout_s, duration_s, verbose, sr_commands, log_path, log_feed_fd)
+                                      lockstep_timeout_s, duration_s, verbose, sr_commands, log_path, log_feed_fd,
+                                      key)
     summary = process.run()
     if summary_out:
         with open(summary_out, "w", encoding="utf-8") as fh:

@@ -59,15 +59,36 @@ def _url(text: str) -> str | None:
     return None if text.lower() == "none" else text
 
 
+def _signing_key(args: argparse.Namespace) -> bytes | None:
+    """The signing secret of ``--key PATH`` or of the pipe ``sr-mav fly`` hands over (``--key-fd``), or None."""
+    from sr_mav.mavlink.signing import load_key_fd, load_key_file
+
+    if args.key is not None and args.key_fd is not None:
+        raise UsageError("--key and --key-fd both give the key; use one")
+    if args.key is not None:
+        return load_key_file(args.key)
+    return load_key_fd(args.key_fd) if args.key_fd is not None else None
+
+
+def _cmd_keygen(args: argparse.Namespace) -> int:
+    from sr_mav.mavlink.signing import write_key_file
+
+    path = write_key_file(args.path)
+    print(f"wrote a new signing key to {path} (mode 0600); use it with --key {path}, and in MAVProxy with "
+          f"'module load signing' then 'signing key' followed by the file's one line")
+    return 0
+
+
 def _cmd_sim(args: argparse.Namespace) -> int:
     from sim.fc_process import run_fc
     from sr_mav.sr.attacks import ATTACKS
 
     if args.attack not in (None, "none", *ATTACKS):
         raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
+    key = _signing_key(args)
     return run_fc(_load(args), args.seed, args.attack, _url(args.gcs), _url(args.companion), args.clock,
                   args.speedup, args.summary_out, args.duration, args.lockstep_timeout, args.verbose,
-                  not args.no_sr, args.log, args.log_feed)
+                  not args.no_sr, args.log, args.log_feed, key)
 
 
 def _cmd_companion(args: argparse.Namespace) -> int:
@@ -75,8 +96,9 @@ def _cmd_companion(args: argparse.Namespace) -> int:
     from sr_mav.sr.governors import make_governor
 
     governor = make_governor(args.governor, args.policy)  # fails before connecting
+    key = _signing_key(args)
     return run_companion(_load(args), governor, args.connect, args.profile, args.summary_out, args.json,
-                         args.connect_timeout, args.verbose, args.clock, args.log_feed, args.log)
+                         args.connect_timeout, args.verbose, args.clock, args.log_feed, args.log, key)
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
@@ -89,10 +111,15 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     make_governor(args.governor, args.policy)  # fails before anything starts
     if args.attack not in (None, "none", *ATTACKS):
         raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
+    if args.key is not None:
+        from sr_mav.mavlink.signing import load_key_file
+
+        load_key_file(args.key)  # the children's checks, before anything starts
     options = FlyOptions(governor=args.governor, policy=args.policy, seed=args.seed, clock=args.clock,
                          speedup=args.speedup, attack=args.attack, noise=args.noise, config_path=args.config,
                          gcs_url=args.gcs, companion_port=args.port, timeout_s=args.timeout, verbose=args.verbose,
-                         log_path=args.log)
+                         log_path=args.log, signed=not args.insecure,
+                         key_path=str(Path(args.key).resolve()) if args.key else None)
     summary, extra = fly(options, config.mission.max_time_s)
     result = summary.to_dict()
     result["min_mission_time_s"] = min_mission_time_s(build_design(config))

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from sr_mav.errors import SRMavError
 from sr_mav.logs.feed import make_pipe
+from sr_mav.mavlink.signing import key_pipe, new_passphrase
 from sr_mav.sr.mission import MissionSummary, summarize
 
 
@@ -49,6 +50,9 @@ class FlyOptions:
     verbose: bool = False
     log_path: str | None = None
     """The MCAP log; None: ``logs/<timestamp>-<governor>-<seed>.mcap``."""
+    signed: bool = True
+    """Sign both links (``--insecure``: False): with ``key_path``'s key, else a fresh one for this flight."""
+    key_path: str | None = None
 
 
 def _child_cmd(*args: str) -> list[str]:
@@ -69,6 +73,7 @@ class Flight:
         self.port = options.companion_port or free_udp_port()
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
+        self.signing = "insecure" if not options.signed else "key file" if options.key_path else "per-flight key"
         self.timeout_s = options.timeout_s or (120.0 + mission_time_hint_s / (
             options.speedup if options.clock == "realtime" else 20.0))
 
@@ -117,10 +122,22 @@ class Flight:
             comp_cmd += ["--policy", str(Path(self.o.policy).resolve())]
         if record:
             comp_cmd += ["--log-feed", str(feed[0])]
+        key_fds: list[int] = []
         try:
+            if self.o.signed and self.o.key_path:
+                fc_cmd += ["--key", self.o.key_path]
+                comp_cmd += ["--key", self.o.key_path]
+            elif self.o.signed:
+                # a fresh key per flight, handed over on a pipe each: never in a command line or environment
+                passphrase = new_passphrase()
+                key_fds = [key_pipe(passphrase), key_pipe(passphrase)]
+                comp_cmd += ["--key-fd", str(key_fds[0])]
+                fc_cmd += ["--key-fd", str(key_fds[1])]
             # the companion listens first, so the FC's first datagrams are not lost
-            self._start("companion", comp_cmd, (feed[0],) if record else ())
-            self._start("fc", fc_cmd, (feed[1],) if record else ())
+            self._start("companion", comp_cmd, ((feed[0],) if record else ()) + tuple(key_fds[:1]))
+            self._start("fc", fc_cmd, ((feed[1],) if record else ()) + tuple(key_fds[1:]))
+            while key_fds:
+                os.close(key_fds.pop())
             if feed:
                 os.close(feed[0])
                 os.close(feed[1])
@@ -137,9 +154,12 @@ class Flight:
             if feed:
                 os.close(feed[0])
                 os.close(feed[1])
+            for fd in key_fds:
+                os.close(fd)
             self._cleanup()
         summary = summarize(sup, fc, self.o.seed, time.perf_counter() - wall0, log=fc.get("log"))
-        self.extra = {"clock": self.o.clock, "fc": {k: fc[k] for k in ("counters", "tick_lateness_ms", "fc_ticks")},
+        self.extra = {"clock": self.o.clock, "signing": self.signing,
+                      "fc": {k: fc[k] for k in ("counters", "tick_lateness_ms", "fc_ticks")},
                       "companion": {k: sup[k] for k in ("acks", "ack_failures", "ack_retries", "reaction_latency_ms",
                                                         "timesync_rtt_ms", "bad_frames")}}
         return summary

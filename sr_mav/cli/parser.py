@@ -15,6 +15,7 @@ from sr_mav.cli.commands import (
     _cmd_eval,
     _cmd_export_tlog,
     _cmd_fly,
+    _cmd_keygen,
     _cmd_mission,
     _cmd_replay,
     _cmd_report,
@@ -59,6 +60,13 @@ def _positive(text: str) -> float:
     if not math.isfinite(value) or value <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
     return value
+
+
+def _add_key_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--key", default=None, metavar="PATH",
+                   help="sign the MAVLink 2 links with this key file ('sr-mav keygen PATH'; the format MAVProxy's "
+                        "signing module takes) and follow only correctly signed commands (default: unsigned)")
+    p.add_argument("--key-fd", type=int, default=None, metavar="FD", help=argparse.SUPPRESS)  # set by `fly`
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -133,6 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-feed", type=int, default=None, metavar="FD", help=argparse.SUPPRESS)  # set by `fly`
     p.add_argument("--summary-out", default=None, metavar="PATH", help="write the FC's summary JSON here on exit")
     p.add_argument("--verbose", action="store_true", help="log every SR event")
+    _add_key_options(p)
     p.set_defaults(func=_cmd_sim)
 
     p = sub.add_parser("companion", parents=[common, governed], help="the companion computer alone (SR supervisor)",
@@ -153,7 +162,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "this MCAP file (never overwritten); `sr-mav fly` records the FC's log instead")
     p.add_argument("--log-feed", type=int, default=None, metavar="FD", help=argparse.SUPPRESS)  # set by `fly`
     p.add_argument("--verbose", action="store_true", help="print the autopilot's status texts")
+    _add_key_options(p)
     p.set_defaults(func=_cmd_companion)
+
+    p = sub.add_parser("keygen", help="write a new MAVLink 2 signing key file (mode 0600)",
+                       description="Write a new signing key file: one line, 64 random hex digits, mode 0600; never "
+                                   "printed, never overwritten. sr-mav sim/companion/fly take it with --key PATH; "
+                                   "MAVProxy takes the same line with 'signing key LINE' (module signing).")
+    p.add_argument("path", help="the key file to create")
+    p.set_defaults(func=_cmd_keygen)
 
     p = sub.add_parser("train", parents=[common, seeded, flown], help="train the SAC governor (stable-baselines3)",
                        description="Train Soft Actor-Critic on SRMav-v0 (one decision per SR cycle) with 2 x 256 "
@@ -248,6 +265,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MCAP log of the flight (default logs/<timestamp>-<governor>-<seed>.mcap; never overwritten; "
                         "'none' records nothing, for benchmarks)")
     p.add_argument("--verbose", action="store_true", help="show both processes' logs")
+    keyed = p.add_mutually_exclusive_group()
+    keyed.add_argument("--key", default=None, metavar="PATH",
+                       help="sign both links with this key file instead of a fresh per-flight key (e.g. to command "
+                            "the flight from a --gcs that has the key)")
+    keyed.add_argument("--insecure", action="store_true",
+                       help="fly with unsigned links (default: both links signed with a fresh per-flight key)")
     p.set_defaults(func=_cmd_fly)
     return parser
 

@@ -14,6 +14,7 @@ from sr_mav.control.design import Design
 from sr_mav.mavlink.fc_params import Param
 from sr_mav.mavlink.link import MavLink
 from sr_mav.mavlink.protocol import FC_COMPONENT_ID, FC_SYSTEM_ID, mavlink
+from sr_mav.mavlink.signing import LinkSigning, SigningGate
 from sr_mav.sr.fc_core import FlightControllerCore
 
 #: Default telemetry periods in control ticks (10 ms); SET_MESSAGE_INTERVAL changes them, 0 = off.
@@ -26,11 +27,12 @@ MESSAGE_IDS = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in DEFA
 MESSAGE_NAMES = {msg_id: name for name, msg_id in MESSAGE_IDS.items()}
 
 
-def open_fc_link(url: str | None, name: str) -> MavLink | None:
-    """The FC's end of one link (``gcs`` or ``companion``), or None for no URL / ``none``."""
+def open_fc_link(url: str | None, name: str, signing: LinkSigning | None = None) -> MavLink | None:
+    """The FC's end of one link (``gcs`` or ``companion``), or None for no URL / ``none``; with ``signing``
+    (``accept_unsigned=True``: the :class:`SigningGate` judges) every frame out is signed."""
     if url in (None, "", "none"):
         return None
-    return MavLink(url, FC_SYSTEM_ID, FC_COMPONENT_ID, name)
+    return MavLink(url, FC_SYSTEM_ID, FC_COMPONENT_ID, name, signing)
 
 
 class FlightControllerEndpoint:
@@ -43,10 +45,12 @@ class FlightControllerEndpoint:
     :param companion: the companion link, or None (a message on it also counts as the companion's sign of life)
     :param verbose: log every event, refused setpoint and unsupported command, not just the first few
     :param sr_commands: False: answer UNSUPPORTED to checkpoint/rollback, like a stock autopilot
+    :param signed: the links are signed: state-changing messages need a good signature (:class:`SigningGate`)
     """
 
     def __init__(self, core: FlightControllerCore, design: Design, params: dict[str, Param],
-                 gcs: MavLink | None, companion: MavLink | None, verbose: bool = False, sr_commands: bool = True):
+                 gcs: MavLink | None, companion: MavLink | None, verbose: bool = False, sr_commands: bool = True,
+                 signed: bool = False):
         self.core = core
         self.design = design
         self.params = params
@@ -59,6 +63,8 @@ class FlightControllerEndpoint:
         """Telemetry periods per link: SET_MESSAGE_INTERVAL changes the requesting link's, as ArduPilot does."""
         self.counters = {"bad_frames": 0, "foreign_target": 0, "refused_setpoints": 0, "unsupported_commands": 0,
                          "lockstep_fallbacks": 0}
+        self.signing: SigningGate | None = SigningGate(self.counters, self._refusal_notice) if signed else None
+        """With a key: what :func:`sr_mav.mavlink.fc_messages.handle` asks before any handler runs."""
         self.ack_tick = -1
         """The last tick the companion answered with its setpoint (stamped with that tick's time): lockstep waits
         on it."""
@@ -91,6 +97,9 @@ class FlightControllerEndpoint:
         self.broadcast(mavlink.MAVLink_statustext_message(severity, text[:50].encode()))
         self.flush()
         self.log(text)
+
+    def _refusal_notice(self, text: str) -> None:
+        self.statustext(text, mavlink.MAV_SEVERITY_WARNING)
 
     def log(self, text: str) -> None:
         print(f"[fc {self.core.tick * self.design.ticks.dt_control_s:8.2f} s] {text}", file=sys.stderr, flush=True)

@@ -1,9 +1,9 @@
 """The FC's answer to every message it receives: one function per type, found in :data:`MESSAGE_HANDLERS`.
 
 :func:`handle` is the one place a received message is dispatched (a check in front of the table, such
-as validation or signing, goes there). Messages of other types are ignored. Handlers addressed to a
-system get the target check (:func:`_for_us`) first: a message for another system id is counted, not
-followed.
+as validation or signing, goes there; the signing gate does). Messages of other types are ignored.
+Handlers addressed to a system get the target check (:func:`_for_us`) first: a message for another
+system id is counted, not followed.
 """
 
 from __future__ import annotations
@@ -25,11 +25,16 @@ MessageHandler = Callable[[FlightControllerEndpoint, MavLink, object], None]
 
 
 def handle(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
-    """Dispatch one received message; any message on the companion link is its sign of life."""
-    if link is ep.companion:
+    """Dispatch one received message; any message on the companion link is its sign of life.
+
+    With signing, only a signed message is the companion's sign of life (a forged heartbeat must not hold
+    off the failsafe), and the gate (:class:`sr_mav.mavlink.signing.SigningGate`) comes before any handler:
+    an unsigned state-changing message is counted and dropped unanswered.
+    """
+    if link is ep.companion and (ep.signing is None or msg.get_signed()):
         ep.core.heard_from_companion()
     handler = MESSAGE_HANDLERS.get(msg.get_type())
-    if handler is not None:
+    if handler is not None and (ep.signing is None or ep.signing.admit(msg)):
         handler(ep, link, msg)
 
 

@@ -16,6 +16,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from sr_mav.errors import UsageError  # noqa: E402
 from sr_mav.mavlink import protocol  # noqa: F401  (sets MAVLINK20 before pymavlink is imported)
+from sr_mav.mavlink.signing import LINK_IDS, LinkSigning, keep_timestamp_current, sign_connection
 
 TIMELINE_ENV = "SR_MAV_TIMELINE"
 
@@ -35,9 +36,10 @@ class MavLink:
     :param system_id: our MAVLink system id
     :param component_id: our component id
     :param name: a label for logs and counters (``gcs``, ``companion``, ``fc``)
+    :param signing: sign every frame and check received ones (:mod:`sr_mav.mavlink.signing`), or None
     """
 
-    def __init__(self, url: str, system_id: int, component_id: int, name: str):
+    def __init__(self, url: str, system_id: int, component_id: int, name: str, signing: LinkSigning | None = None):
         self.url = url
         self.name = name
         try:
@@ -49,6 +51,9 @@ class MavLink:
             raise UsageError(f"cannot open MAVLink endpoint {url!r}: {exc}") from None
         self.mav = self.conn.mav
         self.mav.robust_parsing = True
+        self.signed = signing is not None
+        if signing is not None:
+            sign_connection(self.conn, signing, LINK_IDS.get(name, 0))
         self.rx_frames = 0
         self.tx_frames = 0
         self.bad_frames = 0
@@ -82,6 +87,8 @@ class MavLink:
         Several MAVLink frames in one UDP datagram are valid and cut the per-tick system calls and
         wake-ups of both ends; frames keep their order.
         """
+        if self.signed:
+            keep_timestamp_current(self.mav)
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1

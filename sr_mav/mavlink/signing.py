@@ -1,0 +1,255 @@
+"""MAVLink 2 signing: the key file, a signed pymavlink link, and the FC's accept rule.
+
+The cryptography is pymavlink's (``setup_signing``, ``check_signature``: SHA-256 over key + frame, a
+48-bit timestamp in 10 µs units since 2015-01-01 UTC, a link id, per-stream replay rejection); this
+module only chooses its parameters and decides what a signature is required for.
+
+**Key file**: one line, a passphrase of printable ASCII without spaces; the 32-byte secret is
+SHA-256(passphrase), exactly what MAVProxy's ``signing key PASSPHRASE`` / ``signing setup PASSPHRASE``
+derive, so the same file works for ``sr-mav`` and for MAVProxy. ``sr-mav keygen`` writes 64 random hex
+digits (256 bits), mode 0600, and never prints them; a file that others can read is refused, as ssh does.
+
+**Accept rule** (:class:`SigningGate`): with a key, the FC follows a message of a state-changing type
+only if its signature is good and fresh. Read-only requests (:data:`READ_ONLY_TYPES`) are answered
+whether signed or not: signing authenticates, it does not encrypt, so an unsigned ground station can
+watch everything anyway. The table is an allow-list: a message type added later needs a signature
+unless it is put here.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import secrets
+import stat
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from sr_mav.errors import UsageError
+from sr_mav.mavlink.protocol import mavlink
+
+#: 2015-01-01 00:00:00 UTC, the signing timestamp's epoch, in Unix seconds.
+SIGNING_EPOCH_UNIX_S = 1420070400
+#: Longest passphrase a key file may hold (MAVProxy takes any length; this only catches a wrong file).
+MAX_PASSPHRASE = 256
+
+READ_ONLY_TYPES = frozenset({
+    "HEARTBEAT", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "MISSION_REQUEST_LIST", "TIMESYNC",
+    "FILE_TRANSFER_PROTOCOL",  # NAKs only: no MAVFTP here (a real MAVFTP writes files: then remove it)
+    "RADIO_STATUS",  # telemetry radios inject it unsigned (ArduPilot and MAVProxy accept it unsigned too)
+})
+"""Message types the FC answers without a good signature; every other type needs one."""
+
+#: The link id each named endpoint signs with (the spec: one per channel, so a frame captured on one link
+#: cannot be replayed on another as the same stream).
+LINK_IDS = {"gcs": 1, "companion": 2, "fc": 3}
+
+
+def signing_timestamp(now_unix_s: float | None = None) -> int:
+    """The spec's timestamp: 10 µs units since 2015-01-01 UTC (a fresh stream must not start in the past)."""
+    now = time.time() if now_unix_s is None else now_unix_s
+    return int((max(now, SIGNING_EPOCH_UNIX_S) - SIGNING_EPOCH_UNIX_S) * 100_000)
+
+
+def passphrase_to_key(passphrase: str) -> bytes:
+    """The 32-byte secret of a passphrase, as MAVProxy's signing module derives it."""
+    return hashlib.sha256(passphrase.encode("ascii")).digest()
+
+
+def new_passphrase() -> str:
+    """256 random bits as 64 hex digits: a passphrase MAVProxy's prompt takes as one word."""
+    return secrets.token_hex(32)
+
+
+def check_passphrase(text: str, where: str) -> str:
+    """The passphrase of a key file's text (one line, surrounding whitespace dropped), or a UsageError."""
+    passphrase = text.strip()
+    if not passphrase:
+        raise UsageError(f"{where} is empty (write one with 'sr-mav keygen PATH')")
+    if len(passphrase) > MAX_PASSPHRASE or not all(33 <= ord(c) <= 126 for c in passphrase):
+        raise UsageError(f"{where} is not a key file: expected one line of at most {MAX_PASSPHRASE} printable "
+                         f"ASCII characters without spaces (write one with 'sr-mav keygen PATH')")
+    return passphrase
+
+
+def write_key_file(path: str | Path) -> Path:
+    """Write a new key file, mode 0600 from its creation on; an existing file is never overwritten."""
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        raise UsageError(f"{path} exists; sr-mav never overwrites a key (choose another path)") from None
+    except OSError as exc:
+        raise UsageError(f"cannot write key file {path}: {exc.strerror}") from None
+    with os.fdopen(fd, "w", encoding="ascii") as fh:
+        fh.write(new_passphrase() + "\n")
+    return path
+
+
+def load_key_file(path: str | Path) -> bytes:
+    """The secret of a key file; missing, unreadable, readable by others or malformed: a UsageError."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            mode = os.fstat(fh.fileno()).st_mode
+            data = fh.read(MAX_PASSPHRASE + 64)
+    except OSError as exc:
+        raise UsageError(f"cannot read key file {path}: {exc.strerror}") from None
+    if not stat.S_ISREG(mode):
+        raise UsageError(f"key file {path} is not a regular file")
+    if mode & 0o077:
+        raise UsageError(f"key file {path} is readable by others (mode {stat.S_IMODE(mode):04o}); "
+                         f"chmod 600 {path}")
+    return passphrase_to_key(check_passphrase(_ascii(data, f"key file {path}"), f"key file {path}"))
+
+
+def load_key_fd(fd: int) -> bytes:
+    """The secret handed over on an inherited pipe (``sr-mav fly`` to its children): read to EOF, closed."""
+    chunks = []
+    try:
+        while chunk := os.read(fd, 4096):
+            chunks.append(chunk)
+        os.close(fd)
+    except OSError as exc:
+        raise UsageError(f"cannot read the key from file descriptor {fd}: {exc.strerror}") from None
+    where = f"the key on file descriptor {fd}"
+    return passphrase_to_key(check_passphrase(_ascii(b"".join(chunks), where), where))
+
+
+def key_pipe(passphrase: str) -> int:
+    """A pipe holding ``passphrase`` (write end closed): the read end, for a child's ``pass_fds``.
+
+    The key never appears in a command line or an environment (both readable in /proc by the same user, the
+    command line by everyone); only the descriptor's number does.
+    """
+    read_fd, write_fd = os.pipe()
+    try:
+        os.write(write_fd, passphrase.encode("ascii") + b"\n")  # far below the pipe's buffer: never blocks
+    finally:
+        os.close(write_fd)
+    return read_fd
+
+
+def _ascii(data: bytes, where: str) -> str:
+    try:
+        return data.decode("ascii")
+    except UnicodeDecodeError:
+        raise UsageError(f"{where} is not a key file: it is not ASCII text") from None
+
+
+# --- a signed pymavlink connection --------------------------------------------------------------
+@dataclass
+class LinkSigning:
+    """How one process signs its links (:class:`sr_mav.mavlink.link.MavLink` takes it).
+
+    :param key: the 32-byte secret
+    :param accept_unsigned: True hands unsigned and badly signed frames on, marked ``msg.get_signed() is
+        False``, for a :class:`SigningGate` to judge (the FC); False lets pymavlink drop them as bad data (the
+        companion, which takes nothing unsigned from its autopilot)
+    :param streams: the last timestamp of each (link id, system, component) stream, one table for all links
+        of the process (as ArduPilot keeps it): a frame captured on one link and replayed on another is then
+        the same stream, and refused
+    """
+
+    key: bytes
+    accept_unsigned: bool = False
+    streams: dict = field(default_factory=dict)
+
+
+def sign_connection(conn, signing: LinkSigning, link_id: int) -> None:
+    """Sign everything ``conn`` (a pymavlink connection) sends with ``link_id``; check what it receives."""
+    # a callback either way: with one, pymavlink counts what it refuses (``signing.reject_count``)
+    conn.setup_signing(signing.key, sign_outgoing=True,
+                       allow_unsigned_callback=_accept_all if signing.accept_unsigned else _accept_none,
+                       initial_timestamp=signing_timestamp(), link_id=link_id)
+    conn.mav.signing.stream_timestamps = signing.streams
+    _guard_stream_timestamps(conn.mav)
+
+
+def _accept_all(mav, msg_id: int) -> bool:
+    return True
+
+
+def _accept_none(mav, msg_id: int) -> bool:
+    return False
+
+
+def refused_frames(conn) -> int:
+    """Frames a signed connection without ``accept_unsigned`` dropped: unsigned, wrong key or replayed."""
+    return conn.mav.signing.reject_count
+
+
+def keep_timestamp_current(mav) -> None:
+    """Keep our outgoing timestamp at least the wall clock's (as MAVProxy does every 10 s).
+
+    pymavlink adds one unit (10 µs) per frame sent, slower than time passes at a few hundred frames a
+    second; a peer that joins later would take our frames for a stream more than a minute old and drop them.
+    """
+    signing = mav.signing
+    signing.timestamp = max(signing.timestamp, signing_timestamp())
+
+
+def _guard_stream_timestamps(mav) -> None:
+    """Undo the stream timestamp pymavlink records for a frame whose signature then fails.
+
+    pymavlink (2.4.50) stores a frame's timestamp before it checks the signature, so one forged frame with a
+    far-future timestamp would make every later genuine frame of that stream look like a replay. The
+    MAVLink C library records it only for a good signature; this restores that order around pymavlink's own
+    check (the check itself is untouched).
+    """
+    check = mav.check_signature
+
+    def checked(msgbuf, src_system, src_component):
+        stream = (msgbuf[-13], src_system, src_component)
+        before = mav.signing.stream_timestamps.get(stream)
+        ok = check(msgbuf, src_system, src_component)
+        if not ok:
+            if before is None:
+                mav.signing.stream_timestamps.pop(stream, None)
+            else:
+                mav.signing.stream_timestamps[stream] = before
+        return ok
+
+    mav.check_signature = checked
+
+
+def frame_claims_signature(msg) -> bool:
+    """True if the frame carried a signature block (good or not): the MAVLink 2 incompat flag."""
+    header = getattr(msg, "_header", None)
+    return bool(header is not None and getattr(header, "incompat_flags", 0) & mavlink.MAVLINK_IFLAG_SIGNED)
+
+
+# --- the FC's accept rule ----------------------------------------------------------------------
+class SigningGate:
+    """Decides, before any handler, whether the FC may act on a received message.
+
+    :param counters: the FC's counters; refusals go to ``unsigned_refused`` (no signature) and
+        ``bad_signature`` (wrong key, or a stale timestamp: a replay)
+    :param notify: tells a refusal to the operator (STATUSTEXT and log): the first, then at most one per
+        :attr:`NOTIFY_EVERY_S` of wall time, so a flood of forged frames cannot flood the links
+    """
+
+    NOTIFY_EVERY_S = 10.0
+
+    def __init__(self, counters: dict[str, int], notify: Callable[[str], None]):
+        self.counters = counters
+        counters.setdefault("unsigned_refused", 0)
+        counters.setdefault("bad_signature", 0)
+        self.notify = notify
+        self._last_notice = -float("inf")
+
+    def admit(self, msg) -> bool:
+        """True: hand ``msg`` to its handler. False: refused, counted, not answered (as ArduPilot)."""
+        if msg.get_signed() or msg.get_type() in READ_ONLY_TYPES:
+            return True
+        kind = "bad_signature" if frame_claims_signature(msg) else "unsigned_refused"
+        self.counters[kind] += 1
+        now = time.monotonic()
+        if now - self._last_notice >= self.NOTIFY_EVERY_S:
+            self._last_notice = now
+            what = "badly signed" if kind == "bad_signature" else "unsigned"
+            total = self.counters["unsigned_refused"] + self.counters["bad_signature"]
+            self.notify(f"refused {what} {msg.get_type()} ({total} so far)")
+        return False
