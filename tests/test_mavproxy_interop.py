@@ -178,6 +178,20 @@ class Listener:
 @pytest.fixture
 def flight(tmp_path):
     """`sr-mav sim` with MAVProxy on its GCS link and a listener on its companion link; all stopped after."""
+    yield from _flight(tmp_path)
+
+
+@pytest.fixture
+def keyed_flight(tmp_path):
+    """The same with `sr-mav sim --key`; also yields the key file's line, which MAVProxy takes as passphrase."""
+    key = tmp_path / "sim.key"
+    made = subprocess.run([sys.executable, "-m", "sr_mav.cli", "keygen", str(key)], capture_output=True, text=True)
+    assert made.returncode == 0, made.stderr
+    for parts in _flight(tmp_path, "--key", str(key)):
+        yield (*parts, key.read_text().strip())
+
+
+def _flight(tmp_path, *sim_args: str):
     gcs_port = free_port()
     companion_port = free_port()
     while companion_port == gcs_port:
@@ -188,7 +202,7 @@ def flight(tmp_path):
     sim = subprocess.Popen(
         [sys.executable, "-m", "sr_mav.cli", "sim", "--gcs", f"udpout:127.0.0.1:{gcs_port}",
          "--companion", f"udpout:127.0.0.1:{companion_port}", "--speedup", str(SPEEDUP),
-         "--summary-out", str(summary)],
+         "--summary-out", str(summary), *sim_args],
         stdout=sim_log, stderr=subprocess.STDOUT, cwd=tmp_path)
     mavproxy = None
     try:
@@ -267,3 +281,41 @@ def test_mavproxy_loads_params_sets_guided_arms_and_flies(flight, tmp_path):
     assert summary["counters"]["bad_frames"] == 0
     assert summary["counters"]["refused_setpoints"] == 1
     assert not summary["terminated"]
+
+
+def test_mavproxy_with_the_key_commands_a_keyed_sim_and_without_it_only_watches(keyed_flight, tmp_path):
+    mavproxy, listener, sim, summary_path, passphrase = keyed_flight
+
+    # without the key: the signed telemetry and the (read-only) parameter download work ...
+    mavproxy.expect(r"Detected vehicle 1:1", 60)
+    mavproxy.expect(r"Mode STABILIZE", 10)
+    mavproxy.expect(r"Received (\d+) parameters", 20)
+    # ... but a command is dropped unanswered, and the FC says so (a STATUSTEXT every 10 s at most)
+    at = mavproxy.send("mode GUIDED")
+    mavproxy.expect(r"refused unsigned \w+", 10)
+    time.sleep(3)
+    mavproxy._collect()
+    assert "DO_SET_MODE: ACCEPTED" not in mavproxy.text[at:] and "Mode GUIDED" not in mavproxy.text[at:]
+    at = mavproxy.send("arm throttle")
+    time.sleep(3)
+    mavproxy._collect()
+    assert "COMPONENT_ARM_DISARM: ACCEPTED" not in mavproxy.text[at:] and "ARMED" not in mavproxy.text[at:]
+
+    # with the key file's line as its passphrase (MAVProxy's signing module, loaded by default) it commands
+    at = mavproxy.send(f"signing key {passphrase}")
+    mavproxy.expect(r"Setup signing key", 10, at)
+    at = mavproxy.send("mode GUIDED")
+    mavproxy.expect(r"DO_SET_MODE: ACCEPTED", 10, at)
+    mavproxy.expect(r"Mode GUIDED", 10, at)
+    at = mavproxy.send("arm throttle")
+    mavproxy.expect(r"COMPONENT_ARM_DISARM: ACCEPTED", 10, at)
+    mavproxy.expect(r"\bARMED\b", 10, at)
+    assert passphrase not in (tmp_path / "sim.log").read_text()
+
+    stop(sim)
+    assert sim.returncode == 0, (tmp_path / "sim.log").read_text()
+    summary = read_json(summary_path)
+    events = [[kind, detail] for _, kind, detail in summary["fc_events"]]
+    assert events.count(["mode", "GUIDED"]) == 1 and [k for k, _ in events].count("armed") == 1
+    assert summary["counters"]["unsigned_refused"] >= 2 and summary["counters"]["bad_signature"] == 0
+    assert summary["counters"]["bad_frames"] == 0
