@@ -1,7 +1,8 @@
 """MAVLink: the message surface, the UDP endpoint, and the FC's and companion's message handling.
 
 Ids, masks, SR command numbers and codecs (``protocol``, the code behind ``docs/protocol.md``) and one
-pymavlink endpoint with counted errors (``link``). The FC side: its MAVLink state (``fc_endpoint``), one
+pymavlink endpoint with counted errors (``link``), MAVLink 2 signing: key files, signed links and the
+FC's accept rule (``signing``). The FC side: its MAVLink state (``fc_endpoint``), one
 handler per received message (``fc_messages.MESSAGE_HANDLERS``, the single dispatch point) and per
 command (``fc_commands.COMMAND_HANDLERS``), its telemetry (``fc_telemetry``) and parameters
 (``fc_params``). The companion side: commands with retries, streams, setpoints and SR commands
