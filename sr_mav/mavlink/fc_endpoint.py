@@ -15,6 +15,7 @@ from sr_mav.mavlink.fc_params import Param
 from sr_mav.mavlink.link import MavLink
 from sr_mav.mavlink.protocol import FC_COMPONENT_ID, FC_SYSTEM_ID, mavlink
 from sr_mav.mavlink.rate_cap import RateCap
+from sr_mav.mavlink.signing import LinkSigning, SigningGate
 from sr_mav.mavlink.validate import Refused
 from sr_mav.sr.fc_core import FlightControllerCore
 
@@ -28,11 +29,12 @@ MESSAGE_IDS = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in DEFA
 MESSAGE_NAMES = {msg_id: name for name, msg_id in MESSAGE_IDS.items()}
 
 
-def open_fc_link(url: str | None, name: str) -> MavLink | None:
-    """The FC's end of one link (``gcs`` or ``companion``), or None for no URL / ``none``."""
+def open_fc_link(url: str | None, name: str, signing: LinkSigning | None = None) -> MavLink | None:
+    """The FC's end of one link (``gcs`` or ``companion``), or None for no URL / ``none``; with ``signing``
+    (``accept_unsigned=True``: the :class:`SigningGate` judges) every frame out is signed."""
     if url in (None, "", "none"):
         return None
-    return MavLink(url, FC_SYSTEM_ID, FC_COMPONENT_ID, name)
+    return MavLink(url, FC_SYSTEM_ID, FC_COMPONENT_ID, name, signing)
 
 
 class FlightControllerEndpoint:
@@ -45,10 +47,12 @@ class FlightControllerEndpoint:
     :param companion: the companion link, or None (a message on it also counts as the companion's sign of life)
     :param verbose: log every event, refused setpoint and unsupported command, not just the first few
     :param sr_commands: False: answer UNSUPPORTED to checkpoint/rollback, like a stock autopilot
+    :param signed: the links are signed: state-changing messages need a good signature (:class:`SigningGate`)
     """
 
     def __init__(self, core: FlightControllerCore, design: Design, params: dict[str, Param],
-                 gcs: MavLink | None, companion: MavLink | None, verbose: bool = False, sr_commands: bool = True):
+                 gcs: MavLink | None, companion: MavLink | None, verbose: bool = False, sr_commands: bool = True,
+                 signed: bool = False):
         self.core = core
         self.design = design
         self.params = params
@@ -65,6 +69,8 @@ class FlightControllerEndpoint:
         """Fields refused by :mod:`.validate`, by reason class (so at most ``len(validate.REASONS)`` keys)."""
         self.text_cap = RateCap()
         """Caps the STATUSTEXTs of each kind (:mod:`.rate_cap`)."""
+        self.signing: SigningGate | None = SigningGate(self.counters, self._refusal_notice) if signed else None
+        """With a key: what :func:`sr_mav.mavlink.fc_messages.handle` asks before any handler runs."""
         self.ack_tick = -1
         """The last tick the companion answered with its setpoint (stamped with that tick's time): lockstep waits
         on it."""
@@ -111,6 +117,9 @@ class FlightControllerEndpoint:
         rate-capped with the other ``refused`` texts)."""
         self.refusals[refusal.reason] = self.refusals.get(refusal.reason, 0) + 1
         self.statustext(f"refused: {context} {refusal.text}", mavlink.MAV_SEVERITY_WARNING, kind="refused")
+
+    def _refusal_notice(self, text: str) -> None:
+        self.statustext(text, mavlink.MAV_SEVERITY_WARNING)
 
     def log(self, text: str) -> None:
         print(f"[fc {self.core.tick * self.design.ticks.dt_control_s:8.2f} s] {text}", file=sys.stderr, flush=True)
