@@ -224,17 +224,10 @@ def _merged(counts) -> dict[str, int]:
 
 
 def _input_counters(ep: FlightControllerEndpoint) -> dict:
-    """The hostile-input counters, only once they are non-zero (a clean flight's summary is unchanged):
-    ``refused`` by reason class, STATUSTEXTs dropped by the rate cap, frames sent saturated."""
-    out: dict = {}
-    if ep.refusals:
-        out["refused"] = dict(sorted(ep.refusals.items()))
-    if ep.text_cap.dropped_total:
-        out["statustext_dropped"] = ep.text_cap.dropped_total
-    saturated = sum(link.saturated_frames for link in ep.links)
-    if saturated:
-        out["saturated_frames"] = saturated
-    return out
+    """The hostile-input counters: ``refused`` by reason class, STATUSTEXTs dropped by the rate cap, frames
+    sent saturated (always present, so a summary's keys do not depend on what a peer sent)."""
+    return {"refused": dict(sorted(ep.refusals.items())), "statustext_dropped": ep.text_cap.dropped_total,
+            "saturated_frames": sum(link.saturated_frames for link in ep.links)}
 
 
 def run_fc(config: SRMavConfig, seed: int, attack: str | None, gcs_url: str | None, companion_url: str | None,

@@ -238,6 +238,6 @@ class CompanionLink:
                                     "max": float(lat.max()), "n": len(self.latency_ms)},
             "timesync_rtt_ms": {"p50": float(np.percentile(rtt, 50)), "n": len(self.rtt_ms)},
             # only once non-zero: a clean flight's summary is unchanged
-            **({"refused": dict(sorted(self.refusals.items()))} if self.refusals else {}),
-            **({"foreign_source": self.foreign_source} if self.foreign_source else {}),
+            "refused": dict(sorted(self.refusals.items())),
+            "foreign_source": self.foreign_source,
         }
