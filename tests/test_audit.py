@@ -65,7 +65,7 @@ def test_every_cycle_has_the_design_timing_to_the_tick(flight):
     _, _, report = flight
     audit = report["audit"]
     t = audit["timing"]
-    assert (t["n_est"], t["n_mc"], t["n_rb"], t["protected_margin_ticks"]) == (170, 20, 1, 2)
+    assert (t["n_est"], t["n_mc"], t["n_rb"], t["protected_margin_ticks"]) == (170, 20, 1, 0)
     previous_resume = audit["mission_start_tick"]
     for row in audit["rows"]:
         assert row["complete"] and row["rollback_by"] == "command" and row["findings"] == []
@@ -190,7 +190,8 @@ def test_a_flight_that_breaks_the_protocol_is_flagged(broken_log):
     report = report_json(str(broken_log))
     audit = report["audit"]
     assert not audit["ok"] and not audit["truncated"]
-    assert set(audit["violations"]) == {"t_est", "b_point", "mc_max", "setpoint_outside_cp", "failsafe"}
+    # the GCS's setpoint after the restore is refused by the link policy now: no setpoint_outside_cp
+    assert set(audit["violations"]) == {"t_est", "b_point", "mc_max", "failsafe"}
     assert audit["notices"] == {"protected_timer": 1}
     assert audit["protected_timer_firings"] == report["protected_timer_rollbacks"] == 1
     [row] = audit["rows"]
@@ -267,7 +268,9 @@ def test_a_hand_built_clean_stream_is_clean():
     ([*_cycle(100)], 300, {"t_est"}),                                           # CP before T_est
     ([*_cycle(170), *_cycle(300)], 500, {"t_est"}),                             # second SC too short
     ([*_cycle(170, b=0.02)], 300, {"b_point", "mc_max"}),                       # B point above rho_m
-    ([*_cycle(170, mc=25)], 300, {"mc_too_long"}),                              # MC past T_MC + margin
+    ([*_cycle(170, mc=25)], 300, {"mc_too_long"}),                              # MC past T_MC
+    ([*_cycle(170, mc=21)], 300, {"mc_too_long"}),                              # one tick is one too many
+    ([*_cycle(170, mc=22, by="protected_timer")], 300, {"mc_too_long"}),        # an old FC's late timer
     ([*_cycle(170, rb=3)], 300, {"rb_duration"}),                               # RB not T_RB
     ([(170, "checkpoint", 0.007), (180, "checkpoint", 0.007)], 300, {"checkpoint_outside_sc"}),
     ([(170, "rollback", 0.007)], 300, {"rollback_without_checkpoint"}),
@@ -284,12 +287,11 @@ def test_an_injected_violation_is_flagged(plan, ticks, kinds):
 
 def test_notices_do_not_fail_the_audit():
     audit = SRAudit(TIMING)
-    plan = [*_cycle(170, mc=22, by="protected_timer"), *_cycle(400, mc=21), *_cycle(700, mc=15),
-            (900, "refused", None)]
+    plan = [*_cycle(170, mc=20, by="protected_timer"), *_cycle(700, mc=15), (900, "refused", None)]
     _stream(audit, plan, 1000)
     result = audit.finish(mission_start_tick=0)
     assert result["ok"] and not result["clean"]
-    assert result["notices"] == {"protected_timer": 1, "mc_late": 1, "mc_short": 1, "refused": 1}
+    assert result["notices"] == {"protected_timer": 1, "mc_short": 1, "refused": 1}
     assert result["protected_timer_firings"] == 1
     assert [r["rollback_by"] for r in result["rows"]] == ["protected_timer", "command", "command"]
 
@@ -376,7 +378,8 @@ def test_a_margin_reported_by_the_fc_is_used():
     audit.parameter(5, "SR_PROT_MARGIN", 6)
     _stream(audit, _cycle(170, mc=25), 300)
     result = audit.finish(mission_start_tick=0)
-    assert result["ok"] and result["notices"] == {"mc_late": 1} and result["timing"]["protected_margin_ticks"] == 6
+    assert result["timing"]["protected_margin_ticks"] == 6  # reported, but T_MC is what is certified:
+    assert not result["ok"] and set(result["violations"]) == {"mc_too_long"}
 
 
 def test_out_on_a_bad_log_stops_the_figure_child_and_says_why(tmp_path):
@@ -412,9 +415,9 @@ def test_the_protected_timer_margin_comes_from_the_log(flight):
 
     path, _, report = flight
     meta = read_log(path)["metadata"]
-    assert meta["run"]["protected_margin_ticks"] == "2"
-    assert report["audit"]["timing"]["protected_margin_ticks"] == 2
+    assert meta["run"]["protected_margin_ticks"] == "0"
+    assert report["audit"]["timing"]["protected_margin_ticks"] == 0
     run = {**meta["run"], "protected_margin_ticks": "5"}
     assert AuditTiming.from_metadata(run, meta["design"]).protected_margin_ticks == 5
     del run["protected_margin_ticks"]  # a log from before it was recorded: the FC's default
-    assert AuditTiming.from_metadata(run, meta["design"]).protected_margin_ticks == 2
+    assert AuditTiming.from_metadata(run, meta["design"]).protected_margin_ticks == 0

@@ -71,8 +71,9 @@ def ep(design) -> FlightControllerEndpoint:
 
 
 def command(ep, cmd: int, *params: float, link=None, target: int = FC_SYSTEM_ID):
-    """Send COMMAND_LONG ``cmd`` on ``link`` (the GCS link by default); the link's COMMAND_ACK result."""
-    link = link or ep.gcs
+    """Send COMMAND_LONG ``cmd`` on ``link`` (the GCS link by default, the companion link for an SR command:
+    the only one that may send them during an SR mission); the link's COMMAND_ACK result."""
+    link = link or (ep.companion if cmd in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK) else ep.gcs)
     p = list(params) + [0.0] * (7 - len(params))
     handle(ep, link, received(mavlink.MAVLink_command_long_message(target, 1, cmd, 0, *p)))
     acks = link.only("COMMAND_ACK")
@@ -243,14 +244,14 @@ def test_param_set_of_a_read_only_or_a_bad_value_echoes_the_unchanged_value(ep):
 
 
 def test_param_set_of_a_live_parameter_retunes_the_core(ep):
-    handle(ep, ep.gcs, received(mavlink.MAVLink_param_set_message(FC_SYSTEM_ID, 1, b"SR_PROT_MARGIN", 5.7,
+    handle(ep, ep.gcs, received(mavlink.MAVLink_param_set_message(FC_SYSTEM_ID, 1, b"SR_COMP_TMO", 50.7,
                                                                   mavlink.MAV_PARAM_TYPE_INT32)))
     echo = ep.gcs.sent[-1]
-    assert ep.core.protected_margin_ticks == 5 and ep.params["SR_PROT_MARGIN"].value == 5
-    assert (echo.param_id, echo.param_value, echo.param_index, echo.param_count) == ("SR_PROT_MARGIN", 5.0, 6, 12)
-    handle(ep, ep.gcs, received(mavlink.MAVLink_param_set_message(FC_SYSTEM_ID, 1, b"SR_COMP_TMO", 0.0,
+    assert ep.core.companion_timeout_ticks == 50 and ep.params["SR_COMP_TMO"].value == 50
+    assert (echo.param_id, echo.param_value, echo.param_index, echo.param_count) == ("SR_COMP_TMO", 50.0, 7, 12)
+    handle(ep, ep.gcs, received(mavlink.MAVLink_param_set_message(FC_SYSTEM_ID, 1, b"SR_PROT_MARGIN", 5.0,
                                                                   mavlink.MAV_PARAM_TYPE_INT32)))
-    assert ep.core.companion_timeout_ticks is None
+    assert ep.core.protected_margin_ticks == 0 and ep.gcs.sent[-2].text == "SR_PROT_MARGIN is read-only"
 
 
 def test_param_list_and_read_by_name_or_index(ep):

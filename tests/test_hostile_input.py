@@ -36,9 +36,10 @@ def _command(ep, cmd, params, field=None, value=None, kind="long"):
         msg = with_field(msg, field, value)
     else:
         msg = received(msg)
-    ep.gcs.clear()
-    handle(ep, ep.gcs, msg)
-    acks = ep.gcs.only("COMMAND_ACK")
+    link = ep.companion if cmd in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK) else ep.gcs  # SR: the companion's role
+    link.clear()
+    handle(ep, link, msg)
+    acks = link.only("COMMAND_ACK")
     assert len(acks) == 1, "every command is answered once"
     return acks[0].result
 

@@ -318,22 +318,24 @@ def test_a_keyed_sim_refuses_unsigned_wrong_key_and_replayed_commands(keyed_sim)
     station.pump(1.0)
     assert station.pnorm <= max(home_pnorm, 0.1) * 1.5, (home_pnorm, station.pnorm)
 
-    # PARAM_SET: the read-only PARAM_REQUEST_READ is answered unsigned; the write needs the key
-    assert station.param("SR_PROT_MARGIN") == 2
+    # PARAM_SET: the read-only PARAM_REQUEST_READ is answered unsigned; the write needs the key (and, by
+    # the link policy, a disarmed vehicle: SR-safety parameters are read-only while armed)
+    assert station.command("signed", ARM, 0, FORCE)[1] == mavlink.MAV_RESULT_ACCEPTED
+    assert station.param("SR_COMP_TMO") == 0  # --companion none
     for how in ("unsigned", "wrong key"):
-        station.param_set(how, "SR_PROT_MARGIN", 5)
+        station.param_set(how, "SR_COMP_TMO", 50)
         refuse(how)
         station.pump(0.3)
-        assert station.param("SR_PROT_MARGIN") == 2, how
-    to_five = station.param_set("signed", "SR_PROT_MARGIN", 5)
+        assert station.param("SR_COMP_TMO") == 0, how
+    to_fifty = station.param_set("signed", "SR_COMP_TMO", 50)
     station.pump(0.5)
-    assert station.param("SR_PROT_MARGIN") == 5
-    station.param_set("signed", "SR_PROT_MARGIN", 2)
+    assert station.param("SR_COMP_TMO") == 50
+    station.param_set("signed", "SR_COMP_TMO", 60)
     station.pump(0.5)
-    station.replay(to_five)
+    station.replay(to_fifty)
     refuse("replay")
     station.pump(0.5)
-    assert station.param("SR_PROT_MARGIN") == 2
+    assert station.param("SR_COMP_TMO") == 60
 
     # the refusals are told now and then, not each time
     notices = [t for t in station.texts if t.startswith("refused ")]

@@ -10,8 +10,8 @@ What is checked, per cycle (``docs/sr.md`` has the timeline, ``docs/logs.md`` th
   ``||x_hat - x_sp||_P^2 <= rho_s``, evaluated as the supervisor does (the estimate of the CP tick as
   the wire carries it, float32, against the setpoint in force);
 * the B point (ground truth, new setpoint) and the MC window's maximum against rho_m;
-* MC lasted T_MC (``n_mc`` ticks; longer than ``n_mc`` + the protected-timer margin breaks the
-  protocol), RB lasted T_RB (``n_rb``), the rollback came by command or by the protected timer;
+* MC lasted T_MC (``n_mc`` ticks; any longer window is a violation, whatever the protected-timer
+  margin), RB lasted T_RB (``n_rb``), the rollback came by command or by the protected timer;
 * the setpoint changed at no other tick than a checkpoint (or the failsafe hold); checkpoint, rollback
   and restore came in that order; the per-tick phase channel agrees with the events.
 
@@ -175,10 +175,8 @@ class SRAudit:
             mc = tick - row.cp_tick
             if kind == "protected_timer":
                 self._find(tick, "protected_timer", f"MC {mc} ticks")
-            if mc > t.n_mc + self._margin:
-                self._find(tick, "mc_too_long", f"MC {mc} ticks, T_MC {t.n_mc} + margin {self._margin}")
-            elif mc > t.n_mc and kind == "rollback":
-                self._find(tick, "mc_late", f"MC {mc} ticks, T_MC {t.n_mc}")
+            if mc > t.n_mc:  # the certified window, whatever the flight's protected-timer margin was
+                self._find(tick, "mc_too_long", f"MC {mc} ticks, T_MC {t.n_mc} (margin {self._margin})")
             if mc < t.n_mc:
                 self._find(tick, "mc_short", f"MC {mc} ticks, T_MC {t.n_mc}")
             if (row.mc_max_fc is not None and row.mc_max_samples is not None

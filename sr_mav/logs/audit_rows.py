@@ -17,7 +17,7 @@ VIOLATIONS = {
     "sc_condition": "setpoint updated while ||x_hat - x_sp||_P^2 > rho_s on the estimate",
     "b_point": "B point above rho_m",
     "mc_max": "MC window above rho_m",
-    "mc_too_long": "MC longer than T_MC + the protected-timer margin",
+    "mc_too_long": "MC longer than T_MC (the certified window)",
     "rb_duration": "RB did not last T_RB",
     "setpoint_outside_cp": "the setpoint moved at a tick without a checkpoint",
     "checkpoint_outside_sc": "checkpoint while the previous cycle was not rolled back",
@@ -38,7 +38,6 @@ MC may cause them while the protocol is followed to the tick."""
 
 NOTICES = {
     "protected_timer": "the FC's protected timer rolled back: no rollback command within T_MC + margin",
-    "mc_late": "rollback command after T_MC, within the protected-timer margin",
     "mc_short": "rollback before T_MC had elapsed",
     "refused": "the FC refused a command",
     "failsafe_cleared": "the companion was heard again",

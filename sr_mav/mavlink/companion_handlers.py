@@ -29,6 +29,10 @@ Handler = Callable[[CompanionLink, object], None]
 #: Commands the flight cannot go on without: refusing them ends the companion.
 REQUIRED_COMMANDS = (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
 
+#: Autopilot time may jump ahead by at most this much between two estimates (ms): a frame further ahead is
+#: implausible (a stranger's, or a replay from another flight) and refused.
+MAX_TIME_JUMP_MS = 5000
+
 #: An estimate component beyond this (m, m/s, rad, rad/s) is no estimate of a quadrotor: refused.
 ESTIMATE_LIMIT = 1e6
 
@@ -128,6 +132,8 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
         return
     if t_ms < c.last_t_ms:
         return  # stale telemetry
+    if c.last_t_ms >= 0 and t_ms - c.last_t_ms > MAX_TIME_JUMP_MS:
+        raise v.Refused(v.OUT_OF_RANGE, "time_boot_ms", t_ms)  # counted by dispatch, the tick not answered
     estimate = checked_estimate(lpos, att)
     c.last_t_ms = t_ms
     c.fc_tick = t_ms // c.dt_ms

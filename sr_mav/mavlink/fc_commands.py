@@ -15,6 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from sr_mav.mavlink import link_policy as policy
 from sr_mav.mavlink import validate as v
 from sr_mav.mavlink.fc_endpoint import DEFAULT_PERIODS, MESSAGE_NAMES, FlightControllerEndpoint
 from sr_mav.mavlink.fc_telemetry import requested_message
@@ -41,11 +42,20 @@ def _arm_disarm(ep: FlightControllerEndpoint, link: MavLink, command: int, p: li
     """param1 1 arms, 0 disarms (> 0.5 arms; outside [0, 1], NaN included, refused rather than read as a
     disarm); param2 21196 forces (NaN: no)."""
     arm = v.finite(p[0], "param1", 0.0, 1.0) > 0.5
-    return ep.core.arm(arm, force=abs(p[1] - _FORCE_DISARM) < 0.5)
+    force = abs(p[1] - _FORCE_DISARM) < 0.5
+    kind = "arm" if arm else "disarm"
+    if not policy.decide(kind, link.name, ep.core.sr_mission, override=force and ep.msg_signed):
+        policy.refuse(ep, kind, link.name)
+        return DENIED
+    return ep.core.arm(arm, force=force)
 
 
 def _set_mode(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
-    return ep.core.set_mode(v.integer(p[1], "param2", v.UINT32))
+    mode = v.integer(p[1], "param2", v.UINT32)
+    if not policy.decide("mode", link.name, ep.core.sr_mission, override=mode != GUIDED and ep.msg_signed):
+        policy.refuse(ep, "mode", link.name)
+        return DENIED
+    return ep.core.set_mode(mode)
 
 
 def _takeoff(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
@@ -53,6 +63,9 @@ def _takeoff(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list)
     core = ep.core
     if not math.isfinite(p[6]):
         raise v.Refused(v.NON_FINITE, "param7", p[6])
+    if not policy.decide("takeoff", link.name, core.sr_mission):
+        policy.refuse(ep, "takeoff", link.name)
+        return DENIED
     if not core.armed or core.mode != GUIDED or not 0 < p[6] <= 100:
         return DENIED
     core.position_target(setpoint_state([core.legit_setpoint[0], core.legit_setpoint[1], -p[6]],
@@ -69,11 +82,26 @@ def _not_ours(ep: FlightControllerEndpoint, p: list) -> bool:
     return False
 
 
+def _sr_refused(ep: FlightControllerEndpoint, link: MavLink) -> bool:
+    """SR commands come only from the companion link while an SR mission runs (:mod:`.link_policy`)."""
+    if policy.decide("sr", link.name, ep.core.sr_mission):
+        return False
+    policy.refuse(ep, "SR command", link.name)
+    return True
+
+
+def _counting_stale(ep: FlightControllerEndpoint, result: int, before: int) -> int:
+    ep.counters["stale_cycle_ids"] += ep.core.stale_cycle_ids - before
+    return result
+
+
 def _sr_checkpoint(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
     """CP of cycle param2 with the cycle's setpoint (param5-7, yaw param4); the setpoint is checked first."""
     if _not_ours(ep, p):
         return mavlink.MAV_RESULT_UNSUPPORTED
     cycle = v.integer(p[1], "cycle id", v.SR_CYCLE_ID)
+    if _sr_refused(ep, link):
+        return DENIED
     position = np.array(p[4:7], dtype=float)
     yaw = v.yaw(p[3], "param4") if math.isfinite(p[3]) else 0.0
     problem = check_position_target(mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_ONLY, position, 0.0)
@@ -81,14 +109,19 @@ def _sr_checkpoint(ep: FlightControllerEndpoint, link: MavLink, command: int, p:
         ep.counters["refused_setpoints"] += 1
         ep.statustext(f"checkpoint refused: {problem}", mavlink.MAV_SEVERITY_WARNING)
         return DENIED
-    return ep.core.sr_checkpoint(cycle, setpoint_state(position, yaw))
+    before = ep.core.stale_cycle_ids
+    return _counting_stale(ep, ep.core.sr_checkpoint(cycle, setpoint_state(position, yaw)), before)
 
 
 def _sr_rollback(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
     """RB of cycle param2."""
     if _not_ours(ep, p):
         return mavlink.MAV_RESULT_UNSUPPORTED
-    return ep.core.sr_rollback(v.integer(p[1], "cycle id", v.SR_CYCLE_ID))
+    cycle = v.integer(p[1], "cycle id", v.SR_CYCLE_ID)
+    if _sr_refused(ep, link):
+        return DENIED
+    before = ep.core.stale_cycle_ids
+    return _counting_stale(ep, ep.core.sr_rollback(cycle), before)
 
 
 def _request_message(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:

@@ -64,13 +64,15 @@ class FlightControllerEndpoint:
         self.periods = {link.name: dict(DEFAULT_PERIODS) for link in self.links}
         """Telemetry periods per link: SET_MESSAGE_INTERVAL changes the requesting link's, as ArduPilot does."""
         self.counters = {"bad_frames": 0, "foreign_target": 0, "refused_setpoints": 0, "unsupported_commands": 0,
-                         "lockstep_fallbacks": 0}
+                         "lockstep_fallbacks": 0, "policy_refused": 0, "stale_cycle_ids": 0}
         self.refusals: dict[str, int] = {}
         """Fields refused by :mod:`.validate`, by reason class (so at most ``len(validate.REASONS)`` keys)."""
         self.text_cap = RateCap()
         """Caps the STATUSTEXTs of each kind (:mod:`.rate_cap`)."""
         self.signing: SigningGate | None = SigningGate(self.counters, self._refusal_notice) if signed else None
         """With a key: what :func:`sr_mav.mavlink.fc_messages.handle` asks before any handler runs."""
+        self.msg_signed = False
+        """The message being handled carries a good signature (set by ``fc_messages.handle``): an override."""
         self.ack_tick = -1
         """The last tick the companion answered with its setpoint (stamped with that tick's time): lockstep waits
         on it."""

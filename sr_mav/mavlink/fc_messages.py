@@ -18,6 +18,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from sr_mav.mavlink import link_policy as policy
 from sr_mav.mavlink import validate as v
 from sr_mav.mavlink.fc_commands import run_command
 from sr_mav.mavlink.fc_endpoint import FlightControllerEndpoint
@@ -40,6 +41,7 @@ def handle(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
         ep.core.heard_from_companion()
     handler = MESSAGE_HANDLERS.get(msg.get_type())
     if handler is not None and (ep.signing is None or ep.signing.admit(msg)):
+        ep.msg_signed = policy.signed(ep, msg)  # what an override needs (link_policy.OVERRIDES)
         try:
             handler(ep, link, msg)
         except v.Refused as refusal:
@@ -81,7 +83,11 @@ def _on_command_int(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
 
 def _on_set_mode(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
     if _for_us(ep, msg, "SET_MODE"):
-        ep.core.set_mode(v.integer(msg.custom_mode, "custom_mode", v.UINT32))
+        mode = v.integer(msg.custom_mode, "custom_mode", v.UINT32)
+        if not policy.decide("mode", link.name, ep.core.sr_mission):  # no ACK, so never an override
+            policy.refuse(ep, "SET_MODE", link.name)
+            return
+        ep.core.set_mode(mode)
 
 
 def _on_set_position_target_local_ned(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
@@ -95,6 +101,11 @@ def _on_set_position_target_local_ned(ep: FlightControllerEndpoint, link: MavLin
     except v.Refused as refusal:
         ep.refusals[refusal.reason] = ep.refusals.get(refusal.reason, 0) + 1
         problem, setpoint = refusal.text, None
+    if problem is None and not policy.decide("setpoint", link.name, core.sr_mission):
+        ep.counters["policy_refused"] += 1
+        problem = f"not from the {link.name} link in an SR mission"
+    if problem is None:
+        problem = core.setpoint_problem(setpoint)
     if problem is not None:
         ep.counters["refused_setpoints"] += 1
         if ep.counters["refused_setpoints"] <= 20 or ep.verbose:
@@ -145,7 +156,8 @@ def _on_param_request_read(ep: FlightControllerEndpoint, link: MavLink, msg) -> 
 
 
 def _on_param_set(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
-    """Writable parameters take finite values >= 0; a known parameter is echoed, changed or not."""
+    """Writable parameters take finite values within their bounds, and only while disarmed; a known
+    parameter is echoed, changed or not."""
     if not _for_us(ep, msg, "PARAM_SET"):
         return
     name = v.text(msg.param_id, "param_id")
@@ -156,6 +168,9 @@ def _on_param_set(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
     value = v.real(msg.param_value, "param_value")
     if not p.writable:
         ep.statustext(f"{name} is read-only", mavlink.MAV_SEVERITY_WARNING, kind="param")
+    elif ep.core.armed:
+        ep.counters["policy_refused"] += 1
+        ep.statustext(f"{name} is read-only while armed", mavlink.MAV_SEVERITY_WARNING, kind="param")
     else:
         try:
             write_param(ep.core, name, p, value)

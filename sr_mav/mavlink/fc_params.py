@@ -1,7 +1,7 @@
 """The FC's MAVLink parameters: what a ground station lists, reads and (for two of them) sets.
 
-Most are read-only records of the run (seed, noise, SR timing); ``SR_PROT_MARGIN`` and ``SR_COMP_TMO``
-are live: setting them retunes the core's protected timer and companion failsafe.
+Most are read-only records of the run (seed, noise, SR timing, ``SR_PROT_MARGIN``); ``SR_COMP_TMO`` is
+live: setting it (within :data:`COMP_TMO_BOUNDS`, while disarmed) retunes the companion failsafe.
 """
 
 from __future__ import annotations
@@ -13,6 +13,10 @@ from sr_mav.mavlink import validate as v
 from sr_mav.mavlink.protocol import FC_SYSTEM_ID, mavlink
 from sr_mav.sr.fc_core import FlightControllerCore
 
+#: SR_COMP_TMO's range in control ticks: a failsafe after 0.1 .. 5 s of companion silence (0 = off is
+#: only the reading with ``--companion none``, never a value to set).
+COMP_TMO_BOUNDS = (10.0, 500.0)
+
 
 @dataclass
 class Param:
@@ -20,6 +24,8 @@ class Param:
     ptype: int
     writable: bool = False
     doc: str = ""
+    bounds: tuple[float, float] = (0.0, float("inf"))
+    """A PARAM_SET outside is refused (nothing stored); writable ones are read-only while armed."""
 
 
 def make_params(config: SRMavConfig, core: FlightControllerCore, seed: int, attack: str | None,
@@ -34,10 +40,11 @@ def make_params(config: SRMavConfig, core: FlightControllerCore, seed: int, atta
         "SR_T_EST": Param(sr.t_est_s, real, doc="minimum secure control after a refresh (s)"),
         "SR_RHO_S": Param(sr.rho_s, real, doc="SC exit level"),
         "SR_RHO_M": Param(sr.rho_m, real, doc="MC safety level"),
-        "SR_PROT_MARGIN": Param(core.protected_margin_ticks, i32, True,
-                                "protected timer margin after T_MC (control ticks)"),
+        "SR_PROT_MARGIN": Param(core.protected_margin_ticks, i32,
+                                doc="protected timer margin after T_MC (control ticks; 0: ends at T_MC)"),
         "SR_COMP_TMO": Param(core.companion_timeout_ticks or 0, i32, True,
-                             "companion silence before the failsafe hold (control ticks, 0 = off)"),
+                             "companion silence before the failsafe hold (control ticks, 0 = off)",
+                             COMP_TMO_BOUNDS),
         "SIM_SEED": Param(seed, i32, doc="sensor-noise seed"),
         "SIM_NOISE": Param(config.noise.sigma, real, doc="position noise std (m)"),
         "SIM_ATTACK": Param(["none", "hijack", "freeze", "spoof"].index(attack or "none"), i32,
@@ -53,13 +60,12 @@ def param_value(params: dict[str, Param], name: str, index: int):
 
 
 def write_param(core: FlightControllerCore, name: str, p: Param, value: float) -> None:
-    """Store a PARAM_SET value (finite, >= 0, an INT32's within int32) in the parameter's type, and hand the
+    """Store a PARAM_SET value (finite, within the parameter's bounds) in the parameter's type, and hand the
     live ones to the core; :class:`~.validate.Refused` (nothing stored) for any other value."""
+    lo, hi = p.bounds
     if p.ptype == mavlink.MAV_PARAM_TYPE_INT32:
-        p.value = v.integer(v.finite(value, name, 0.0), name, v.INT32)
+        p.value = v.integer(v.finite(value, name, lo, hi), name, v.INT32)
     else:
-        p.value = v.finite(value, name, 0.0)
-    if name == "SR_PROT_MARGIN":
-        core.protected_margin_ticks = int(p.value)
-    elif name == "SR_COMP_TMO":
+        p.value = v.finite(value, name, lo, hi)
+    if name == "SR_COMP_TMO":
         core.companion_timeout_ticks = int(p.value) or None

@@ -25,8 +25,10 @@ DENIED = mavlink.MAV_RESULT_DENIED
 TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 
 #: The protected timer rolls back on its own this many control ticks after T_MC if no rollback command
-#: has come (parameter ``SR_PROT_MARGIN``; the log's ``run`` metadata records the flight's value).
-DEFAULT_PROTECTED_MARGIN_TICKS = 2
+#: has come (parameter ``SR_PROT_MARGIN``, read-only; the log's ``run`` metadata records the flight's value).
+#: 0: the FC ends every MC window at exactly T_MC. The rollback command of tick k_cp + n_mc is handled
+#: before that tick's step, so it is still the normal trigger; the timer fires in that same step without it.
+DEFAULT_PROTECTED_MARGIN_TICKS = 0
 
 
 @dataclass(frozen=True)
@@ -71,6 +73,10 @@ class FlightControllerCore:
         self.cp_tick = -1
         self.last_checkpoint_id = -1
         self.last_rollback_id = -1
+        self.stale_cycle_ids = 0
+        """Checkpoints and rollbacks refused for a replayed, stale or unknown cycle id."""
+        self.sr_mission = False
+        """An SR mission runs: from the first accepted checkpoint until disarmed (:mod:`sr_mav.mavlink.link_policy`)."""
         self.last_companion_tick = 0
         self.failsafe = False
         self.events: list[FCEvent] = []
@@ -106,6 +112,8 @@ class FlightControllerCore:
             self._event("refused", "disarm refused: vehicle is flying (use force)")
             return DENIED
         self.armed = arm
+        if not arm:
+            self.sr_mission = False
         self._event("armed" if arm else "disarmed")
         return ACCEPTED
 
@@ -126,6 +134,19 @@ class FlightControllerCore:
         if not self.fsw.in_rollback:
             self.fsw.set_setpoint(self.legit_setpoint)
 
+    def setpoint_problem(self, setpoint: np.ndarray) -> str | None:
+        """During an SR mission the setpoint moves only through a checkpoint: a position target that differs
+        from the checkpointed setpoint is refused (why, or None)."""
+        if self.sr_mission and self.fsw.store.has_image and not np.array_equal(
+                np.asarray(setpoint, dtype=float), self.fsw.store.load().setpoint):
+            return "differs from the checkpointed setpoint"
+        return None
+
+    def _stale(self, what: str, cycle_id: int) -> int:
+        self.stale_cycle_ids += 1
+        self._event("refused", f"{what} {cycle_id} refused: stale cycle id (last {self.last_checkpoint_id})")
+        return DENIED
+
     def heard_from_companion(self) -> None:
         self.last_companion_tick = self.tick
         if self.failsafe:
@@ -136,6 +157,8 @@ class FlightControllerCore:
         """CP: take the cycle's setpoint and save the clean image; the MC window (and any attack) begins."""
         if cycle_id == self.last_checkpoint_id:
             return ACCEPTED  # a retry of a command already carried out
+        if cycle_id < self.last_checkpoint_id:
+            return self._stale("checkpoint", cycle_id)  # a replay: cycle ids strictly increase
         if not self.armed or self.mode != GUIDED:
             self._event("refused", "checkpoint refused: not armed in GUIDED")
             return DENIED
@@ -145,6 +168,7 @@ class FlightControllerCore:
         self.position_target(setpoint)
         self.fsw.checkpoint()
         self.last_checkpoint_id = cycle_id
+        self.sr_mission = True
         self.sr_mode = "MC"
         self.cp_tick = self.tick
         b = self.monitor.checkpoint(self.truth, self.legit_setpoint)
@@ -156,6 +180,8 @@ class FlightControllerCore:
 
     def sr_rollback(self, cycle_id: int) -> int:
         """RB: hold the output for T_RB and restore the clean image."""
+        if cycle_id < 0 or self.last_checkpoint_id < 0 or cycle_id < self.last_checkpoint_id:
+            return self._stale("rollback", cycle_id)  # no such checkpoint (yet), or a replay
         if cycle_id == self.last_rollback_id or (cycle_id == self.last_checkpoint_id and self.sr_mode != "MC"):
             return ACCEPTED  # retried, or the protected timer already did it
         if cycle_id != self.last_checkpoint_id or self.sr_mode != "MC":
