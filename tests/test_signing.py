@@ -134,11 +134,12 @@ def test_the_per_flight_key_is_not_on_any_command_line():
             time.sleep(0.2)
             children = []
             for pid in os.listdir("/proc"):
-                try:
+                try:  # this fly's children only: other flights may run on the machine
                     argv = open(f"/proc/{pid}/cmdline", "rb").read().split(b"\0")
-                except OSError:
+                    ppid = int(open(f"/proc/{pid}/stat", "rb").read().rsplit(b")", 1)[1].split()[1])
+                except (OSError, ValueError, IndexError):
                     continue
-                if b"--key-fd" in argv:
+                if ppid == proc.pid and b"--key-fd" in argv:
                     children.append([a.decode() for a in argv if a])
         assert len(children) == 2, children
         for argv in children:
