@@ -195,7 +195,7 @@ def test_a_flight_that_breaks_the_protocol_is_flagged(broken_log):
     assert audit["notices"] == {"protected_timer": 1}
     assert audit["protected_timer_firings"] == report["protected_timer_rollbacks"] == 1
     [row] = audit["rows"]
-    assert row["rollback_by"] == "protected_timer" and row["mc_ticks"] == 20 + 2 and row["rb_ticks"] == 1
+    assert row["rollback_by"] == "protected_timer" and row["mc_ticks"] == 20 and row["rb_ticks"] == 1
     assert row["sc_ticks"] < 170 and not row["t_est_ok"] and row["b_point"] > 0.01 and not row["mc_ok"]
     assert row["sc_condition_ok"]  # at rest at the start: only the timing and the step were wrong
     assert audit["mission_start_from"] == "armed"  # no companion report: the first SC counts from arming
@@ -293,7 +293,7 @@ def test_notices_do_not_fail_the_audit():
     assert result["ok"] and not result["clean"]
     assert result["notices"] == {"protected_timer": 1, "mc_short": 1, "refused": 1}
     assert result["protected_timer_firings"] == 1
-    assert [r["rollback_by"] for r in result["rows"]] == ["protected_timer", "command", "command"]
+    assert [r["rollback_by"] for r in result["rows"]] == ["protected_timer", "command"]
 
 
 def test_a_setpoint_moved_outside_a_checkpoint_or_a_wrong_phase_is_flagged():

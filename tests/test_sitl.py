@@ -77,8 +77,8 @@ def test_killing_the_companion_mid_mc_fires_the_protected_timer(tmp_path, attemp
     cp_tick = [t for t, kind, _ in events if kind == "checkpoint"][-1]
     timer = [t for t, kind, _ in events if kind == "protected_timer"]
     assert timer, events
-    # T_MC = 20 ticks plus the documented margin of 2 ticks, to the tick
-    assert timer[0] - cp_tick == 22
+    # the FC owns the MC window: the protected timer ends it at T_MC = 20 ticks, to the tick
+    assert timer[0] - cp_tick == 20
     assert not [e for e in events if e[1] == "rollback" and e[0] > cp_tick]
     failsafe = [t for t, kind, _ in events if kind == "failsafe"]
     assert failsafe and failsafe[0] > timer[0]
