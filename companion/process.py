@@ -22,6 +22,7 @@ from sr_mav.control.design import build_design
 from sr_mav.errors import SRMavError
 from sr_mav.mavlink.companion_handlers import CONNECT_HANDLERS, FLIGHT_HANDLERS, MESSAGE_HANDLERS, dispatch
 from sr_mav.mavlink.companion_link import PROFILES, STREAMS, CompanionError, CompanionLink
+from sr_mav.mavlink.faults import make_faults
 from sr_mav.mavlink.link import MavLink, freeze_startup_objects
 from sr_mav.mavlink.protocol import COMPANION_COMPONENT_ID, COMPANION_SYSTEM_ID
 from sr_mav.mavlink.signing import LinkSigning, refused_frames
@@ -43,13 +44,15 @@ class CompanionProcess:
     def __init__(self, config: SRMavConfig, governor: Governor, url: str, profile: str = "ardupilot",
                  connect_timeout_s: float = 30.0, link_timeout_s: float = 5.0, verbose: bool = False,
                  clock: str = "realtime", log_feed_fd: int | None = None, log_path: str | None = None,
-                 key: bytes | None = None):
+                 key: bytes | None = None, link_loss: float = 0.0, link_delay: tuple[float, float] | None = None,
+                 link_seed: int = 0):
         if profile not in PROFILES:
             raise SRMavError(f"unknown profile {profile!r} (choose from: {', '.join(PROFILES)})")
         self.design = build_design(config)
         self.supervisor = Supervisor(self.design, governor)
         self.link = MavLink(url, COMPANION_SYSTEM_ID, COMPANION_COMPONENT_ID, "fc",
                             LinkSigning(key) if key is not None else None)
+        self.link.faults = make_faults(link_loss, link_delay, link_seed, "fc")  # --link-loss / --link-delay
         self.profile = PROFILES[profile]
         self.connect_timeout_s = connect_timeout_s
         self.link_timeout_s = link_timeout_s
@@ -74,7 +77,7 @@ class CompanionProcess:
         dt_s = self.design.ticks.dt_control_s
         self.autopilot = CompanionLink(self.link, self.supervisor, int(round(dt_s * 1000)),
                                        int(round(config.mission.max_time_s / dt_s)), self.log, verbose,
-                                       self.recorder)
+                                       self.recorder, hold_unacked=clock != "lockstep")
 
     def _idle_work(self) -> bool:
         """One piece of log writing while nothing has arrived; False when there is none."""
@@ -98,7 +101,7 @@ class CompanionProcess:
                 while time.perf_counter() < deadline and self._idle():
                     pass
             fds = [self.link.fileno()] + ([sink.fd] if sink is not None and not sink.eof else [])
-            ready, _, _ = select.select(fds, [], [], timeout_s)  # new log records wake us too
+            ready, _, _ = select.select(fds, [], [], self.link.wait_s(timeout_s))  # new log records wake us too
             msgs = self.link.receive() if self.link.fileno() in ready else []
         dispatch(self.autopilot, msgs, MESSAGE_HANDLERS)
         return msgs
@@ -173,6 +176,8 @@ class CompanionProcess:
             if self.recorder is not None:
                 self.recorder.close()
         summary = self.autopilot.summary()
+        faults = self.link.faults
+        summary["link_faults"] = faults.counters() if faults is not None else {"sent": 0, "dropped": 0, "delayed": 0}
         if self.link.signed:
             summary["signature_refused"] = refused_frames(self.link.conn)
         return summary
@@ -193,11 +198,13 @@ def _write_summary(summary: dict, path: str | None) -> None:
 def run_companion(config: SRMavConfig, governor: Governor, url: str, profile: str, summary_out: str | None,
                   as_json: bool, connect_timeout_s: float = 30.0, verbose: bool = False,
                   clock: str = "realtime", log_feed_fd: int | None = None, log_path: str | None = None,
-                  key: bytes | None = None) -> int:
+                  key: bytes | None = None, link_loss: float = 0.0, link_delay: tuple[float, float] | None = None,
+                  link_seed: int = 0) -> int:
     """Entry point of ``sr-mav companion``. With a log feed, the FC's log is finished after the summary
     is out: the launcher then stops the FC, whose last records close the feed."""
     process = CompanionProcess(config, governor, url, profile, connect_timeout_s, verbose=verbose, clock=clock,
-                               log_feed_fd=log_feed_fd, log_path=log_path, key=key)
+                               log_feed_fd=log_feed_fd, log_path=log_path, key=key, link_loss=link_loss,
+                               link_delay=link_delay, link_seed=link_seed)
     try:
         summary = process.run()
     except CompanionError as exc:

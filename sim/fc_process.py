@@ -10,6 +10,7 @@ the wire surface is written down in ``docs/protocol.md``.
 from __future__ import annotations
 
 import json
+import os
 import select
 import signal
 import time
@@ -20,6 +21,7 @@ from sr_mav import __version__
 from sr_mav.config import SRMavConfig
 from sr_mav.control.design import build_design
 from sr_mav.errors import UsageError
+from sr_mav.mavlink.faults import make_faults
 from sr_mav.mavlink.fc_endpoint import FlightControllerEndpoint, open_fc_link
 from sr_mav.mavlink.fc_messages import handle
 from sr_mav.mavlink.fc_params import make_params
@@ -30,6 +32,32 @@ from sr_mav.mavlink.signing import LinkSigning
 from sr_mav.sr.attacks import make_attack
 from sr_mav.sr.fc_core import FlightControllerCore
 from sr_mav.sr.mission import fc_summary
+
+#: Lockstep healing: the tick's estimate goes out again after this much wall time without the answer ...
+HEAL_FIRST_S = 0.004
+#: ... then after twice the previous gap, at most this (also the re-send period before the first answer).
+HEAL_MAX_S = 0.05
+
+
+class Progress:
+    """``--progress-out``: the FC's tick, written (atomically) at most twice a second of wall time, so that
+    ``sr-mav fly`` gives up on a flight that stopped advancing rather than on one that is merely slow."""
+
+    def __init__(self, path: str | None):
+        self.path = path
+        self._last = 0.0
+
+    def tick(self, tick: int, force: bool = False) -> None:
+        if self.path is None:
+            return
+        now = time.monotonic()
+        if not force and now - self._last < 0.5:
+            return
+        self._last = now
+        tmp = f"{self.path}.tmp"
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(str(tick))
+        os.replace(tmp, self.path)
 
 
 class FlightControllerProcess:
@@ -49,7 +77,8 @@ class FlightControllerProcess:
                  companion_url: str | None, clock: str = "realtime", speedup: float = 1.0,
                  lockstep_timeout_s: float = 1.0, duration_s: float | None = None, verbose: bool = False,
                  sr_commands: bool = True, log_path: str | None = None, log_feed_fd: int | None = None,
-                 key: bytes | None = None):
+                 key: bytes | None = None, link_loss: float = 0.0, link_delay: tuple[float, float] | None = None,
+                 progress_out: str | None = None, link_seed: int = 0):
         if clock == "lockstep" and companion_url in (None, "", "none"):
             raise UsageError("--clock lockstep needs a companion link: the FC advances only when it answers")
         self.design = design = build_design(config)
@@ -66,6 +95,9 @@ class FlightControllerProcess:
         gcs, companion = open_fc_link(gcs_url, "gcs", signing), open_fc_link(companion_url, "companion", signing)
         self.endpoint = FlightControllerEndpoint(core, design, make_params(config, core, seed, attack, speedup),
                                                  gcs, companion, verbose, sr_commands, signed=key is not None)
+        if self.endpoint.companion is not None:  # --link-loss / --link-delay: on what the FC sends its companion
+            self.endpoint.companion.faults = make_faults(link_loss, link_delay, link_seed, "companion")
+        self.progress = Progress(progress_out)
         self.recorder = None
         if log_path:
             from sr_mav.logs.fc_log import FlightControllerLog  # only a logged flight pays for its imports
@@ -76,6 +108,8 @@ class FlightControllerProcess:
             self.recorder = flight_log.recorder
         self.lateness_ms: list[float] = []
         self._lockstep_engaged = False
+        self.lockstep_resends = 0
+        """Estimates re-sent while waiting for an answer (lockstep healing, after the first answer)."""
         self._stop = False
         self._bad_reported: dict[str, int] = {}
         self._bad_report_wall: dict[str, float] = {}
@@ -84,6 +118,8 @@ class FlightControllerProcess:
         links = self.endpoint.links
         fds = [link.fileno() for link in links]
         if fds:
+            for link in links:
+                timeout_s = link.wait_s(timeout_s)
             ready, _, _ = select.select(fds, [], [], max(timeout_s, 0.0))
         else:
             time.sleep(max(timeout_s, 0.0))
@@ -136,6 +172,7 @@ class FlightControllerProcess:
                     self._next_wall += dt_wall
                 core.step()
                 publish(ep)
+                self.progress.tick(core.tick)
                 if core.monitor.terminated and not instability_reported:
                     # the paper's instability rule ends an SR mission, not the autopilot: a GCS may well
                     # command a far setpoint; the summary reports it and the FC flies on
@@ -147,6 +184,7 @@ class FlightControllerProcess:
         finally:
             self.poll(0.0)  # what the peers sent last (e.g. the companion's mission report) is handled and logged
             publish_events(ep)
+            self.progress.tick(core.tick, force=True)
             for link in ep.links:
                 self._bad_report_wall[link.name] = 0.0
                 self._report_bad_frames(link)
@@ -158,11 +196,13 @@ class FlightControllerProcess:
     def _wait_for_ack(self) -> bool:
         """Lockstep: block until the companion has consumed the current tick. False to re-check stop.
 
-        While waiting, the current estimate is re-sent every 0.2 s (a companion that connects late, or a
-        lost datagram, is healed this way) and the heartbeat keeps its 1 Hz on the wall clock.
+        While waiting, the current estimate is re-sent (a companion that connects late, or a lost datagram
+        in either direction, is healed this way): after :data:`HEAL_FIRST_S` of wall time, then at twice the
+        previous gap up to :data:`HEAL_MAX_S`; the heartbeat keeps its 1 Hz on the wall clock.
         """
         ep, core = self.endpoint, self.core
         start = last_publish = time.monotonic()
+        gap = HEAL_FIRST_S if self._lockstep_engaged else HEAL_MAX_S
         companion = ep.companion
         while ep.ack_tick < core.tick:
             if companion is not None and self._lockstep_engaged:
@@ -171,7 +211,7 @@ class FlightControllerProcess:
                     handle(ep, companion, msg)
                 if ep.ack_tick >= core.tick:
                     break
-            self.poll(0.05)
+            self.poll(min(0.05, max(last_publish + gap - time.monotonic(), 0.0)))
             if self._stop:
                 return False
             now = time.monotonic()
@@ -179,8 +219,10 @@ class FlightControllerProcess:
                 break
             if now - ep.last_heartbeat_wall >= 1.0:
                 publish_heartbeat(ep)
-            if now - last_publish >= 0.2:
-                last_publish = now
+            if now - last_publish >= gap:
+                last_publish, gap = now, min(2 * gap, HEAL_MAX_S)
+                if self._lockstep_engaged:
+                    self.lockstep_resends += 1
                 ep.broadcast(telemetry(ep, "LOCAL_POSITION_NED"))
                 ep.broadcast(telemetry(ep, "ATTITUDE"))
                 ep.flush()
@@ -207,6 +249,7 @@ class FlightControllerProcess:
                          # records written at once, on the tick's path, because the idle time did not suffice
                          "log_forced_records": self.recorder.forced if self.recorder is not None else 0,
                          "bad_frame_reasons": _merged(link.bad_reasons for link in ep.links),
+                         "link_faults": _fault_counters(ep.companion), "lockstep_resends": self.lockstep_resends,
                          **_input_counters(ep)},
             "log": str(self.recorder.path) if self.recorder is not None else None,
             "tick_lateness_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
@@ -223,6 +266,12 @@ def _merged(counts) -> dict[str, int]:
     return out
 
 
+def _fault_counters(link: MavLink | None) -> dict:
+    """What ``--link-loss``/``--link-delay`` did to the datagrams the FC sent its companion (zeros without)."""
+    faults = link.faults if link is not None else None
+    return faults.counters() if faults is not None else {"sent": 0, "dropped": 0, "delayed": 0}
+
+
 def _input_counters(ep: FlightControllerEndpoint) -> dict:
     """The hostile-input counters: ``refused`` by reason class, STATUSTEXTs dropped by the rate cap, frames
     sent saturated (always present, so a summary's keys do not depend on what a peer sent)."""
@@ -233,11 +282,14 @@ def _input_counters(ep: FlightControllerEndpoint) -> dict:
 def run_fc(config: SRMavConfig, seed: int, attack: str | None, gcs_url: str | None, companion_url: str | None,
            clock: str, speedup: float, summary_out: str | None, duration_s: float | None = None,
            lockstep_timeout_s: float = 1.0, verbose: bool = False, sr_commands: bool = True,
-           log_path: str | None = None, log_feed_fd: int | None = None, key: bytes | None = None) -> int:
+           log_path: str | None = None, log_feed_fd: int | None = None, key: bytes | None = None,
+           link_loss: float = 0.0, link_delay: tuple[float, float] | None = None,
+           progress_out: str | None = None, link_seed: int | None = None) -> int:
     """Entry point of ``sr-mav sim``."""
     process = FlightControllerProcess(config, seed, attack, gcs_url, companion_url, clock, speedup,
                                       lockstep_timeout_s, duration_s, verbose, sr_commands, log_path, log_feed_fd,
-                                      key)
+                                      key, link_loss, link_delay, progress_out,
+                                      seed if link_seed is None else link_seed)
     summary = process.run()
     if summary_out:
         with open(summary_out, "w", encoding="utf-8") as fh:

@@ -79,6 +79,11 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
     return 0
 
 
+def _link_seed(args: argparse.Namespace) -> int:
+    """``--link-seed``, else the flight's ``--seed`` (the companion has none: 0)."""
+    return args.link_seed if args.link_seed is not None else getattr(args, "seed", 0)
+
+
 def _cmd_sim(args: argparse.Namespace) -> int:
     from sim.fc_process import run_fc
     from sr_mav.sr.attacks import ATTACKS
@@ -88,7 +93,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     key = _signing_key(args)
     return run_fc(_load(args), args.seed, args.attack, _url(args.gcs), _url(args.companion), args.clock,
                   args.speedup, args.summary_out, args.duration, args.lockstep_timeout, args.verbose,
-                  not args.no_sr, args.log, args.log_feed, key)
+                  not args.no_sr, args.log, args.log_feed, key, args.link_loss, args.link_delay,
+                  args.progress_out, link_seed=_link_seed(args))
 
 
 def _cmd_companion(args: argparse.Namespace) -> int:
@@ -98,7 +104,8 @@ def _cmd_companion(args: argparse.Namespace) -> int:
     governor = make_governor(args.governor, args.policy)  # fails before connecting
     key = _signing_key(args)
     return run_companion(_load(args), governor, args.connect, args.profile, args.summary_out, args.json,
-                         args.connect_timeout, args.verbose, args.clock, args.log_feed, args.log, key)
+                         args.connect_timeout, args.verbose, args.clock, args.log_feed, args.log, key,
+                         args.link_loss, args.link_delay, _link_seed(args))
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
@@ -119,7 +126,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
                          speedup=args.speedup, attack=args.attack, noise=args.noise, config_path=args.config,
                          gcs_url=args.gcs, companion_port=args.port, timeout_s=args.timeout, verbose=args.verbose,
                          log_path=args.log, signed=not args.insecure,
-                         key_path=str(Path(args.key).resolve()) if args.key else None)
+                         key_path=str(Path(args.key).resolve()) if args.key else None,
+                         link_loss=args.link_loss, link_delay=args.link_delay, link_seed=_link_seed(args))
     summary, extra = fly(options, config.mission.max_time_s)
     result = summary.to_dict()
     result["min_mission_time_s"] = min_mission_time_s(build_design(config))

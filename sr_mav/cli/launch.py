@@ -23,6 +23,9 @@ from sr_mav.logs.feed import make_pipe
 from sr_mav.mavlink.signing import key_pipe, new_passphrase
 from sr_mav.sr.mission import MissionSummary, summarize
 
+#: ``fly`` gives up when the simulation has not advanced for this many wall seconds (``--timeout``).
+STALL_S = 60.0
+
 
 class FlightError(SRMavError):
     """A child process failed; the message carries its reason."""
@@ -53,6 +56,11 @@ class FlyOptions:
     signed: bool = True
     """Sign both links (``--insecure``: False): with ``key_path``'s key, else a fresh one for this flight."""
     key_path: str | None = None
+    link_loss: float = 0.0
+    """``--link-loss``: each direction of the companion link drops datagrams with this probability."""
+    link_delay: tuple[float, float] | None = None
+    """``--link-delay``: (delay, jitter) in ms on each direction."""
+    link_seed: int = 0
 
 
 def _child_cmd(*args: str) -> list[str]:
@@ -72,13 +80,19 @@ class Flight:
         self.tmp = Path(tempfile.mkdtemp(prefix="sr-mav-fly-"))
         self.port = options.companion_port or free_udp_port()
         self.procs: dict[str, subprocess.Popen] = {}
+        self._progress = (-1, time.monotonic())
+        """(the FC's last reported tick, when it changed)"""
         self.logs: dict[str, Path] = {}
         self.signing = "insecure" if not options.signed else "key file" if options.key_path else "per-flight key"
-        self.timeout_s = options.timeout_s or (120.0 + mission_time_hint_s / (
-            options.speedup if options.clock == "realtime" else 20.0))
+        self.stall_s = options.timeout_s or STALL_S
+        """Give up once the FC's simulated time has not advanced for this long (wall seconds)."""
 
     def _common(self) -> list[str]:
-        out = []
+        out = ["--link-seed", str(self.o.link_seed)]
+        if self.o.link_loss:
+            out += ["--link-loss", repr(self.o.link_loss)]
+        if self.o.link_delay:
+            out += ["--link-delay", f"{self.o.link_delay[0]!r}:{self.o.link_delay[1]!r}"]
         if self.o.config_path:
             out += ["--config", self.o.config_path]
         if self.o.verbose:
@@ -104,7 +118,8 @@ class Flight:
         gcs = self.o.gcs_url or "none"
         fc_cmd = _child_cmd("sim", "--clock", self.o.clock, "--speedup", repr(self.o.speedup),
                             "--seed", str(self.o.seed), "--companion", f"udpout:127.0.0.1:{self.port}",
-                            "--gcs", gcs, "--summary-out", str(fc_out), *self._common())
+                            "--gcs", gcs, "--summary-out", str(fc_out), "--progress-out", str(self.tmp / "progress"),
+                            *self._common())
         feed = make_pipe() if record else None
         if record:
             # the FC streams its records; the companion writes the MCAP while it waits for the FC, the
@@ -161,7 +176,8 @@ class Flight:
         self.extra = {"clock": self.o.clock, "signing": self.signing,
                       "fc": {k: fc[k] for k in ("counters", "tick_lateness_ms", "fc_ticks")},
                       "companion": {k: sup[k] for k in ("acks", "ack_failures", "ack_retries", "reaction_latency_ms",
-                                                        "timesync_rtt_ms", "bad_frames")}}
+                                                        "timesync_rtt_ms", "bad_frames", "answer_repeats",
+                                                        "link_faults")}}
         return summary
 
     def _wait_companion(self, wall0: float, summary: Path | None = None) -> None:
@@ -178,9 +194,22 @@ class Flight:
             if fc.poll() is not None:
                 raise FlightError(f"flight controller exited early (exit {fc.returncode}): "
                                   f"{_last_line(self.logs['fc'].read_text())}")
-            if time.perf_counter() - wall0 > self.timeout_s:
-                raise FlightError(f"mission did not finish within {self.timeout_s:.0f} s of wall time")
+            if self._stalled():
+                raise FlightError(f"the flight made no progress for {self.stall_s:.0f} s of wall time "
+                                  f"(simulated time stuck at {self._progress[0] / 100:.2f} s)")
             time.sleep(0.02)
+
+    def _stalled(self) -> bool:
+        """True once the FC's tick (its ``--progress-out`` file) has not changed for :attr:`stall_s`: the
+        limit follows simulated progress, so a loaded machine makes a flight slow, never failed."""
+        try:
+            tick = int((self.tmp / "progress").read_text() or -1)
+        except (OSError, ValueError):
+            tick = -1  # not started yet: the companion's own connect timeout covers a FC that never speaks
+        now = time.monotonic()
+        if tick != self._progress[0]:
+            self._progress = (tick, now)
+        return now - self._progress[1] > self.stall_s
 
     def _wait_exit(self, name: str, timeout_s: float) -> None:
         try:

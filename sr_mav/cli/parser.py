@@ -62,6 +62,24 @@ def _positive(text: str) -> float:
     return value
 
 
+def _loss(text: str) -> float:
+    from sr_mav.mavlink.faults import parse_loss
+
+    try:
+        return parse_loss(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _delay(text: str) -> tuple[float, float]:
+    from sr_mav.mavlink.faults import parse_delay
+
+    try:
+        return parse_delay(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _add_key_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--key", default=None, metavar="PATH",
                    help="sign the MAVLink 2 links with this key file ('sr-mav keygen PATH'; the format MAVProxy's "
@@ -96,6 +114,14 @@ def build_parser() -> argparse.ArgumentParser:
                           help="with --governor rl: an exported policy (default: the shipped one)")
     seeded = _Parser(add_help=False)
     seeded.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (default: 0)")
+    faulted = _Parser(add_help=False)  # fault injection on the FC-companion link (sr_mav/mavlink/faults.py)
+    faulted.add_argument("--link-loss", type=_loss, default=0.0, metavar="P",
+                         help="drop each datagram sent on the FC-companion link with probability P in [0, 1), "
+                              "each direction on its own (default 0)")
+    faulted.add_argument("--link-delay", type=_delay, default=None, metavar="MS[:JITTER]",
+                         help="delay each datagram sent on that link by MS plus a uniform 0-JITTER milliseconds")
+    faulted.add_argument("--link-seed", type=_seed, default=None, metavar="N",
+                         help="seed of the loss and jitter draws (default: --seed, or 0)")
     flown = _Parser(add_help=False)
     flown.add_argument("--noise", type=_noise, default=None, metavar="SIGMA",
                        help="position measurement std in metres (attitude and gyro scale with it; default 0.005)")
@@ -117,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from sr_mav.mavlink.protocol import DEFAULT_COMPANION_URL, DEFAULT_GCS_URL
 
-    p = sub.add_parser("sim", parents=[common, seeded, flown],
+    p = sub.add_parser("sim", parents=[common, seeded, flown, faulted],
                        help="the simulated flight controller alone (MAVLink on UDP)",
                        description="Run the simulated flight controller: plant, sensors, observer, LQR and the SR "
                                    "software image, speaking MAVLink 2 like an ArduCopter in GUIDED. It sends to "
@@ -140,11 +166,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="record the flight to this MCAP file (never overwritten)")
     p.add_argument("--log-feed", type=int, default=None, metavar="FD", help=argparse.SUPPRESS)  # set by `fly`
     p.add_argument("--summary-out", default=None, metavar="PATH", help="write the FC's summary JSON here on exit")
+    p.add_argument("--progress-out", default=None, metavar="PATH", help=argparse.SUPPRESS)  # set by `fly`
     p.add_argument("--verbose", action="store_true", help="log every SR event")
     _add_key_options(p)
     p.set_defaults(func=_cmd_sim)
 
-    p = sub.add_parser("companion", parents=[common, governed], help="the companion computer alone (SR supervisor)",
+    p = sub.add_parser("companion", parents=[common, governed, faulted],
+                       help="the companion computer alone (SR supervisor)",
                        description="Connect to an autopilot, set GUIDED (or PX4 OFFBOARD), arm, and fly the SR "
                                    "mission with a governor on the autopilot's clock.")
     p.add_argument("--connect", default="udpin:127.0.0.1:14540", metavar="URL",
@@ -250,7 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     p.set_defaults(func=_cmd_replay)
 
-    p = sub.add_parser("fly", parents=[common, governed, seeded, flown],
+    p = sub.add_parser("fly", parents=[common, governed, seeded, flown, faulted],
                        help="the main job: FC and companion as two processes over UDP",
                        description="Start the flight controller and the companion as two processes on localhost "
                                    "UDP (free ports), fly the mission, print the summary and exit cleanly.")
@@ -260,7 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gcs", default=None, metavar="URL",
                    help="also stream to a ground station, e.g. udpout:127.0.0.1:14550 (default: none)")
     p.add_argument("--port", type=int, default=None, help="UDP port of the companion link (default: a free one)")
-    p.add_argument("--timeout", type=_positive, default=None, metavar="S", help="wall-time limit of the flight")
+    p.add_argument("--timeout", type=_positive, default=None, metavar="S",
+                   help="give up when the FC's simulated time has not advanced for S wall seconds (default 60): "
+                        "a loaded machine is slow, not failed")
     p.add_argument("--log", default=None, metavar="PATH",
                    help="MCAP log of the flight (default logs/<timestamp>-<governor>-<seed>.mcap; never overwritten; "
                         "'none' records nothing, for benchmarks)")

@@ -124,7 +124,7 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
     not answered: the FC re-sends it, or the failsafe holds the last clean setpoint)."""
     t_ms = att.time_boot_ms
     if t_ms == c.last_t_ms:
-        c.send_setpoint(t_ms)  # a repeat: our answer may have been lost, answer again
+        c.answer_again(t_ms)  # a repeat: our answer may have been lost, answer again
         return
     if t_ms < c.last_t_ms:
         return  # stale telemetry

@@ -94,7 +94,7 @@ class CompanionLink:
     """
 
     def __init__(self, link, supervisor: Supervisor, dt_ms: int, max_ticks: int, log: Callable[[str], None],
-                 verbose: bool = False, recorder=None):
+                 verbose: bool = False, recorder=None, hold_unacked: bool = False):
         self.link = link
         self.supervisor = supervisor
         self.dt_ms = dt_ms
@@ -125,6 +125,16 @@ class CompanionLink:
         """ACKs, estimates and answers from another sender than the autopilot, ignored."""
         self.timesync_sent: int | None = None
         """``ts1`` of our last TIMESYNC request until its answer."""
+        self.hold_unacked = hold_unacked
+        """Real time: the setpoint stream never moves past a checkpoint the autopilot has not acknowledged (in
+        lockstep the FC steps only after the datagram that carried the checkpoint, so it always has it)."""
+        self.held_setpoint = supervisor.setpoint
+        """The setpoint last streamed without a checkpoint waiting for its ACK."""
+        self._checkpoint_queued = False
+        self._cycle_lost = False
+        """The cycle's checkpoint was never acknowledged before its rollback: hold until the next one's ACK."""
+        self.answer_repeats = 0
+        """Ticks answered again because the autopilot re-sent them (our answer, or its ACK, was lost)."""
 
     # --- commands -----------------------------------------------------------------------------
     def command(self, command: int, params: list[float], queue: bool = False) -> None:
@@ -141,10 +151,17 @@ class CompanionLink:
         self.link.send(mavlink.MAVLink_command_long_message(*self.target, p.command, p.confirmation, *p.params))
 
     def check_timeouts(self) -> None:
-        """Send again what waited too long for its ACK; give up (one ACK failure) after the last resend."""
+        """Send again what waited too long for its ACK; give up (one ACK failure) after the last resend. SR
+        commands are never given up: they are retried on the FC clock until acknowledged or superseded."""
         now = time.monotonic()
         for cmd, p in list(self.pending.items()):
             if self.fc_tick - p.sent_tick < RETRY_AFTER_TICKS and now - p.sent_wall < RETRY_AFTER_S:
+                continue
+            if cmd in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK):
+                p.confirmation = min(p.confirmation + 1, 255)
+                p.sent_tick, p.sent_wall = self.fc_tick, now
+                self.ack_retries += 1
+                self._resend(p)
                 continue
             if p.confirmation >= MAX_RESENDS:
                 self.pending.pop(cmd)
@@ -172,9 +189,27 @@ class CompanionLink:
         """The setpoint stream; in lockstep its ``time_boot_ms`` tells the FC which tick we consumed.
         Queued SR commands go out in the same datagram, before it."""
         sp = self.supervisor.setpoint
+        if self.hold_unacked:
+            waiting = CMD_SR_CHECKPOINT in self.pending and not self._checkpoint_queued
+            if waiting or (self._cycle_lost and not self._checkpoint_queued):
+                sp = self.held_setpoint
+            else:
+                self.held_setpoint = sp
+        self._checkpoint_queued = False
         self.link.send(mavlink.MAVLink_set_position_target_local_ned_message(
             t_ms, *self.target, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_YAW, sp[0], sp[1], sp[2],
             0, 0, 0, 0, 0, 0, sp[8], 0))
+
+    def answer_again(self, t_ms: int) -> None:
+        """The autopilot re-sent the tick we answered: the SR commands of that tick still unacknowledged, then
+        the setpoint, as the first answer (the FC takes a command it has already carried out as a retry)."""
+        self.answer_repeats += 1
+        for p in self.pending.values():
+            if p.command in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK) and p.sent_tick == self.fc_tick:
+                self.link.queue(mavlink.MAVLink_command_long_message(*self.target, p.command, p.confirmation,
+                                                                     *p.params))
+                self._checkpoint_queued |= p.command == CMD_SR_CHECKPOINT
+        self.send_setpoint(t_ms)
 
     def heartbeat(self) -> None:
         self.link.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
@@ -202,7 +237,12 @@ class CompanionLink:
                          [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION, sp[8], sp[0], sp[1], sp[2]], queue=True)
             # the cycle's alpha, on the wire so the autopilot's log holds every decision
             self.link.queue(mavlink.MAVLink_named_value_float_message(self.last_t_ms, CP_ALPHA_NAME, cmd.alpha))
+            self._checkpoint_queued, self._cycle_lost = True, False
         else:
+            lost = self.pending.get(CMD_SR_CHECKPOINT)
+            if lost is not None and lost.params[1] == float(cmd.cycle):  # the cycle is over: stop retrying its CP
+                self.pending.pop(CMD_SR_CHECKPOINT)
+                self._cycle_lost = True
             self.command(CMD_SR_ROLLBACK, [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION], queue=True)
 
     def report_mission(self) -> None:
@@ -233,6 +273,7 @@ class CompanionLink:
         return {
             **self.supervisor.summary(),
             "acks": self.acks, "ack_failures": self.ack_failures, "ack_retries": self.ack_retries,
+            "answer_repeats": self.answer_repeats,
             "bad_frames": self.link.bad_frames,
             "reaction_latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                     "max": float(lat.max()), "n": len(self.latency_ms)},

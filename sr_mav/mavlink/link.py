@@ -73,6 +73,8 @@ class MavLink:
         self._queued_msgs: list = []
         """The messages of ``_queue``: a recorder logs them after the datagram has left."""
         self._queued_bytes = 0
+        self.faults = None
+        """A :class:`sr_mav.mavlink.faults.LinkFaults` on the datagrams sent (``--link-loss``/``--link-delay``)."""
 
     def fileno(self) -> int:
         return self.conn.fd
@@ -112,7 +114,11 @@ class MavLink:
             return
         data = b"".join(self._queue)
         try:
-            self.conn.write(data)
+            if self.faults is not None:
+                self._release_delayed()
+                data = self.faults.outgoing(data)
+            if data is not None:
+                self.conn.write(data)
             if self.timeline is not None:
                 self.timeline.append((time.perf_counter(), 1, self._queued_msgs[0].get_type()))
         except OSError:
@@ -125,8 +131,23 @@ class MavLink:
         self._queued_msgs.clear()
         self._queued_bytes = 0
 
+    def _release_delayed(self) -> None:
+        """Send the delayed datagrams that are due (fault injection: the owner's polling releases them)."""
+        for data in self.faults.due():
+            try:
+                self.conn.write(data)
+            except OSError:
+                self.bad_reasons["send_error"] = self.bad_reasons.get("send_error", 0) + 1
+
+    def wait_s(self, timeout_s: float) -> float:
+        """``timeout_s``, or less if a delayed datagram falls due sooner: the longest a poll may block."""
+        due = self.faults.next_release_in() if self.faults is not None else None
+        return timeout_s if due is None else min(timeout_s, due)
+
     def receive(self) -> list:
         """Every complete, valid message waiting on the socket (never blocks)."""
+        if self.faults is not None:
+            self._release_delayed()
         out = []
         while True:
             try:
