@@ -62,7 +62,9 @@ COMMAND_NAMES = {CMD_SR_CHECKPOINT: "checkpoint", CMD_SR_ROLLBACK: "rollback",
 #: A command is sent again after this many autopilot ticks or seconds without its ACK ...
 RETRY_AFTER_TICKS = 10
 RETRY_AFTER_S = 0.5
-#: ... at most this many times (``confirmation`` counts the resends, as COMMAND_LONG wants).
+#: SR commands sooner (a checkpoint late by a retry is taken late): after this many ticks, until acknowledged
+SR_RETRY_AFTER_TICKS = 3
+#: ... the others at most this many times (``confirmation`` counts the resends, as COMMAND_LONG wants).
 MAX_RESENDS = 3
 
 
@@ -131,8 +133,8 @@ class CompanionLink:
         self.held_setpoint = supervisor.setpoint
         """The setpoint last streamed without a checkpoint waiting for its ACK."""
         self._checkpoint_queued = False
-        self._cycle_lost = False
-        """The cycle's checkpoint was never acknowledged before its rollback: hold until the next one's ACK."""
+        self.lost_cycles = 0
+        """Cycles whose checkpoint was never acknowledged before their rollback."""
         self.answer_repeats = 0
         """Ticks answered again because the autopilot re-sent them (our answer, or its ACK, was lost)."""
 
@@ -155,9 +157,11 @@ class CompanionLink:
         commands are never given up: they are retried on the FC clock until acknowledged or superseded."""
         now = time.monotonic()
         for cmd, p in list(self.pending.items()):
-            if self.fc_tick - p.sent_tick < RETRY_AFTER_TICKS and now - p.sent_wall < RETRY_AFTER_S:
+            sr = cmd in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK)
+            after = SR_RETRY_AFTER_TICKS if sr else RETRY_AFTER_TICKS
+            if self.fc_tick - p.sent_tick < after and now - p.sent_wall < RETRY_AFTER_S:
                 continue
-            if cmd in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK):
+            if sr:
                 p.confirmation = min(p.confirmation + 1, 255)
                 p.sent_tick, p.sent_wall = self.fc_tick, now
                 self.ack_retries += 1
@@ -189,12 +193,11 @@ class CompanionLink:
         """The setpoint stream; in lockstep its ``time_boot_ms`` tells the FC which tick we consumed.
         Queued SR commands go out in the same datagram, before it."""
         sp = self.supervisor.setpoint
-        if self.hold_unacked:
-            waiting = CMD_SR_CHECKPOINT in self.pending and not self._checkpoint_queued
-            if waiting or (self._cycle_lost and not self._checkpoint_queued):
-                sp = self.held_setpoint
-            else:
-                self.held_setpoint = sp
+        if self.hold_unacked and not self._checkpoint_queued:  # a checkpoint's own datagram carries its setpoint
+            if CMD_SR_CHECKPOINT in self.pending:
+                self.link.flush()  # the FC may or may not have the new setpoint: neither undo it nor pass it
+                return
+            self.held_setpoint = sp
         self._checkpoint_queued = False
         self.link.send(mavlink.MAVLink_set_position_target_local_ned_message(
             t_ms, *self.target, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_YAW, sp[0], sp[1], sp[2],
@@ -237,12 +240,14 @@ class CompanionLink:
                          [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION, sp[8], sp[0], sp[1], sp[2]], queue=True)
             # the cycle's alpha, on the wire so the autopilot's log holds every decision
             self.link.queue(mavlink.MAVLink_named_value_float_message(self.last_t_ms, CP_ALPHA_NAME, cmd.alpha))
-            self._checkpoint_queued, self._cycle_lost = True, False
+            self._checkpoint_queued = True
         else:
             lost = self.pending.get(CMD_SR_CHECKPOINT)
             if lost is not None and lost.params[1] == float(cmd.cycle):  # the cycle is over: stop retrying its CP
                 self.pending.pop(CMD_SR_CHECKPOINT)
-                self._cycle_lost = True
+                self.lost_cycles += 1
+                if self.hold_unacked:  # the FC never took the cycle's setpoint: the next cycle starts where it is
+                    self.supervisor.setpoint = self.held_setpoint
             self.command(CMD_SR_ROLLBACK, [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION], queue=True)
 
     def report_mission(self) -> None:
@@ -273,7 +278,7 @@ class CompanionLink:
         return {
             **self.supervisor.summary(),
             "acks": self.acks, "ack_failures": self.ack_failures, "ack_retries": self.ack_retries,
-            "answer_repeats": self.answer_repeats,
+            "answer_repeats": self.answer_repeats, "lost_cycles": self.lost_cycles,
             "bad_frames": self.link.bad_frames,
             "reaction_latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                     "max": float(lat.max()), "n": len(self.latency_ms)},
