@@ -216,6 +216,16 @@ def _flight(tmp_path, *sim_args: str):
         listener.close()
 
 
+
+def guided_and_armed(mavproxy) -> None:
+    """``mode GUIDED`` and ``arm throttle`` at MAVProxy's prompt, each ACCEPTED and reported by MAVProxy."""
+    at = mavproxy.send("mode GUIDED")
+    mavproxy.expect(r"DO_SET_MODE: ACCEPTED", 10, at)
+    mavproxy.expect(r"Mode GUIDED", 10, at)
+    at = mavproxy.send("arm throttle")
+    mavproxy.expect(r"COMPONENT_ARM_DISARM: ACCEPTED", 10, at)
+    mavproxy.expect(r"\bARMED\b", 10, at)
+
 def test_mavproxy_loads_params_sets_guided_arms_and_flies(flight, tmp_path):
     mavproxy, listener, sim, summary_path = flight
 
@@ -241,12 +251,7 @@ def test_mavproxy_loads_params_sets_guided_arms_and_flies(flight, tmp_path):
     assert float(mavproxy.expect(r"SR_COMP_TMO\s+([0-9.]+)", 5, at).group(1)) == 100
 
     # mode and arming, as MAVProxy reports them
-    at = mavproxy.send("mode GUIDED")
-    mavproxy.expect(r"DO_SET_MODE: ACCEPTED", 10, at)
-    mavproxy.expect(r"Mode GUIDED", 10, at)
-    at = mavproxy.send("arm throttle")
-    mavproxy.expect(r"COMPONENT_ARM_DISARM: ACCEPTED", 10, at)
-    mavproxy.expect(r"\bARMED\b", 10, at)
+    guided_and_armed(mavproxy)
 
     # takeoff: MAV_CMD_NAV_TAKEOFF with param7 = 2 m -> up by 1 m from the spawn hover at 1 m
     at = mavproxy.send("takeoff 2")
@@ -304,12 +309,7 @@ def test_mavproxy_with_the_key_commands_a_keyed_sim_and_without_it_only_watches(
     # with the key file's line as its passphrase (MAVProxy's signing module, loaded by default) it commands
     at = mavproxy.send(f"signing key {passphrase}")
     mavproxy.expect(r"Setup signing key", 10, at)
-    at = mavproxy.send("mode GUIDED")
-    mavproxy.expect(r"DO_SET_MODE: ACCEPTED", 10, at)
-    mavproxy.expect(r"Mode GUIDED", 10, at)
-    at = mavproxy.send("arm throttle")
-    mavproxy.expect(r"COMPONENT_ARM_DISARM: ACCEPTED", 10, at)
-    mavproxy.expect(r"\bARMED\b", 10, at)
+    guided_and_armed(mavproxy)
     assert passphrase not in (tmp_path / "sim.log").read_text()
 
     stop(sim)
