@@ -18,9 +18,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sr_mav.config import SRMavConfig  # noqa: E402
-from sr_mav.vehicle.frames import ned_to_paper  # noqa: E402
-from sr_mav.sr.mission import run_mission  # noqa: E402
 from sr_mav.logs.plot_traces import line_distance, mc_windows, pnorm_with_b_points, setpoints_paper  # noqa: E402
+from sr_mav.sr.mission import run_mission  # noqa: E402
+from sr_mav.vehicle.frames import ned_to_paper  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "figures" / "mission.png"
 SEED = 0

@@ -20,7 +20,6 @@ from sr_mav.logs.plots import FIGURES
 from sr_mav.mavlink.protocol import (
     CMD_SR_CHECKPOINT,
     SR_PROTOCOL_TAG,
-    SR_PROTOCOL_VERSION,
     mavlink,
 )
 from sr_mav.sr.fc_core import DEFAULT_PROTECTED_MARGIN_TICKS, FlightControllerCore
@@ -173,8 +172,10 @@ def broken_log(tmp_path_factory):
         wait_for(conn, "COMMAND_ACK", 5)
         conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
         wait_for(conn, "COMMAND_ACK", 5)
-        wait_for(conn, "LOCAL_POSITION_NED", 10, lambda m: m.time_boot_ms >= 100)  # estimates are recorded
-        conn.mav.command_long_send(1, 1, CMD_SR_CHECKPOINT, 0, SR_PROTOCOL_TAG, 1, SR_PROTOCOL_VERSION, 0,
+        latest = wait_for(conn, "LOCAL_POSITION_NED", 10, lambda m: m.time_boot_ms >= 100)  # estimates recorded
+        while (m := conn.recv_match(type="LOCAL_POSITION_NED", blocking=False)) is not None:
+            latest = m  # the freshest estimate: the checkpoint is "decided" on it (param3, its tick)
+        conn.mav.command_long_send(1, 1, CMD_SR_CHECKPOINT, 0, SR_PROTOCOL_TAG, 1, latest.time_boot_ms // 10, 0,
                                    1.3, 1.3, -1.3)
         assert wait_for(conn, "COMMAND_ACK", 5, lambda m: m.command == CMD_SR_CHECKPOINT).result == 0
         wait_for(conn, "NAMED_VALUE_INT", 10, lambda m: m.name == "SR_EVENT" and m.value == 3)  # restored

@@ -27,6 +27,7 @@ from sr_mav.mavlink.protocol import (
     mavlink,
 )
 from sr_mav.sr.governors import make_governor
+from sr_mav.sr.state_machine import SRMode
 from sr_mav.sr.supervisor import SRCommand, Supervisor
 
 DT_MS = 10
@@ -76,8 +77,10 @@ def received(msg, system: int = 1, component: int = 1):
     return mavlink.MAVLink(None).decode(bytearray(msg.pack(sender)))
 
 
-def ack(command: int, result: int = mavlink.MAV_RESULT_ACCEPTED):
-    return received(mavlink.MAVLink_command_ack_message(command, result))
+def ack(command: int, result: int = mavlink.MAV_RESULT_ACCEPTED, last_checkpoint: int = 0, age: int = 0):
+    """An autopilot's COMMAND_ACK; an SR one names the last checkpointed cycle in ``result_param2`` and the
+    ticks from its decision to the FC taking it in ``progress``."""
+    return received(mavlink.MAVLink_command_ack_message(command, result, age, last_checkpoint))
 
 
 def local_position(t_ms: int, x: float = 1.0, y: float = 1.0, z: float = 1.0):
@@ -121,8 +124,8 @@ def test_an_ack_for_nothing_pending_is_ignored(companion, lines):
 
 def test_unsupported_sr_commands_leave_the_governor_flying_alone(companion, lines):
     companion.fc_tick, companion.last_t_ms = 12, 120  # the tick whose estimate decided them
-    companion.send_sr(SRCommand("rollback", 3))
-    companion.send_sr(SRCommand("checkpoint", 4, companion.supervisor.setpoint, 0.1))
+    companion.send_sr(SRCommand("rollback", 3, 12))
+    companion.send_sr(SRCommand("checkpoint", 4, 12, companion.supervisor.setpoint, 0.1))
     on_command_ack(companion, ack(CMD_SR_ROLLBACK, mavlink.MAV_RESULT_UNSUPPORTED))
     assert companion.supervisor.sr_commands is False
     on_command_ack(companion, ack(CMD_SR_CHECKPOINT, mavlink.MAV_RESULT_UNSUPPORTED))
@@ -131,7 +134,7 @@ def test_unsupported_sr_commands_leave_the_governor_flying_alone(companion, line
 
 
 def test_a_refused_sr_command_is_a_failure_not_the_end(companion, lines):
-    companion.send_sr(SRCommand("rollback", 3))
+    companion.send_sr(SRCommand("rollback", 3, 12))
     on_command_ack(companion, ack(CMD_SR_ROLLBACK, mavlink.MAV_RESULT_DENIED))
     assert companion.supervisor.sr_commands is True and companion.ack_failures == 1 and companion.acks == 1
     assert lines == ["rollback refused by the autopilot: MAV_RESULT_DENIED"]
@@ -209,13 +212,13 @@ def test_a_checkpoint_and_its_alpha_go_ahead_of_the_setpoint_in_one_datagram(com
     companion.recorder = ListRecorder()
     companion.fc_tick, companion.last_t_ms = 12, 120
     setpoint = np.arange(12, dtype=float)
-    companion.send_sr(SRCommand("checkpoint", 5, setpoint, 0.25))
+    companion.send_sr(SRCommand("checkpoint", 5, 12, setpoint, 0.25))
     assert companion.link.datagrams == []  # queued for the setpoint's datagram
     companion.send_setpoint(120)
     ((checkpoint, alpha, target),) = companion.link.datagrams
     assert checkpoint.command == CMD_SR_CHECKPOINT and checkpoint.confirmation == 0
     assert [checkpoint.param1, checkpoint.param2, checkpoint.param3, checkpoint.param4, checkpoint.param5,
-            checkpoint.param6, checkpoint.param7] == [SR_PROTOCOL_TAG, 5, SR_PROTOCOL_VERSION, 8.0, 0.0, 1.0, 2.0]
+            checkpoint.param6, checkpoint.param7] == [SR_PROTOCOL_TAG, 5, 12, 8.0, 0.0, 1.0, 2.0]  # p3: decided at 12
     assert (alpha.get_type(), alpha.name, alpha.value, alpha.time_boot_ms) == ("NAMED_VALUE_FLOAT",
                                                                               CP_ALPHA_NAME.decode(), 0.25, 120)
     assert target.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
@@ -226,12 +229,83 @@ def test_a_checkpoint_and_its_alpha_go_ahead_of_the_setpoint_in_one_datagram(com
 
 
 def test_a_rollback_carries_tag_cycle_and_version(companion):
-    companion.send_sr(SRCommand("rollback", 7))
+    companion.send_sr(SRCommand("rollback", 7, 12))
     companion.link.flush()
     ((rollback,),) = companion.link.datagrams
     assert rollback.command == CMD_SR_ROLLBACK
     assert [rollback.param1, rollback.param2, rollback.param3, rollback.param4] == [SR_PROTOCOL_TAG, 7,
                                                                                     SR_PROTOCOL_VERSION, 0.0]
+
+
+# --- a checkpoint whose ACK was lost ------------------------------------------------------------------
+def _checkpoint_unacked(companion, cycle: int = 5):
+    """A realtime companion sent cycle's checkpoint (setpoint 0, 1, 2) and heard nothing back before its rollback."""
+    companion.hold_unacked = True
+    companion.fc_tick, companion.last_t_ms = 10, 100
+    before = companion.supervisor.setpoint.copy()
+    companion.send_setpoint(100)  # streamed, no checkpoint waiting: this is the setpoint the FC holds
+    companion.supervisor.setpoint = new = np.arange(12, dtype=float)
+    companion.send_sr(SRCommand("checkpoint", cycle, 10, new, 0.25))
+    companion.send_setpoint(110)
+    companion.fc_tick = 30
+    companion.send_sr(SRCommand("rollback", cycle, 30))
+    companion.link.flush()
+    assert companion.in_doubt == cycle and set(companion.pending) == {CMD_SR_ROLLBACK}
+    return before, new
+
+
+@pytest.mark.parametrize("taken", [True, False])
+def test_the_rollback_ack_settles_a_checkpoint_whose_ack_was_lost(companion, lines, taken):
+    before, new = _checkpoint_unacked(companion)
+    sent = len(companion.link.datagrams)
+    companion.send_setpoint(120)  # in doubt: neither the old setpoint nor the new one goes out
+    assert len(companion.link.datagrams) == sent
+    result = mavlink.MAV_RESULT_ACCEPTED if taken else mavlink.MAV_RESULT_DENIED  # DENIED: no such checkpoint
+    on_command_ack(companion, ack(CMD_SR_ROLLBACK, result, last_checkpoint=5 if taken else 4))
+    assert companion.in_doubt is None and companion.pending == {} and lines == []  # no failure: expected
+    assert (companion.checkpoint_acks_lost, companion.lost_cycles) == ((1, 0) if taken else (0, 1))
+    assert np.array_equal(companion.supervisor.setpoint, new if taken else before)
+    companion.send_setpoint(130)
+    assert companion.link.datagrams[-1][-1].x == (0.0 if taken else before[0])
+
+
+@pytest.mark.parametrize("when", ["in MC", "after the rollback"])
+def test_a_checkpoint_taken_late_moves_the_timeline_with_the_fc(companion, when):
+    """The FC took the checkpoint 3 ticks after its decision: the rollback and T_est follow its clock."""
+    sup, n = companion.supervisor, companion.supervisor.design.ticks
+    sup.machine.cycle, sup.start_tick = 4, 0
+    sup.machine._enter(SRMode.MC, 100)
+    if when == "after the rollback":
+        sup.machine._enter(SRMode.SC, 100 + n.n_mc + n.n_rb)
+    on_command_ack(companion, ack(CMD_SR_ROLLBACK if when != "in MC" else CMD_SR_CHECKPOINT,
+                                  last_checkpoint=4, age=3))
+    on_command_ack(companion, ack(CMD_SR_CHECKPOINT, last_checkpoint=4, age=3))  # a second ACK: once per cycle
+    start = 100 + 3 + (0 if when == "in MC" else n.n_mc + n.n_rb)
+    assert sup.machine.mode_start_tick == start
+    on_command_ack(companion, ack(CMD_SR_CHECKPOINT, last_checkpoint=3, age=5))  # an older cycle's: ignored
+    assert sup.machine.mode_start_tick == start
+
+
+def test_a_late_checkpoint_ack_settles_it_too(companion):
+    _, new = _checkpoint_unacked(companion)
+    on_command_ack(companion, ack(CMD_SR_CHECKPOINT, mavlink.MAV_RESULT_ACCEPTED, last_checkpoint=5))
+    assert companion.in_doubt is None and companion.checkpoint_acks_lost == 1
+    assert np.array_equal(companion.supervisor.setpoint, new)
+
+
+def test_a_refused_checkpoint_steps_back_and_sends_no_rollback(companion, lines):
+    companion.hold_unacked = True
+    companion.fc_tick, companion.last_t_ms = 10, 100
+    before = companion.supervisor.setpoint.copy()
+    companion.send_setpoint(100)
+    companion.supervisor.setpoint = np.arange(12, dtype=float)
+    companion.send_sr(SRCommand("checkpoint", 5, 10, companion.supervisor.setpoint, 0.25))
+    companion.send_setpoint(110)
+    on_command_ack(companion, ack(CMD_SR_CHECKPOINT, mavlink.MAV_RESULT_DENIED, last_checkpoint=4))  # too late
+    assert companion.lost_cycles == 1 and np.array_equal(companion.supervisor.setpoint, before)
+    assert lines == ["checkpoint refused by the autopilot: MAV_RESULT_DENIED"]
+    companion.send_sr(SRCommand("rollback", 5, 30))
+    assert companion.pending == {}  # nothing to roll back
 
 
 # --- the other messages ----------------------------------------------------------------------------

@@ -21,7 +21,6 @@ from sr_mav.mavlink.protocol import (
     CMD_SR_ROLLBACK,
     FC_SYSTEM_ID,
     SR_PROTOCOL_TAG,
-    SR_PROTOCOL_VERSION,
     TYPE_MASK_POSITION_ONLY,
     mavlink,
 )
@@ -86,7 +85,13 @@ def arm_in_guided(ep) -> None:
 
 
 def checkpoint(ep, cycle: int, x: float = 1.0, y: float = 1.0, z: float = -1.0, tag: float = SR_PROTOCOL_TAG):
-    return command(ep, CMD_SR_CHECKPOINT, tag, cycle, SR_PROTOCOL_VERSION, 0.0, x, y, z)
+    return command(ep, CMD_SR_CHECKPOINT, tag, cycle, ep.core.tick, 0.0, x, y, z)  # decided now
+
+
+def through_mc(ep) -> None:
+    """Fly the MC window to its last tick: a rollback now is on time (one before is carried out at T_MC)."""
+    for _ in range(ep.core.cp_tick + ep.core.design.ticks.n_mc - ep.core.tick):
+        ep.core.step()
 
 
 def test_the_tables_cover_what_the_fc_answers():
@@ -142,7 +147,36 @@ def test_checkpoint_and_rollback_of_a_cycle(ep):
     assert checkpoint(ep, 7) == mavlink.MAV_RESULT_ACCEPTED  # a retry
     assert command(ep, CMD_SR_ROLLBACK, SR_PROTOCOL_TAG, 6) == mavlink.MAV_RESULT_DENIED
     assert command(ep, CMD_SR_ROLLBACK, SR_PROTOCOL_TAG, 7) == mavlink.MAV_RESULT_ACCEPTED
-    assert ep.core.sr_mode == "RB"
+    assert ep.core.sr_mode == "MC" and ep.core.rollback_due == 7  # early: the FC owns the window
+    assert command(ep, CMD_SR_ROLLBACK, SR_PROTOCOL_TAG, 7) == mavlink.MAV_RESULT_ACCEPTED  # a retry of it
+    for _ in range(ep.core.design.ticks.n_mc + 1):
+        assert ep.core.sr_mode == "MC"
+        ep.core.step()
+    rollback = [e for e in ep.core.events if e.kind in ("rollback", "protected_timer")]
+    assert [(e.kind, e.tick - ep.core.cp_tick) for e in rollback] == [("rollback", ep.core.design.ticks.n_mc)]
+
+
+def test_a_rollback_on_time_is_carried_out_at_once(ep):
+    arm_in_guided(ep)
+    assert checkpoint(ep, 7) == mavlink.MAV_RESULT_ACCEPTED
+    through_mc(ep)
+    assert command(ep, CMD_SR_ROLLBACK, SR_PROTOCOL_TAG, 7) == mavlink.MAV_RESULT_ACCEPTED
+    assert ep.core.sr_mode == "RB" and ep.core.events[-1].tick - ep.core.cp_tick == ep.core.design.ticks.n_mc
+
+
+def test_a_checkpoint_decided_too_long_ago_or_in_the_future_is_denied_and_counted(ep):
+    arm_in_guided(ep)
+    for _ in range(30):
+        ep.core.step()
+    age = ep.core.design.ticks.n_cp_max_age
+    for decided in (ep.core.tick - age - 1, ep.core.tick + 1):
+        assert command(ep, CMD_SR_CHECKPOINT, SR_PROTOCOL_TAG, 1, decided, 0.0, 1, 1, -1) == mavlink.MAV_RESULT_DENIED
+        assert ep.core.sr_mode == "SC" and "refused: decided at tick" in ep.core.events[-1].detail
+    assert ep.counters["late_checkpoints"] == 2 and ep.core.last_checkpoint_id == -1
+    assert command(ep, CMD_SR_CHECKPOINT, SR_PROTOCOL_TAG, 1, ep.core.tick - age, 0.0, 1, 1, -1) == 0  # the bound
+    assert ep.core.sr_mode == "MC" and ep.core.events[-1].decided_tick == ep.core.tick - age
+    ack = ep.companion.only("COMMAND_ACK")[-1]
+    assert ack.result_param2 == 1  # an SR ACK names the last checkpointed cycle
 
 
 def test_checkpoint_with_a_bad_setpoint_is_denied_counted_and_told(ep):
@@ -171,7 +205,7 @@ def test_an_unknown_command_is_unsupported_and_counted(ep):
 def test_command_int_takes_params_5_to_7_from_x_y_z(ep):
     arm_in_guided(ep)
     msg = mavlink.MAVLink_command_int_message(FC_SYSTEM_ID, 1, mavlink.MAV_FRAME_LOCAL_NED, CMD_SR_CHECKPOINT, 0, 0,
-                                              SR_PROTOCOL_TAG, 3, SR_PROTOCOL_VERSION, 0.0, 2, 1, -1.0)
+                                              SR_PROTOCOL_TAG, 3, ep.core.tick, 0.0, 2, 1, -1.0)
     handle(ep, ep.gcs, received(msg))
     assert ep.gcs.only("COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_ACCEPTED
     assert ep.core.legit_setpoint[:3].tolist() == [2.0, 1.0, -1.0]

@@ -49,7 +49,9 @@ def _setup(ep, state: str) -> None:
         assert _command(ep, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1]) == ACCEPTED
         assert _command(ep, mavlink.MAV_CMD_DO_SET_MODE, [1, GUIDED]) == ACCEPTED
     if state == "mc":
-        assert _command(ep, CMD_SR_CHECKPOINT, [SR_PROTOCOL_TAG, 7, 1, 0, 1, 1, -1]) == ACCEPTED
+        assert _command(ep, CMD_SR_CHECKPOINT, [SR_PROTOCOL_TAG, 7, 0, 0, 1, 1, -1]) == ACCEPTED  # decided at tick 0
+        for _ in range(ep.core.design.ticks.n_mc):  # to the window's last tick: a rollback now is on time
+            ep.core.step()
 
 
 _TAG = SR_PROTOCOL_TAG
@@ -58,8 +60,8 @@ COMMANDS = {
     mavlink.MAV_CMD_COMPONENT_ARM_DISARM: ("fresh", [1], {0: DENIED}),
     mavlink.MAV_CMD_DO_SET_MODE: ("fresh", [1, GUIDED], {1: DENIED}),
     mavlink.MAV_CMD_NAV_TAKEOFF: ("guided", [0, 0, 0, 0, 0, 0, 5], {6: DENIED}),
-    CMD_SR_CHECKPOINT: ("guided", [_TAG, 7, 1, 0, 1.5, 1, -2], {0: UNSUPPORTED, 1: DENIED, 3: DENIED, 4: DENIED,
-                                                               5: DENIED, 6: DENIED}),
+    CMD_SR_CHECKPOINT: ("guided", [_TAG, 7, 0, 0, 1.5, 1, -2], {0: UNSUPPORTED, 1: DENIED, 2: DENIED, 3: DENIED,
+                                                               4: DENIED, 5: DENIED, 6: DENIED}),
     CMD_SR_ROLLBACK: ("mc", [_TAG, 7, 1], {0: UNSUPPORTED, 1: DENIED}),
     mavlink.MAV_CMD_REQUEST_MESSAGE: ("fresh", [33], {0: DENIED}),
     mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: ("fresh", [33, 50000], {0: DENIED, 1: DENIED}),

@@ -24,7 +24,7 @@ from tests.test_audit import TIMING, _cycle, _stream
 from tests.test_companion_handlers import attitude, local_position
 from tests.test_companion_handlers import companion as companion  # noqa: F401 - the fixture
 from tests.test_companion_handlers import lines as lines  # noqa: F401 - the fixture
-from tests.test_fc_handlers import arm_in_guided, checkpoint, command, received
+from tests.test_fc_handlers import arm_in_guided, checkpoint, command, received, through_mc
 from tests.test_fc_handlers import ep as ep  # noqa: F401 - the fixture
 
 ACCEPTED, DENIED = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED
@@ -93,6 +93,7 @@ def test_sr_commands_and_takeoff_from_the_gcs_are_refused_in_a_mission(ep):
     in_mission(ep)
     assert rollback(ep, 1, link=ep.gcs) == DENIED and ep.core.sr_mode == "MC"
     assert command(ep, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5) == DENIED
+    through_mc(ep)
     assert rollback(ep, 1) == ACCEPTED and ep.core.sr_mode == "RB"  # the companion's
     assert ep.counters["policy_refused"] == 2
 
@@ -112,7 +113,9 @@ def test_cycle_ids_strictly_increase(ep):
     assert rollback(ep, 0) == DENIED and ep.counters["stale_cycle_ids"] == 1  # no checkpoint yet
     assert ep.core.sr_rollback(-1) == DENIED  # the core refuses it too (validation stops it on the wire)
     for cycle in (1, 2, 3):
-        assert checkpoint(ep, cycle) == ACCEPTED and rollback(ep, cycle) == ACCEPTED
+        assert checkpoint(ep, cycle) == ACCEPTED
+        through_mc(ep)
+        assert rollback(ep, cycle) == ACCEPTED
         ep.core.step()  # the restore
     assert checkpoint(ep, 3) == ACCEPTED and ep.core.sr_mode == "SC"  # a retry: nothing done
     assert checkpoint(ep, 1) == DENIED and ep.core.sr_mode == "SC"  # a replay is no new MC window

@@ -177,7 +177,7 @@ class Flight:
                       "fc": {k: fc[k] for k in ("counters", "tick_lateness_ms", "fc_ticks")},
                       "companion": {k: sup[k] for k in ("acks", "ack_failures", "ack_retries", "reaction_latency_ms",
                                                         "timesync_rtt_ms", "bad_frames", "answer_repeats",
-                                                        "lost_cycles", "link_faults")}}
+                                                        "lost_cycles", "checkpoint_acks_lost", "link_faults")}}
         return summary
 
     def _wait_companion(self, wall0: float, summary: Path | None = None) -> None:

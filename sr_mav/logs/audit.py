@@ -151,11 +151,16 @@ class SRAudit:
                 self._find(tick, "checkpoint_outside_sc", f"during {self._mode}")
             row = CycleRow(cycle=len(self.rows) + 1, cp_tick=tick, sc_start_tick=self._sc_start,
                            b_point=None if value is None else float(value), attack=None)
-            if self._test is not None and self._test[0] == tick:
+            decided = e.get("decided_tick")
+            decided = tick if decided is None else int(decided)  # the SC test is judged where it was made
+            row.cp_age_ticks = tick - decided
+            if self._test is not None and self._test[0] == decided:
                 row.sc_test_pnorm = self._test[1]
                 row.sc_hold_ticks = self._hold
+            elif decided < tick:
+                row.sc_test_pnorm = next((value for k, value in reversed(self._recent_tests) if k == decided), None)
             if self._sc_start is not None and self._p is not None and self._first_eligible is not None:
-                row.cp_delay_ticks = tick - self._first_eligible
+                row.cp_delay_ticks = decided - self._first_eligible
             if self._last_pnorm is not None and self._last_pnorm[0] == tick - 1:
                 row.truth_pnorm_at_cp = self._last_pnorm[1]
             self.rows.append(row)
@@ -226,7 +231,8 @@ class SRAudit:
             elif row.sc_test_pnorm > t.rho_s:
                 self._find(row.cp_tick, "sc_condition", f"{row.sc_test_pnorm:.6g} > rho_s {t.rho_s:g}", row)
         if row.cp_delay_ticks:
-            self._find(row.cp_tick, "cp_delayed", f"allowed from tick {row.cp_tick - row.cp_delay_ticks}", row)
+            allowed = row.cp_tick - (row.cp_age_ticks or 0) - row.cp_delay_ticks
+            self._find(row.cp_tick, "cp_delayed", f"allowed from tick {allowed}", row)
 
     def _check_t_est(self, row: CycleRow) -> None:
         if row.sc_ticks is not None and row.sc_ticks < self.timing.n_est:

@@ -52,8 +52,8 @@ NOTICES = {
 
 CSV_COLUMNS = ("cycle", "complete", "t_start_s", "sc_start_tick", "cp_tick", "rb_tick", "resume_tick", "cut_at_tick",
                "sc_s", "mc_s", "rb_s", "sc_ticks", "mc_ticks", "rb_ticks", "t_est_ok", "sc_test_pnorm",
-               "sc_condition_ok", "sc_hold_ticks", "cp_delay_ticks", "truth_pnorm_at_cp", "b_point", "b_ok", "mc_max",
-               "mc_ok", "rollback_by", "attack", "findings")
+               "sc_condition_ok", "sc_hold_ticks", "cp_delay_ticks", "cp_age_ticks", "truth_pnorm_at_cp", "b_point",
+               "b_ok", "mc_max", "mc_ok", "rollback_by", "attack", "findings")
 
 
 def _ticks_of(seconds: float, dt_s: float, name: str) -> int:
@@ -131,6 +131,9 @@ class CycleRow:
     sc_test_pnorm: float | None = None
     sc_hold_ticks: int | None = None
     cp_delay_ticks: int | None = None
+    """From the first tick a CP was allowed to the tick it was decided on (the companion's delay)."""
+    cp_age_ticks: int | None = None
+    """From the decision to the FC taking the checkpoint (the link's delay)."""
     truth_pnorm_at_cp: float | None = None
     rb_tick: int | None = None
     resume_tick: int | None = None
@@ -178,6 +181,7 @@ class CycleRow:
             "sc_test_pnorm": self.sc_test_pnorm,
             "sc_condition_ok": None if self.sc_test_pnorm is None else self.sc_test_pnorm <= timing.rho_s,
             "sc_hold_ticks": self.sc_hold_ticks, "cp_delay_ticks": self.cp_delay_ticks,
+            "cp_age_ticks": self.cp_age_ticks,
             "truth_pnorm_at_cp": self.truth_pnorm_at_cp,
             "b_point": self.b_point, "b_ok": None if self.b_point is None else self.b_point <= timing.rho_m,
             "mc_max": mc_max, "mc_ok": None if mc_max is None else mc_max <= timing.rho_m,

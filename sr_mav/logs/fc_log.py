@@ -22,7 +22,9 @@ from sr_mav.mavlink.fc_telemetry import HOME_ALT_M, HOME_LAT_DEG, HOME_LON_DEG
 from sr_mav.sr.fc_core import FCEvent, FlightControllerCore
 
 EVENT_SCHEMA = {"tick": {"type": "integer"}, "t_s": {"type": "number"}, "kind": {"type": "string"},
-                "detail": {"type": "string"}, "value": {"type": ["number", "null"]}}
+                "detail": {"type": "string"}, "value": {"type": ["number", "null"]},
+                "decided_tick": {"type": "integer"}}
+"""``decided_tick`` only on a checkpoint whose decision tick is known (logs before SR protocol 2 lack it)."""
 
 
 class FlightControllerLog:
@@ -90,7 +92,9 @@ class FlightControllerLog:
 
     def event(self, ev: FCEvent) -> None:
         """One core event on ``/sr/events``, at the time of its tick."""
-        self.recorder.json("/sr/events", "sr_mav.Event",
-                           {"tick": ev.tick, "t_s": ev.tick * self.design.ticks.dt_control_s,
-                            "kind": ev.kind, "detail": ev.detail, "value": ev.value},
+        record = {"tick": ev.tick, "t_s": ev.tick * self.design.ticks.dt_control_s,
+                  "kind": ev.kind, "detail": ev.detail, "value": ev.value}
+        if ev.decided_tick is not None:
+            record["decided_tick"] = ev.decided_tick
+        self.recorder.json("/sr/events", "sr_mav.Event", record,
                            self.boot_epoch_ns + ev.tick * self.core.dt_ms * 1_000_000, EVENT_SCHEMA)

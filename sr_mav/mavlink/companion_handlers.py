@@ -50,13 +50,17 @@ def on_command_ack(c: CompanionLink, msg) -> None:
     if not _from_autopilot(c, msg):
         return
     command = v.integer(msg.command, "command", v.UINT16)
-    v.integer(msg.result, "result", v.UINT8)
-    if c.pending.pop(command, None) is None:
+    result = v.integer(msg.result, "result", v.UINT8)
+    pending = c.pending.pop(command, None)
+    sr = command in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK)
+    if sr and result != mavlink.MAV_RESULT_UNSUPPORTED and _sr_ack(c, pending, result, msg):
+        return
+    if pending is None:
         return
     c.acks += 1
-    if msg.result == mavlink.MAV_RESULT_ACCEPTED:
+    if result == mavlink.MAV_RESULT_ACCEPTED:
         return
-    if msg.command in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK) and msg.result == mavlink.MAV_RESULT_UNSUPPORTED:
+    if sr and result == mavlink.MAV_RESULT_UNSUPPORTED:
         _fly_governor_only(c)
         return
     c.ack_failures += 1
@@ -66,6 +70,32 @@ def on_command_ack(c: CompanionLink, msg) -> None:
     c.log(f"{name} refused by the autopilot: {result}")
     if msg.command in REQUIRED_COMMANDS:
         raise CompanionError(f"{name} refused by the autopilot ({result})")
+
+
+def _sr_ack(c: CompanionLink, pending, result: int, msg) -> bool:
+    """What an SR ACK says about the cycle's checkpoint; True if nothing more is to be done with the ACK.
+
+    ``result_param2`` is the autopilot's last checkpointed cycle: after a rollback sent while its checkpoint
+    was unacknowledged it tells whether the checkpoint was taken (a refused rollback is then expected)."""
+    last_cp = v.integer(getattr(msg, "result_param2", 0), "result_param2", v.INT32)
+    age = v.integer(getattr(msg, "progress", 0), "progress", v.UINT8)
+    if result == mavlink.MAV_RESULT_ACCEPTED or msg.command == CMD_SR_ROLLBACK:
+        c.supervisor.align(last_cp, age)  # the MC window began ``age`` ticks after its decision
+    if pending is None:  # a late ACK of a retry; an accepted checkpoint of the cycle in doubt settles it
+        if msg.command == CMD_SR_CHECKPOINT and result == mavlink.MAV_RESULT_ACCEPTED and last_cp == c.in_doubt:
+            c.checkpoint_outcome(last_cp, taken=True)
+        return True
+    cycle = int(pending.params[1])
+    if msg.command == CMD_SR_CHECKPOINT:
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            c.refused_cycle = cycle
+            c.checkpoint_outcome(cycle, taken=False)
+        return False
+    if cycle == c.in_doubt:
+        c.acks += 1
+        c.checkpoint_outcome(cycle, taken=last_cp >= cycle)
+        return True
+    return False
 
 
 def _fly_governor_only(c: CompanionLink) -> None:
@@ -138,8 +168,9 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
     c.last_t_ms = t_ms
     c.fc_tick = t_ms // c.dt_ms
     sup = c.supervisor
-    for cmd in sup.update(c.fc_tick, estimate):
-        c.send_sr(cmd)
+    if c.in_doubt is None or sup.decision_input(c.fc_tick, estimate) is None:
+        for cmd in sup.update(c.fc_tick, estimate):  # (no step while the last checkpoint's fate is unknown)
+            c.send_sr(cmd)
     c.send_setpoint(t_ms)
     c.latency_ms.append((time.monotonic() - c.received_at) * 1000)
     if sup.start_tick is not None and c.fc_tick - sup.start_tick >= c.max_ticks:

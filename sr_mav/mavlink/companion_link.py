@@ -134,7 +134,14 @@ class CompanionLink:
         """The setpoint last streamed without a checkpoint waiting for its ACK."""
         self._checkpoint_queued = False
         self.lost_cycles = 0
-        """Cycles whose checkpoint was never acknowledged before their rollback."""
+        """Cycles whose checkpoint the autopilot never took (lost on the way, or refused as too late)."""
+        self.checkpoint_acks_lost = 0
+        """Cycles whose checkpoint the autopilot took though no ACK of it came back (the rollback's ACK said so)."""
+        self.in_doubt: int | None = None
+        """The cycle whose rollback went out while its checkpoint was still unacknowledged: did the autopilot
+        take it? The rollback's ACK answers (``result_param2``, the last checkpointed cycle)."""
+        self.refused_cycle: int | None = None
+        """The cycle whose checkpoint the autopilot refused: it has nothing to roll back."""
         self.answer_repeats = 0
         """Ticks answered again because the autopilot re-sent them (our answer, or its ACK, was lost)."""
 
@@ -193,11 +200,12 @@ class CompanionLink:
         """The setpoint stream; in lockstep its ``time_boot_ms`` tells the FC which tick we consumed.
         Queued SR commands go out in the same datagram, before it."""
         sp = self.supervisor.setpoint
-        if self.hold_unacked and not self._checkpoint_queued:  # a checkpoint's own datagram carries its setpoint
-            if CMD_SR_CHECKPOINT in self.pending:
+        if not self._checkpoint_queued:  # a checkpoint's own datagram carries its setpoint
+            if CMD_SR_CHECKPOINT not in self.pending and self.in_doubt is None:
+                self.held_setpoint = sp
+            elif self.hold_unacked:
                 self.link.flush()  # the FC may or may not have the new setpoint: neither undo it nor pass it
                 return
-            self.held_setpoint = sp
         self._checkpoint_queued = False
         self.link.send(mavlink.MAVLink_set_position_target_local_ned_message(
             t_ms, *self.target, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_YAW, sp[0], sp[1], sp[2],
@@ -237,18 +245,30 @@ class CompanionLink:
         if cmd.kind == "checkpoint":
             sp = cmd.setpoint
             self.command(CMD_SR_CHECKPOINT,
-                         [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION, sp[8], sp[0], sp[1], sp[2]], queue=True)
+                         [SR_PROTOCOL_TAG, cmd.cycle, cmd.tick, sp[8], sp[0], sp[1], sp[2]], queue=True)
             # the cycle's alpha, on the wire so the autopilot's log holds every decision
             self.link.queue(mavlink.MAVLink_named_value_float_message(self.last_t_ms, CP_ALPHA_NAME, cmd.alpha))
             self._checkpoint_queued = True
         else:
-            lost = self.pending.get(CMD_SR_CHECKPOINT)
-            if lost is not None and lost.params[1] == float(cmd.cycle):  # the cycle is over: stop retrying its CP
+            if self.refused_cycle == cmd.cycle:
+                return  # the autopilot refused this cycle's checkpoint: no MC window to end
+            unacked = self.pending.get(CMD_SR_CHECKPOINT)
+            if unacked is not None and unacked.params[1] == float(cmd.cycle):  # the cycle is over: stop its CP
                 self.pending.pop(CMD_SR_CHECKPOINT)
-                self.lost_cycles += 1
-                if self.hold_unacked:  # the FC never took the cycle's setpoint: the next cycle starts where it is
-                    self.supervisor.setpoint = self.held_setpoint
+                self.in_doubt = cmd.cycle
             self.command(CMD_SR_ROLLBACK, [SR_PROTOCOL_TAG, cmd.cycle, SR_PROTOCOL_VERSION], queue=True)
+
+    def checkpoint_outcome(self, cycle: int, taken: bool) -> None:
+        """The autopilot told whether it took ``cycle``'s checkpoint; if it did not, the setpoint goes back to the
+        one it holds, so the next cycle steps from there (no setpoint ever moves without a checkpoint)."""
+        if cycle == self.in_doubt:
+            self.in_doubt = None
+            if taken:
+                self.checkpoint_acks_lost += 1
+                return
+        if not taken:
+            self.lost_cycles += 1
+            self.supervisor.setpoint = self.held_setpoint
 
     def report_mission(self) -> None:
         """Tell the autopilot (and so its log) how the mission went: the companion's half of the summary.
@@ -279,6 +299,7 @@ class CompanionLink:
             **self.supervisor.summary(),
             "acks": self.acks, "ack_failures": self.ack_failures, "ack_retries": self.ack_retries,
             "answer_repeats": self.answer_repeats, "lost_cycles": self.lost_cycles,
+            "checkpoint_acks_lost": self.checkpoint_acks_lost,
             "bad_frames": self.link.bad_frames,
             "reaction_latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                     "max": float(lat.max()), "n": len(self.latency_ms)},

@@ -90,16 +90,19 @@ def _sr_refused(ep: FlightControllerEndpoint, link: MavLink) -> bool:
     return True
 
 
-def _counting_stale(ep: FlightControllerEndpoint, result: int, before: int) -> int:
-    ep.counters["stale_cycle_ids"] += ep.core.stale_cycle_ids - before
+def _counting_stale(ep: FlightControllerEndpoint, result: int, before: tuple[int, int]) -> int:
+    ep.counters["stale_cycle_ids"] += ep.core.stale_cycle_ids - before[0]
+    ep.counters["late_checkpoints"] += ep.core.late_checkpoints - before[1]
     return result
 
 
 def _sr_checkpoint(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
-    """CP of cycle param2 with the cycle's setpoint (param5-7, yaw param4); the setpoint is checked first."""
+    """CP of cycle param2, decided on the estimate of tick param3, with the cycle's setpoint (param5-7, yaw
+    param4); the setpoint is checked first."""
     if _not_ours(ep, p):
         return mavlink.MAV_RESULT_UNSUPPORTED
     cycle = v.integer(p[1], "cycle id", v.SR_CYCLE_ID)
+    decided_tick = v.integer(p[2], "decision tick", v.SR_TICK)
     if _sr_refused(ep, link):
         return DENIED
     position = np.array(p[4:7], dtype=float)
@@ -109,8 +112,8 @@ def _sr_checkpoint(ep: FlightControllerEndpoint, link: MavLink, command: int, p:
         ep.counters["refused_setpoints"] += 1
         ep.statustext(f"checkpoint refused: {problem}", mavlink.MAV_SEVERITY_WARNING)
         return DENIED
-    before = ep.core.stale_cycle_ids
-    return _counting_stale(ep, ep.core.sr_checkpoint(cycle, setpoint_state(position, yaw)), before)
+    before = ep.core.stale_cycle_ids, ep.core.late_checkpoints
+    return _counting_stale(ep, ep.core.sr_checkpoint(cycle, setpoint_state(position, yaw), decided_tick), before)
 
 
 def _sr_rollback(ep: FlightControllerEndpoint, link: MavLink, command: int, p: list) -> int:
@@ -120,7 +123,7 @@ def _sr_rollback(ep: FlightControllerEndpoint, link: MavLink, command: int, p: l
     cycle = v.integer(p[1], "cycle id", v.SR_CYCLE_ID)
     if _sr_refused(ep, link):
         return DENIED
-    before = ep.core.stale_cycle_ids
+    before = ep.core.stale_cycle_ids, ep.core.late_checkpoints
     return _counting_stale(ep, ep.core.sr_rollback(cycle), before)
 
 

@@ -64,7 +64,8 @@ class FlightControllerEndpoint:
         self.periods = {link.name: dict(DEFAULT_PERIODS) for link in self.links}
         """Telemetry periods per link: SET_MESSAGE_INTERVAL changes the requesting link's, as ArduPilot does."""
         self.counters = {"bad_frames": 0, "foreign_target": 0, "refused_setpoints": 0, "unsupported_commands": 0,
-                         "lockstep_fallbacks": 0, "policy_refused": 0, "stale_cycle_ids": 0}
+                         "lockstep_fallbacks": 0, "policy_refused": 0, "stale_cycle_ids": 0,
+                         "late_checkpoints": 0}
         self.refusals: dict[str, int] = {}
         """Fields refused by :mod:`.validate`, by reason class (so at most ``len(validate.REASONS)`` keys)."""
         self.text_cap = RateCap()

@@ -24,7 +24,15 @@ from sr_mav.mavlink.fc_commands import run_command
 from sr_mav.mavlink.fc_endpoint import FlightControllerEndpoint
 from sr_mav.mavlink.fc_params import param_value, write_param
 from sr_mav.mavlink.link import MavLink
-from sr_mav.mavlink.protocol import FC_SYSTEM_ID, check_position_target, mavlink, setpoint_state, uses_yaw
+from sr_mav.mavlink.protocol import (
+    CMD_SR_CHECKPOINT,
+    CMD_SR_ROLLBACK,
+    FC_SYSTEM_ID,
+    check_position_target,
+    mavlink,
+    setpoint_state,
+    uses_yaw,
+)
 from sr_mav.sr.wire import GUIDED
 
 MessageHandler = Callable[[FlightControllerEndpoint, MavLink, object], None]
@@ -60,8 +68,15 @@ def _for_us(ep: FlightControllerEndpoint, msg, kind: str) -> bool:
     return True
 
 
-def _ack(link: MavLink, msg, result: int) -> None:
-    link.send(mavlink.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(),
+def _ack(ep: FlightControllerEndpoint, link: MavLink, msg, result: int) -> None:
+    """COMMAND_ACK to the sender. An SR command's carries the last checkpointed cycle id in ``result_param2``
+    (-1: none) and how many ticks after its decision that checkpoint was taken in ``progress``: a companion
+    whose ACKs were lost learns whether its checkpoint was taken, and any companion on which FC tick its MC
+    window really began (docs/protocol.md)."""
+    age, cycle = 0, 0
+    if msg.command in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK):
+        age, cycle = min(max(ep.core.cp_age, 0), 255), ep.core.last_checkpoint_id
+    link.send(mavlink.MAVLink_command_ack_message(msg.command, result, age, cycle, msg.get_srcSystem(),
                                                   msg.get_srcComponent()))
 
 
@@ -69,7 +84,7 @@ def _on_command_long(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
     if not _for_us(ep, msg, "COMMAND_LONG"):
         return
     v.integer(msg.command, "command", v.UINT16)
-    _ack(link, msg, run_command(ep, link, msg.command, [msg.param1, msg.param2, msg.param3, msg.param4,
+    _ack(ep, link, msg, run_command(ep, link, msg.command, [msg.param1, msg.param2, msg.param3, msg.param4,
                                                         msg.param5, msg.param6, msg.param7]))
 
 
@@ -77,7 +92,7 @@ def _on_command_int(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
     if not _for_us(ep, msg, "COMMAND_INT"):
         return
     v.integer(msg.command, "command", v.UINT16)
-    _ack(link, msg, run_command(ep, link, msg.command, [msg.param1, msg.param2, msg.param3, msg.param4,
+    _ack(ep, link, msg, run_command(ep, link, msg.command, [msg.param1, msg.param2, msg.param3, msg.param4,
                                                         msg.x, msg.y, msg.z]))
 
 

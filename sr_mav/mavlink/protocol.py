@@ -27,11 +27,13 @@ PX4_OFFBOARD_CUSTOM_MODE = 6 << 16
 
 # --- SR commands: COMMAND_LONG with MAV_CMD_USER_1/2 ----------------------------------------------
 CMD_SR_CHECKPOINT = mavlink.MAV_CMD_USER_1  # 31010
-"""param1 tag, param2 cycle id, param3 protocol version, param4 yaw (rad), param5-7 new setpoint x, y, z (NED m)."""
+"""param1 tag, param2 cycle id, param3 decision tick (the FC tick of the estimate the step was decided on),
+param4 yaw (rad), param5-7 new setpoint x, y, z (NED m). Its ACK's ``result_param2``: the last checkpointed cycle."""
 CMD_SR_ROLLBACK = mavlink.MAV_CMD_USER_2  # 31011
-"""param1 tag, param2 cycle id, param3 protocol version."""
+"""param1 tag, param2 cycle id, param3 protocol version. Its ACK's ``result_param2``: the last checkpointed cycle."""
 SR_PROTOCOL_TAG = 21330.0  # 0x5352, "SR"
-SR_PROTOCOL_VERSION = 1.0
+SR_PROTOCOL_VERSION = 2.0
+"""2: the checkpoint's param3 is its decision tick (1: the version; a version-1 checkpoint is refused as late)."""
 
 # --- SR mode on the wire: NAMED_VALUE_INT "SR_MODE" --------------------------------------------------
 SR_MODE_NAME = b"SR_MODE"

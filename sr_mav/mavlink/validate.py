@@ -40,6 +40,9 @@ MSG_ID = (0, 2**24 - 1)
 """MAVLink 2 message ids are 24 bits."""
 SR_CYCLE_ID = (0, 2**24)
 """Cycle ids travel in a float32 param: integers are exact up to 2**24."""
+SR_TICK = (0, 2**32 - 1)
+"""A checkpoint's decision tick (float32 param3): exact up to 2**24 ticks (46 h at 100 Hz), beyond that
+within the float32 spacing (2 ticks up to 93 h)."""
 MAX_YAW_RAD = 2 * math.pi
 """A yaw setpoint beyond one turn either way is refused (the controller would spin to an unwrapped angle)."""
 

@@ -38,6 +38,8 @@ class FCEvent:
     detail: str = ""
     value: float | None = None
     """checkpoint: the B point; rollback / protected_timer: the largest ||x - x_sp||_P^2 of the MC window."""
+    decided_tick: int | None = None
+    """checkpoint: the tick of the estimate the companion decided it on (None: not known)."""
 
 
 class FlightControllerCore:
@@ -75,6 +77,12 @@ class FlightControllerCore:
         self.last_rollback_id = -1
         self.stale_cycle_ids = 0
         """Checkpoints and rollbacks refused for a replayed, stale or unknown cycle id."""
+        self.late_checkpoints = 0
+        """Checkpoints refused because they were decided too long ago (see :meth:`sr_checkpoint`)."""
+        self.cp_age = 0
+        """Ticks from the last checkpoint's decision to the FC taking it (its SR ACKs tell the companion)."""
+        self.rollback_due: int | None = None
+        """The cycle of a rollback command that came before T_MC was up: it is carried out at exactly T_MC."""
         self.sr_mission = False
         """An SR mission runs: from the first accepted checkpoint until disarmed (:mod:`sr_mav.mavlink.link_policy`)."""
         self.last_companion_tick = 0
@@ -99,8 +107,9 @@ class FlightControllerCore:
     def mode_name(self) -> str:
         return MODE_NAMES.get(self.mode, str(self.mode))
 
-    def _event(self, kind: str, detail: str = "", value: float | None = None) -> FCEvent:
-        event = FCEvent(self.tick, kind, detail, value)
+    def _event(self, kind: str, detail: str = "", value: float | None = None,
+               decided_tick: int | None = None) -> FCEvent:
+        event = FCEvent(self.tick, kind, detail, value, decided_tick)
         self.events.append(event)
         return event
 
@@ -153,12 +162,23 @@ class FlightControllerCore:
             self.failsafe = False
             self._event("failsafe_cleared", "companion back")
 
-    def sr_checkpoint(self, cycle_id: int, setpoint: np.ndarray) -> int:
-        """CP: take the cycle's setpoint and save the clean image; the MC window (and any attack) begins."""
+    def sr_checkpoint(self, cycle_id: int, setpoint: np.ndarray, decided_tick: int | None = None) -> int:
+        """CP: take the cycle's setpoint and save the clean image; the MC window (and any attack) begins.
+
+        ``decided_tick``: the tick of the estimate the companion decided the step on. A checkpoint older than
+        ``n_cp_max_age`` ticks (a late retry over a lossy link), or from a tick not reached yet, is refused:
+        the step was computed for a state the vehicle is no longer in. None: not known (the check is off)."""
         if cycle_id == self.last_checkpoint_id:
             return ACCEPTED  # a retry of a command already carried out
         if cycle_id < self.last_checkpoint_id:
             return self._stale("checkpoint", cycle_id)  # a replay: cycle ids strictly increase
+        if decided_tick is not None:
+            age = self.tick - decided_tick
+            if not 0 <= age <= self.design.ticks.n_cp_max_age:
+                self.late_checkpoints += 1
+                self._event("refused", f"checkpoint {cycle_id} refused: decided at tick {decided_tick}, "
+                            f"{age} ticks ago (at most {self.design.ticks.n_cp_max_age})")
+                return DENIED
         if not self.armed or self.mode != GUIDED:
             self._event("refused", "checkpoint refused: not armed in GUIDED")
             return DENIED
@@ -168,11 +188,12 @@ class FlightControllerCore:
         self.position_target(setpoint)
         self.fsw.checkpoint()
         self.last_checkpoint_id = cycle_id
+        self.cp_age = 0 if decided_tick is None else self.tick - decided_tick
         self.sr_mission = True
         self.sr_mode = "MC"
         self.cp_tick = self.tick
         b = self.monitor.checkpoint(self.truth, self.legit_setpoint)
-        self._event("checkpoint", f"cycle {cycle_id}, B {b:.5f}", b)
+        self._event("checkpoint", f"cycle {cycle_id}, B {b:.5f}", b, decided_tick)
         if self.attack is not None:
             self.attack.begin(self.fsw.last_input)
             self._event("attack_start", self.attack.name)
@@ -182,11 +203,15 @@ class FlightControllerCore:
         """RB: hold the output for T_RB and restore the clean image."""
         if cycle_id < 0 or self.last_checkpoint_id < 0 or cycle_id < self.last_checkpoint_id:
             return self._stale("rollback", cycle_id)  # no such checkpoint (yet), or a replay
-        if cycle_id == self.last_rollback_id or (cycle_id == self.last_checkpoint_id and self.sr_mode != "MC"):
+        if (cycle_id in (self.last_rollback_id, self.rollback_due)
+                or (cycle_id == self.last_checkpoint_id and self.sr_mode != "MC")):
             return ACCEPTED  # retried, or the protected timer already did it
         if cycle_id != self.last_checkpoint_id or self.sr_mode != "MC":
             self._event("refused", f"rollback {cycle_id} refused: no such checkpoint")
             return DENIED
+        if self.tick - self.cp_tick < self.design.ticks.n_mc:
+            self.rollback_due = cycle_id  # early (its checkpoint came late): the FC owns the window, T_MC it is
+            return ACCEPTED
         self._begin_rollback(cycle_id, "rollback")
         return ACCEPTED
 
@@ -201,8 +226,11 @@ class FlightControllerCore:
     # --- time ---------------------------------------------------------------------------------
     def step(self) -> None:
         """Advance one control tick: timers, flight software (maybe attacked), vehicle, monitor."""
-        if self.sr_mode == "MC" and self.tick - self.cp_tick >= self.design.ticks.n_mc + self.protected_margin_ticks:
-            self._begin_rollback(self.last_checkpoint_id, "protected_timer")
+        if self.sr_mode == "MC" and self.tick - self.cp_tick >= self.design.ticks.n_mc:
+            if self.rollback_due == self.last_checkpoint_id:
+                self._begin_rollback(self.last_checkpoint_id, "rollback")
+            elif self.tick - self.cp_tick >= self.design.ticks.n_mc + self.protected_margin_ticks:
+                self._begin_rollback(self.last_checkpoint_id, "protected_timer")
         if (self.armed and not self.failsafe and self.companion_timeout_ticks is not None
                 and self.tick - self.last_companion_tick > self.companion_timeout_ticks):
             self.failsafe = True

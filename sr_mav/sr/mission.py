@@ -102,7 +102,7 @@ def apply_commands(fc: FlightControllerCore, supervisor: Supervisor, commands) -
     """Hand the supervisor's commands and its setpoint stream to the FC as the wire would carry them."""
     for cmd in commands:
         if cmd.kind == "checkpoint":
-            fc.sr_checkpoint(cmd.cycle, wire_round(cmd.setpoint))
+            fc.sr_checkpoint(cmd.cycle, wire_round(cmd.setpoint), cmd.tick)
         else:
             fc.sr_rollback(cmd.cycle)
     fc.position_target(wire_round(supervisor.setpoint))

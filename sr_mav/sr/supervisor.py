@@ -22,6 +22,8 @@ class SRCommand:
 
     kind: str
     cycle: int
+    tick: int
+    """The FC tick of the estimate the command was decided on (the FC refuses a checkpoint too old)."""
     setpoint: np.ndarray | None = None
     alpha: float | None = None
     """Checkpoint: the governor's alpha for this cycle (the companion reports it as ``CP_ALPHA``)."""
@@ -67,6 +69,7 @@ class Supervisor:
         self._p = design.p
         sr = design.config.sr
         self._rho_s, self._rho_m = sr.rho_s, sr.rho_m
+        self._aligned: set[int] = set()
 
     @property
     def done(self) -> bool:
@@ -103,10 +106,21 @@ class Supervisor:
                                                  self._rho_s, self._rho_m)
             self.alphas.append(alpha)
             if self.sr_commands:
-                return [SRCommand("checkpoint", self.machine.cycle, self.setpoint, float(alpha))]
+                return [SRCommand("checkpoint", self.machine.cycle, tick, self.setpoint, float(alpha))]
         elif action is SRAction.ROLLBACK and self.sr_commands:
-            return [SRCommand("rollback", self.machine.cycle)]
+            return [SRCommand("rollback", self.machine.cycle, tick)]
         return []
+
+    def align(self, cycle: int, age: int) -> None:
+        """The FC took ``cycle``'s checkpoint ``age`` ticks after it was decided (a late arrival over a lossy
+        link): its MC window, rollback and T_est all run that much later, so the timeline moves with it
+        (once per cycle; ``age`` is at most the FC's bound, so a later cycle is never touched)."""
+        machine = self.machine
+        if cycle != machine.cycle or cycle in self._aligned or age <= 0:
+            return
+        self._aligned.add(cycle)
+        if machine.mode in (SRMode.MC, SRMode.RB, SRMode.SC):
+            machine.mode_start_tick += age
 
     def summary(self) -> dict:
         """The supervisor's half of the mission summary (ground-truth figures come from the FC)."""
