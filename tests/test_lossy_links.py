@@ -115,16 +115,15 @@ def test_lockstep_under_5_percent_loss_equals_the_in_process_mission():
     print(f"lockstep, 5 % loss: real-time factor {fly['mission_time_s'] / fly['wall_s']:.1f}")
 
 
-@pytest.mark.xfail(strict=False, reason="open defect (issue 11, point 4): in realtime at 30 % loss the mission "
-                   "sometimes does not reach the goal (fly exit 1, 1 lost cycle; seen in 1 of 2 clean-clone CI runs)")
 def test_realtime_under_30_percent_loss_stays_safe_and_never_moves_past_a_lost_checkpoint():
     log = Path(WORKDIR) / f"lossy-{time.time_ns()}.mcap"
     fly = _json("fly", "--clock", "realtime", "--speedup", "3", "--link-loss", "0.3", "--log", str(log))
     assert fly["reached_goal"] and fly["safety_violations"] == 0
+    assert fly["companion"]["ack_retries"] > 0 and fly["fc"]["counters"]["link_faults"]["dropped"] > 100
     report = _json("report", str(log))
     audit = report["audit"]
-    assert audit["safety_ok"] and report["safety_violations"] == 0
-    moves = [f for f in audit["findings"] if f["kind"] == "setpoint_outside_cp"]
-    # a setpoint never moves ahead of its checkpoint; the only move outside one is the step back of a
-    # cycle whose checkpoint and every ACK were lost (docs/protocol.md, lossy links)
-    assert len(moves) <= fly["companion"]["lost_cycles"], moves
+    # no violation of any kind: no setpoint move without a checkpoint, no SC test failed where it was made
+    assert audit["ok"] and audit["violations"] == {} and report["safety_violations"] == 0, audit["violations"]
+    # the FC owns the MC window: exactly T_MC, whether the rollback came early, on time, late or never
+    assert {row["mc_ticks"] for row in audit["rows"]} == {20}
+    assert audit["protected_timer_firings"] > 0  # lost rollbacks happened and the timer covered them
