@@ -3,7 +3,8 @@
 Real processes, real UDP: `sr-mav fly --insecure --gcs udpout:...` streams to a pymavlink connection of
 system 66, which waits until the FC reports the first checkpoint (SR_EVENT, as a ground station sees it)
 and then sends what the link policy refuses in an SR mission (docs/security.md#policy-table). Without a key
-there is no override, so every one of them is refused: the flight is the in-process mission's, tick for tick.
+there is no override, so every one of them is refused and the flight equals the in-process mission
+(cycles, mission time within a tick, max_pnorm_mc).
 """
 
 from __future__ import annotations
