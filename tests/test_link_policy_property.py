@@ -58,6 +58,8 @@ DOC_MISSION = {
     ("param_set", "gcs"): "disarmed", ("param_set", "companion"): "disarmed",
 }
 CP_CYCLE, CP_POSITION = 5, (1.5, 1.0, -1.25)  # exact in float32, as the wire carries them
+NOW = 23
+"""The tick every state is set up to (T_MC + 3 ticks); the checkpoints of the cases are decided on it."""
 STATES = ("boot", "armed", "mc", "sc")  # boot: disarmed STABILIZE; armed: GUIDED, no SR mission yet; mc, sc: in one
 FAST = settings(max_examples=70, derandomize=True, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
@@ -88,12 +90,18 @@ def _endpoint(design, keyed: bool, state: str) -> FlightControllerEndpoint:
                                   PackingLink("gcs"), PackingLink("companion"), signed=keyed)
     if state != "boot":
         assert core.set_mode(GUIDED) == ACCEPTED and core.arm(True) == ACCEPTED
-    if state in ("mc", "sc"):
-        assert core.sr_checkpoint(CP_CYCLE, setpoint_state(CP_POSITION)) == ACCEPTED
+    n_mc = design.ticks.n_mc
+    if state == "sc":  # a whole cycle: checkpoint, MC to its last tick, the rollback on time, RB
+        assert core.sr_checkpoint(CP_CYCLE, setpoint_state(CP_POSITION), core.tick) == ACCEPTED
+    for _ in range(n_mc):
+        core.step()
     if state == "sc":
         assert core.sr_rollback(CP_CYCLE) == ACCEPTED
-    for _ in range(3):  # T_RB is one tick: sc is back in SC by now
+    if state == "mc":
+        assert core.sr_checkpoint(CP_CYCLE, setpoint_state(CP_POSITION), core.tick) == ACCEPTED
+    for _ in range(NOW - n_mc):  # T_RB is one tick: sc is back in SC by now; mc is 3 ticks into its window
         core.step()
+    assert core.tick == NOW
     assert core.sr_mission == (state in ("mc", "sc")) and core.sr_mode == {"mc": "MC"}.get(state, "SC")
     return ep
 
@@ -157,7 +165,7 @@ COMMAND_IDS = {"arm": ARM, "disarm": ARM, "do_set_mode": SET_MODE, "takeoff": TA
 def _params(case: Case) -> list[float]:
     v = case.values
     return {"arm": [*v], "disarm": [*v], "do_set_mode": [1.0, v[0]], "takeoff": [0, 0, 0, 0, 0, 0, v[0]],
-            "checkpoint": [SR_PROTOCOL_TAG, v[0], SR_PROTOCOL_VERSION, 0.0, *v[1:]],
+            "checkpoint": [SR_PROTOCOL_TAG, v[0], NOW, 0.0, *v[1:]],  # decided on this tick's estimate
             "rollback": [SR_PROTOCOL_TAG, v[0], SR_PROTOCOL_VERSION]}[case.name]
 
 
@@ -234,7 +242,7 @@ def _expected(case: Case, link: str, twin: FlightControllerEndpoint, signed: boo
     if case.name == "rollback":
         return 0, core.sr_rollback(cycle)
     if case.name == "checkpoint":
-        return 0, core.sr_checkpoint(cycle, setpoint_state(v[1:])) if _in_range(v[1:]) else DENIED
+        return 0, core.sr_checkpoint(cycle, setpoint_state(v[1:]), NOW) if _in_range(v[1:]) else DENIED
     target = setpoint_state(v, core.legit_setpoint[8])  # the setpoint class: yaw kept (type_mask 3576)
     checkpointed = core.fsw.store.load().setpoint if core.fsw.store.has_image else None
     if core.sr_mission and checkpointed is not None and not np.array_equal(target, checkpointed):
