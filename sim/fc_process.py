@@ -97,6 +97,7 @@ class FlightControllerProcess:
                                                  gcs, companion, verbose, sr_commands, signed=key is not None)
         if self.endpoint.companion is not None:  # --link-loss / --link-delay: on what the FC sends its companion
             self.endpoint.companion.faults = make_faults(link_loss, link_delay, link_seed, "companion")
+            self.endpoint.companion.bind_peer()  # a private link: udpout hears only the address it sends to
         self.progress = Progress(progress_out)
         self.recorder = None
         if log_path:
@@ -276,7 +277,8 @@ def _input_counters(ep: FlightControllerEndpoint) -> dict:
     """The hostile-input counters: ``refused`` by reason class, STATUSTEXTs dropped by the rate cap, frames
     sent saturated (always present, so a summary's keys do not depend on what a peer sent)."""
     return {"refused": dict(sorted(ep.refusals.items())), "statustext_dropped": ep.text_cap.dropped_total,
-            "saturated_frames": sum(link.saturated_frames for link in ep.links)}
+            "saturated_frames": sum(link.saturated_frames for link in ep.links),
+            "foreign_address": sum(link.foreign_datagrams for link in ep.links)}
 
 
 def run_fc(config: SRMavConfig, seed: int, attack: str | None, gcs_url: str | None, companion_url: str | None,

@@ -126,7 +126,11 @@ def on_heartbeat(c: CompanionLink, msg) -> None:
         return
     c.target = (msg.get_srcSystem(), msg.get_srcComponent())
     c.autopilot_found = True
-    c.log(f"autopilot system {c.target[0]} component {c.target[1]} on {c.link.url}")
+    address = getattr(msg, "source_address", None)
+    if address is not None and hasattr(c.link, "bind_peer"):
+        c.link.bind_peer(address)  # from now on the companion hears and answers this autopilot only
+    where = f" at {address[0]}:{address[1]}" if address is not None else ""
+    c.log(f"autopilot system {c.target[0]} component {c.target[1]} on {c.link.url}{where}")
 
 
 def on_local_position_ned(c: CompanionLink, msg) -> None:

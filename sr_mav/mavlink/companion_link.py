@@ -307,4 +307,5 @@ class CompanionLink:
             # only once non-zero: a clean flight's summary is unchanged
             "refused": dict(sorted(self.refusals.items())),
             "foreign_source": self.foreign_source,
+            "foreign_address": getattr(self.link, "foreign_datagrams", 0),
         }

@@ -9,6 +9,7 @@ from __future__ import annotations
 import gc
 import json
 import os
+import socket
 import time
 from pathlib import Path
 
@@ -75,6 +76,46 @@ class MavLink:
         self._queued_bytes = 0
         self.faults = None
         """A :class:`sr_mav.mavlink.faults.LinkFaults` on the datagrams sent (``--link-loss``/``--link-delay``)."""
+        self.peer: tuple[str, int] | None = None
+        """Once bound (:meth:`bind_peer`), the one UDP address this link hears and answers."""
+        self.foreign_datagrams = 0
+        """Datagrams from another address than :attr:`peer`, dropped unread."""
+
+    def bind_peer(self, address: tuple[str, int] | None = None) -> None:
+        """Hear only ``address`` from now on (default: a ``udpout`` link's destination) and, on a ``udpin``
+        link, answer only it: pymavlink's server socket otherwise copies every frame it sends to every
+        address that ever sent it a datagram."""
+        conn = self.conn
+        if not isinstance(conn, mavutil.mavudp):
+            return
+        if address is None:
+            if conn.udp_server:
+                return  # a server learns its peer from the first valid message (the caller binds then)
+            host, port = conn.destination_addr
+            address = (socket.gethostbyname(host), int(port))
+        self.peer = (str(address[0]), int(address[1]))
+        if conn.udp_server:
+            conn.clients = {self.peer}
+            conn.clients_last_alive = {self.peer: time.time()}
+
+    def _recv(self) -> tuple[bytes | None, tuple | None]:
+        """One datagram and its sender; ``b""`` when none is waiting, None for one dropped (not our peer)."""
+        conn = self.conn
+        if not isinstance(conn, mavutil.mavudp):
+            return conn.recv() or b"", None
+        try:
+            data, address = conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            return b"", None
+        if self.peer is not None and address != self.peer:
+            self.foreign_datagrams += 1
+            return None, address
+        if conn.udp_server:  # what pymavlink's recv does
+            conn.clients.add(address)
+            conn.clients_last_alive[address] = time.time()
+        elif conn.broadcast:
+            conn.last_address = address
+        return data, address
 
     def fileno(self) -> int:
         return self.conn.fd
@@ -151,9 +192,11 @@ class MavLink:
         out = []
         while True:
             try:
-                data = self.conn.recv()
+                data, address = self._recv()
             except OSError:
                 break
+            if data is None:
+                continue  # a stranger's datagram
             if not data:
                 break
             if self._datagrams:
@@ -177,6 +220,7 @@ class MavLink:
                     self.recorder.frame(self.name, "rx", msg.get_msgbuf(), msg)
                 self.rx_frames += 1
                 self.last_rx_wall = time.monotonic()
+                msg.source_address = address  # who sent it (UDP), for a caller that binds to its peer
                 out.append(msg)
         if out and self.timeline is not None:
             self.timeline.append((time.perf_counter(), 0, out[0].get_type()))
