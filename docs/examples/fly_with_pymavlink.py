@@ -32,7 +32,8 @@ mavlink = mavutil.mavlink
 GUIDED = 4  # ArduCopter custom_mode
 POSITION_ONLY = 3576  # type_mask: ignore velocity, acceleration, yaw and yaw rate
 SR_TAG = 21330  # param1 of both SR commands ("SR")
-SR_VERSION = 1
+SR_VERSION = 2  # param3 of the rollback (not checked); the checkpoint's param3 is its decision tick
+TICK_MS = 10  # the FC's control tick: time_boot_ms // TICK_MS is the tick of a telemetry sample
 SR_CHECKPOINT = mavlink.MAV_CMD_USER_1  # 31010
 SR_ROLLBACK = mavlink.MAV_CMD_USER_2  # 31011
 SR_MODES = {0: "SC", 2: "MC", 3: "RB"}
@@ -176,11 +177,13 @@ def run(url: str, connect_timeout_s: float, leg_s: float) -> int:
     x, y, z = start[0] + 0.5, start[1] + 0.5, start[2] - 0.5
     print(f"SR checkpoint, cycle 1, new setpoint x={x} y={y} z={z}")
     fc.setpoint = (x, y, z)
-    fc.command(SR_CHECKPOINT, SR_TAG, 1, SR_VERSION, 0.0, x, y, z)
+    decided = fc.position.time_boot_ms // TICK_MS  # decided on the latest estimate: the FC refuses one > 100 ms old
+    fc.command(SR_CHECKPOINT, SR_TAG, 1, decided, 0.0, x, y, z)
     if not fc.pump(2.0, until=lambda: any(code == 1 for _, code in fc.sr_events)):
         raise Failure("no SR_EVENT checkpoint")
     t_cp = next(t for t, code in fc.sr_events if code == 1)
-    # the supervisor rolls back when T_MC is over; here halfway through, well before the protected timer
+    # the supervisor rolls back when T_MC is over; here halfway through: the FC accepts it and carries it out
+    # at exactly T_MC (it owns the window)
     fc.pump(2.0, until=lambda: fc.position is not None and fc.position.time_boot_ms >= t_cp + t_mc_ms / 2)
     print(f"SR rollback, cycle 1, {fc.position.time_boot_ms - t_cp} ms after the checkpoint")
     fc.command(SR_ROLLBACK, SR_TAG, 1, SR_VERSION)
