@@ -7,67 +7,15 @@ process is alive, answers a PARAM_REQUEST_READ, and its summary counts the refus
 
 from __future__ import annotations
 
-import math
-import random
 import time
 
+from hostile import hostile_datagrams
 from sitl import free_port, listener, process, read_json, wait_for
 
 from sr_mav.mavlink import validate
-from sr_mav.mavlink.fc_commands import COMMAND_HANDLERS
 from sr_mav.mavlink.protocol import mavlink
 
 N_DATAGRAMS = 10_000
-_FLOATS = (math.nan, math.inf, -math.inf, 1e38, -1e38, 3.4e38, 0.0, 1.0, 4.0, 21330.0, -1.0)
-
-
-def _hostile_messages(rng: random.Random):
-    """Valid frames of every handled type, each float field (and some ints) drawn from :data:`_FLOATS`."""
-    f = lambda: rng.choice(_FLOATS)  # noqa: E731
-    target = rng.choice((1, 1, 1, 0, rng.randrange(2, 256)))
-    cmd = rng.choice(sorted(COMMAND_HANDLERS) + [rng.randrange(65536)])
-    choice = rng.randrange(9)
-    if choice == 0:
-        return mavlink.MAVLink_command_long_message(target, 1, cmd, rng.randrange(256), *(f() for _ in range(7)))
-    if choice == 1:
-        return mavlink.MAVLink_command_int_message(target, 1, rng.randrange(256), cmd, 0, 0, *(f() for _ in range(4)),
-                                                   rng.randrange(-(2**31), 2**31), rng.randrange(-(2**31), 2**31), f())
-    if choice == 2:
-        return mavlink.MAVLink_set_mode_message(target, rng.randrange(256), rng.randrange(2**32))
-    if choice == 3:
-        return mavlink.MAVLink_set_position_target_local_ned_message(
-            rng.randrange(2**32), target, 1, rng.randrange(256), rng.choice((3576, 2552, rng.randrange(65536))),
-            *(f() for _ in range(11)))
-    if choice == 4:
-        return mavlink.MAVLink_param_set_message(target, 1, rng.choice((b"SR_PROT_MARGIN", b"SR_COMP_TMO", b"X" * 16,
-                                                                        bytes(rng.randrange(256) for _ in range(16)))),
-                                                 f(), rng.randrange(256))
-    if choice == 5:
-        return mavlink.MAVLink_param_request_read_message(target, 1, b"SR_T_MC", rng.randrange(-(2**15), 2**15))
-    if choice == 6:
-        return mavlink.MAVLink_mission_request_list_message(target, 1, rng.randrange(256))
-    if choice == 7:
-        return mavlink.MAVLink_file_transfer_protocol_message(0, target, 1, [rng.randrange(256) for _ in range(251)])
-    return mavlink.MAVLink_timesync_message(rng.choice((0, rng.randrange(-(2**63), 2**63))),
-                                            rng.randrange(-(2**63), 2**63))
-
-
-def _datagrams(seed: int):
-    rng = random.Random(seed)
-    for _ in range(N_DATAGRAMS):
-        sender = mavlink.MAVLink(None, srcSystem=rng.randrange(256), srcComponent=rng.randrange(256))
-        frame = bytearray(_hostile_messages(rng).pack(sender))
-        kind = rng.randrange(5)
-        if kind == 0:
-            yield bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300)))  # noise
-        elif kind == 1:
-            for _ in range(rng.randrange(1, 4)):
-                frame[rng.randrange(len(frame))] = rng.randrange(256)  # mutated: mostly a bad CRC
-            yield bytes(frame)
-        elif kind == 2:
-            yield bytes(frame[: rng.randrange(1, len(frame))])  # truncated
-        else:
-            yield bytes(frame)  # valid CRC, hostile content
 
 
 def _drain(conn, seconds: float) -> None:
@@ -85,7 +33,7 @@ def test_ten_thousand_hostile_datagrams_leave_the_fc_alive_answering_and_countin
                  "--summary-out", str(summary_path), stderr_path=err_path) as fc:
         wait_for(conn, "HEARTBEAT", 30)
         fc_addr = next(iter(conn.clients))
-        for i, datagram in enumerate(_datagrams(0)):
+        for i, datagram in enumerate(hostile_datagrams(0, N_DATAGRAMS)):
             conn.port.sendto(datagram, fc_addr)
             if i % 200 == 199:
                 time.sleep(0.02)  # let the FC's socket buffer drain: we want the datagrams handled, not dropped
