@@ -1,6 +1,6 @@
 """100,000 hostile datagrams at the FC's GCS port during a real-time flight, against the same flight without them.
 
-    PYTHONPATH=$PWD .venv/bin/python bench/bench_fuzz.py [--datagrams 100000] [--speedup 2] [--seed 0] [--out DIR]
+    PYTHONPATH=$PWD .venv/bin/python bench/bench_fuzz.py [--datagrams 100000] [--speedup 1] [--seed 0] [--out DIR]
 
 One run flies `sr-mav fly --clock realtime` (signed, the default) twice with a ground-station socket on
 ``--gcs``: once with that socket only listening (fault-free), once with it firing the datagrams of
@@ -313,7 +313,7 @@ def row(r: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--datagrams", type=int, default=100_000)
-    ap.add_argument("--speedup", type=float, default=2.0)
+    ap.add_argument("--speedup", type=float, default=1.0, help="of both realtime flights (see bench/README.md)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the flights and of the datagrams")
     ap.add_argument("--out", type=Path, default=None, help="folder for the two logs, stderrs and result.json")
     a = ap.parse_args()
