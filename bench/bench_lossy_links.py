@@ -34,23 +34,40 @@ def same(a: dict, b: dict) -> bool:
             and abs(a["max_pnorm_mc"] - b["max_pnorm_mc"]) <= 1e-3 * abs(b["max_pnorm_mc"]))
 
 
-def table(seed: int, speedup: float) -> list[dict]:
+def audit_of(log: str) -> dict:
+    """What `sr-mav report` finds in a flight's log: violations, the longest MC window, setpoint moves."""
+    report, err = sr_mav("report", log)
+    if report is None:
+        return {"audit_error": err}
+    audit = report["audit"]
+    mc = [row["mc_ticks"] for row in audit["rows"] if row["mc_ticks"] is not None]
+    return {"audit_violations": audit["violations"], "mc_ticks_max": max(mc, default=None),
+            "mc_windows_over_t_mc": sum(1 for t in mc if t > 20),
+            "setpoint_moves_without_cp": audit["violations"].get("setpoint_outside_cp", 0)}
+
+
+def table(seed: int, speedup: float, clocks: tuple[str, ...], cases=CASES) -> list[dict]:
     mission, _ = sr_mav("mission", "--governor", "baseline", "--seed", str(seed))
     rows = []
-    for clock in ("realtime", "lockstep"):
-        for name, flags in CASES:
-            args = ["fly", "--seed", str(seed), "--clock", clock, "--log", "none", *flags]
-            if clock == "realtime":
-                args += ["--speedup", repr(speedup)]
-            s, err = sr_mav(*args)
-            row = {"clock": clock, "faults": name, "finished": bool(s and s["reached_goal"]), "error": err}
-            if s:
-                row.update(safety_violations=s["safety_violations"], protected_timer_rollbacks=s[
-                    "protected_timer_rollbacks"], lost_cycles=s["companion"]["lost_cycles"],
-                    rtf=s["mission_time_s"] / s["wall_s"], equals_mission=same(s, mission) if clock == "lockstep"
-                    else None)
-            rows.append(row)
-            print(row, file=sys.stderr, flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        for clock in clocks:
+            for i, (name, flags) in enumerate(cases):
+                log = f"{tmp}/{clock}-{i}.mcap"
+                args = ["fly", "--seed", str(seed), "--clock", clock, "--log", log, *flags]
+                if clock == "realtime":
+                    args += ["--speedup", repr(speedup)]
+                s, err = sr_mav(*args)
+                row = {"clock": clock, "faults": name, "finished": bool(s and s["reached_goal"]), "error": err}
+                if s:
+                    comp, fc = s["companion"], s["fc"]["counters"]
+                    row.update(safety_violations=s["safety_violations"], protected_timer_rollbacks=s[
+                        "protected_timer_rollbacks"], lost_cycles=comp["lost_cycles"],
+                        checkpoint_acks_lost=comp.get("checkpoint_acks_lost"),
+                        late_checkpoints=fc.get("late_checkpoints"),
+                        rtf=s["mission_time_s"] / s["wall_s"],
+                        equals_mission=same(s, mission) if clock == "lockstep" else None, **audit_of(log))
+                rows.append(row)
+                print(row, file=sys.stderr, flush=True)
     return rows
 
 
@@ -77,25 +94,28 @@ def main() -> None:
     ap.add_argument("--speedup", type=float, default=3.0)
     ap.add_argument("--concurrent", type=int, default=0, metavar="N", help="N lockstep flies at once instead")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--clock", choices=("realtime", "lockstep", "both"), default="both")
     a = ap.parse_args()
     if a.concurrent:
         print(json.dumps(concurrent(a.concurrent, a.seed)))
         return
-    rows = table(a.seed, a.speedup)
+    rows = table(a.seed, a.speedup, ("realtime", "lockstep") if a.clock == "both" else (a.clock,))
     if a.json:
         print(json.dumps(rows))
         return
     print("| clock | loss / jitter | finished | safety_violations | protected-timer RBs | lost cycles | "
+          "CP ACKs lost | late CPs | MC windows > T_MC | setpoint moves w/o CP | audit violations | "
           "real-time factor | = mission |")
-    print("| --- | --- | --- | ---: | ---: | ---: | ---: | --- |")
+    print("| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: | --- |")
     for r in rows:
         if "rtf" not in r:
-            print(f"| {r['clock']} | {r['faults']} | no ({r['error']}) | | | | | |")
+            print(f"| {r['clock']} | {r['faults']} | no ({r['error']}) |" + " |" * 10)
             continue
         eq = "" if r["equals_mission"] is None else ("yes" if r["equals_mission"] else "no")
         print(f"| {r['clock']} | {r['faults']} | {'yes' if r['finished'] else 'no'} | {r['safety_violations']} | "
-              f"{r['protected_timer_rollbacks']} | {r['lost_cycles']} | {r['rtf']:.1f} | {eq} |")
-
+              f"{r['protected_timer_rollbacks']} | {r['lost_cycles']} | {r['checkpoint_acks_lost']} | "
+              f"{r['late_checkpoints']} | {r.get('mc_windows_over_t_mc')} | {r.get('setpoint_moves_without_cp')} | "
+              f"{r.get('audit_violations') or 'none'} | {r['rtf']:.1f} | {eq} |")
 
 if __name__ == "__main__":
     main()

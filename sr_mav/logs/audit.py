@@ -205,8 +205,8 @@ class SRAudit:
         elif kind == "attack_start":
             if self._open is not None:
                 self._open.attack = detail or "attack"
-        elif kind == "failsafe":
-            self._find(tick, "failsafe", detail)
+        elif kind == "failsafe":  # before the first checkpoint no SR mission runs: the FC only holds its setpoint
+            self._find(tick, "failsafe" if self.rows else "failsafe_before_mission", detail)
         elif kind in ("refused", "failsafe_cleared", "disarmed"):
             self._find(tick, kind, detail)
         elif kind == "armed":

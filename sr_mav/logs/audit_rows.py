@@ -42,6 +42,7 @@ NOTICES = {
     "refused": "the FC refused a command",
     "failsafe_cleared": "the companion was heard again",
     "failsafe_after_mission": "failsafe after the mission had ended",
+    "failsafe_before_mission": "failsafe before the first checkpoint (no SR mission yet: the setpoint is held)",
     "mode": "flight mode changed during the mission",
     "disarmed": "disarmed",
     "no_estimate": "no estimate recorded for the CP tick: the SC condition could not be checked",
