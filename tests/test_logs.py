@@ -439,3 +439,34 @@ def test_the_log_feed_carries_every_record_to_the_writing_process_in_order(tmp_p
     truth = [v for t, v in seen if t == "/sim/truth"]
     assert len(truth) == 300 and len(seen) == 900
     assert truth[7] == {"t_s": 0.07, "x": 0.1 * 7, "phase": "MC"}  # the same doubles, read back
+
+
+def test_a_truncated_frame_is_kept_as_rx_invalid_not_dropped():
+    """A datagram that ends inside a frame: the valid frame before it is a message, the cut tail goes to the
+    log's rx_invalid bytes (never a silent drop)."""
+    from pymavlink import mavutil
+
+    from sr_mav.mavlink.link import MavLink
+    from sr_mav.mavlink.protocol import mavlink
+
+    class Frames:
+        def __init__(self):
+            self.records = []
+
+        def frame(self, link, direction, data, msg):
+            self.records.append((direction, bytes(data), msg is None))
+
+    port = free_port()
+    link = MavLink(f"udpin:127.0.0.1:{port}", 1, 1, "gcs")
+    link.recorder = Frames()
+    peer = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, dialect="common")
+    whole = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(peer.mav)
+    cut = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(peer.mav)[:7]
+    peer.write(whole + cut)
+    deadline, got = time.monotonic() + 5, []
+    while not got and time.monotonic() < deadline:
+        got = link.receive()
+        time.sleep(0.01)
+    assert [m.get_type() for m in got] == ["HEARTBEAT"] and link.bad_reasons == {"truncated frame": 1}
+    assert link.recorder.records[-1] == ("rx", cut, True)
+    link.close()

@@ -208,8 +208,10 @@ class MavLink:
                 if self.recorder is not None:
                     self.recorder.frame(self.name, "rx", data, None)
                 continue
+            tail = None
             if self._datagrams and self.mav.buf_len() > 0:
                 self._bad("truncated frame")  # a frame never spans UDP datagrams
+                tail = bytes(self.mav.buf[self.mav.buf_index:])
             for msg in msgs:
                 if msg.get_type() == "BAD_DATA":
                     self._bad(frame_error_class(getattr(msg, "reason", "")))
@@ -222,6 +224,8 @@ class MavLink:
                 self.last_rx_wall = time.monotonic()
                 msg.source_address = address  # who sent it (UDP), for a caller that binds to its peer
                 out.append(msg)
+            if tail is not None and self.recorder is not None:  # kept as rx_invalid, like any byte that did not parse
+                self.recorder.frame(self.name, "rx", tail, None)
         if out and self.timeline is not None:
             self.timeline.append((time.perf_counter(), 0, out[0].get_type()))
         return out

@@ -251,5 +251,6 @@ class SigningGate:
             self._last_notice = now
             what = "badly signed" if kind == "bad_signature" else "unsigned"
             total = self.counters["unsigned_refused"] + self.counters["bad_signature"]
-            self.notify(f"refused {what} {msg.get_type()} ({total} so far)")
+            # the count before the type name: STATUSTEXT's 50 characters may cut a long name, never the count
+            self.notify(f"refused {total} {what}, last {msg.get_type()}")
         return False
