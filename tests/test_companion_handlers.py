@@ -11,6 +11,7 @@ from sr_mav.mavlink.companion_handlers import (
     MESSAGE_HANDLERS,
     dispatch,
     on_attitude,
+    on_autopilot_clock,
     on_command_ack,
     on_heartbeat,
     on_local_position_ned,
@@ -237,6 +238,19 @@ def test_a_rollback_carries_tag_cycle_and_version(companion):
                                                                                     SR_PROTOCOL_VERSION, 0.0]
 
 
+def test_a_lost_arming_ack_is_retried_on_the_autopilots_clock_before_the_mission(companion):
+    companion.autopilot_found, companion.target = True, (1, 1)
+    companion.arm()
+    on_autopilot_clock(companion, attitude(90))
+    companion.check_timeouts()
+    assert companion.ack_retries == 0 and companion.fc_tick == 9
+    on_autopilot_clock(companion, attitude(100))  # 10 ticks after the arm went out (wall time: none)
+    companion.check_timeouts()
+    assert companion.ack_retries == 1 and companion.link.sent()[-1].confirmation == 1
+    on_autopilot_clock(companion, attitude(4_000_000_000))  # an implausible jump moves nothing
+    assert companion.fc_tick == 10
+
+
 # --- a checkpoint whose ACK was lost ------------------------------------------------------------------
 def _checkpoint_unacked(companion, cycle: int = 5):
     """A realtime companion sent cycle's checkpoint (setpoint 0, 1, 2) and heard nothing back before its rollback."""
@@ -340,7 +354,7 @@ def test_the_first_autopilot_heartbeat_picks_the_target(companion, lines):
 
 
 def test_each_phase_handles_its_own_messages():
-    assert set(MESSAGE_HANDLERS) == {"COMMAND_ACK", "TIMESYNC", "STATUSTEXT"}
+    assert set(MESSAGE_HANDLERS) == {"COMMAND_ACK", "TIMESYNC", "STATUSTEXT", "ATTITUDE"}  # ATTITUDE: the clock
     assert set(CONNECT_HANDLERS) == {"HEARTBEAT"}
     assert set(FLIGHT_HANDLERS) == {"LOCAL_POSITION_NED", "ATTITUDE"}
 

@@ -182,8 +182,20 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
         c.time_limit_reached = True
 
 
+def on_autopilot_clock(c: CompanionLink, msg) -> None:
+    """Before the mission loop's estimates, ATTITUDE's ``time_boot_ms`` still moves the FC tick that command
+    retries count on: an ACK lost while arming is retried 10 autopilot ticks later, not after 0.5 s of wall
+    time (150 ticks at speed-up 3: the FC's companion failsafe fires at 100)."""
+    if c.last_t_ms >= 0 or (msg.get_srcSystem(), msg.get_srcComponent()) != c.target:
+        return  # the estimates own the clock now, or not our autopilot (counted by the flight handlers)
+    tick = v.integer(msg.time_boot_ms, "time_boot_ms", v.UINT32) // c.dt_ms
+    if c.fc_tick == 0 or 0 <= tick - c.fc_tick <= MAX_TIME_JUMP_MS // c.dt_ms:
+        c.fc_tick = max(c.fc_tick, tick)
+
+
 MESSAGE_HANDLERS: dict[str, Handler] = {
     "COMMAND_ACK": on_command_ack,
+    "ATTITUDE": on_autopilot_clock,
     "TIMESYNC": on_timesync,
     "STATUSTEXT": on_statustext,
 }
