@@ -8,8 +8,8 @@ the checkpoint (documented: exactly T_MC = 20), the failsafe's ticks after the c
 (documented: SR_COMP_TMO = 100, acted on in the step out of tick 101) and whether the state stayed in E(1).
 
 FC killed: the same pair; at the k-th checkpoint the FC gets SIGKILL. Per run: the companion's exit code
-(documented: 1), its last stderr line (one line, no traceback) and how long it took to give up (documented:
-5 s without telemetry).
+(2, as every companion error), its last stderr line (one line, no traceback) and how long it took to give
+up (documented: 5 s without telemetry).
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ def kill_companion(run: int, speedup: float, tmp: Path) -> dict:
     failsafe = [t for t, kind, _ in events if kind == "failsafe"]
     return {"run": run, "killed_after_checkpoint": k, "failsafe_seen": ok,
             "protected_timer_after_cp": timer[0] - cp if timer else None, "rollback_after_kill": bool(late_rb),
-            "failsafe_tick": failsafe[0] if failsafe else None, "left_safe_set": s["left_safe_set"],
+            "failsafe_after_cp": failsafe[0] - cp if failsafe else None, "left_safe_set": s["left_safe_set"],
             "protected_timer_rollbacks": s["protected_timer_rollbacks"]}
 
 
@@ -137,8 +137,10 @@ def main() -> None:
         print(json.dumps(result))
         return
     timers = [r.get("protected_timer_after_cp") for r in companion]
+    failsafes = sorted({str(r.get("failsafe_after_cp")) for r in companion})
     print(f"companion killed mid-MC, {len(companion)} runs: protected timer {sorted(set(map(str, timers)))} ticks "
-          f"after the checkpoint; failsafe in {sum(bool(r.get('failsafe_seen')) for r in companion)}; "
+          f"after the checkpoint; failsafe in {sum(bool(r.get('failsafe_seen')) for r in companion)}, "
+          f"{failsafes} ticks after the checkpoint (the companion's last word); "
           f"left E(1) in {sum(bool(r.get('left_safe_set')) for r in companion)}; "
           f"errors {[r['error'] for r in companion if 'error' in r]}")
     rcs = sorted({r.get("companion_rc") for r in fc}, key=str)

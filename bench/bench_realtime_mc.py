@@ -31,6 +31,8 @@ def row(speedup: float, seed: int, log: str) -> dict:
     return {"speedup": speedup, "finished": s["reached_goal"], "cycles": s["cycles"],
             "mission_time_s": s["mission_time_s"], "mc_ticks": sorted(set(mc)),
             "mc_over_t_mc": sum(1 for t in mc if t > 20), "by_command": by.count("command"),
+            "fc_checkpoints": len(mc), "late_checkpoints": s["fc"]["counters"].get("late_checkpoints"),
+            "lost_cycles": s["companion"]["lost_cycles"],
             "by_timer": by.count("protected_timer"), "violations": audit["violations"],
             "lateness_p99_ms": s["fc"]["tick_lateness_ms"].get("p99"), "rtf": s["mission_time_s"] / s["wall_s"]}
 
@@ -49,16 +51,17 @@ def main() -> None:
     if a.json:
         print(json.dumps(rows))
         return
-    print("| speed-up | finished | cycles | mission s | MC ticks | MC > T_MC | ended by command / timer | "
-          "audit violations | tick lateness p99 ms | real-time factor |")
-    print("| ---: | --- | ---: | ---: | --- | ---: | --- | --- | ---: | ---: |")
+    print("| speed-up | finished | cycles (companion / FC) | late CPs refused | mission s | MC ticks | MC > T_MC | "
+          "ended by command / timer | audit violations | tick lateness p99 ms | real-time factor |")
+    print("| ---: | --- | --- | ---: | ---: | --- | ---: | --- | --- | ---: | ---: |")
     for r in rows:
         if "error" in r:
-            print(f"| {r['speedup']:g} | no ({r['error']}) |" + " |" * 8)
+            print(f"| {r['speedup']:g} | no ({r['error']}) |" + " |" * 9)
             continue
-        print(f"| {r['speedup']:g} | {'yes' if r['finished'] else 'no'} | {r['cycles']} | {r['mission_time_s']:.2f} | "
+        print(f"| {r['speedup']:g} | {'yes' if r['finished'] else 'no'} | {r['cycles']} / {r['fc_checkpoints']} | "
+              f"{r['late_checkpoints']} | {r['mission_time_s']:.2f} | "
               f"{r['mc_ticks']} | {r['mc_over_t_mc']} | {r['by_command']} / {r['by_timer']} | "
-              f"{r['violations'] or 'none'} | {r['lateness_p99_ms']} | {r['rtf']:.1f} |")
+              f"{r['violations'] or 'none'} | {r['lateness_p99_ms']:.2f} | {r['rtf']:.1f} |")
 
 
 if __name__ == "__main__":

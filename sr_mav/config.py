@@ -32,10 +32,9 @@ class SRConfig:
     """MC safety level: the state must stay in E(rho_m, x_sp)."""
     rho_terminate: float = 10.0
     """The paper's instability rule: the episode ends if ``||x - x_sp||_P^2`` exceeds this on ground truth."""
-    cp_max_age_s: float = 0.100
+    cp_max_age_s: float = 0.500
     """Not in the paper (a link over UDP): the FC refuses a checkpoint decided on an estimate older than this,
-    so a step is never taken on a state the vehicle has long left. Below ``t_mc_s``: a checkpoint that arrives
-    after its own cycle's rollback is always refused (docs/protocol.md, lossy links)."""
+    so a step is never taken on a state the vehicle has long left (docs/protocol.md, late checkpoints)."""
 
 
 @dataclass(frozen=True)

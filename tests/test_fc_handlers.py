@@ -156,6 +156,19 @@ def test_checkpoint_and_rollback_of_a_cycle(ep):
     assert [(e.kind, e.tick - ep.core.cp_tick) for e in rollback] == [("rollback", ep.core.design.ticks.n_mc)]
 
 
+def test_a_rollback_for_a_checkpoint_that_never_came_retires_its_cycle(ep):
+    arm_in_guided(ep)
+    assert command(ep, CMD_SR_ROLLBACK, SR_PROTOCOL_TAG, 0) == mavlink.MAV_RESULT_DENIED  # before any: stale
+    assert checkpoint(ep, 1) == mavlink.MAV_RESULT_ACCEPTED
+    through_mc(ep)
+    assert command(ep, CMD_SR_ROLLBACK, SR_PROTOCOL_TAG, 1) == mavlink.MAV_RESULT_ACCEPTED
+    for _ in range(3):
+        ep.core.step()
+    assert command(ep, CMD_SR_ROLLBACK, SR_PROTOCOL_TAG, 2) == mavlink.MAV_RESULT_DENIED  # cycle 2's CP was lost
+    assert checkpoint(ep, 2) == mavlink.MAV_RESULT_DENIED and ep.core.sr_mode == "SC"  # its late copy
+    assert checkpoint(ep, 3) == mavlink.MAV_RESULT_ACCEPTED  # the next cycle goes on
+
+
 def test_a_rollback_on_time_is_carried_out_at_once(ep):
     arm_in_guided(ep)
     assert checkpoint(ep, 7) == mavlink.MAV_RESULT_ACCEPTED
@@ -166,7 +179,7 @@ def test_a_rollback_on_time_is_carried_out_at_once(ep):
 
 def test_a_checkpoint_decided_too_long_ago_or_in_the_future_is_denied_and_counted(ep):
     arm_in_guided(ep)
-    for _ in range(30):
+    for _ in range(ep.core.design.ticks.n_cp_max_age + 10):
         ep.core.step()
     age = ep.core.design.ticks.n_cp_max_age
     for decided in (ep.core.tick - age - 1, ep.core.tick + 1):

@@ -32,7 +32,7 @@ class SRTicks:
     n_mc: int
     n_rb: int
     n_est: int
-    n_cp_max_age: int = 10
+    n_cp_max_age: int = 50
     """A checkpoint decided more than this many ticks before the FC gets it is refused (``sr.cp_max_age_s``)."""
 
     @property
@@ -110,8 +110,6 @@ def _build_design_cached(config: SRMavConfig) -> Design:
         n_est=_ticks(sr.t_est_s, ctl.dt_control_s, "sr.t_est_s"),
         n_cp_max_age=_ticks(sr.cp_max_age_s, ctl.dt_control_s, "sr.cp_max_age_s"),
     )
-    if ticks.n_cp_max_age >= ticks.n_mc:
-        raise ConfigError(f"need sr.cp_max_age_s < sr.t_mc_s, got {sr.cp_max_age_s:g} and {sr.t_mc_s:g}")
     plant_steps = _ticks(ctl.dt_control_s, ctl.dt_plant_s, "control.dt_control_s / dt_plant_s")
     params = airframe.params_vector()
     a, b = linearize_hover(params)

@@ -200,13 +200,16 @@ class CompanionLink:
         """The setpoint stream; in lockstep its ``time_boot_ms`` tells the FC which tick we consumed.
         Queued SR commands go out in the same datagram, before it."""
         sp = self.supervisor.setpoint
-        if not self._checkpoint_queued:  # a checkpoint's own datagram carries its setpoint
-            if CMD_SR_CHECKPOINT not in self.pending and self.in_doubt is None:
-                self.held_setpoint = sp
-            elif self.hold_unacked:
-                self.link.flush()  # the FC may or may not have the new setpoint: neither undo it nor pass it
-                return
-        self._checkpoint_queued = False
+        if self._checkpoint_queued:
+            self._checkpoint_queued = False
+            if self.hold_unacked:  # the checkpoint carries the setpoint: the stream waits for its ACK, so a
+                self.link.flush()  # refused checkpoint moves nothing (before the first one, the FC would
+                return             # follow a plain setpoint)
+        elif CMD_SR_CHECKPOINT not in self.pending and self.in_doubt is None:
+            self.held_setpoint = sp
+        elif self.hold_unacked:
+            self.link.flush()  # the FC may or may not have the new setpoint: neither undo it nor pass it
+            return
         self.link.send(mavlink.MAVLink_set_position_target_local_ned_message(
             t_ms, *self.target, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_YAW, sp[0], sp[1], sp[2],
             0, 0, 0, 0, 0, 0, sp[8], 0))

@@ -81,6 +81,8 @@ class FlightControllerCore:
         """Checkpoints refused because they were decided too long ago (see :meth:`sr_checkpoint`)."""
         self.cp_age = 0
         """Ticks from the last checkpoint's decision to the FC taking it (its SR ACKs tell the companion)."""
+        self.retired_cycle = -1
+        """A cycle rolled back before its checkpoint came (lost on the way): a late copy of it is refused."""
         self.rollback_due: int | None = None
         """The cycle of a rollback command that came before T_MC was up: it is carried out at exactly T_MC."""
         self.sr_mission = False
@@ -166,12 +168,12 @@ class FlightControllerCore:
         """CP: take the cycle's setpoint and save the clean image; the MC window (and any attack) begins.
 
         ``decided_tick``: the tick of the estimate the companion decided the step on. A checkpoint older than
-        ``n_cp_max_age`` ticks (a late retry over a lossy link), or from a tick not reached yet, is refused:
+        ``n_cp_max_age`` ticks (a late retry over a slow, lossy link), or from a tick not reached yet, is refused:
         the step was computed for a state the vehicle is no longer in. None: not known (the check is off)."""
         if cycle_id == self.last_checkpoint_id:
             return ACCEPTED  # a retry of a command already carried out
-        if cycle_id < self.last_checkpoint_id:
-            return self._stale("checkpoint", cycle_id)  # a replay: cycle ids strictly increase
+        if cycle_id < self.last_checkpoint_id or cycle_id <= self.retired_cycle:
+            return self._stale("checkpoint", cycle_id)  # a replay (cycle ids strictly increase), or rolled back
         if decided_tick is not None:
             age = self.tick - decided_tick
             if not 0 <= age <= self.design.ticks.n_cp_max_age:
@@ -207,6 +209,8 @@ class FlightControllerCore:
                 or (cycle_id == self.last_checkpoint_id and self.sr_mode != "MC")):
             return ACCEPTED  # retried, or the protected timer already did it
         if cycle_id != self.last_checkpoint_id or self.sr_mode != "MC":
+            if cycle_id == self.last_checkpoint_id + 1:  # the next cycle's checkpoint never came: that cycle is
+                self.retired_cycle = cycle_id           # over, its checkpoint is refused if it comes after all
             self._event("refused", f"rollback {cycle_id} refused: no such checkpoint")
             return DENIED
         if self.tick - self.cp_tick < self.design.ticks.n_mc:
