@@ -297,7 +297,7 @@ def test_mavproxy_with_the_key_commands_a_keyed_sim_and_without_it_only_watches(
     mavproxy.expect(r"Received (\d+) parameters", 20)
     # ... but a command is dropped unanswered, and the FC says so (a STATUSTEXT every 10 s at most)
     at = mavproxy.send("mode GUIDED")
-    mavproxy.expect(r"refused unsigned \w+", 10)
+    mavproxy.expect(r"refused \d+ unsigned, last \w+", 10)
     time.sleep(3)
     mavproxy._collect()
     assert "DO_SET_MODE: ACCEPTED" not in mavproxy.text[at:] and "Mode GUIDED" not in mavproxy.text[at:]
