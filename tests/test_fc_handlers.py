@@ -15,7 +15,7 @@ from sr_mav.mavlink.fc_commands import COMMAND_HANDLERS
 from sr_mav.mavlink.fc_endpoint import DEFAULT_PERIODS, FlightControllerEndpoint
 from sr_mav.mavlink.fc_messages import MESSAGE_HANDLERS, handle
 from sr_mav.mavlink.fc_params import make_params
-from sr_mav.mavlink.fc_telemetry import publish_events
+from sr_mav.mavlink.fc_telemetry import heartbeat, publish_events
 from sr_mav.mavlink.protocol import (
     CMD_SR_CHECKPOINT,
     CMD_SR_ROLLBACK,
@@ -116,11 +116,11 @@ def test_arm_is_acked_to_the_sender_and_a_disarm_in_flight_needs_force(ep):
     assert not ep.core.armed
 
 
-def test_an_unknown_mode_is_denied_and_set_mode_gets_no_ack(ep):
-    assert command(ep, mavlink.MAV_CMD_DO_SET_MODE, 1, 99) == mavlink.MAV_RESULT_DENIED
+def test_an_unknown_mode_fails_as_in_arducopter_and_set_mode_gets_no_ack(ep):
+    assert command(ep, mavlink.MAV_CMD_DO_SET_MODE, 1, 99) == mavlink.MAV_RESULT_FAILED
     assert ep.core.mode == COPTER_MODES["STABILIZE"]
     handle(ep, ep.gcs, received(mavlink.MAVLink_set_mode_message(FC_SYSTEM_ID, 1, GUIDED)))
-    assert ep.core.mode == GUIDED and ep.gcs.only("COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_DENIED
+    assert ep.core.mode == GUIDED and ep.gcs.only("COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_FAILED
     assert len(ep.gcs.only("COMMAND_ACK")) == 1
 
 
@@ -271,6 +271,36 @@ def test_position_targets_need_guided_and_the_companions_stamped_target_acks_the
     assert ep.core.legit_setpoint[:3].tolist() == [3.0, 1.0, -1.0] and ep.ack_tick == ep.core.tick
     target(ep.gcs, 0.5, frame=mavlink.MAV_FRAME_LOCAL_OFFSET_NED)
     assert ep.core.legit_setpoint[0] == pytest.approx(1.5)  # an offset from the estimate (at 1 m)
+
+
+@pytest.mark.parametrize("mask, followed", [
+    (0x0DF8, True), (0x09F8, True),  # position only; position and yaw
+    (0x0FF8, True), (0x0BF8, True),  # the force bit with accelerations ignored: still position only (as ArduCopter)
+    (0x0DE8, True), (0x0D78, True),  # any velocity / acceleration bit ignores the whole vector (as ArduCopter)
+    (0x0DC7, False), (0x0DC0, False),  # velocity only; position with velocity
+    (0x0C38, False), (0x0E38, False),  # accelerations used; forces (force bit, accelerations used)
+    (0x0DF9, False),  # one position bit: position ignored
+])
+def test_position_targets_follow_arducopters_type_mask_rule(ep, mask, followed):
+    arm_in_guided(ep)
+    handle(ep, ep.gcs, received(mavlink.MAVLink_set_position_target_local_ned_message(
+        0, FC_SYSTEM_ID, 1, mavlink.MAV_FRAME_LOCAL_NED, mask, 4.0, 1.0, -2.0, 0, 0, 0, 0, 0, 0, 0.5, 0)))
+    assert (ep.core.legit_setpoint[:3].tolist() == [4.0, 1.0, -2.0]) == followed
+    assert ep.counters["refused_setpoints"] == (0 if followed else 1)
+    if followed:
+        assert ep.core.legit_setpoint[8] == (0.5 if not mask & 0x0400 else 0.0)  # yaw used when bit 0x400 is clear
+    else:
+        assert ep.gcs.only("STATUSTEXT")[-1].text.startswith(f"setpoint refused: type_mask {mask:#06x}")
+
+
+def test_heartbeat_base_mode_is_arducopters(ep):
+    assert heartbeat(ep).base_mode == 81  # CUSTOM | STABILIZE | MANUAL_INPUT, disarmed in STABILIZE
+    assert command(ep, mavlink.MAV_CMD_DO_SET_MODE, 1, GUIDED) == mavlink.MAV_RESULT_ACCEPTED
+    assert heartbeat(ep).base_mode == 81  # no position controller running while disarmed
+    assert command(ep, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+    assert heartbeat(ep).base_mode == 81 | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert command(ep, mavlink.MAV_CMD_DO_SET_MODE, 1, COPTER_MODES["ALT_HOLD"]) == mavlink.MAV_RESULT_ACCEPTED
+    assert heartbeat(ep).base_mode == 81 | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 
 def test_param_set_of_an_unknown_name_is_told_and_not_echoed(ep):

@@ -27,6 +27,7 @@ from sr_mav.mavlink.protocol import (
 )
 from sr_mav.mavlink.saturate import sat_int
 from sr_mav.mavlink.validate import INT16, INT32, UINT16
+from sr_mav.sr.wire import COPTER_MODES
 
 #: Home of the local NED frame (Carnegie Mellon University, the authors' lab), ground level.
 HOME_LAT_DEG = 40.4433
@@ -46,11 +47,19 @@ def to_global(ned: np.ndarray) -> tuple[float, float, float]:
     return lat, lon, HOME_ALT_M - ned[2]
 
 
+_POSITION_MODES = {COPTER_MODES[name] for name in ("GUIDED", "LOITER", "BRAKE")}
+
+
 def heartbeat(ep: FlightControllerEndpoint):
     core = ep.core
-    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+    # as ArduCopter's base_mode(): STABILIZE and MANUAL_INPUT always, GUIDED while its horizontal position
+    # controller runs (armed in GUIDED, LOITER or BRAKE), ARMED (docs/protocol.md)
+    base = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+            | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)
     if core.armed:
         base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        if core.mode in _POSITION_MODES:
+            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
     state = mavlink.MAV_STATE_ACTIVE if core.armed else mavlink.MAV_STATE_STANDBY
     return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                              base, core.mode, state, 3)

@@ -47,8 +47,10 @@ SR_EVENT_CODES = {"checkpoint": 1, "rollback": 2, "restored": 3, "protected_time
 # --- SET_POSITION_TARGET_LOCAL_NED -----------------------------------------------------------------
 TYPE_MASK_POSITION_ONLY = 0x0DF8  # 3576: ignore velocity, acceleration, yaw, yaw rate
 TYPE_MASK_POSITION_YAW = 0x09F8  # 2552: position and yaw
+TYPE_MASK_POSITION_FORCE = 0x0FF8  # 4088: position only, force bit set (accelerations ignored, so no force)
 _POSITION_BITS = 0x0007
-_VEL_ACC_BITS = 0x01F8  # velocity x3, acceleration x3 must be ignored
+_VELOCITY_BITS = 0x0038
+_ACCEL_BITS = 0x01C0
 _FORCE_BIT = 0x0200
 _YAW_BIT = 0x0400
 SUPPORTED_FRAMES = {mavlink.MAV_FRAME_LOCAL_NED: "LOCAL_NED", mavlink.MAV_FRAME_LOCAL_OFFSET_NED: "LOCAL_OFFSET_NED",
@@ -63,10 +65,14 @@ def check_position_target(coordinate_frame: int, type_mask: int, position: np.nd
     if coordinate_frame not in SUPPORTED_FRAMES:
         return (f"frame {coordinate_frame} unsupported "
                 "(use LOCAL_NED=1, LOCAL_OFFSET_NED=7, BODY_NED=8, BODY_OFFSET_NED=9)")
+    # As ArduCopter (GCS_MAVLINK_Copter::handle_message_set_position_target_local_ned): a vector is ignored
+    # when any of its bits is set, and the force bit only matters when accelerations are used.
     if type_mask & _POSITION_BITS:
         return f"type_mask {type_mask:#06x} ignores position; only position targets are supported"
-    if (type_mask & _VEL_ACC_BITS) != _VEL_ACC_BITS or type_mask & _FORCE_BIT:
-        return f"type_mask {type_mask:#06x} asks for velocity/acceleration/force control; only position is supported"
+    if not type_mask & _VELOCITY_BITS or not type_mask & _ACCEL_BITS:
+        what = ("velocity" if not type_mask & _VELOCITY_BITS
+                else "force" if type_mask & _FORCE_BIT else "acceleration")
+        return f"type_mask {type_mask:#06x} asks for {what} control; only position is supported"
     if not np.all(np.isfinite(position)) or (not type_mask & _YAW_BIT and not np.isfinite(yaw)):
         return "setpoint has NaN or infinite values"
     if np.max(np.abs(position)) > MAX_SETPOINT_RANGE_M or np.linalg.norm(position) > MAX_SETPOINT_RANGE_M:

@@ -22,6 +22,7 @@ from sr_mav.vehicle.sensors import Sensors
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 DENIED = mavlink.MAV_RESULT_DENIED
+FAILED = mavlink.MAV_RESULT_FAILED
 TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 
 #: The protected timer rolls back on its own this many control ticks after T_MC if no rollback command
@@ -131,7 +132,7 @@ class FlightControllerCore:
     def set_mode(self, custom_mode: int) -> int:
         if custom_mode not in MODE_NAMES:
             self._event("refused", f"mode {custom_mode} unsupported")
-            return DENIED
+            return FAILED  # as ArduCopter for a mode it does not have ("No such mode N")
         if custom_mode != self.mode:
             self.mode = custom_mode
             if custom_mode != GUIDED:  # every other mode holds where the vehicle is told to be now
