@@ -160,6 +160,7 @@ class Session:
         self.heartbeat("heartbeat disarmed")
         # GUIDED while disarmed, then arm
         self.record("DO_SET_MODE GUIDED (4) disarmed", self.set_mode(4))
+        self.heartbeat("heartbeat disarmed GUIDED")
         first, attempts, armed_after = None, 0, None
         arm_start = time.monotonic()
         while time.monotonic() - arm_start < 60:
@@ -226,8 +227,13 @@ class Session:
                 self.record(f"SET_POSITION_TARGET mask {mask} ({mask:#06x}) frame {frame}",
                             "moves" if ok else "stays")
                 sign = -sign
-        # a position target ends any velocity motion before what follows
+        # a position target ends any velocity motion before what follows; its echo
+        self.target = None
         self.conn.mav.set_position_target_local_ned_send(0, 1, 1, 7, 3576, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        self.pump(0.5)
+        echo = self.target  # the last one, sent after the target was taken
+        self.record("POSITION_TARGET_LOCAL_NED echo (frame, type_mask)",
+                    f"{echo.coordinate_frame}, {echo.type_mask}" if echo else "none")
 
 
 def start_sim(port: int, workdir: str):

@@ -293,10 +293,21 @@ def test_position_targets_follow_arducopters_type_mask_rule(ep, mask, followed):
         assert ep.gcs.only("STATUSTEXT")[-1].text.startswith(f"setpoint refused: type_mask {mask:#06x}")
 
 
+def test_position_target_local_ned_echoes_the_held_setpoint_on_request(ep):
+    target = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
+    assert ep.periods["gcs"]["POSITION_TARGET_LOCAL_NED"] == 0  # off by default, as ArduCopter
+    assert command(ep, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, target, 100_000) == mavlink.MAV_RESULT_ACCEPTED
+    assert ep.periods["gcs"]["POSITION_TARGET_LOCAL_NED"] == 10
+    assert command(ep, mavlink.MAV_CMD_REQUEST_MESSAGE, target) == mavlink.MAV_RESULT_ACCEPTED
+    echo = ep.gcs.only("POSITION_TARGET_LOCAL_NED")[-1]
+    assert (echo.coordinate_frame, echo.type_mask) == (mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_ONLY)
+    assert [echo.x, echo.y, echo.z] == ep.core.legit_setpoint[:3].tolist()
+
+
 def test_heartbeat_base_mode_is_arducopters(ep):
     assert heartbeat(ep).base_mode == 81  # CUSTOM | STABILIZE | MANUAL_INPUT, disarmed in STABILIZE
     assert command(ep, mavlink.MAV_CMD_DO_SET_MODE, 1, GUIDED) == mavlink.MAV_RESULT_ACCEPTED
-    assert heartbeat(ep).base_mode == 81  # no position controller running while disarmed
+    assert heartbeat(ep).base_mode == 81 | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED  # 89, disarmed in GUIDED
     assert command(ep, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
     assert heartbeat(ep).base_mode == 81 | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
     assert command(ep, mavlink.MAV_CMD_DO_SET_MODE, 1, COPTER_MODES["ALT_HOLD"]) == mavlink.MAV_RESULT_ACCEPTED

@@ -23,7 +23,7 @@ from sr_mav.sr.fc_core import FlightControllerCore
 DEFAULT_PERIODS = {
     "HEARTBEAT": 100, "SYS_STATUS": 100, "SYSTEM_TIME": 100, "ATTITUDE": 1, "LOCAL_POSITION_NED": 1,
     "ODOMETRY": 1, "GLOBAL_POSITION_INT": 10, "SIM_STATE": 4, "HIL_STATE_QUATERNION": 0,
-    "HOME_POSITION": 0, "NAMED_VALUE_INT": 10, "NAMED_VALUE_FLOAT": 10,
+    "HOME_POSITION": 0, "POSITION_TARGET_LOCAL_NED": 0, "NAMED_VALUE_INT": 10, "NAMED_VALUE_FLOAT": 10,
 }
 MESSAGE_IDS = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in DEFAULT_PERIODS}
 MESSAGE_NAMES = {msg_id: name for name, msg_id in MESSAGE_IDS.items()}

@@ -22,6 +22,7 @@ from sr_mav.mavlink.protocol import (
     SR_EVENT_NAME,
     SR_MODE_CODES,
     SR_MODE_NAME,
+    TYPE_MASK_POSITION_ONLY,
     euler_to_quaternion,
     mavlink,
 )
@@ -53,13 +54,13 @@ _POSITION_MODES = {COPTER_MODES[name] for name in ("GUIDED", "LOITER", "BRAKE")}
 def heartbeat(ep: FlightControllerEndpoint):
     core = ep.core
     # as ArduCopter's base_mode(): STABILIZE and MANUAL_INPUT always, GUIDED while its horizontal position
-    # controller runs (armed in GUIDED, LOITER or BRAKE), ARMED (docs/protocol.md)
+    # controller runs (in GUIDED, LOITER or BRAKE, armed or not), ARMED (docs/protocol.md)
     base = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
             | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)
+    if core.mode in _POSITION_MODES:
+        base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
     if core.armed:
         base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-        if core.mode in _POSITION_MODES:
-            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
     state = mavlink.MAV_STATE_ACTIVE if core.armed else mavlink.MAV_STATE_STANDBY
     return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                              base, core.mode, state, 3)
@@ -136,6 +137,14 @@ def _home_position(ep: FlightControllerEndpoint):
                                                  int(HOME_ALT_M * 1000), 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)
 
 
+def _position_target_local_ned(ep: FlightControllerEndpoint):
+    """The setpoint the vehicle holds, with the type_mask ArduCopter echoes for a GUIDED position target (3576)."""
+    sp = ep.core.legit_setpoint
+    return mavlink.MAVLink_position_target_local_ned_message(
+        ep.core.time_boot_ms, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_ONLY, *sp[0:3].tolist(),
+        0, 0, 0, 0, 0, 0, float(sp[8]), 0)
+
+
 def _named_value_int(ep: FlightControllerEndpoint):
     return mavlink.MAVLink_named_value_int_message(ep.core.time_boot_ms, SR_MODE_NAME, SR_MODE_CODES[ep.core.sr_mode])
 
@@ -148,7 +157,8 @@ TELEMETRY: dict[str, Callable[[FlightControllerEndpoint], object]] = {
     "HEARTBEAT": heartbeat, "ATTITUDE": _attitude, "LOCAL_POSITION_NED": _local_position_ned, "ODOMETRY": _odometry,
     "GLOBAL_POSITION_INT": _global_position_int, "SIM_STATE": _sim_state,
     "HIL_STATE_QUATERNION": _hil_state_quaternion, "SYS_STATUS": _sys_status, "SYSTEM_TIME": _system_time,
-    "HOME_POSITION": _home_position, "NAMED_VALUE_INT": _named_value_int, "NAMED_VALUE_FLOAT": _named_value_float,
+    "HOME_POSITION": _home_position, "POSITION_TARGET_LOCAL_NED": _position_target_local_ned,
+    "NAMED_VALUE_INT": _named_value_int, "NAMED_VALUE_FLOAT": _named_value_float,
 }
 """The builder of every stream in :data:`.fc_endpoint.DEFAULT_PERIODS`, by message name."""
 

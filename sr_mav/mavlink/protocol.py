@@ -47,7 +47,6 @@ SR_EVENT_CODES = {"checkpoint": 1, "rollback": 2, "restored": 3, "protected_time
 # --- SET_POSITION_TARGET_LOCAL_NED -----------------------------------------------------------------
 TYPE_MASK_POSITION_ONLY = 0x0DF8  # 3576: ignore velocity, acceleration, yaw, yaw rate
 TYPE_MASK_POSITION_YAW = 0x09F8  # 2552: position and yaw
-TYPE_MASK_POSITION_FORCE = 0x0FF8  # 4088: position only, force bit set (accelerations ignored, so no force)
 _POSITION_BITS = 0x0007
 _VELOCITY_BITS = 0x0038
 _ACCEL_BITS = 0x01C0
