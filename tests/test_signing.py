@@ -340,7 +340,7 @@ def test_a_keyed_sim_refuses_unsigned_wrong_key_and_replayed_commands(keyed_sim)
 
     # the refusals are told now and then, not each time
     notices = [t for t in station.texts if t.startswith("refused ")]
-    assert 1 <= len(notices) <= 5 < sum(refused.values()) and "unsigned COMMAND_LONG" in notices[0], station.texts
+    assert 1 <= len(notices) <= 5 < sum(refused.values()) and "unsigned, last COMMAND_LONG" in notices[0], station.texts
     sim.terminate()
     sim.wait(timeout=15)
     counters = read_json(summary_path)["counters"]
