@@ -229,7 +229,7 @@ def test_unsigned_wrongly_keyed_and_replayed_frames_cannot_take_over_a_signed_sr
         seen["key holder"] = station.acks.pop(SET_MODE)
 
     def in_mission(station: Station, proc) -> None:
-        station.texts.clear()
+        seen["texts before"] = len(station.texts)
         station.takeover(stranger)
         station.takeover(forger)
         for _ in range(REPLAYS):
@@ -237,6 +237,8 @@ def test_unsigned_wrongly_keyed_and_replayed_frames_cannot_take_over_a_signed_sr
         # the FC handles every waiting frame before it steps; two checkpoints later it has handled the burst
         sent_at = station.checkpoints
         seen["in mission"] = station.pump(lambda: station.checkpoints >= sent_at + 2, proc, 30)
+        # the gate's notice can come a second of wall time after the burst (lockstep runs far ahead of that)
+        station.pump(lambda: any(t.startswith("refused ") for t in station.texts), proc, 10)
 
     fly, station, _ = fly_with_a_stranger("--key", str(key_path), before_mission=before_mission,
                                           in_mission=in_mission)
@@ -244,8 +246,9 @@ def test_unsigned_wrongly_keyed_and_replayed_frames_cannot_take_over_a_signed_sr
     assert seen["in mission"], "the mission did not go on after the burst"
     # dropped unanswered: no COMMAND_ACK, no PARAM_VALUE echo (the policy's DENIED would be an answer)
     assert station.acks == {} and station.params == {}, (station.acks, station.params)
-    assert not any(t.startswith("policy: ") for t in station.texts), station.texts
-    assert any(t.startswith("refused ") for t in station.texts), station.texts  # the gate tells the operator
+    assert not any(t.startswith("policy: ") for t in station.texts[seen["texts before"]:]), station.texts
+    # the gate tells the operator, at most once per 10 s of wall time: the notice may be an earlier refusal's
+    assert any(t.startswith("refused ") for t in station.texts), station.texts
 
     assert fly["signing"] == "key file"
     assert_flies_as_the_mission(fly, reference)

@@ -122,7 +122,7 @@ class FlightControllerEndpoint:
         self.statustext(f"refused: {context} {refusal.text}", mavlink.MAV_SEVERITY_WARNING, kind="refused")
 
     def _refusal_notice(self, text: str) -> None:
-        self.statustext(text, mavlink.MAV_SEVERITY_WARNING)
+        self.statustext(text, mavlink.MAV_SEVERITY_WARNING, kind="signing")  # a fixed kind: the text holds a count
 
     def log(self, text: str) -> None:
         print(f"[fc {self.core.tick * self.design.ticks.dt_control_s:8.2f} s] {text}", file=sys.stderr, flush=True)
