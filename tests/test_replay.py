@@ -141,7 +141,9 @@ def test_speed_n_takes_window_over_n_wall_seconds(flight, receiver, speed, start
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     expected_s = (end - start) / float(speed)  # 1 s both times: the speed divides, it does not multiply
-    assert 0.9 * expected_s <= result["wall_s"] <= expected_s + 1.0
+    # never faster than the speed allows; slower only by load (a CI run under load took 2.006 s for 1 s). The
+    # upper bound still tells a divide from a multiply: speed 4 multiplying would take 16 s
+    assert 0.9 * expected_s <= result["wall_s"] <= expected_s + 3.0
     assert len(receiver.settle()) == result["frames_sent"] == len(recorded(path, start_s=start, end_s=end))
 
 
