@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
+from bench_kill import stop  # noqa: E402 - TERM, then KILL after 10 s (the script's folder is on sys.path)
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
@@ -261,12 +262,7 @@ def run_target(target: str, binary: Path | None, instance: int) -> dict:
             return {"answers": {}, "error": "no HEARTBEAT within 20 s"}
         return Session(conn, target).run()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop(proc)
         conn.close()
         shutil.rmtree(workdir, ignore_errors=True)
 

@@ -69,7 +69,8 @@ class Supervisor:
         self._p = design.p
         sr = design.config.sr
         self._rho_s, self._rho_m = sr.rho_s, sr.rho_m
-        self._aligned: set[int] = set()
+        self._aligned_cycle = -1
+        """The cycle whose timeline :meth:`align` last moved (only the current cycle can be moved)."""
 
     @property
     def done(self) -> bool:
@@ -116,9 +117,9 @@ class Supervisor:
         link): its MC window, rollback and T_est all run that much later, so the timeline moves with it
         (once per cycle; ``age`` is at most the FC's bound, so a later cycle is never touched)."""
         machine = self.machine
-        if cycle != machine.cycle or cycle in self._aligned or age <= 0:
+        if cycle != machine.cycle or cycle == self._aligned_cycle or age <= 0:
             return
-        self._aligned.add(cycle)
+        self._aligned_cycle = cycle
         if machine.mode in (SRMode.MC, SRMode.RB, SRMode.SC):
             machine.mode_start_tick += age
 
