@@ -12,10 +12,13 @@ from sr_mav.mavlink.companion_handlers import (
     dispatch,
     on_attitude,
     on_autopilot_clock,
+    on_autopilot_heartbeat,
     on_command_ack,
     on_heartbeat,
     on_local_position_ned,
+    on_position,
     on_statustext,
+    on_sys_status,
     on_timesync,
 )
 from sr_mav.mavlink.companion_link import PROFILES, CompanionError, CompanionLink
@@ -354,7 +357,9 @@ def test_the_first_autopilot_heartbeat_picks_the_target(companion, lines):
 
 
 def test_each_phase_handles_its_own_messages():
-    assert set(MESSAGE_HANDLERS) == {"COMMAND_ACK", "TIMESYNC", "STATUSTEXT", "ATTITUDE"}  # ATTITUDE: the clock
+    # ATTITUDE: the clock; HEARTBEAT, SYS_STATUS, LOCAL_POSITION_NED: the autopilot's state before the mission
+    assert set(MESSAGE_HANDLERS) == {"COMMAND_ACK", "TIMESYNC", "STATUSTEXT", "ATTITUDE", "HEARTBEAT", "SYS_STATUS",
+                                     "LOCAL_POSITION_NED"}
     assert set(CONNECT_HANDLERS) == {"HEARTBEAT"}
     assert set(FLIGHT_HANDLERS) == {"LOCAL_POSITION_NED", "ATTITUDE"}
 
@@ -384,3 +389,86 @@ def test_the_mission_report_is_one_datagram_after_the_flight(companion):
     assert report[0].text == "governor: baseline"
     assert {m.name: m.value for m in report[1:6]} == {"SR_START": 10, "SR_END": 10, "SR_DONE": 0, "SR_CYCLES": 0,
                                                       "SR_SHIELD": 0}
+
+
+# --- a real autopilot's state: readiness, mode, arming (docs/autopilots.md) ------------------------------
+def autopilot_heartbeat(armed: bool, custom_mode: int, autopilot: int = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA):
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+    return received(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, autopilot, base, custom_mode,
+                                                      mavlink.MAV_STATE_ACTIVE, 3))
+
+
+def test_before_the_mission_a_heartbeat_is_state_in_flight_a_disarm_ends_the_companion(companion):
+    on_autopilot_heartbeat(companion, autopilot_heartbeat(False, 0))
+    assert companion.armed is None  # no target yet
+    companion.autopilot_found = True
+    on_autopilot_heartbeat(companion, autopilot_heartbeat(False, 0))
+    assert companion.armed is False and companion.custom_mode == 0
+    companion.flight_mode = PROFILES["ardupilot"]
+    on_autopilot_heartbeat(companion, autopilot_heartbeat(True, 4))  # armed in GUIDED: all well
+    disarming = mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_INFO, b"Disarming motors")
+    on_statustext(companion, received(disarming))
+    with pytest.raises(CompanionError, match="disarmed during the mission .autopilot: 'Disarming motors'"):
+        on_autopilot_heartbeat(companion, autopilot_heartbeat(False, 4))
+    with pytest.raises(CompanionError, match="left GUIDED during the mission .custom mode 9"):
+        on_autopilot_heartbeat(companion, autopilot_heartbeat(True, 9))  # LAND: a failsafe took over
+
+
+def test_px4_modes_are_read_from_the_main_mode_bits(companion):
+    companion.autopilot_found, companion.flight_mode = True, PROFILES["px4"]
+    on_autopilot_heartbeat(companion, autopilot_heartbeat(True, 6 << 16, mavlink.MAV_AUTOPILOT_PX4))  # OFFBOARD
+    with pytest.raises(CompanionError, match="left OFFBOARD"):
+        on_autopilot_heartbeat(companion, autopilot_heartbeat(True, (4 << 16) | (3 << 24), mavlink.MAV_AUTOPILOT_PX4))
+
+
+def test_readiness_comes_from_sys_status_and_the_position(companion):
+    companion.autopilot_found = True
+    status = mavlink.MAVLink_sys_status_message(0, 0, 0, 0, 0, -1, -1, 0, 0, 0, 0, 0, 0)
+    on_sys_status(companion, received(status))
+    assert companion.prearm_ok is False
+    status.onboard_control_sensors_health = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    on_sys_status(companion, received(status))
+    on_position(companion, local_position(2000, 1.0, 2.0, -3.0))
+    assert companion.prearm_ok is True and companion.position_ned.tolist() == [1.0, 2.0, -3.0]
+    assert companion.autopilot_ms == 2000
+    on_sys_status(companion, received(status, system=9))  # another system's health says nothing
+    on_position(companion, local_position(9_000_000, 5.0, 5.0, 5.0))  # an implausible clock jump
+    assert companion.autopilot_ms == 2000
+
+
+def test_a_warning_is_kept_as_the_reason_an_info_is_not(companion):
+    for severity, text in ((mavlink.MAV_SEVERITY_CRITICAL, b"PreArm: Need Alt Estimate"),
+                           (mavlink.MAV_SEVERITY_INFO, b"EKF3 IMU0 initialised")):
+        on_statustext(companion, received(mavlink.MAVLink_statustext_message(severity, text)))
+    assert companion.last_refusal_text == "PreArm: Need Alt Estimate"
+    assert companion.last_statustext == "EKF3 IMU0 initialised"
+
+
+def test_refused_streams_are_collected_and_arming_can_be_retried(companion, lines):
+    companion.request_stream(mavlink.MAVLINK_MSG_ID_ODOMETRY, -1)
+    on_command_ack(companion, ack(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_RESULT_DENIED))
+    assert companion.refused_streams == ["ODOMETRY off (MAV_RESULT_DENIED)"] and lines == []
+    companion.retry_refused.add(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+    companion.arm()
+    on_command_ack(companion, ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_RESULT_FAILED))  # no raise
+    assert companion.refused_commands == {mavlink.MAV_CMD_COMPONENT_ARM_DISARM: "MAV_RESULT_FAILED"}
+
+
+def test_outside_lockstep_an_attitude_pairs_with_a_slightly_older_position(companion, updates):
+    companion.pair_tolerance_ms = 25
+    on_local_position_ned(companion, local_position(100))
+    on_attitude(companion, attitude(110))  # ArduCopter SITL: the position 10 ms older
+    on_attitude(companion, attitude(140))  # 40 ms: too old
+    on_local_position_ned(companion, local_position(150))
+    on_attitude(companion, attitude(145))  # the position is newer than the attitude: wait for the next
+    assert [tick for tick, _ in updates] == [11]
+
+
+def test_the_origin_shifts_the_estimate_in_and_the_setpoint_out(companion, updates):
+    companion.origin_ned = np.array([10.0, -20.0, -30.0])
+    dispatch(companion, [local_position(120, 11.0, -19.0, -31.0), attitude(120)], FLIGHT_HANDLERS)
+    ((_, estimate),) = updates
+    assert estimate[:3].tolist() == [1.0, 1.0, -1.0]  # mission coordinates
+    (setpoint,) = companion.link.sent()
+    sp = companion.supervisor.setpoint
+    assert [setpoint.x, setpoint.y, setpoint.z] == pytest.approx([sp[0] + 10, sp[1] - 20, sp[2] - 30])

@@ -18,7 +18,7 @@ from test_hostile_input import COMMANDS, MESSAGES, _setup
 
 from sr_mav.mavlink import validate
 from sr_mav.mavlink.companion_handlers import FLIGHT_HANDLERS, MESSAGE_HANDLERS, dispatch
-from sr_mav.mavlink.companion_link import CompanionError, CompanionLink
+from sr_mav.mavlink.companion_link import PROFILES, CompanionError, CompanionLink
 from sr_mav.mavlink.fc_messages import handle
 from sr_mav.mavlink.protocol import mavlink
 from sr_mav.sr.governors import make_governor
@@ -94,12 +94,17 @@ COMPANION_MESSAGES = {
     "STATUSTEXT": mavlink.MAVLink_statustext_message(4, b"hello"),
     "LOCAL_POSITION_NED": mavlink.MAVLink_local_position_ned_message(10, 1, 1, -1, 0, 0, 0),
     "ATTITUDE": mavlink.MAVLink_attitude_message(10, 0, 0, 0, 0, 0, 0),
+    "HEARTBEAT": mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                   mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 4, 4, 3),
+    "SYS_STATUS": mavlink.MAVLink_sys_status_message(0, 0, 0x10000000, 0, 0, -1, -1, 0, 0, 0, 0, 0, 0),
 }
 
 
+@pytest.mark.parametrize("in_flight", [False, True])
 @pytest.mark.parametrize("name", sorted(COMPANION_MESSAGES))
-def test_any_values_from_the_autopilot_never_stop_the_companion_nor_reach_the_supervisor(design, name):
-    """A hostile estimate is refused before the supervisor; a hostile ACK for nothing pending is ignored."""
+def test_any_values_from_the_autopilot_never_stop_the_companion_nor_reach_the_supervisor(design, name, in_flight):
+    """A hostile estimate is refused before the supervisor; a hostile ACK for nothing pending is ignored; in
+    flight, a heartbeat saying disarmed or another mode ends the companion with its one line, nothing else."""
     base = COMPANION_MESSAGES[name]
     lpos = from_autopilot(COMPANION_MESSAGES["LOCAL_POSITION_NED"])
 
@@ -107,6 +112,8 @@ def test_any_values_from_the_autopilot_never_stop_the_companion_nor_reach_the_su
     @given(_fields(base))
     def check(changes):
         c, sup = _companion(design)
+        c.autopilot_found = True
+        c.flight_mode = PROFILES["ardupilot"] if in_flight else None
         before = _sup_state(sup)
         msg = from_autopilot(base)
         for field, value in changes.items():
@@ -114,10 +121,13 @@ def test_any_values_from_the_autopilot_never_stop_the_companion_nor_reach_the_su
         c.lpos = lpos
         c.command(mavlink.MAV_CMD_DO_SET_MODE, [1, 4])  # an ACK has something to answer
         try:
-            dispatch(c, [msg], {**MESSAGE_HANDLERS, **FLIGHT_HANDLERS})
-        except CompanionError:  # the autopilot itself refused the mode: the documented end, not a crash
-            assert name == "COMMAND_ACK"
+            dispatch(c, [msg], MESSAGE_HANDLERS)  # as the process: every message, then the phase's table
+            dispatch(c, [msg], FLIGHT_HANDLERS)
+        except CompanionError as exc:  # the autopilot refused the mode, or took the vehicle back: the documented end
+            assert name == "COMMAND_ACK" or (name == "HEARTBEAT" and in_flight and "during the mission" in str(exc))
         assert set(c.refusals) <= set(validate.REASONS)
+        if c.position_ned is not None:
+            assert np.all(np.isfinite(c.position_ned)) and np.all(np.isfinite(c.velocity_ned))
         if name == "ATTITUDE" and _sup_state(sup) != before:  # an accepted estimate: a sane one
             assert all(np.isfinite(sup.setpoint))
 

@@ -62,6 +62,18 @@ def _positive(text: str) -> float:
     return value
 
 
+def _point(text: str) -> tuple[float, float, float]:
+    """``X,Y,Z``: three finite numbers (metres, mission coordinates: x, y, altitude up)."""
+    parts = text.split(",")
+    try:
+        values = tuple(float(part) for part in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(value) for value in values):
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z (three numbers in metres), got {text!r}")
+    return values
+
+
 def _loss(text: str) -> float:
     from sr_mav.mavlink.faults import parse_loss
 
@@ -173,14 +185,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("companion", parents=[common, governed, faulted],
                        help="the companion computer alone (SR supervisor)",
-                       description="Connect to an autopilot, set GUIDED (or PX4 OFFBOARD), arm, and fly the SR "
-                                   "mission with a governor on the autopilot's clock.")
+                       description="Connect to an autopilot (sr-mav sim, ArduCopter, PX4), wait until it is ready, "
+                                   "set GUIDED (or PX4 OFFBOARD), arm, take off, fly to the mission start and fly "
+                                   "the SR mission with a governor, every wait on the autopilot's clock. A stock "
+                                   "autopilot gets governor-only SR (no checkpoints). Mission coordinates are "
+                                   "relative to the autopilot's local origin (--origin shifts them). "
+                                   "See docs/autopilots.md.")
     p.add_argument("--connect", default="udpin:127.0.0.1:14540", metavar="URL",
                    help="the autopilot, a pymavlink URL (default udpin:127.0.0.1:14540)")
     p.add_argument("--profile", choices=("ardupilot", "px4"), default="ardupilot",
                    help="ardupilot: GUIDED mode; px4: stream setpoints, then OFFBOARD (default ardupilot)")
     p.add_argument("--connect-timeout", type=_positive, default=30.0, metavar="S",
                    help="give up if no autopilot heartbeat comes within S seconds (default 30)")
+    p.add_argument("--ready-timeout", type=_positive, default=120.0, metavar="S",
+                   help="give up if the autopilot is not ready to arm (position estimate, pre-arm checks) within S "
+                        "seconds of its own clock (default 120; ArduCopter's EKF needs about 40)")
+    p.add_argument("--land", action="store_true",
+                   help="at the goal, land and wait for the autopilot to disarm (default: hold at the goal)")
+    p.add_argument("--origin", type=_point, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
+                   help="where the mission's (0,0,0) is in the autopilot's local frame, in mission coordinates "
+                        "(x north, y east, altitude up, m; default 0,0,0: the autopilot's local origin, its home)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
                    help="the autopilot's clock; with lockstep the companion polls instead of sleeping between "
                         "ticks (faster, uses a core)")

@@ -20,6 +20,8 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
+import numpy as np
+
 from sr_mav.mavlink import validate as v
 from sr_mav.mavlink.companion_link import COMMAND_NAMES, CompanionError, CompanionLink
 from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK, estimate_from_messages, mavlink
@@ -27,7 +29,8 @@ from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK, estimate
 Handler = Callable[[CompanionLink, object], None]
 
 #: Commands the flight cannot go on without: refusing them ends the companion.
-REQUIRED_COMMANDS = (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+REQUIRED_COMMANDS = (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_NAV_TAKEOFF,
+                     mavlink.MAV_CMD_NAV_LAND)
 
 #: Autopilot time may jump ahead by at most this much between two estimates (ms): a frame further ahead is
 #: implausible (a stranger's, or a replay from another flight) and refused.
@@ -64,12 +67,20 @@ def on_command_ack(c: CompanionLink, msg) -> None:
         _fly_governor_only(c)
         return
     c.ack_failures += 1
-    name = COMMAND_NAMES.get(msg.command, str(msg.command))
-    result = (mavlink.enums["MAV_RESULT"][msg.result].name if msg.result in mavlink.enums["MAV_RESULT"]
-              else msg.result)
-    c.log(f"{name} refused by the autopilot: {result}")
-    if msg.command in REQUIRED_COMMANDS:
-        raise CompanionError(f"{name} refused by the autopilot ({result})")
+    name = COMMAND_NAMES.get(command, str(command))
+    result_name = mavlink.enums["MAV_RESULT"][result].name if result in mavlink.enums["MAV_RESULT"] else result
+    if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:  # one line for all of them (companion/process.py)
+        msg_id = int(pending.params[0])
+        stream = mavlink.mavlink_map[msg_id].msgname if msg_id in mavlink.mavlink_map else str(msg_id)
+        c.refused_streams.append(f"{stream} {'off' if pending.params[1] < 0 else 'on'} ({result_name})")
+        return
+    if command in c.retry_refused:
+        c.refused_commands[command] = result_name  # the process tries again (arming before the autopilot is ready)
+        return
+    said = f"; autopilot: {c.last_refusal_text!r}" if c.last_refusal_text else ""
+    c.log(f"{name} refused by the autopilot: {result_name}{said}")
+    if command in REQUIRED_COMMANDS:
+        raise CompanionError(f"{name} refused by the autopilot ({result_name}{said})")
 
 
 def _sr_ack(c: CompanionLink, pending, result: int, msg) -> bool:
@@ -116,8 +127,56 @@ def on_timesync(c: CompanionLink, msg) -> None:
 
 
 def on_statustext(c: CompanionLink, msg) -> None:
+    """Printed with ``--verbose``; a warning or worse is kept as the reason a wait that times out names
+    (ArduCopter's "PreArm: ..." lines, PX4's "Preflight Fail: ...")."""
+    if not _from_autopilot(c, msg):
+        return
+    text = v.text(msg.text, "text", 50).strip()
+    c.last_statustext = text
+    if v.integer(msg.severity, "severity", v.UINT8) <= mavlink.MAV_SEVERITY_WARNING:
+        c.last_refusal_text = text
     if c.verbose:
-        c.log(f"autopilot: {msg.text}")
+        c.log(f"autopilot: {text}")
+
+
+def on_autopilot_heartbeat(c: CompanionLink, msg) -> None:
+    """Armed state and flight mode; once the mission flies, a disarm or a mode change ends the companion
+    (the autopilot took the vehicle back: a failsafe, a pilot, a GCS), with the autopilot's last word."""
+    if not c.autopilot_found or (msg.get_srcSystem(), msg.get_srcComponent()) != c.target:
+        return  # before the target is known, or another sender's (counted by the flight handlers)
+    armed = bool(v.integer(msg.base_mode, "base_mode", v.UINT8) & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+    custom_mode = v.integer(msg.custom_mode, "custom_mode", v.UINT32)
+    c.armed, c.custom_mode = armed, custom_mode
+    profile = c.flight_mode
+    if profile is None:
+        return
+    said = f" (autopilot: {c.last_statustext!r})" if c.last_statustext else ""
+    if not armed:
+        raise CompanionError(f"the autopilot disarmed during the mission{said}")
+    if profile.main_mode_of(custom_mode) != profile.main_mode:
+        raise CompanionError(f"the autopilot left {profile.mode} during the mission (custom mode {custom_mode}){said}")
+
+
+def on_sys_status(c: CompanionLink, msg) -> None:
+    if c.autopilot_found and (msg.get_srcSystem(), msg.get_srcComponent()) == c.target:
+        health = v.integer(msg.onboard_control_sensors_health, "onboard_control_sensors_health", v.UINT32)
+        c.prearm_ok = bool(health & mavlink.MAV_SYS_STATUS_PREARM_CHECK)
+
+
+def on_position(c: CompanionLink, msg) -> None:
+    """The latest position and velocity in every phase (the waits before the mission read them)."""
+    if not c.autopilot_found or (msg.get_srcSystem(), msg.get_srcComponent()) != c.target:
+        return
+    values = [v.finite(getattr(msg, name), name, -ESTIMATE_LIMIT, ESTIMATE_LIMIT)
+              for name in ("x", "y", "z", "vx", "vy", "vz")]
+    c.position_ned, c.velocity_ned = np.array(values[:3]), np.array(values[3:])
+    _advance_clock(c, v.integer(msg.time_boot_ms, "time_boot_ms", v.UINT32))
+
+
+def _advance_clock(c: CompanionLink, t_ms: int) -> None:
+    """The autopilot's clock moves forward only, and by at most :data:`MAX_TIME_JUMP_MS` at a time."""
+    if c.autopilot_ms < 0 or 0 <= t_ms - c.autopilot_ms <= MAX_TIME_JUMP_MS:
+        c.autopilot_ms = max(c.autopilot_ms, t_ms)
 
 
 def on_heartbeat(c: CompanionLink, msg) -> None:
@@ -143,7 +202,7 @@ def on_attitude(c: CompanionLink, msg) -> None:
     if not _from_autopilot(c, msg):
         return
     t_ms = v.integer(msg.time_boot_ms, "time_boot_ms", v.UINT32)
-    if c.lpos is not None and c.lpos.time_boot_ms == t_ms:
+    if c.lpos is not None and 0 <= t_ms - c.lpos.time_boot_ms <= c.pair_tolerance_ms:
         on_estimate(c, c.lpos, msg)
 
 
@@ -169,6 +228,7 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
     if c.last_t_ms >= 0 and t_ms - c.last_t_ms > MAX_TIME_JUMP_MS:
         raise v.Refused(v.OUT_OF_RANGE, "time_boot_ms", t_ms)  # counted by dispatch, the tick not answered
     estimate = checked_estimate(lpos, att)
+    estimate[:3] -= c.origin_ned  # mission coordinates (``--origin``)
     c.last_t_ms = t_ms
     c.fc_tick = t_ms // c.dt_ms
     sup = c.supervisor
@@ -186,18 +246,30 @@ def on_autopilot_clock(c: CompanionLink, msg) -> None:
     """Before the mission loop's estimates, ATTITUDE's ``time_boot_ms`` still moves the FC tick that command
     retries count on: an ACK lost while arming is retried 10 autopilot ticks later, not after 0.5 s of wall
     time (150 ticks at speed-up 3: the FC's companion failsafe fires at 100)."""
-    if c.last_t_ms >= 0 or (msg.get_srcSystem(), msg.get_srcComponent()) != c.target:
-        return  # the estimates own the clock now, or not our autopilot (counted by the flight handlers)
-    tick = v.integer(msg.time_boot_ms, "time_boot_ms", v.UINT32) // c.dt_ms
+    if not c.autopilot_found or (msg.get_srcSystem(), msg.get_srcComponent()) != c.target:
+        return  # not our autopilot (counted by the flight handlers)
+    t_ms = v.integer(msg.time_boot_ms, "time_boot_ms", v.UINT32)
+    _advance_clock(c, t_ms)
+    if c.last_t_ms >= 0:
+        return  # the estimates own the FC tick now
+    tick = t_ms // c.dt_ms
     if c.fc_tick == 0 or 0 <= tick - c.fc_tick <= MAX_TIME_JUMP_MS // c.dt_ms:
         c.fc_tick = max(c.fc_tick, tick)
 
 
+STATE_HANDLERS: dict[str, Handler] = {
+    "HEARTBEAT": on_autopilot_heartbeat,
+    "SYS_STATUS": on_sys_status,
+    "LOCAL_POSITION_NED": on_position,
+    "ATTITUDE": on_autopilot_clock,
+}
+"""What the autopilot says about itself; each keeps only the latest value, so the batch that carried the first
+heartbeat can be handled again once the target is known (its estimate and health came before the heartbeat)."""
 MESSAGE_HANDLERS: dict[str, Handler] = {
     "COMMAND_ACK": on_command_ack,
-    "ATTITUDE": on_autopilot_clock,
     "TIMESYNC": on_timesync,
     "STATUSTEXT": on_statustext,
+    **STATE_HANDLERS,
 }
 CONNECT_HANDLERS: dict[str, Handler] = {"HEARTBEAT": on_heartbeat}
 FLIGHT_HANDLERS: dict[str, Handler] = {

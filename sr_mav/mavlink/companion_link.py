@@ -32,31 +32,51 @@ from sr_mav.sr.wire import GUIDED
 # --- autopilot profiles ---------------------------------------------------------------------------
 @dataclass(frozen=True)
 class AutopilotProfile:
-    """What differs between autopilots when the companion takes over the flight."""
+    """What differs between autopilots when the companion takes over the flight (docs/autopilots.md)."""
 
     mode: str
     """The flight mode that follows position targets, as the log line names it."""
     set_mode_params: tuple[float, ...]
     """MAV_CMD_DO_SET_MODE's params for that mode."""
+    main_mode: int
+    """HEARTBEAT ``custom_mode`` of that mode, as :meth:`main_mode_of` reads it."""
+    main_mode_shift: int = 0
+    """PX4 keeps its main mode in bits 16-23 of ``custom_mode``; ArduPilot the whole number."""
     setpoints_before_mode_s: float = 0.0
-    """How long the setpoint stream must already run when the mode is asked for."""
+    """How long (autopilot time) the setpoint stream must already run when the mode is asked for."""
+    stream_setpoints: bool = False
+    """Stream the setpoint in every phase (PX4 leaves OFFBOARD when the stream pauses for COM_OF_LOSS_T)."""
+    takeoff_command: bool = True
+    """Arming is followed by MAV_CMD_NAV_TAKEOFF (ArduCopter disarms an idle vehicle on the ground); PX4's
+    OFFBOARD climbs to the streamed setpoint by itself."""
+    hold_mode_params: tuple[float, ...] | None = None
+    """DO_SET_MODE to a mode that holds position without the companion, sent at the goal (PX4: AUTO.LOITER,
+    else the offboard-loss failsafe fires once the stream stops); None: the mode holds by itself (GUIDED)."""
+
+    def main_mode_of(self, custom_mode: int) -> int:
+        return (custom_mode >> self.main_mode_shift) & 0xFF if self.main_mode_shift else custom_mode
 
 
 PROFILES = {
-    "ardupilot": AutopilotProfile("GUIDED", (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)),
-    # PX4 wants a setpoint stream > 2 Hz for >= 1 s before OFFBOARD
+    "ardupilot": AutopilotProfile("GUIDED", (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED), GUIDED),
+    # PX4 wants a setpoint stream > 2 Hz for >= 1 s before OFFBOARD, and all the time in it
     "px4": AutopilotProfile("OFFBOARD", (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_OFFBOARD_CUSTOM_MODE >> 16, 0),
-                            setpoints_before_mode_s=1.2),
+                            PX4_OFFBOARD_CUSTOM_MODE >> 16, main_mode_shift=16, setpoints_before_mode_s=1.2,
+                            stream_setpoints=True, takeoff_command=False,
+                            hold_mode_params=(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3)),
 }
 
 #: Message intervals the companion asks for on its link (0 = one per autopilot tick, -1 = off): the
-#: estimate every tick, and no ground-station streams it does not read.
+#: estimate every tick, the pre-arm health once a second (a real ArduCopter streams nothing unasked), and no
+#: ground-station streams it does not read. A refused "off" costs nothing (ArduCopter has no ODOMETRY).
 STREAMS = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0), (mavlink.MAVLINK_MSG_ID_ATTITUDE, 0),
-           (mavlink.MAVLINK_MSG_ID_ODOMETRY, -1), (mavlink.MAVLINK_MSG_ID_SIM_STATE, -1),
+           (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1_000_000), (mavlink.MAVLINK_MSG_ID_ODOMETRY, -1),
+           (mavlink.MAVLINK_MSG_ID_SIM_STATE, -1),
            (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, -1))
 COMMAND_NAMES = {CMD_SR_CHECKPOINT: "checkpoint", CMD_SR_ROLLBACK: "rollback",
                  mavlink.MAV_CMD_DO_SET_MODE: "set mode", mavlink.MAV_CMD_COMPONENT_ARM_DISARM: "arm",
-                 mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: "set message interval"}
+                 mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: "set message interval",
+                 mavlink.MAV_CMD_NAV_TAKEOFF: "take-off", mavlink.MAV_CMD_NAV_LAND: "land"}
 """How the companion's messages to the user name its commands."""
 
 #: A command is sent again after this many autopilot ticks or seconds without its ACK ...
@@ -93,10 +113,16 @@ class CompanionLink:
     :param log: prints one line for the user
     :param verbose: also print the autopilot's STATUSTEXT
     :param recorder: the companion's flight log (each SR command goes to ``/companion/sr_commands``), or None
+    :param origin_ned: where the mission's (0, 0, 0) is in the autopilot's local NED frame (``--origin``): the
+        supervisor works in mission coordinates, the wire in the autopilot's
+    :param pair_tolerance_ms: an ATTITUDE completes the estimate with a LOCAL_POSITION_NED up to this much older
+        (a real autopilot stamps the two apart: ArduCopter SITL 10 ms); 0: the same ``time_boot_ms`` only (the
+        simulated FC's lockstep, where both belong to one tick)
     """
 
     def __init__(self, link, supervisor: Supervisor, dt_ms: int, max_ticks: int, log: Callable[[str], None],
-                 verbose: bool = False, recorder=None, hold_unacked: bool = False):
+                 verbose: bool = False, recorder=None, hold_unacked: bool = False,
+                 origin_ned: np.ndarray | None = None, pair_tolerance_ms: int = 0):
         self.link = link
         self.supervisor = supervisor
         self.dt_ms = dt_ms
@@ -144,6 +170,29 @@ class CompanionLink:
         """The cycle whose checkpoint the autopilot refused: it has nothing to roll back."""
         self.answer_repeats = 0
         """Ticks answered again because the autopilot re-sent them (our answer, or its ACK, was lost)."""
+        self.origin_ned = np.zeros(3) if origin_ned is None else np.asarray(origin_ned, dtype=np.float64)
+        self.pair_tolerance_ms = pair_tolerance_ms
+        # --- what the autopilot said about itself (checked before use: docs/autopilots.md) ---
+        self.autopilot_ms = -1
+        """The autopilot's clock: the latest ``time_boot_ms`` of its ATTITUDE or LOCAL_POSITION_NED."""
+        self.armed: bool | None = None
+        self.custom_mode: int | None = None
+        """From its HEARTBEAT (None until the first one)."""
+        self.prearm_ok: bool | None = None
+        """SYS_STATUS' pre-arm check health bit (None: no SYS_STATUS yet)."""
+        self.position_ned: np.ndarray | None = None
+        self.velocity_ned: np.ndarray | None = None
+        """The latest LOCAL_POSITION_NED in the autopilot's frame, in every phase."""
+        self.last_statustext = ""
+        self.last_refusal_text = ""
+        """The autopilot's last pre-arm / arming / mode complaint: the reason a timeout names."""
+        self.flight_mode: AutopilotProfile | None = None
+        """Set once the vehicle flies in the profile's mode: leaving it, or disarming, ends the companion."""
+        self.refused_streams: list[str] = []
+        """SET_MESSAGE_INTERVAL requests the autopilot refused, as ``NAME off (DENIED)``."""
+        self.retry_refused: set[int] = set()
+        """Commands whose refusal is kept in :attr:`refused_commands` for the process to try again (not the end)."""
+        self.refused_commands: dict[int, str] = {}
 
     # --- commands -----------------------------------------------------------------------------
     def command(self, command: int, params: list[float], queue: bool = False) -> None:
@@ -195,6 +244,18 @@ class CompanionLink:
     def arm(self) -> None:
         self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1])
 
+    def takeoff(self, altitude_m: float) -> None:
+        """ArduCopter's MAV_CMD_NAV_TAKEOFF: param7 is the altitude above home (m)."""
+        self.command(mavlink.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, 0, 0, 0, altitude_m])
+
+    def land(self) -> None:
+        self.command(mavlink.MAV_CMD_NAV_LAND, [0, 0, 0, 0, 0, 0, 0])
+
+    @property
+    def mission_position(self) -> np.ndarray | None:
+        """The latest position in mission coordinates (the origin taken off)."""
+        return None if self.position_ned is None else self.position_ned - self.origin_ned
+
     # --- streams ------------------------------------------------------------------------------
     def send_setpoint(self, t_ms: int) -> None:
         """The setpoint stream; in lockstep its ``time_boot_ms`` tells the FC which tick we consumed.
@@ -210,9 +271,14 @@ class CompanionLink:
         elif self.hold_unacked:
             self.link.flush()  # the FC may or may not have the new setpoint: neither undo it nor pass it
             return
+        self.send_position(t_ms, sp[:3], sp[8])
+
+    def send_position(self, t_ms: int, position: np.ndarray, yaw: float = 0.0) -> None:
+        """One SET_POSITION_TARGET_LOCAL_NED for a position in mission coordinates (NED, the origin added)."""
+        o = self.origin_ned
         self.link.send(mavlink.MAVLink_set_position_target_local_ned_message(
-            t_ms, *self.target, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_YAW, sp[0], sp[1], sp[2],
-            0, 0, 0, 0, 0, 0, sp[8], 0))
+            t_ms, *self.target, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_YAW, position[0] + o[0],
+            position[1] + o[1], position[2] + o[2], 0, 0, 0, 0, 0, 0, yaw, 0))
 
     def answer_again(self, t_ms: int) -> None:
         """The autopilot re-sent the tick we answered: the SR commands of that tick still unacknowledged, then
