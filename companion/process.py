@@ -30,7 +30,7 @@ from sr_mav.mavlink.companion_handlers import (
     STATE_HANDLERS,
     dispatch,
 )
-from sr_mav.mavlink.companion_link import PROFILES, STREAMS, CompanionError, CompanionLink
+from sr_mav.mavlink.companion_link import PROFILES, STREAMS, CommandRefused, CompanionError, CompanionLink
 from sr_mav.mavlink.faults import make_faults
 from sr_mav.mavlink.link import MavLink, freeze_startup_objects
 from sr_mav.mavlink.protocol import COMPANION_COMPONENT_ID, COMPANION_SYSTEM_ID, mavlink
@@ -196,6 +196,20 @@ class CompanionProcess:
         until_ms = self.autopilot.autopilot_ms + seconds * 1000
         self._wait_for(lambda: self.autopilot.autopilot_ms >= until_ms, 10 * seconds + 5, what)
 
+    def _with_reason(self, refused: CommandRefused) -> CompanionError:
+        """ArduCopter says why after its ACK ("Mode change to GUIDED failed: ..."): listen briefly for it."""
+        a = self.autopilot
+        if a.last_refusal_text:
+            return refused
+        deadline = time.monotonic() + 0.5
+        while time.monotonic() < deadline and not a.last_refusal_text:
+            try:
+                self._receive(0.05)
+            except CompanionError:
+                pass
+        return CommandRefused(refused.name, refused.result,
+                              f"; autopilot: {a.last_refusal_text!r}" if a.last_refusal_text else "")
+
     def _reasons(self, status) -> str:
         parts = [status()] if status is not None and status() else []
         if self.autopilot.last_refusal_text:
@@ -217,7 +231,10 @@ class CompanionProcess:
     def _await_acks(self, what: str, timeout_s: float = 5.0) -> None:
         deadline = time.monotonic() + timeout_s
         while self.autopilot.pending and time.monotonic() < deadline and not self._stop:
-            self._receive(0.05)
+            try:
+                self._receive(0.05)
+            except CommandRefused as refused:
+                raise self._with_reason(refused) from None
             self.autopilot.check_timeouts()
             self._stream_setpoint()
         if self.autopilot.pending:

@@ -23,7 +23,7 @@ from collections.abc import Callable
 import numpy as np
 
 from sr_mav.mavlink import validate as v
-from sr_mav.mavlink.companion_link import COMMAND_NAMES, CompanionError, CompanionLink
+from sr_mav.mavlink.companion_link import COMMAND_NAMES, CommandRefused, CompanionError, CompanionLink
 from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK, estimate_from_messages, mavlink
 
 Handler = Callable[[CompanionLink, object], None]
@@ -80,7 +80,7 @@ def on_command_ack(c: CompanionLink, msg) -> None:
     said = f"; autopilot: {c.last_refusal_text!r}" if c.last_refusal_text else ""
     c.log(f"{name} refused by the autopilot: {result_name}{said}")
     if command in REQUIRED_COMMANDS:
-        raise CompanionError(f"{name} refused by the autopilot ({result_name}{said})")
+        raise CommandRefused(name, result_name, said)
 
 
 def _sr_ack(c: CompanionLink, pending, result: int, msg) -> bool:

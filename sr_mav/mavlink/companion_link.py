@@ -89,7 +89,15 @@ MAX_RESENDS = 3
 
 
 class CompanionError(SRMavError):
-    """The autopilot refused or vanished: one line for the user, exit code 1."""
+    """The autopilot refused or vanished: one line for the user, exit code 2."""
+
+
+class CommandRefused(CompanionError):
+    """A command the flight cannot go on without was refused; the autopilot's reason may follow in a STATUSTEXT."""
+
+    def __init__(self, name: str, result: str, said: str = ""):
+        self.name, self.result = name, result
+        super().__init__(f"{name} refused by the autopilot ({result}{said})")
 
 
 @dataclass
@@ -198,6 +206,8 @@ class CompanionLink:
     def command(self, command: int, params: list[float], queue: bool = False) -> None:
         """Send a COMMAND_LONG (or queue it for the next datagram) and remember it until its ACK."""
         params = [float(v) for v in params] + [0.0] * (7 - len(params))
+        if command not in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK):
+            self.last_refusal_text = ""  # the autopilot's complaint about this command comes after it
         self.pending[command] = p = PendingCommand(command, params, self.fc_tick, time.monotonic())
         msg = mavlink.MAVLink_command_long_message(*self.target, p.command, p.confirmation, *p.params)
         if queue:

@@ -1,0 +1,219 @@
+"""The real autopilots of ``../shared/``: ArduCopter SITL and PX4 SITL, started in scratch folders on free ports.
+
+Used by the tests that fly the companion against them (``tests/test_real_autopilots.py``) and by the
+benches (``bench/bench_real_autopilots.py``, ``bench/conformance_arducopter.py``). Each context manager starts
+one autopilot in its own process group and, on exit, stops it (ArduCopter: TERM; PX4: SIGINT, as its
+README asks), KILLs what is left after 10 s, and checks that no process of the group is left and that its
+ports can be bound again (:class:`StrayProcess` otherwise).
+
+The PX4 runtime's ``bin/px4-*`` command links can arrive as plain 3-byte files holding the link target
+(a copy that did not keep symlinks, as on this project's machines): :func:`px4_runtime` then makes a
+private copy with the links restored, since PX4's start-up script runs them as commands.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _first_existing(*candidates: Path) -> Path | None:
+    return next((p.resolve() for p in candidates if p.exists()), None)
+
+
+def find_ardupilot() -> Path | None:
+    """``run-arducopter`` of ``../shared/ardupilot`` (seen from the repository root), or None."""
+    return _first_existing(ROOT / "../shared/ardupilot/run-arducopter", Path("/work/shared/ardupilot/run-arducopter"))
+
+
+def find_px4() -> Path | None:
+    """``run-px4`` of ``../shared/px4``, or None."""
+    return _first_existing(ROOT / "../shared/px4/run-px4", Path("/work/shared/px4/run-px4"))
+
+
+SKIP_ARDUPILOT = ("no ArduCopter SITL: ../shared/ardupilot/run-arducopter (from the repository root) does not "
+                  "exist (a fresh clone outside CI)")
+SKIP_PX4 = "no PX4 SITL: ../shared/px4/run-px4 (from the repository root) does not exist (a fresh clone outside CI)"
+
+
+class StrayProcess(RuntimeError):
+    """An autopilot left a process or a bound port behind after it was stopped."""
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def udp_port_free(port: int, host: str = "0.0.0.0") -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+@dataclass
+class RunningAutopilot:
+    """One started autopilot: where the companion connects, its process, its folder and its output."""
+
+    name: str
+    url: str
+    """What ``sr-mav companion --connect`` takes."""
+    proc: subprocess.Popen
+    workdir: Path
+    output: Path
+    ports: tuple[int, ...]
+    """The UDP ports it binds: they must be free again once it is stopped."""
+    gcs_url: str | None = None
+    """A second MAVLink link a test can talk on as a ground station (ArduCopter: serial1), or None."""
+
+    def tail(self, n: int = 20) -> str:
+        try:
+            return "\n".join(self.output.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+def _stop(ap: RunningAutopilot, sig: int) -> None:
+    """``sig`` to the process group, KILL after 10 s; then no process of the group and no bound port is left."""
+    pgid = ap.proc.pid
+    for s in (sig, signal.SIGKILL):
+        try:
+            os.killpg(pgid, s)
+        except ProcessLookupError:
+            break
+        try:
+            ap.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            continue
+        deadline = time.monotonic() + 5  # the group's other members (PX4's start-up commands) end with it
+        while time.monotonic() < deadline:
+            try:
+                os.killpg(pgid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.05)
+        else:
+            continue
+        break
+    try:
+        os.killpg(pgid, 0)
+        raise StrayProcess(f"{ap.name}: process group {pgid} still alive after SIGKILL")
+    except ProcessLookupError:
+        pass
+    deadline = time.monotonic() + 5
+    busy = list(ap.ports)
+    while busy and time.monotonic() < deadline:
+        busy = [p for p in busy if not udp_port_free(p)]
+        if busy:
+            time.sleep(0.1)
+    if busy:
+        raise StrayProcess(f"{ap.name}: UDP port(s) {busy} still bound after it stopped")
+
+
+def _free_instance(ports_of, lock_of=None) -> int:
+    for instance in range(1, 10):
+        if all(udp_port_free(p) for p in ports_of(instance)) and (lock_of is None or not lock_of(instance).exists()):
+            return instance
+    raise RuntimeError("no free SITL instance (1-9): every one has a bound port or a lock")
+
+
+@contextmanager
+def arducopter(workdir: Path, speedup: int = 10, params: dict[str, float] | None = None, gcs_link: bool = False):
+    """ArduCopter SITL (``-w``: default parameters, plus ``params``) sending to a free port on 127.0.0.1.
+
+    ``gcs_link``: also open serial1 as a second link to another free port (:attr:`RunningAutopilot.gcs_url`)."""
+    script = find_ardupilot()
+    if script is None:
+        raise FileNotFoundError(SKIP_ARDUPILOT)
+    workdir.mkdir(parents=True, exist_ok=True)
+    port = free_udp_port()
+    instance = _free_instance(lambda i: (5501 + 10 * i,))
+    env = dict(os.environ, SPEEDUP=str(speedup), INSTANCE=str(instance))
+    if params:
+        extra = workdir / "extra.parm"
+        extra.write_text("".join(f"{name} {value}\n" for name, value in params.items()))
+        env["EXTRA_DEFAULTS"] = str(extra)
+    args = [str(script), str(port), "-w"]
+    gcs_url = None
+    if gcs_link:
+        gcs_port = free_udp_port()
+        args += ["--serial1", f"udpclient:127.0.0.1:{gcs_port}"]  # after the script's "--serial1 none": wins
+        gcs_url = f"udpin:127.0.0.1:{gcs_port}"
+    output = workdir / "arducopter.out"
+    with open(output, "w") as out:
+        proc = subprocess.Popen(args, cwd=workdir, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+    ap = RunningAutopilot("ArduCopter", f"udpin:127.0.0.1:{port}", proc, workdir, output, (5501 + 10 * instance,),
+                          gcs_url)
+    try:
+        yield ap
+    finally:
+        _stop(ap, signal.SIGTERM)
+
+
+def px4_runtime(script: Path, into: Path) -> Path:
+    """The ``run-px4`` to start: the shared one, or a private copy when its command links are not links."""
+    bin_dir = script.parent / "runtime" / "bin"
+    link = bin_dir / "px4-param"
+    if link.is_symlink() or not link.exists() or link.stat().st_size > 16:
+        return script
+    copy = into / "px4"
+    if not (copy / "run-px4").exists():
+        shutil.copytree(script.parent, copy, symlinks=True)
+        for path in (copy / "runtime" / "bin").iterdir():
+            if path.name.startswith("px4-") and not path.is_symlink() and path.stat().st_size <= 16:
+                target = path.read_text().strip()
+                if target and "/" not in target:
+                    path.chmod(0o644)
+                    path.unlink()
+                    path.symlink_to(target)
+        for path in copy.rglob("*"):
+            if not path.is_symlink():
+                path.chmod(path.stat().st_mode | 0o200)
+    return copy / "run-px4"
+
+
+def _px4_ports(instance: int) -> tuple[int, ...]:
+    return (14580 + instance, 18570 + instance, 14540 + instance)
+
+
+@contextmanager
+def px4(workdir: Path, speed_factor: int = 3, params: str | None = None):
+    """PX4 SITL (SIH quadrotor, no flight log) on a free instance; the companion listens on 14540 + instance."""
+    script = find_px4()
+    if script is None:
+        raise FileNotFoundError(SKIP_PX4)
+    workdir.mkdir(parents=True, exist_ok=True)
+    run = px4_runtime(script, workdir)
+    instance = _free_instance(_px4_ports, lambda i: Path(f"/tmp/px4_lock-{i}"))
+    env = dict(os.environ, PX4_NO_ULOG="1", PX4_SIM_SPEED_FACTOR=str(speed_factor), PX4_INSTANCE=str(instance))
+    if params is not None:
+        env["PX4_PARAMS"] = params
+    output = workdir / "px4.out"
+    with open(output, "w") as out:
+        proc = subprocess.Popen([str(run), str(workdir / "work")], cwd=workdir, env=env, stdout=out,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+    ap = RunningAutopilot("PX4", f"udpin:127.0.0.1:{14540 + instance}", proc, workdir, output,
+                          _px4_ports(instance)[:2])
+    try:
+        yield ap
+    finally:
+        _stop(ap, signal.SIGINT)
+        for leftover in (Path(f"/tmp/px4_lock-{instance}"), Path(f"/tmp/px4-sock-{instance}")):
+            try:
+                leftover.unlink()
+            except OSError:
+                pass
