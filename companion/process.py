@@ -123,7 +123,7 @@ class CompanionProcess:
             from sr_mav.logs.companion_log import open_companion_log
 
             self.recorder = open_companion_log(o.log_path, config, self.design, governor.name, self.link.url,
-                                               o.profile)
+                                               o.profile, paper_to_ned(o.origin))
         self.link.recorder = self.recorder
         self._idle = self._idle_work if self.sink is not None or self.recorder is not None else None
         dt_s = self.design.ticks.dt_control_s

@@ -233,8 +233,11 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
     c.fc_tick = t_ms // c.dt_ms
     sup = c.supervisor
     if c.in_doubt is None or sup.decision_input(c.fc_tick, estimate) is None:
+        cycles = len(sup.alphas)
         for cmd in sup.update(c.fc_tick, estimate):  # (no step while the last checkpoint's fate is unknown)
             c.send_sr(cmd)
+        if not sup.sr_commands and len(sup.alphas) > cycles:
+            c.record_step()  # governor-only: the step has no command, the log still gets it
     c.send_setpoint(t_ms)
     c.latency_ms.append((time.monotonic() - c.received_at) * 1000)
     if sup.start_tick is not None and c.fc_tick - sup.start_tick >= c.max_ticks:

@@ -313,14 +313,21 @@ class CompanionLink:
         self.heartbeat()
 
     # --- SR -----------------------------------------------------------------------------------
+    def _record(self, kind: str, cycle: int, setpoint, alpha: float | None) -> None:
+        if self.recorder is not None:
+            self.recorder.json("/companion/sr_commands", "sr_mav.SRCommand",
+                               {"fc_tick": self.fc_tick, "kind": kind, "cycle": cycle,
+                                "setpoint": [float(v) for v in setpoint[:3]] if setpoint is not None else None,
+                                "alpha": alpha})
+
+    def record_step(self) -> None:
+        """Governor-only: the step just taken, as ``kind: step`` (no command carries it)."""
+        sup = self.supervisor
+        self._record("step", sup.machine.cycle, sup.setpoint, float(sup.alphas[-1]))
+
     def send_sr(self, cmd: SRCommand) -> None:
         """Checkpoint (with the cycle's setpoint) or rollback, queued ahead of this tick's setpoint."""
-        if self.recorder is not None:
-            sp = cmd.setpoint
-            self.recorder.json("/companion/sr_commands", "sr_mav.SRCommand",
-                               {"fc_tick": self.fc_tick, "kind": cmd.kind, "cycle": cmd.cycle,
-                                "setpoint": [float(v) for v in sp[:3]] if sp is not None else None,
-                                "alpha": cmd.alpha})
+        self._record(cmd.kind, cmd.cycle, cmd.setpoint, cmd.alpha)
         if cmd.kind == "checkpoint":
             sp = cmd.setpoint
             self.command(CMD_SR_CHECKPOINT,
