@@ -11,7 +11,7 @@ Pure: no sockets, no clocks. ``docs/identify.md`` explains the model, the choice
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +19,7 @@ import scipy.linalg
 
 from sr_mav.config import SRMavConfig
 from sr_mav.control.sets import invariant_ellipsoid
+from sr_mav.control.telemetry_grid import TelemetrySample, resample_segments, tracking_error
 from sr_mav.errors import ConfigError
 from sr_mav.vehicle.dynamics import N_STATES, STATE_NAMES
 
@@ -36,6 +37,9 @@ LEAD = {"horizontal": (0, 1), "vertical": (2,), "yaw": (8,)}
 
 AXES = {"north": 0, "east": 1, "down": 2, "yaw": 8}
 """The coordinates the multi-step simulation fit is reported on."""
+
+__all__ = ["IdentifyConfig", "TelemetrySample", "ClosedLoopFit", "SRLevels", "IdentifiedDesign", "step_plan",
+           "fit_closed_loop", "identified_p", "resample_segments", "tracking_error"]
 
 
 @dataclass(frozen=True)
@@ -76,18 +80,6 @@ class IdentifyConfig:
     """Proposed rho_s = this times the hover quantile, when the configured rho_s is below it."""
     t_est_horizon_s: float = 60.0
     """How far the convergence time behind the proposed T_est is looked for."""
-
-
-@dataclass(frozen=True)
-class TelemetrySample:
-    """One estimate as the companion builds it (``estimate_from_messages``) and the setpoint then in force."""
-
-    t_s: float
-    """Autopilot time (s), e.g. ``time_boot_ms / 1000``."""
-    x_hat: np.ndarray
-    """12-state estimate, NED, state order of :mod:`sr_mav.vehicle.dynamics`."""
-    x_sp: np.ndarray
-    """12-state setpoint: position and yaw, the rest zero."""
 
 
 @dataclass(frozen=True)
@@ -132,7 +124,8 @@ class SRLevels:
         """The ``[sr]`` values for a design file (empty when no valid choice exists).
 
         T_est is left out unless asked for: it is a worst-case settling time (see :func:`propose_levels`),
-        far above what the SC condition needs on a well-behaved loop (our sim: 7.6 s against 0.63 s).
+        far above the observer time the repo derives for its own loop (our sim, default noise: 7.93 s identified
+        against 0.63 s from ``required_t_est_s``).
         """
         if not self.valid:
             return {}
@@ -181,50 +174,6 @@ def step_plan(hover_ned: Sequence[float], yaw_rad: float = 0.0,
         for sign in (1.0, 0.0, -1.0, 0.0):
             plan.append((cfg.hold_s, _setpoint(hover, yaw_rad + sign * cfg.yaw_step_rad)))
     return plan
-
-
-def tracking_error(x_hat: np.ndarray, x_sp: np.ndarray) -> np.ndarray:
-    """``x_hat - x_sp`` with the yaw difference wrapped to [-pi, pi)."""
-    e = np.asarray(x_hat, dtype=float) - np.asarray(x_sp, dtype=float)
-    e[..., 8] = (e[..., 8] + math.pi) % (2 * math.pi) - math.pi
-    return e
-
-
-def resample_segments(samples: Iterable[TelemetrySample], config: IdentifyConfig | None = None
-                      ) -> tuple[list[np.ndarray], list[np.ndarray], int]:
-    """Tracking errors on a uniform ``dt_s`` grid, one array per constant-setpoint stretch of telemetry.
-
-    A segment ends where the setpoint changes or telemetry pauses longer than ``max_gap_s``; within it
-    each state is linearly interpolated (yaw unwrapped first). Returns the segments, their setpoints and
-    the sample count.
-    """
-    cfg = config or IdentifyConfig()
-    rows = sorted(samples, key=lambda s: float(s.t_s))
-    if not rows:
-        raise ConfigError("identify: no telemetry samples")
-    t = np.array([float(s.t_s) for s in rows])
-    x_hat = np.array([np.asarray(s.x_hat, dtype=float) for s in rows])
-    x_sp = np.array([np.asarray(s.x_sp, dtype=float) for s in rows])
-    if x_hat.shape != (len(rows), N_STATES) or x_sp.shape != x_hat.shape:
-        raise ConfigError(f"identify: every x_hat and x_sp must have {N_STATES} states")
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(x_hat)) and np.all(np.isfinite(x_sp))):
-        raise ConfigError("identify: a telemetry sample holds a non-finite number")
-    change = np.any(x_sp[1:] != x_sp[:-1], axis=1) | (np.diff(t) > cfg.max_gap_s)
-    bounds = np.concatenate([[0], np.nonzero(change)[0] + 1, [len(t)]])
-    segments, setpoints = [], []
-    for lo, hi in zip(bounds[:-1], bounds[1:]):
-        ts, keep = np.unique(t[lo:hi], return_index=True)  # duplicate stamps: the first one counts
-        if ts.size < 2 or ts[-1] - ts[0] < cfg.min_segment_s:
-            continue
-        e = tracking_error(x_hat[lo:hi][keep], x_sp[lo:hi][keep])
-        e[:, 8] = np.unwrap(e[:, 8])
-        grid = ts[0] + cfg.dt_s * np.arange(int(math.floor((ts[-1] - ts[0]) / cfg.dt_s + 1e-9)) + 1)
-        segments.append(np.column_stack([np.interp(grid, ts, e[:, i]) for i in range(N_STATES)]))
-        setpoints.append(x_sp[lo])
-    if not segments:
-        raise ConfigError(f"identify: no constant-setpoint stretch of at least {cfg.min_segment_s:g} s "
-                          f"without a gap over {cfg.max_gap_s:g} s")
-    return segments, setpoints, len(rows)
 
 
 def segment_owners(setpoints: Sequence[np.ndarray]) -> list[set[str]]:
@@ -279,7 +228,7 @@ def fit_closed_loop(samples: Sequence[TelemetrySample], config: IdentifyConfig |
     cfg = config or IdentifyConfig()
     if not (cfg.dt_s > 0 and cfg.max_gap_s > 0 and cfg.min_segment_s > 0):
         raise ConfigError("identify: dt_s, max_gap_s and min_segment_s must be > 0")
-    segments, setpoints, n_samples = resample_segments(samples, cfg)
+    segments, setpoints, n_samples = resample_segments(samples, cfg.dt_s, cfg.max_gap_s, cfg.min_segment_s)
     owners = segment_owners(setpoints)
     a_d = np.zeros((N_STATES, N_STATES))
     c = np.zeros(N_STATES)
