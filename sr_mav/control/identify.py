@@ -70,7 +70,8 @@ class IdentifyConfig:
     iv_iterations: int = 3
     """Instrumental-variable refinements after the least-squares fit (0: plain least squares). Sensor
     noise enters the estimate through the observer, so the one-step residuals are coloured and plain
-    least squares is biased (our sim, default noise: P 14 % off the reference, 2 % with IV)."""
+    least squares is biased (our sim, default noise, seeds 0-4: worst closed-loop pole 189-199 % off the
+    reference with plain least squares, 3-17 % with IV; ``tests/test_identify.py``)."""
     settle_fraction: float = 0.1
     """A hold counts as settled once the fitted free response from its first error has
     ``||.||_P^2`` below this fraction of rho_s: what is left there is jitter, not the step's transient."""
@@ -124,8 +125,8 @@ class SRLevels:
         """The ``[sr]`` values for a design file (empty when no valid choice exists).
 
         T_est is left out unless asked for: it is a worst-case settling time (see :func:`propose_levels`),
-        far above the observer time the repo derives for its own loop (our sim, default noise: 7.93 s identified
-        against 0.63 s from ``required_t_est_s``).
+        far above the observer time the repo derives for its own loop (our sim, default noise, seeds 0-4:
+        7.42-7.80 s identified against 0.63 s from ``required_t_est_s``).
         """
         if not self.valid:
             return {}
