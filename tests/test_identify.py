@@ -1,9 +1,9 @@
 """Closed-loop identification (sr_mav.control.identify) on our own simulated autopilot, and the design file.
 
-The identification flight is flown on the in-process FC core: each tick runs the same compiled control
-loop the mission's fast path runs (checked against ``FlightControllerCore.step`` below). The reference the
-fit must find is the loop the FC actually flies: the sampled LQR loop ``Ad - Bd K`` (10 ms, ZOH), whose
-fast poles differ from the continuous ``A - BK`` by the sampling (``-23.1`` vs ``-20.0``).
+The identification flight is flown on the in-process FC core (``sr_mav.sr.identify_flight``): each tick
+runs the compiled control loop of the mission's fast path (checked against ``FlightControllerCore.step``).
+The reference the fit must find is the loop the FC actually flies: the sampled LQR loop ``Ad - Bd K``
+(10 ms, ZOH), whose fast poles differ from the continuous ``A - BK`` by the sampling (-23.1 vs -20.0).
 Tolerances: figures measured on seeds 0-4 (``docs/identify.md``), with a margin.
 """
 
@@ -32,44 +32,9 @@ from sr_mav.control.identify import (
 )
 from sr_mav.control.sets import invariant_ellipsoid
 from sr_mav.errors import ConfigError
-from sr_mav.sr.fast_sc import sc_ticks
-from sr_mav.sr.fc_core import FlightControllerCore
-from sr_mav.sr.wire import GUIDED
+from sr_mav.sr.identify_flight import armed_core, fast_tick, fly_step_plan
 
 IDENT = IdentifyConfig()
-
-
-def _fc(design, seed):
-    fc = FlightControllerCore(design, seed, companion_timeout_ticks=None)
-    fc.set_mode(GUIDED)
-    fc.arm(True)
-    return fc
-
-
-def _fast_tick(fc) -> None:
-    """One control tick through the compiled SC kernel (as ``MissionLoop._fast_forward`` calls it)."""
-    d, fsw, sensors, plant = fc.design, fc.fsw, fc.sensors, fc.plant
-    sensors.rows_left()
-    _, sensors.row, _ = sc_ticks(
-        plant.state, fsw.estimate, fsw.setpoint, fsw.last_input, d.k, d.ad, d.bd, d.l, d.u_hover, sensors.c_idx,
-        sensors.stds, sensors.block, sensors.row, plant._mixer, plant._mixer_inv, plant._f_max, plant.params,
-        plant.dt_plant_s, d.plant_steps_per_tick, d.p, 0.0, 0, 10**9, 1, 1e9, np.zeros(4))
-    fc.tick += 1
-
-
-def fly_plan(design, plan, seed: int, keep: float = 1.0) -> list[TelemetrySample]:
-    """Fly ``plan`` on the FC core; keep each tick's estimate with probability ``keep`` (irregular telemetry)."""
-    fc = _fc(design, seed)
-    rng = np.random.default_rng(1000 + seed)
-    dt = design.ticks.dt_control_s
-    out = []
-    for hold_s, setpoint in plan:
-        fc.position_target(setpoint)
-        for _ in range(int(round(hold_s / dt))):
-            if rng.random() < keep:
-                out.append(TelemetrySample(fc.tick * dt, fc.estimate.copy(), setpoint))
-            _fast_tick(fc)
-    return out
 
 
 def sampled_reference(design) -> np.ndarray:
@@ -89,7 +54,7 @@ def worst_pole_error(fitted: np.ndarray, reference: np.ndarray) -> float:
 def noisy():
     config = SRMavConfig()
     design = build_design(config)
-    samples = fly_plan(design, step_plan(design.start_ned, 0.0, IDENT), seed=0, keep=0.6)
+    samples = fly_step_plan(design, step_plan(design.start_ned, 0.0, IDENT), seed=0, keep=0.6)
     fit = fit_closed_loop(samples, IDENT)
     return config, design, samples, fit, identified_p(fit, config, IDENT)
 
@@ -98,19 +63,19 @@ def noisy():
 def noiseless():
     config = SRMavConfig().replace(noise={"sigma": 0.0})
     design = build_design(config)
-    fit = fit_closed_loop(fly_plan(design, step_plan(design.start_ned, 0.0, IDENT), seed=0), IDENT)
+    fit = fit_closed_loop(fly_step_plan(design, step_plan(design.start_ned, 0.0, IDENT), seed=0), IDENT)
     return config, design, fit
 
 
 def test_the_flight_helper_flies_what_the_fc_core_flies():
     design = build_design()
-    slow, fast = _fc(design, 3), _fc(design, 3)
+    slow, fast = armed_core(design, 3), armed_core(design, 3)
     target = design.start_state + np.r_[0.5, -0.5, 0.3, np.zeros(9)]
     slow.position_target(target)
     fast.position_target(target)
     for _ in range(150):
         slow.step()
-        _fast_tick(fast)
+        fast_tick(fast)
     assert np.allclose(fast.estimate, slow.estimate, atol=1e-12)
     assert np.allclose(fast.truth, slow.truth, atol=1e-12)
     assert np.abs(slow.estimate[:3] - design.start_ned).max() > 0.05  # it moved
