@@ -182,7 +182,8 @@ def segment_owners(setpoints: Sequence[np.ndarray]) -> list[set[str]]:
 
     A block is fitted only on its own segments: during another block's step its states move by the
     nonlinear coupling (tilt costs vertical thrust), which a linear block model would fold into its
-    own dynamics (our sim: the slow vertical pole 15 % off without this, noise-free).
+    own dynamics (our sim, noise-free: the vertical poles 0.94 % off without this, 0.00 % with it; with
+    default noise the difference is within the noise, see docs/identify.md).
     """
     owners: list[set[str]] = []
     for i, sp in enumerate(setpoints):
