@@ -32,7 +32,9 @@ from sr_mav.control.identify import (
 )
 from sr_mav.control.sets import invariant_ellipsoid
 from sr_mav.errors import ConfigError
+from sr_mav.sr.governors import make_governor
 from sr_mav.sr.identify_flight import armed_core, fast_tick, fly_step_plan
+from sr_mav.sr.mission import MissionLoop
 
 IDENT = IdentifyConfig()
 
@@ -94,6 +96,8 @@ def test_step_plan_steps_every_axis_both_ways_and_returns_to_hover():
     assert np.allclose(sp[13:, 8], [0.6, 0.5, 0.4, 0.5])
     assert np.allclose(sp[-1, :3], hover)
     assert len(step_plan(hover, 0.0, IdentifyConfig(yaw_step_rad=0.0))) == 13
+    wrapped = np.array([s[8] for _, s in step_plan(hover, math.pi - 0.05, IdentifyConfig(yaw_step_rad=0.1))])
+    assert np.all((-math.pi <= wrapped) & (wrapped < math.pi)) and wrapped[13] == pytest.approx(-math.pi + 0.05)
     with pytest.raises(ConfigError):
         step_plan([0.0, 0.0], 0.0)
     with pytest.raises(ConfigError):
@@ -221,6 +225,24 @@ def test_design_file_round_trip(tmp_path, noisy, document):
     assert load_design(no_sr, config).config.sr == config.sr
 
 
+def test_the_mission_flies_with_the_identified_design(tmp_path, noisy):
+    config, design, samples, fit, ident = noisy
+    path = write_design(tmp_path / "d.json", design_document(fit, ident, {}, sr=ident.levels.overrides()))
+    loaded = load_design(path, config)
+    governor, loop = make_governor("baseline"), MissionLoop(loaded, 0, None, "baseline")
+    while (result := loop.advance()) == "decision":
+        loop.decide(governor.alpha(loop.pending))
+    summary = loop.summary(0.0)
+    assert result == "done" and summary.safety_violations == 0 and not summary.left_safe_set
+    assert 100 < summary.mission_time_s < 180  # measured 135.47 s (reference P: 139.01 s)
+
+
+def test_a_source_that_is_not_strings_is_refused(noisy):
+    config, design, samples, fit, ident = noisy
+    with pytest.raises(ConfigError, match="source must map strings to strings"):
+        design_document(fit, ident, {"url": 14550})
+
+
 def test_design_file_is_never_overwritten_unless_forced(tmp_path, document):
     path = tmp_path / "d.json"
     path.write_text("keep me")
@@ -256,6 +278,7 @@ _NOT_SYM[0, 1] = 0.5
     (lambda d: "[1, 2]", "must be a JSON object"),
     (lambda d: _edit(d, "format", "other"), "unknown format"),
     (lambda d: _edit(d, "version", 2), "unsupported version"),
+    (lambda d: _edit(d, "version", True), "unsupported version"),
     (lambda d: _edit(d, "p", _DELETE), "missing p"),
     (lambda d: _edit(d, "dt_s", -0.02), "dt_s must be a positive number"),
     (lambda d: _edit(d, "state_order", ["x"] * 12), "state_order"),

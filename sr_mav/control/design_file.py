@@ -91,7 +91,7 @@ def read_design(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"design file {path}: the top level must be a JSON object")
     if doc.get("format") != FORMAT:
         raise ConfigError(f"design file {path}: unknown format {doc.get('format')!r} (expected {FORMAT!r})")
-    if doc.get("version") != VERSION:
+    if isinstance(doc.get("version"), bool) or doc.get("version") != VERSION:
         raise ConfigError(f"design file {path}: unsupported version {doc.get('version')!r} (this sr-mav reads "
                           f"version {VERSION})")
     missing = [k for k in REQUIRED if k not in doc]

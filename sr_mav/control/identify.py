@@ -147,7 +147,7 @@ class IdentifiedDesign:
 def _setpoint(pos_ned: np.ndarray, yaw_rad: float) -> np.ndarray:
     x = np.zeros(N_STATES)
     x[:3] = pos_ned
-    x[8] = yaw_rad
+    x[8] = (yaw_rad + math.pi) % (2 * math.pi) - math.pi  # MAVLink yaw in [-pi, pi)
     return x
 
 
