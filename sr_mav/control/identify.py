@@ -46,8 +46,9 @@ __all__ = ["IdentifyConfig", "TelemetrySample", "ClosedLoopFit", "SRLevels", "Id
 class IdentifyConfig:
     """The identification flight and the fit (defaults for ArduCopter/PX4-sized closed loops).
 
-    The step must be large against the hover jitter (PX4 SIH: 0.3-0.5 m) yet small enough that the
-    autopilot stays linear (no speed or tilt limit); 1 m at 10 s holds is both on the tested loops.
+    The step must be large against the hover jitter (PX4 SIH position hold jitters 0.3-0.5 m) yet small
+    enough that the autopilot stays linear (no speed or tilt limit). The defaults are checked on our own
+    simulated loop only (docs/identify.md); ArduCopter and PX4 figures come with their flights.
     """
 
     step_m: float = 1.0
@@ -65,8 +66,9 @@ class IdentifyConfig:
     min_segment_s: float = 1.0
     """Segments shorter than this (after splitting) are left out of the fit."""
     bias: bool = True
-    """Fit a constant term per block, ``e[k+1] = A_d e[k] + c``: absorbs a steady tracking offset (an
-    integrator still winding, wind) that would otherwise bend A_d toward 1."""
+    """Fit a constant term per block, ``e[k+1] = A_d e[k] + c``, for a steady tracking offset (an
+    integrator still winding, wind) that A_d alone would have to explain. Our sim has none: with or
+    without it the poles agree to 0.001 (seeds 0-2)."""
     iv_iterations: int = 3
     """Instrumental-variable refinements after the least-squares fit (0: plain least squares). Sensor
     noise enters the estimate through the observer, so the one-step residuals are coloured and plain
