@@ -98,15 +98,16 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_companion(args: argparse.Namespace) -> int:
-    from companion.process import CompanionOptions, run_companion
+    from companion.options import CompanionOptions
+    from companion.process import run_companion
     from sr_mav.sr.governors import make_governor
 
     governor = make_governor(args.governor, args.policy)  # fails before connecting
     options = CompanionOptions(
         url=args.connect, profile=args.profile, connect_timeout_s=args.connect_timeout,
         ready_timeout_s=args.ready_timeout, clock=args.clock, verbose=args.verbose, land=args.land,
-        origin=args.origin, log_feed_fd=args.log_feed, log_path=args.log, key=_signing_key(args),
-        link_loss=args.link_loss, link_delay=args.link_delay, link_seed=_link_seed(args))
+        origin=args.origin, design_path=args.design, log_feed_fd=args.log_feed, log_path=args.log,
+        key=_signing_key(args), link_loss=args.link_loss, link_delay=args.link_delay, link_seed=_link_seed(args))
     return run_companion(_load(args), governor, options, args.summary_out, args.json)
 
 

@@ -200,6 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ready-timeout", type=_positive, default=120.0, metavar="S",
                    help="give up if the autopilot is not ready to arm (position estimate, pre-arm checks) within S "
                         "seconds of its own clock (default 120; ArduCopter's EKF needs about 40)")
+    p.add_argument("--design", default=None, metavar="FILE",
+                   help="an SR design file from `sr-mav identify`: its P (and SR levels) fit the autopilot's own "
+                        "closed loop (default: the reference LQR design)")
     p.add_argument("--land", action="store_true",
                    help="at the goal, land and wait for the autopilot to disarm (default: hold at the goal)")
     p.add_argument("--origin", type=_point, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
