@@ -31,9 +31,13 @@ class AutopilotPhases:
 
     _last_timesync = 0.0
     _last_stream_ms = -1
+    hold_target = None
+    next_job = "flying the mission"
+    """What the start line says comes next."""
+    """The 12-state setpoint streamed before the mission (None: the mission start)."""
 
     # --- waits on the autopilot's clock --------------------------------------------------------
-    def _wait_for(self, done, timeout_s: float, what: str, status=None) -> None:
+    def _wait_for(self, done, timeout_s: float, what: str, status=None, progress: bool = True) -> None:
         """Receive (and keep the link alive) until ``done()``; ``timeout_s`` counts the autopilot's own clock,
         so a sped-up SITL waits as long in its time as a real vehicle. ``status()`` says what is missing, in the
         progress line and in the error. A silent autopilot fails after ``link_timeout_s`` of wall time."""
@@ -59,14 +63,14 @@ class AutopilotPhases:
             if elapsed_s > timeout_s or now > wall_cap:
                 raise CompanionError(f"{what}: not done after {timeout_s:g} s of autopilot time"
                                      f"{self._reasons(status)}")
-            if elapsed_s >= next_progress_s:
+            if progress and elapsed_s >= next_progress_s:
                 next_progress_s += PROGRESS_EVERY_S
                 self.log(f"{what}: {elapsed_s:.0f} s{self._reasons(status)}")
 
     def _pass_time(self, seconds: float, what: str) -> None:
         """Let ``seconds`` of autopilot time pass (receiving, streaming)."""
         until_ms = self.autopilot.autopilot_ms + seconds * 1000
-        self._wait_for(lambda: self.autopilot.autopilot_ms >= until_ms, 10 * seconds + 5, what)
+        self._wait_for(lambda: self.autopilot.autopilot_ms >= until_ms, 10 * seconds + 5, what, progress=False)
 
     def _with_reason(self, refused: CommandRefused) -> CompanionError:
         """ArduCopter says why after its ACK ("Mode change to GUIDED failed: ..."): listen briefly for it."""
@@ -93,12 +97,15 @@ class AutopilotPhases:
             self._last_timesync = now
             self.autopilot.keepalive()
 
-    def _stream_setpoint(self) -> None:
-        """PX4: the start setpoint in every phase before the mission, every 50 ms of autopilot time."""
+    def _stream_setpoint(self, always: bool = False) -> None:
+        """The position held before the mission (:attr:`hold_target`, default the start) every 50 ms of
+        autopilot time: PX4 in every phase (its offboard-loss rule), others when ``always``."""
         a = self.autopilot
-        if self.profile.stream_setpoints and a.autopilot_ms >= 0 and a.autopilot_ms - self._last_stream_ms >= 50:
+        if ((always or self.profile.stream_setpoints) and a.autopilot_ms >= 0
+                and a.autopilot_ms - self._last_stream_ms >= 50):
             self._last_stream_ms = a.autopilot_ms
-            a.send_position(a.autopilot_ms, self.design.start_ned)
+            target = self.design.start_state if self.hold_target is None else self.hold_target
+            a.send_position(a.autopilot_ms, target[:3], target[8])
 
     def _await_acks(self, what: str, timeout_s: float = 5.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -133,7 +140,7 @@ class AutopilotPhases:
         if profile.takeoff_command:
             self.take_off()
         self.go_to_start()
-        self.log(f"{profile.mode}, armed and at the start; flying {self.supervisor.governor.name}")
+        self.log(f"{profile.mode}, armed and at the start; {self.next_job}")
 
     def wait_until_ready(self) -> None:
         """A position estimate, and the pre-arm checks passing where SYS_STATUS reports them."""
@@ -183,14 +190,17 @@ class AutopilotPhases:
                        MANEUVER_TIMEOUT_S, f"taking off to {altitude_m:g} m",
                        lambda: "" if a.position_ned is None else f"at {-a.position_ned[2]:.2f} m")
 
-    def go_to_start(self) -> None:
-        """To the mission start, settled; a vehicle already there (the simulated FC boots at the start) is
-        not held back, one that flew there holds for :data:`SETTLE_HOLD_S` of autopilot time."""
-        a, start = self.autopilot, self.design.start_ned
+    def go_to_start(self, target=None, what: str = "flying to the mission start") -> None:
+        """To the mission start (or the 12-state ``target``), settled; a vehicle already there (the simulated FC
+        boots at the start) is not held back, one that flew there holds for :data:`SETTLE_HOLD_S` of autopilot
+        time."""
+        a = self.autopilot
+        self.hold_target = target
+        goal = (self.design.start_state if target is None else target)[:3]
         hold = {"since": None}
 
         def offset_m() -> float:
-            return float(np.linalg.norm(a.mission_position - start)) if a.position_ned is not None else np.inf
+            return float(np.linalg.norm(a.mission_position - goal)) if a.position_ned is not None else np.inf
 
         def settled_now() -> bool:
             return offset_m() <= SETTLE_RADIUS_M and float(np.linalg.norm(a.velocity_ned)) <= SETTLE_SPEED_M_S
@@ -199,23 +209,24 @@ class AutopilotPhases:
             return
 
         def settled() -> bool:
-            if self.profile.stream_setpoints is False and a.autopilot_ms - self._last_stream_ms >= 50:
-                self._last_stream_ms = a.autopilot_ms
-                a.send_position(a.autopilot_ms, start)
+            self._stream_setpoint(always=True)
             if not settled_now():
                 hold["since"] = None
                 return False
             hold["since"] = a.autopilot_ms if hold["since"] is None else hold["since"]
             return a.autopilot_ms - hold["since"] >= SETTLE_HOLD_S * 1000
 
-        self._wait_for(settled, MANEUVER_TIMEOUT_S, "flying to the mission start",
+        self._wait_for(settled, MANEUVER_TIMEOUT_S, what,
                        lambda: f"{offset_m():.2f} m away" if np.isfinite(offset_m()) else "no position")
 
     def finish(self) -> None:
         """At the goal: land and wait for the disarm (``--land``), or leave the vehicle holding there."""
+        if self.supervisor.done:
+            self.land_or_hold()
+
+    def land_or_hold(self) -> None:
+        """``--land``: land and wait for the disarm; else PX4 switches to its hold mode, GUIDED holds by itself."""
         a = self.autopilot
-        if not self.supervisor.done:
-            return
         a.flight_mode = None  # landing changes the mode and disarms
         if self.options.land:
             a.land()

@@ -59,6 +59,7 @@ class CompanionProcess(AutopilotPhases):
                             LinkSigning(o.key) if o.key is not None else None)
         self.link.faults = make_faults(o.link_loss, o.link_delay, o.link_seed, "fc")  # --link-loss / --link-delay
         self.profile = PROFILES[o.profile]
+        self.next_job = f"flying {governor.name}"
         self.connect_timeout_s = o.connect_timeout_s
         self.link_timeout_s = o.link_timeout_s
         # in lockstep the autopilot waits for us every tick: poll the socket briefly instead of sleeping

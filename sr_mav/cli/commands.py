@@ -9,8 +9,12 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sr_mav.errors import UsageError
+
+if TYPE_CHECKING:
+    from companion.options import CompanionOptions
 
 
 def _load(args: argparse.Namespace):
@@ -98,17 +102,32 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_companion(args: argparse.Namespace) -> int:
-    from companion.options import CompanionOptions
     from companion.process import run_companion
     from sr_mav.sr.governors import make_governor
 
     governor = make_governor(args.governor, args.policy)  # fails before connecting
-    options = CompanionOptions(
-        url=args.connect, profile=args.profile, connect_timeout_s=args.connect_timeout,
-        ready_timeout_s=args.ready_timeout, clock=args.clock, verbose=args.verbose, land=args.land,
-        origin=args.origin, design_path=args.design, log_feed_fd=args.log_feed, log_path=args.log,
-        key=_signing_key(args), link_loss=args.link_loss, link_delay=args.link_delay, link_seed=_link_seed(args))
+    options = _companion_options(
+        args, clock=args.clock, design_path=args.design, log_feed_fd=args.log_feed, log_path=args.log,
+        link_loss=args.link_loss, link_delay=args.link_delay, link_seed=_link_seed(args))
     return run_companion(_load(args), governor, options, args.summary_out, args.json)
+
+
+def _companion_options(args: argparse.Namespace, **extra) -> CompanionOptions:
+    """The autopilot options both ``companion`` and ``identify`` take."""
+    from companion.options import CompanionOptions
+
+    return CompanionOptions(
+        url=args.connect, profile=args.profile, connect_timeout_s=args.connect_timeout,
+        ready_timeout_s=args.ready_timeout, verbose=args.verbose, land=args.land, origin=args.origin,
+        key=_signing_key(args), **extra)
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from companion.identify import run_identify
+    from sr_mav.control.identify import IdentifyConfig
+
+    ident = IdentifyConfig(step_m=args.step, hold_s=args.hold, hover_s=args.hold)
+    return run_identify(_load(args), _companion_options(args), args.out, args.force, args.at, ident, args.json)
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:

@@ -15,6 +15,7 @@ from sr_mav.cli.commands import (
     _cmd_eval,
     _cmd_export_tlog,
     _cmd_fly,
+    _cmd_identify,
     _cmd_keygen,
     _cmd_mission,
     _cmd_replay,
@@ -183,7 +184,24 @@ def build_parser() -> argparse.ArgumentParser:
     _add_key_options(p)
     p.set_defaults(func=_cmd_sim)
 
-    p = sub.add_parser("companion", parents=[common, governed, faulted],
+    autopilot = _Parser(add_help=False)  # what companion and identify both take
+    autopilot.add_argument("--connect", default="udpin:127.0.0.1:14540", metavar="URL",
+                   help="the autopilot, a pymavlink URL (default udpin:127.0.0.1:14540)")
+    autopilot.add_argument("--profile", choices=("ardupilot", "px4"), default="ardupilot",
+                   help="ardupilot: GUIDED mode; px4: stream setpoints, then OFFBOARD (default ardupilot)")
+    autopilot.add_argument("--connect-timeout", type=_positive, default=30.0, metavar="S",
+                   help="give up if no autopilot heartbeat comes within S seconds (default 30)")
+    autopilot.add_argument("--ready-timeout", type=_positive, default=120.0, metavar="S",
+                   help="give up if the autopilot is not ready to arm (position estimate, pre-arm checks) within S "
+                        "seconds of its own clock (default 120; ArduCopter's EKF needs about 40)")
+    autopilot.add_argument("--land", action="store_true",
+                   help="at the goal, land and wait for the autopilot to disarm (default: hold at the goal)")
+    autopilot.add_argument("--origin", type=_point, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
+                   help="where the mission's (0,0,0) is in the autopilot's local frame, in mission coordinates "
+                        "(x north, y east, altitude up, m; default 0,0,0: the autopilot's local origin, its home)")
+    autopilot.add_argument("--verbose", action="store_true", help="print the autopilot's status texts")
+
+    p = sub.add_parser("companion", parents=[common, governed, faulted, autopilot],
                        help="the companion computer alone (SR supervisor)",
                        description="Connect to an autopilot (sr-mav sim, ArduCopter, PX4), wait until it is ready, "
                                    "set GUIDED (or PX4 OFFBOARD), arm, take off, fly to the mission start and fly "
@@ -191,23 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "autopilot gets governor-only SR (no checkpoints). Mission coordinates are "
                                    "relative to the autopilot's local origin (--origin shifts them). "
                                    "See docs/autopilots.md.")
-    p.add_argument("--connect", default="udpin:127.0.0.1:14540", metavar="URL",
-                   help="the autopilot, a pymavlink URL (default udpin:127.0.0.1:14540)")
-    p.add_argument("--profile", choices=("ardupilot", "px4"), default="ardupilot",
-                   help="ardupilot: GUIDED mode; px4: stream setpoints, then OFFBOARD (default ardupilot)")
-    p.add_argument("--connect-timeout", type=_positive, default=30.0, metavar="S",
-                   help="give up if no autopilot heartbeat comes within S seconds (default 30)")
-    p.add_argument("--ready-timeout", type=_positive, default=120.0, metavar="S",
-                   help="give up if the autopilot is not ready to arm (position estimate, pre-arm checks) within S "
-                        "seconds of its own clock (default 120; ArduCopter's EKF needs about 40)")
     p.add_argument("--design", default=None, metavar="FILE",
                    help="an SR design file from `sr-mav identify`: its P (and SR levels) fit the autopilot's own "
                         "closed loop (default: the reference LQR design)")
-    p.add_argument("--land", action="store_true",
-                   help="at the goal, land and wait for the autopilot to disarm (default: hold at the goal)")
-    p.add_argument("--origin", type=_point, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
-                   help="where the mission's (0,0,0) is in the autopilot's local frame, in mission coordinates "
-                        "(x north, y east, altitude up, m; default 0,0,0: the autopilot's local origin, its home)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
                    help="the autopilot's clock; with lockstep the companion polls instead of sleeping between "
                         "ticks (faster, uses a core)")
@@ -216,9 +220,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="record the companion's view (its link's frames both ways, the SR commands it sends) to "
                         "this MCAP file (never overwritten); `sr-mav fly` records the FC's log instead")
     p.add_argument("--log-feed", type=int, default=None, metavar="FD", help=argparse.SUPPRESS)  # set by `fly`
-    p.add_argument("--verbose", action="store_true", help="print the autopilot's status texts")
     _add_key_options(p)
+
     p.set_defaults(func=_cmd_companion)
+
+    p = sub.add_parser("identify", parents=[common, autopilot],
+                       help="fit an autopilot's closed loop from step responses; write an SR design file",
+                       description="Take over the autopilot as `sr-mav companion` does, fly north, east, down and "
+                                   "yaw steps around a hover point on its clock, fit a linear model of the tracking "
+                                   "error (least squares with instrumental variables), derive P (the invariant-"
+                                   "ellipsoid SDP in the safety box) and SR levels above the hover noise, and write "
+                                   "a design file for `sr-mav companion --design FILE`. See docs/identify.md.")
+    p.add_argument("--out", required=True, metavar="FILE", help="the design file to write (never overwritten)")
+    p.add_argument("--force", action="store_true", help="overwrite --out")
+    p.add_argument("--at", type=_point, default=None, metavar="X,Y,Z",
+                   help="the hover point the steps are flown around, mission coordinates (default: the mission's "
+                        "midpoint, (3,3,3))")
+    p.add_argument("--step", type=_positive, default=1.0, metavar="M", help="position step amplitude (default 1 m)")
+    p.add_argument("--hold", type=_positive, default=10.0, metavar="S",
+                   help="how long each step is held, autopilot seconds (default 10; 17 holds)")
+    _add_key_options(p)
+    p.set_defaults(func=_cmd_identify)
 
     p = sub.add_parser("keygen", help="write a new MAVLink 2 signing key file (mode 0600)",
                        description="Write a new signing key file: one line, 64 random hex digits, mode 0600; never "

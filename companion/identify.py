@@ -1,0 +1,160 @@
+"""``sr-mav identify``: fly step responses on an autopilot and write the SR design that fits its closed loop.
+
+The companion's take-over (:mod:`companion.phases`: ready, mode, arm, take-off), then a hover point and
+the step plan of :func:`sr_mav.control.identify.step_plan` (north, east, down and yaw steps, each held on the
+autopilot's clock), every estimate kept as a :class:`~sr_mav.control.identify.TelemetrySample` with the
+setpoint then in force. The fit, P and the SR levels are :mod:`sr_mav.control.identify`'s; the file is
+:mod:`sr_mav.control.design_file`'s, read back by ``sr-mav companion --design FILE``. docs/identify.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from companion.options import CompanionOptions
+from companion.process import CompanionProcess
+from sr_mav.config import SRMavConfig
+from sr_mav.control.design_file import design_document, write_design
+from sr_mav.control.identify import IdentifyConfig, TelemetrySample, fit_closed_loop, identified_p, step_plan
+from sr_mav.errors import UsageError
+from sr_mav.mavlink.companion_handlers import checked_estimate
+from sr_mav.mavlink.companion_link import CompanionError
+from sr_mav.mavlink.validate import Refused
+from sr_mav.sr.governors import make_governor
+from sr_mav.vehicle.frames import paper_to_ned
+
+
+class IdentifyProcess(CompanionProcess):
+    """The companion process, with the step plan flown instead of the SR mission."""
+
+    def __init__(self, config: SRMavConfig, options: CompanionOptions, hover: tuple[float, float, float],
+                 ident: IdentifyConfig):
+        super().__init__(config, make_governor("baseline"), options)  # the supervisor is not used
+        self.ident = ident
+        self.next_job = "identifying"
+        self.plan = step_plan(paper_to_ned(hover), 0.0, ident)
+        self.samples: list[TelemetrySample] = []
+        self._lpos = None
+        self._x_sp: np.ndarray | None = None
+        """The setpoint of the hold being flown (None: not collecting)."""
+
+    def _collect(self, msgs: list, x_sp: np.ndarray) -> None:
+        """Each ATTITUDE with the latest LOCAL_POSITION_NED at most the pairing tolerance older: one sample."""
+        a = self.autopilot
+        for msg in msgs:
+            if (msg.get_srcSystem(), msg.get_srcComponent()) != a.target:
+                continue
+            kind = msg.get_type()
+            if kind == "LOCAL_POSITION_NED":
+                self._lpos = msg
+            elif kind == "ATTITUDE" and self._lpos is not None:
+                age = msg.time_boot_ms - self._lpos.time_boot_ms
+                if 0 <= age <= max(a.pair_tolerance_ms, 0):
+                    try:
+                        x_hat = checked_estimate(self._lpos, msg)
+                    except Refused:  # a non-finite or absurd estimate is no sample
+                        continue
+                    x_hat[:3] -= a.origin_ned
+                    self.samples.append(TelemetrySample(msg.time_boot_ms / 1000, x_hat, x_sp.copy()))
+
+    def _receive(self, timeout_s: float, spin_s: float = 0.0) -> list:
+        """During the holds, every batch also feeds the samples and the setpoint stream."""
+        msgs = super()._receive(timeout_s, spin_s)
+        if self._x_sp is not None:
+            self._collect(msgs, self._x_sp)
+            self._stream_setpoint(always=True)
+        return msgs
+
+    def fly(self) -> None:
+        """The hover point, settled, then each hold of the plan for its time on the autopilot's clock."""
+        hover = self.plan[0][1]
+        self.go_to_start(hover, "flying to the hover point")
+        total_s = sum(hold for hold, _ in self.plan)
+        self.log(f"flying {len(self.plan)} holds ({total_s:g} s of autopilot time): steps of "
+                 f"{self.ident.step_m:g} m and {math.degrees(self.ident.yaw_step_rad):g} deg")
+        try:
+            for i, (hold_s, x_sp) in enumerate(self.plan):
+                self.hold_target = self._x_sp = x_sp
+                self._last_stream_ms = -1  # the new setpoint goes out now
+                self.log(f"hold {i + 1}/{len(self.plan)}: {_describe(x_sp - hover)} for {hold_s:g} s")
+                self._pass_time(hold_s, f"hold {i + 1}/{len(self.plan)}")
+        finally:
+            self._x_sp = None
+        self.hold_target = hover
+
+    def run(self) -> list[TelemetrySample]:
+        try:
+            self.wait_for_autopilot()
+            self.prepare()
+            self.fly()
+            self.land_or_hold()
+        finally:
+            self.link.close()
+            if self.recorder is not None:
+                self.recorder.close()
+        return self.samples
+
+
+def _describe(offset: np.ndarray) -> str:
+    """A hold's setpoint as the user reads it: the step from the hover point, or the hover point itself."""
+    names = {0: "north", 1: "east", 2: "down"}
+    for i, name in names.items():
+        if offset[i]:
+            return f"{name} {offset[i]:+g} m"
+    if offset[8]:
+        return f"yaw {math.degrees(offset[8]):+g} deg"
+    return "the hover point"
+
+
+def run_identify(config: SRMavConfig, options: CompanionOptions, out: str, force: bool = False,
+                 hover: tuple[float, float, float] | None = None, ident: IdentifyConfig | None = None,
+                 as_json: bool = False) -> int:
+    """Entry point of ``sr-mav identify``: fly, fit, write the design file, print the fit's quality."""
+    ident = ident or IdentifyConfig()
+    if Path(out).exists() and not force:
+        raise UsageError(f"{out} exists: not overwritten (--force to replace it)")
+    if hover is None:  # the mission's midpoint: room for the +/- steps on every axis
+        hover = tuple(float(v) for v in (np.array(config.mission.start) + np.array(config.mission.goal)) / 2)
+    if hover[2] - ident.step_m < 1.0:
+        raise UsageError(f"the hover point's altitude {hover[2]:g} m leaves less than 1 m under the "
+                         f"{ident.step_m:g} m down step (--at X,Y,Z)")
+    process = IdentifyProcess(config, options, hover, ident)
+    samples = process.run()
+    if len(samples) < 100:
+        raise CompanionError(f"only {len(samples)} estimates were received during the step flight: nothing to fit")
+    fit = fit_closed_loop(samples, ident)
+    identified = identified_p(fit, config, ident)
+    levels = identified.levels
+    source = {"url": options.url, "profile": options.profile, "hover": json.dumps(list(hover)),
+              "samples": str(len(samples))}
+    doc = design_document(fit, identified, source, sr=levels.overrides(),
+                          box=list(config.control.box.half_widths()))
+    path = write_design(out, doc, force=force)
+    result = {"design_file": str(path), "samples": len(samples), "fit": doc["fit"], "noise_floor": doc["noise_floor"],
+              "recommended": doc["recommended"], "sr": doc["sr"]}
+    if as_json:
+        print(json.dumps(result))
+    else:
+        _print_fit(result)
+    return 0
+
+
+def _print_fit(result: dict) -> None:
+    fit, floor, rec = result["fit"], result["noise_floor"], result["recommended"]
+    sim = ", ".join(f"{k} {v:.1f} %" for k, v in fit["sim_fit_pct"].items())
+    r2 = [v for v in fit["one_step_r2"].values() if v is not None]
+    print(f"identified from {result['samples']} estimates on {fit['n_grid']} grid points, {fit['n_segments']} segments")
+    print(f"  simulation fit: {sim}")
+    print(f"  one-step R^2: min {min(r2):.3f}, median {float(np.median(r2)):.3f}")
+    print("  poles (1/s): " + ", ".join(f"{re:.3g}{'+' if im >= 0 else '-'}{abs(im):.3g}j" if im else f"{re:.3g}"
+                                       for re, im in fit["poles_c"]))
+    print(f"  hover ||e||_P^2: q50 {floor['q50']:.3g}, q90 {floor['q90']:.3g}, max {floor['max']:.3g}")
+    levels = "kept" if not result["sr"] else ", ".join(f"{k} = {v:.4g}" for k, v in result["sr"].items())
+    print(f"  SR levels: {levels} ({rec['reason']})" if rec.get("reason") else f"  SR levels: {levels}")
+    print(f"wrote {result['design_file']}; fly with: sr-mav companion --design {result['design_file']}",
+          file=sys.stderr)
