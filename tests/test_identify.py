@@ -307,3 +307,14 @@ def test_bad_design_files_are_refused_with_one_clear_error(tmp_path, document, c
 def test_a_missing_design_file_is_a_config_error(tmp_path):
     with pytest.raises(ConfigError, match="cannot read design file"):
         load_design(tmp_path / "none.json")
+
+
+
+def test_a_design_file_from_another_safety_box_is_refused(tmp_path, document):
+    """P is the largest invariant ellipsoid in the box it was derived in: elsewhere it means nothing."""
+    config = SRMavConfig()
+    path = write_design(tmp_path / "d.json", {**document, "box": list(config.control.box.half_widths())})
+    wider = config.replace(control={"box": {"position_xy_m": 4.0}})
+    with pytest.raises(ConfigError, match="derived in the safety box"):
+        load_design(path, wider)
+    assert load_design(path, config).p.shape == (12, 12)

@@ -127,6 +127,16 @@ def load_design(path: str | Path, config: SRMavConfig | None = None) -> Design:
     """
     doc = read_design(path)
     config = config or SRMavConfig()
+    box = doc.get("box")
+    if box is not None:  # P is the largest invariant ellipsoid in that box: in another box it means nothing
+        ours = config.control.box.half_widths()
+        try:
+            same = np.allclose(np.asarray(box, dtype=float), ours, rtol=1e-9, atol=0.0)
+        except (TypeError, ValueError):
+            raise ConfigError(f"design file {path}: box must be {len(ours)} numbers") from None
+        if not same:
+            raise ConfigError(f"design file {path}: its P was derived in the safety box {box}, the configuration's "
+                              f"is {ours}: fly with the --config it was identified with")
     if doc["sr"]:
         config = config.replace(sr=doc["sr"])
     try:
