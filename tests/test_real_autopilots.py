@@ -146,13 +146,41 @@ def test_an_arducopter_that_stops_talking_is_one_line(tmp_path, short_mission):
     assert rc == 2 and "lost the autopilot: no telemetry for 5 s" in line
 
 
+@needs_ardupilot
+def test_identify_on_arducopter_writes_a_design_the_companion_flies(tmp_path, short_mission):
+    """Short holds (3 s, 51 s of autopilot time in all): the fit, the file, and the short mission with it."""
+    design = tmp_path / "ap-design.json"
+    with arducopter(tmp_path / "ap") as ap:
+        out = subprocess.run(sr_mav_cmd("identify", "--connect", ap.url, "--out", str(design), "--hold", "3",
+                                        "--json", "--config", str(short_mission), "--at", "1.5,1.5,2.5"),
+                             capture_output=True, text=True, cwd=WORKDIR, timeout=240)
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = json.loads(out.stdout)
+    assert result["samples"] > 3000 and result["fit"]["n_segments"] == 17
+    assert min(result["fit"]["sim_fit_pct"][axis] for axis in ("north", "east")) > 80  # ArduCopter tracks cleanly
+    assert all(re < 0 for re, _ in result["fit"]["poles_c"])
+    with arducopter(tmp_path / "ap2") as ap:
+        rc, summary, err = finish(companion(ap.url, "ardupilot", short_mission, "--design", str(design)), 180)
+    assert rc == 0 and summary["reached_goal"] and summary["cycles"] >= 3, err[-3000:]
+
+
 # --- PX4 -----------------------------------------------------------------------------------------------
+PX4_DESIGN = Path(__file__).resolve().parent.parent / "docs/examples/px4_sih_design.json"
+PX4_BOX = Path(__file__).resolve().parent.parent / "docs/examples/px4_sih.toml"
+
+
 @needs_px4
-def test_the_companion_reaches_the_start_on_px4_in_offboard_and_lands(tmp_path, short_mission):
-    """PX4's closed loop with the reference design: the flow up to the mission and back (the SC condition of
-    the reference P does not hold on SIH's 0.3-0.5 m hover jitter: docs/autopilots.md)."""
+def test_the_companion_flies_a_short_mission_on_px4_with_its_identified_design_and_lands(tmp_path):
+    """PX4 SIH's hover jitter needs the wider box of docs/examples/px4_sih.toml and the design identified in it
+    (docs/autopilots.md: with the reference design the SC condition almost never holds there)."""
+    config = tmp_path / "px4.toml"
+    config.write_text(SHORT_MISSION + PX4_BOX.read_text())
     with px4(tmp_path / "px4") as ap:
-        rc, summary, err = finish(companion(ap.url, "px4", short_mission, "--land"), timeout=240)
-    assert "OFFBOARD, armed and at the start; flying baseline" in err, err[-3000:]
-    assert "SIM_STATE off (MAV_RESULT_FAILED)" in err
-    assert summary is not None and summary["sr_commands"] in (True, False)
+        t0 = time.monotonic()
+        rc, summary, err = finish(companion(ap.url, "px4", config, "--land", "--design", str(PX4_DESIGN)), 300)
+        wall_s = time.monotonic() - t0
+    assert rc == 0, err[-3000:]
+    assert "OFFBOARD, armed and at the start; flying baseline" in err
+    assert "SIM_STATE off (MAV_RESULT_FAILED)" in err and "landed and disarmed" in err
+    assert summary["reached_goal"] and summary["sr_commands"] is False and summary["cycles"] >= 1
+    assert wall_s < 240
