@@ -1,0 +1,205 @@
+"""``sr-mav report`` on the companion's own log (``role: companion``): a governor-only SR audit on its estimate.
+
+A real autopilot gives no ground truth and runs no SR image, so what the companion's log can show is what the
+supervisor saw and did: the estimate it was sent (ATTITUDE paired with the latest LOCAL_POSITION_NED at most
+:data:`PAIR_TOLERANCE_MS` older, as ``sr_mav.mavlink.companion_handlers.on_attitude`` pairs them; ``origin_ned``
+taken off), the setpoint it gave (the latest tx SET_POSITION_TARGET_LOCAL_NED), the steps it took
+(``/companion/sr_commands``: ``checkpoint`` or governor-only ``step``) and its end-of-mission report (the tx
+``governor:`` STATUSTEXT and ``SR_*`` NAMED_VALUEs). Every pnorm here is ``||x_hat - x_sp||_P^2`` on the
+*estimate*, with the design's P: an autopilot whose estimate is wrong would look safe.
+
+The supervisor's timeline is replayed on the estimate ticks (MC ends at the first estimate ``T_MC`` after the
+step, RB at the first ``T_RB`` after that), so each step's SC duration and T_est test are the ones the
+supervisor decided on. A log written before governor-only steps were recorded (only the first checkpoint
+on ``/companion/sr_commands``) has its steps read from the setpoint changes on the wire.
+
+One streaming pass (:class:`~sr_mav.logs.log_reader.LogStream`: file order, a cut-off tail is the end); kept
+are one row per step and a per-estimate trace (tick, pnorm, position, setpoint: 8 numbers, about 1 MB for a
+150-s mission at 100 Hz) that the mission window, the final error and ``--out``'s figures need.
+"""
+
+from __future__ import annotations
+
+import json
+from array import array
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+
+from sr_mav.errors import UsageError
+from sr_mav.logs.audit_rows import AuditTiming
+from sr_mav.logs.log_reader import LogStream
+from sr_mav.vehicle.frames import paper_to_ned
+
+PAIR_TOLERANCE_MS = 25
+"""An ATTITUDE completes the estimate with a LOCAL_POSITION_NED at most this much older (the companion's
+``PAIR_TOLERANCE_MS``: ArduCopter sends ATTITUDE at 100 Hz, LOCAL_POSITION_NED at ~50 Hz)."""
+SETPOINT_TOL_M = 1e-5
+"""Two setpoints closer than this are one (the wire carries float32)."""
+_RECENT = 64  # estimates kept by tick, for a step recorded a little after its estimate
+_TOPICS = ("/companion/sr_commands", "/mavlink/decoded/ATTITUDE", "/mavlink/decoded/LOCAL_POSITION_NED",
+           "/mavlink/decoded/SET_POSITION_TARGET_LOCAL_NED", "/mavlink/decoded/NAMED_VALUE_INT",
+           "/mavlink/decoded/NAMED_VALUE_FLOAT", "/mavlink/decoded/STATUSTEXT")
+
+
+def log_role(path: str | Path) -> str:
+    """The ``role`` of a log's run metadata (``"fc"`` for logs that predate it); reads only the head, and
+    raises the one-line errors of a missing, foreign or other-format log."""
+    stream = LogStream(path)
+    for _ in stream.messages():
+        break
+    if "run" not in stream.metadata:  # an empty log: LogStream checked it after the (absent) messages
+        raise UsageError(f"{path} has no sr-mav run metadata")
+    return stream.metadata["run"].get("role", "fc")
+
+
+class CompanionPass:
+    """The state of one streaming pass over a companion log."""
+
+    def __init__(self, metadata: dict):
+        try:
+            run, design = metadata["run"], metadata["design"]
+            self.timing = AuditTiming.from_metadata(run, design)
+            self.p = np.array(json.loads(design["P"]), dtype=np.float64)
+            self.config = {k: json.loads(v) for k, v in metadata.get("config", {}).items()}
+            self.origin = np.array(json.loads(run.get("origin_ned", "[0, 0, 0]")), dtype=np.float64)
+            start = self.config["mission"]["start"]
+        except (KeyError, ValueError, TypeError) as exc:
+            raise UsageError(f"the companion log's metadata is incomplete or damaged ({exc}): no SR audit") from None
+        self.run = run
+        self.sp = np.zeros(12)
+        self.sp[:3] = paper_to_ned(start)
+        self.lpos: dict | None = None
+        self.last_t_ms = -1
+        self.recent: OrderedDict[int, np.ndarray] = OrderedDict()
+        self.steps: list[dict] = []
+        self.wire_steps: list[dict] = []
+        self.kinds: dict[str, int] = {}
+        self.report: dict = {}
+        self.ticks, self.pnorms = array("q"), array("d")
+        self.xyz, self.sp_xyz = array("d"), array("d")
+
+    def pnorm(self, x: np.ndarray, sp: np.ndarray) -> float:
+        e = x - sp
+        return float(e @ self.p @ e)
+
+    def take(self, topic: str, data: bytes) -> None:
+        rec = json.loads(data)
+        if topic == "/companion/sr_commands":
+            self._on_command(rec)
+            return
+        rx = rec.get("_dir") == "rx"
+        if topic.endswith("/LOCAL_POSITION_NED"):
+            if rx:
+                self.lpos = rec
+        elif topic.endswith("/ATTITUDE"):
+            t = rec.get("time_boot_ms", -1)
+            if rx and self.lpos is not None and 0 <= t - self.lpos["time_boot_ms"] <= PAIR_TOLERANCE_MS:
+                self._on_estimate(t, rec)
+        elif topic.endswith("/SET_POSITION_TARGET_LOCAL_NED"):
+            if not rx:
+                self._on_setpoint(rec)
+        elif not rx:  # the companion's end-of-mission report
+            if "name" in rec and str(rec["name"]).startswith("SR_"):
+                self.report[rec["name"]] = rec["value"]
+            elif str(rec.get("text", "")).startswith("governor: "):
+                self.report["governor"] = rec["text"][len("governor: "):].strip()
+
+    def _on_estimate(self, t_ms: int, att: dict) -> None:
+        if t_ms <= self.last_t_ms:
+            return  # a repeated or stale tick: the supervisor saw the first only
+        self.last_t_ms = t_ms
+        lp = self.lpos
+        try:
+            x = np.array([lp["x"], lp["y"], lp["z"], lp["vx"], lp["vy"], lp["vz"], att["roll"], att["pitch"],
+                          att["yaw"], att["rollspeed"], att["pitchspeed"], att["yawspeed"]], dtype=np.float64)
+        except (KeyError, TypeError):
+            return  # a non-finite field (null): the companion refused it too
+        x[:3] -= self.origin
+        tick = t_ms // self.timing.dt_ms
+        self.recent[tick] = x
+        if len(self.recent) > _RECENT:
+            self.recent.popitem(last=False)
+        value = self.pnorm(x, self.sp)
+        self.ticks.append(tick)
+        self.pnorms.append(value)
+        self.xyz.extend(x[:3])
+        self.sp_xyz.extend(self.sp[:3])
+        for step in self.steps[-1:] + self.wire_steps[-1:]:
+            self._advance(step, tick, x)
+
+    def _advance(self, step: dict, tick: int, x: np.ndarray) -> None:
+        """The step's MC window maximum, and the supervisor's timeline after it (MC -> RB -> SC)."""
+        t = self.timing
+        if tick <= step["tick"]:
+            return
+        if tick <= step["tick"] + t.n_mc:
+            step["mc_max"] = max(step["mc_max"] if step["mc_max"] is not None else 0.0, self.pnorm(x, step["sp"]))
+            step["mc_samples"] += 1
+        if step["rb_tick"] is None:
+            if tick - step["tick"] >= t.n_mc:
+                step["rb_tick"] = tick
+        elif step["resume_tick"] is None and tick - step["rb_tick"] >= t.n_rb:
+            step["resume_tick"] = tick
+
+    def _new_step(self, tick: int, kind: str, cycle, new_xyz, alpha) -> dict:
+        sp = self.sp.copy()
+        sp[:3] = new_xyz
+        x = self.recent.get(tick)
+        step = {"cycle": cycle, "kind": kind, "tick": tick, "sp": sp, "old_sp": self.sp.copy(), "alpha": alpha,
+                "sc_test_pnorm": None if x is None else self.pnorm(x, self.sp),
+                "b_point": None if x is None else self.pnorm(x, sp), "mc_max": None, "mc_samples": 0,
+                "rb_tick": None, "resume_tick": None,
+                "step_m": float(np.linalg.norm(sp[:3] - self.sp[:3]))}
+        step["mc_max"] = step["b_point"]
+        return step
+
+    def _on_command(self, rec: dict) -> None:
+        kind = rec.get("kind")
+        self.kinds[kind] = self.kinds.get(kind, 0) + 1
+        if kind not in ("checkpoint", "step") or rec.get("setpoint") is None:
+            return
+        step = self._new_step(int(rec["fc_tick"]), kind, rec.get("cycle"), rec["setpoint"], rec.get("alpha"))
+        self.steps.append(step)
+        self.sp = step["sp"].copy()
+
+    def _on_setpoint(self, rec: dict) -> None:
+        try:
+            xyz = np.array([rec["x"], rec["y"], rec["z"]], dtype=np.float64) - self.origin
+        except (KeyError, TypeError):
+            return
+        if np.max(np.abs(xyz - self.sp[:3])) <= SETPOINT_TOL_M:
+            return  # the setpoint already known (the step recorded just before it went out)
+        tick = int(rec.get("time_boot_ms", 0)) // self.timing.dt_ms
+        self.wire_steps.append(self._new_step(tick, "setpoint", None, xyz, None))
+        self.sp[:3] = xyz
+
+    def result(self, path: Path, truncated: bool) -> tuple[dict, dict]:
+        """The summary (the FC report's keys where they make sense) and the governor-only audit."""
+        from sr_mav.logs.companion_audit import build_audit, build_summary
+
+        audit = build_audit(self, truncated)
+        return build_summary(self, audit, path, truncated), audit
+
+
+def companion_report(path: str | Path) -> tuple[dict, dict, CompanionPass]:
+    """Summary, audit and the pass itself (its traces, for ``--out``'s figures) from one pass over the log."""
+    path = Path(path)
+    stream = LogStream(path)
+    state: CompanionPass | None = None
+    for topic, record in stream.messages():
+        if topic not in _TOPICS:
+            continue
+        if state is None:
+            state = CompanionPass(stream.metadata)
+        try:
+            state.take(topic, record.data)
+        except ValueError:
+            continue  # a record damaged inside (its chunk's CRC held): skipped
+    if state is None:
+        if "run" not in stream.metadata:
+            raise UsageError(f"{path} has no sr-mav run metadata")
+        state = CompanionPass(stream.metadata)
+    summary, audit = state.result(path, stream.truncated)
+    return summary, audit, state
