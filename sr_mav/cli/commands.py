@@ -220,9 +220,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
+    from sr_mav.logs.companion_report import log_role
     from sr_mav.logs.report import report_from_log
     from sr_mav.logs.report_output import FigureWorker, check_out_dir, format_audit, write_audit_csv
 
+    if log_role(args.log) == "companion":  # the companion's own log: no FC records, no ground truth
+        return _report_companion(args)
     files = check_out_dir(args.out, args.force) if args.out else None  # refuse before reading the log
     painter = FigureWorker() if files is not None else None  # imports matplotlib while we read
     try:
@@ -233,31 +236,62 @@ def _cmd_report(args: argparse.Namespace) -> int:
         raise
     result = {**summary, "audit": audit}
     if files is not None:
-        out = Path(args.out)
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-            figures = painter.draw(out, summary, traces, log)
-            write_audit_csv(files[-2], audit, args.force)
-            result["files"] = [*figures, str(files[-2]), str(files[-1])]
-            with open(files[-1], "w" if args.force else "x", encoding="utf-8") as fh:
-                json.dump(result, fh, indent=1)
-        except FileExistsError as exc:  # appeared since the check
-            raise UsageError(f"{exc.filename} exists; sr-mav report never overwrites (use --force)") from None
-        except OSError as exc:
-            raise UsageError(f"cannot write to {out}: {exc.strerror or exc}") from None
+        _write_report_files(args, files, result, lambda out: painter.draw(out, summary, traces, log),
+                            lambda path: write_audit_csv(path, audit, args.force))
+    _print_report(args, summary, result, format_audit(audit), files is not None)
+    return 0
+
+
+def _report_companion(args: argparse.Namespace) -> int:
+    """``sr-mav report`` on a companion log: the governor-only audit on its estimate."""
+    from sr_mav.logs.companion_report import companion_report
+    from sr_mav.logs.companion_report_output import (
+        OUTPUT_NAMES,
+        format_companion_audit,
+        write_companion_csv,
+        write_companion_figures,
+    )
+    from sr_mav.logs.report_output import check_out_dir
+
+    files = check_out_dir(args.out, args.force, OUTPUT_NAMES) if args.out else None  # refuse before reading
+    summary, audit, state = companion_report(args.log)
+    result = {**summary, "audit": audit}
+    if files is not None:
+        _write_report_files(args, files, result, lambda out: write_companion_figures(out, summary, audit, state),
+                            lambda path: write_companion_csv(path, audit, args.force))
+    _print_report(args, summary, result, format_companion_audit(audit), files is not None)
+    return 0
+
+
+def _write_report_files(args: argparse.Namespace, files: list, result: dict, figures, write_csv) -> None:
+    """``--out``: the figures, ``audit.csv`` (``files[-2]``) and ``summary.json`` (``files[-1]``), each
+    never over an existing file without ``--force``."""
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        drawn = figures(out)
+        write_csv(files[-2])
+        result["files"] = [*drawn, str(files[-2]), str(files[-1])]
+        with open(files[-1], "w" if args.force else "x", encoding="utf-8") as fh:
+            json.dump(result, fh, indent=1)
+    except FileExistsError as exc:  # appeared since the check
+        raise UsageError(f"{exc.filename} exists; sr-mav report never overwrites (use --force)") from None
+    except OSError as exc:
+        raise UsageError(f"cannot write to {out}: {exc.strerror or exc}") from None
+
+
+def _print_report(args: argparse.Namespace, summary: dict, result: dict, audit_text: str, wrote: bool) -> None:
     if args.json:
         print(json.dumps(result))
-    else:
-        rows = [(k, v) for k, v in summary.items()]
-        width = max(len(k) for k, _ in rows)
-        print("\n".join(f"{k:<{width}}  {v}" for k, v in rows))
-        print()
-        print(format_audit(audit))
-        if summary["truncated"]:
-            print("note: the log is truncated; the summary and the audit cover what was recorded before the cut")
-        if files is not None:
-            print("wrote: " + ", ".join(result["files"]))
-    return 0
+        return
+    width = max(len(k) for k in summary)
+    print("\n".join(f"{k:<{width}}  {v}" for k, v in summary.items()))
+    print()
+    print(audit_text)
+    if summary["truncated"]:
+        print("note: the log is truncated; the summary and the audit cover what was recorded before the cut")
+    if wrote:
+        print("wrote: " + ", ".join(result["files"]))
 
 
 def _cmd_export_tlog(args: argparse.Namespace) -> int:

@@ -5,7 +5,9 @@ Per step (a ``checkpoint`` or ``step`` record, or a setpoint change on the wire 
 ``step`` records): its SC duration since the previous cycle's end and whether T_est had passed, the SC test
 ``||x_hat - x_sp||_P^2 <= rho_s`` on the estimate of the step's tick (the one the supervisor decided on), the
 B point against the new setpoint, the largest pnorm on the estimate in the T_MC window after it (ticks
-``tick .. tick + T_MC``), and the step length. Everything is on the estimate: there is no ground truth.
+``tick .. tick + T_MC``), the largest until the next step (``cycle_max``: governor-only, no rollback ends
+the window at T_MC, so the state keeps converging on the new setpoint for the whole cycle), and the step
+length. Everything is on the estimate: there is no ground truth.
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ import numpy as np
 from sr_mav.vehicle.frames import paper_to_ned
 
 AUDIT_COLUMNS = ("cycle", "kind", "tick", "t_s", "sc_start_tick", "sc_ticks", "sc_s", "t_est_ok", "sc_test_pnorm",
-                 "sc_condition_ok", "b_point", "b_ok", "mc_max", "mc_samples", "mc_ok", "complete", "step_m",
-                 "alpha", "findings")
+                 "sc_condition_ok", "b_point", "b_ok", "mc_max", "mc_samples", "mc_ok", "cycle_max", "complete",
+                 "step_m", "alpha", "findings")
 """The columns of a companion log's ``audit.csv`` (one row per step)."""
 
 
@@ -78,6 +80,7 @@ def build_audit(state, truncated: bool) -> dict:
     pn = np.frombuffer(state.pnorms, dtype=np.float64)
     inside = np.ones(len(ticks), dtype=bool) if start is None else (ticks >= start) & (ticks <= (end or ticks[-1]))
     pn_in = pn[inside]
+    _cycle_maxima(rows, ticks[inside], pn_in, t.rho_m)
     outside_ticks = int(np.sum(pn_in > 1.0))
     return {
         "ground_truth": False,
@@ -93,6 +96,7 @@ def build_audit(state, truncated: bool) -> dict:
         "no_estimate": sum(r["sc_test_pnorm"] is None for r in rows),
         "b_above_rho_m": sum(r["b_ok"] is False for r in rows),
         "mc_above_rho_m": sum(r["mc_ok"] is False for r in rows),
+        "cycles_above_rho_m": sum("cycle_max" in r["findings"] for r in rows),
         "estimates": int(len(pn_in)),
         "max_pnorm": float(pn_in.max()) if len(pn_in) else 0.0,
         "outside_e1_ticks": outside_ticks,
@@ -101,6 +105,18 @@ def build_audit(state, truncated: bool) -> dict:
         "truncated": truncated,
         "rows": rows,
     }
+
+
+def _cycle_maxima(rows: list[dict], ticks: np.ndarray, pn: np.ndarray, rho_m: float) -> None:
+    """Each row's ``cycle_max``: the largest pnorm from its step to the next step (or the mission's end);
+    a finding ``cycle_max`` (a notice: the paper's safety level covers the T_MC window only) above rho_m."""
+    for i, r in enumerate(rows):
+        lo = np.searchsorted(ticks, r["tick"])
+        hi = np.searchsorted(ticks, rows[i + 1]["tick"]) if i + 1 < len(rows) else len(ticks)
+        seg = pn[lo + 1:hi]
+        r["cycle_max"] = max([float(seg.max()) if len(seg) else 0.0, *([r["b_point"]] if r["b_point"] else [])])
+        if r["cycle_max"] > rho_m:
+            r["findings"].append("cycle_max")
 
 
 def _last_position(state, inside: np.ndarray) -> list[float] | None:

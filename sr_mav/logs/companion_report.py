@@ -153,7 +153,24 @@ class CompanionPass:
                 "rb_tick": None, "resume_tick": None,
                 "step_m": float(np.linalg.norm(sp[:3] - self.sp[:3]))}
         step["mc_max"] = step["b_point"]
+        self._catch_up(step)
         return step
+
+    def _catch_up(self, step: dict) -> None:
+        """Estimates of ticks after the step that came before it in the file (the companion logs a tx frame a
+        few ticks late when frames arrive in bursts): their pnorm is against the new setpoint, and they count
+        in its MC window."""
+        n = 0
+        while n < len(self.ticks) and n < len(self.recent) and self.ticks[-1 - n] > step["tick"]:
+            n += 1
+        for i in range(len(self.ticks) - n, len(self.ticks)):
+            tick = self.ticks[i]
+            x = self.recent.get(tick)
+            if x is None:
+                continue
+            self.pnorms[i] = self.pnorm(x, step["sp"])
+            self.sp_xyz[3 * i:3 * i + 3] = array("d", step["sp"][:3])
+            self._advance(step, tick, x)
 
     def _on_command(self, rec: dict) -> None:
         kind = rec.get("kind")

@@ -97,20 +97,22 @@ def format_audit(audit: dict, max_rows: int = 12) -> str:
     return "\n".join(lines)
 
 
-def output_files(out_dir: str | Path) -> list[Path]:
-    """The files ``--out`` writes: the paper's figures, ``audit.csv``, ``summary.json``."""
+def output_files(out_dir: str | Path, names: tuple[str, ...] | None = None) -> list[Path]:
+    """The files ``--out`` writes: ``names`` (ending with ``audit.csv``, ``summary.json``), by default an FC
+    log's: the paper's figures, ``audit.csv``, ``summary.json``."""
     from sr_mav.logs.plots import FIGURES
 
     out = Path(out_dir)
-    return [out / name for name in (*FIGURES, AUDIT_CSV, SUMMARY_JSON)]
+    return [out / name for name in (names or (*FIGURES, AUDIT_CSV, SUMMARY_JSON))]
 
 
-def check_out_dir(out_dir: str | Path, force: bool) -> list[Path]:
-    """The target files; a one-line error if ``out_dir`` is a file or, without ``force``, a target exists."""
+def check_out_dir(out_dir: str | Path, force: bool, names: tuple[str, ...] | None = None) -> list[Path]:
+    """The target files (:func:`output_files`); a one-line error if ``out_dir`` is a file or, without
+    ``force``, a target exists."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} is not a folder")
-    files = output_files(out)
+    files = output_files(out, names)
     existing = [p.name for p in files if p.exists()]
     if existing and not force:
         raise UsageError(f"{out} already holds {', '.join(existing)}; sr-mav report never overwrites "

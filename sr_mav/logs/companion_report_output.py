@@ -1,0 +1,132 @@
+"""What ``sr-mav report`` prints and writes for a companion log: the audit as text, ``audit.csv``, the figures.
+
+The summary and the audit come from :mod:`sr_mav.logs.companion_report`; the figures (drawn here, the log is
+already read) are in the project's style (:mod:`sr_mav.logs.plots`): the pnorm on the estimate over time with
+rho_s, rho_m and the steps, and the estimated position against the setpoint per axis, in the paper's
+altitude-up coordinates. Nothing is ever overwritten without ``--force``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sr_mav.logs.audit_rows import csv_value
+from sr_mav.logs.companion_audit import AUDIT_COLUMNS
+from sr_mav.logs.report_output import AUDIT_CSV, SUMMARY_JSON, _flag, _num
+
+FIGURES = ("pnorm_estimate.png", "xyz_estimate.png")
+OUTPUT_NAMES = (*FIGURES, AUDIT_CSV, SUMMARY_JSON)
+"""The files ``report --out`` writes for a companion log."""
+NO_TRUTH = "governor-only audit on the companion's estimate: no ground truth (the autopilot's estimate is trusted)"
+
+
+def format_companion_audit(audit: dict, max_rows: int = 12) -> str:
+    """The audit as text: what it is checked on, one row per step (the first ``max_rows`` and every step with a
+    finding), the totals, and a one-line verdict."""
+    t = audit["timing"]
+    lines = [NO_TRUTH,
+             (f"{audit['cycles']} steps; checked against T_est {t['n_est']}, T_MC {t['n_mc']}, T_RB {t['n_rb']} "
+              f"ticks of {t['dt_control_s'] * 1000:g} ms, rho_s {t['rho_s']:g}, rho_m {t['rho_m']:g}; mission from "
+              f"tick {audit['mission_start_tick']} to {audit['mission_end_tick']} ({audit['mission_start_from']})")]
+    if audit["steps_from_wire"]:
+        lines.append(f"{audit['steps_from_wire']} steps read from the setpoints on the wire (the log has no "
+                     f"'step' records)")
+    lines.append(f"{'cycle':>5} {'t_s':>7} {'kind':>10} {'SC s':>5} {'T_est':>5} {'SC test':>8} {'cond':>4} "
+                 f"{'B':>8} {'MC max':>8} {'<=rho_m':>7} {'cyc max':>8} {'step m':>7}  findings")
+    skipped = 0
+    for i, r in enumerate(audit["rows"]):
+        if i >= max_rows and not r["findings"]:
+            skipped += 1
+            continue
+        lines.append(f"{r['cycle']:>5} {_num(r['t_s'], '.2f'):>7} {r['kind']:>10} {_num(r['sc_s'], '.2f'):>5} "
+                     f"{_flag(r['t_est_ok']):>5} {_num(r['sc_test_pnorm']):>8} {_flag(r['sc_condition_ok']):>4} "
+                     f"{_num(r['b_point']):>8} {_num(r['mc_max']):>8} {_flag(r['mc_ok']):>7} {_num(r['cycle_max']):>8} "
+                     f"{_num(r['step_m'], '.3f'):>7}  {','.join(r['findings']) or '-'}")
+    if skipped:
+        lines.append(f"  ... {skipped} more steps without findings (all in --json and audit.csv)")
+    lines.append(f"SC test failed: {audit['sc_test_failed']} (T_est {audit['t_est_failed']}, condition "
+                 f"{audit['sc_condition_failed']}); no estimate at the step: {audit['no_estimate']}; MC windows "
+                 f"above rho_m: {audit['mc_above_rho_m']}; cycles above rho_m after T_MC: "
+                 f"{audit['cycles_above_rho_m']} (notice); time outside E(1): {audit['outside_e1_s']:g} s "
+                 f"({audit['estimates']} estimates)")
+    clean = not (audit["sc_test_failed"] or audit["no_estimate"] or audit["mc_above_rho_m"]
+                 or audit["outside_e1_ticks"])
+    verdict = ("CLEAN on the estimate: every step after T_est with the SC condition held, every MC window within "
+               "rho_m" if clean else "FINDINGS on the estimate (see above)")
+    if clean and audit["cycles_above_rho_m"]:
+        verdict += f" ({audit['cycles_above_rho_m']} cycles above rho_m after T_MC, with no rollback to end them)"
+    if audit["truncated"]:
+        verdict += "; the log is TRUNCATED"
+    lines.append(verdict)
+    return "\n".join(lines)
+
+
+def write_companion_csv(path: Path, audit: dict, force: bool = False) -> None:
+    import csv
+
+    with open(path, "w" if force else "x", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(AUDIT_COLUMNS)
+        for row in audit["rows"]:
+            w.writerow([csv_value(row[c]) for c in AUDIT_COLUMNS])
+
+
+def write_companion_figures(out_dir: Path, summary: dict, audit: dict, state) -> list[str]:
+    """The two figures of the flight on the estimate; none without two estimates in the mission window."""
+    from sr_mav.logs.plots import DPI, pyplot
+    from sr_mav.vehicle.frames import ned_to_paper
+
+    ticks = np.frombuffer(state.ticks, dtype=np.int64)
+    start, end = audit["mission_start_tick"], audit["mission_end_tick"]
+    sel = np.ones(len(ticks), dtype=bool) if start is None else (ticks >= start) & (ticks <= (end or ticks[-1]))
+    if sel.sum() < 2:
+        return []
+    t = audit["timing"]
+    dt = t["dt_control_s"]
+    t0 = start if start is not None else int(ticks[sel][0])
+    time_s = (ticks[sel] - t0) * dt
+    pn = np.frombuffer(state.pnorms, dtype=np.float64)[sel]
+    rows = audit["rows"]
+    title = (f"{summary['governor']} on {summary['profile']} ({summary['autopilot_url']}): "
+             f"{summary['cycles']} cycles, on the estimate (no ground truth)")
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(10.0, 4.5), dpi=DPI)
+    ax.plot(time_s, pn, color="tab:blue", lw=1.0, label=r"$\|\hat x - x_{sp}\|_P^2$ (estimate)")
+    steps_t = [(r["tick"] - t0) * dt for r in rows]
+    ax.plot(steps_t, [r["b_point"] if r["b_point"] is not None else np.nan for r in rows], "o", color="tab:orange",
+            ms=4, label=f"steps: B points (mean {summary['b_point_mean']:.4f})")
+    for i, s in enumerate(steps_t):
+        ax.axvspan(s, s + t["n_mc"] * dt, color="tab:orange", alpha=0.25, lw=0, label="T_MC after a step" if i == 0
+                   else None)
+    ax.axhline(t["rho_m"], color="red", ls="--", lw=1, label=rf"$\rho_m$ = {t['rho_m']:g}")
+    ax.axhline(t["rho_s"], color="red", ls=":", lw=1, label=rf"$\rho_s$ = {t['rho_s']:g}")
+    ax.set_ylim(0, 1.4 * max(float(pn.max()), t["rho_m"]))
+    ax.set_xlim(0, time_s[-1])
+    ax.set_xlabel("mission time (s)")
+    ax.set_ylabel(r"$\|\hat x - x_{sp}\|_P^2$")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7.5, loc="upper right", ncol=3, framealpha=0.9)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    paths = [out_dir / FIGURES[0], out_dir / FIGURES[1]]
+    fig.savefig(paths[0], dpi=DPI)
+    plt.close(fig)
+
+    pos = ned_to_paper(np.frombuffer(state.xyz, dtype=np.float64).reshape(-1, 3)[sel])
+    sp = ned_to_paper(np.frombuffer(state.sp_xyz, dtype=np.float64).reshape(-1, 3)[sel])
+    fig, axes = plt.subplots(3, 1, figsize=(10.0, 7.5), dpi=DPI, sharex=True)
+    for axis, (ax, label) in enumerate(zip(axes, ("x north (m)", "y east (m)", "altitude (m)"))):
+        ax.plot(time_s, pos[:, axis], color="tab:blue", lw=1.5, label="estimate")
+        ax.step(time_s, sp[:, axis], where="post", color="black", lw=0.8, alpha=0.7, label="setpoint (sent)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="upper left", framealpha=0.9)
+    axes[-1].set_xlabel("mission time (s)")
+    axes[-1].set_xlim(0, time_s[-1])
+    fig.suptitle(f"Position over time: {title}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(paths[1], dpi=DPI)
+    plt.close(fig)
+    return [str(p) for p in paths]
