@@ -132,3 +132,17 @@ def test_the_report_of_a_companion_log_on_arducopter(tmp_path):
     report = _report(str(log))
     _check_against_live(report, live)
     assert report["profile"] == "ardupilot" and report["companion_report"]
+
+
+def test_a_companion_log_without_its_design_is_one_line(tmp_path):
+    from sr_mav.logs.recorder import LOG_FORMAT_VERSION, FlightRecorder
+
+    path = tmp_path / "no-design.mcap"
+    rec = FlightRecorder(path, {"run": {"format_version": LOG_FORMAT_VERSION, "role": "companion",
+                                        "dt_control_s": "0.01"}})
+    rec.json("/companion/sr_commands", "sr_mav.SRCommand",
+             {"fc_tick": 170, "kind": "step", "cycle": 1, "setpoint": [1.0, 1.0, -1.0], "alpha": 0.07}, t_ns=1)
+    rec.close()
+    out = run_sr_mav("report", str(path))
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert out.stderr.strip().splitlines() == [out.stderr.strip()] and "no SR audit" in out.stderr

@@ -85,6 +85,7 @@ def build_audit(state, truncated: bool) -> dict:
     return {
         "ground_truth": False,
         "source": "estimate",
+        "sr_commands": bool(state.kinds.get("rollback")) and not state.kinds.get("step"),
         "timing": {"dt_control_s": dt, "n_est": t.n_est, "n_mc": t.n_mc, "n_rb": t.n_rb, "rho_s": t.rho_s,
                    "rho_m": t.rho_m},
         "mission_start_tick": start, "mission_end_tick": end, "mission_start_from": start_from,
@@ -142,7 +143,7 @@ def build_summary(state, audit: dict, path: Path, truncated: bool) -> dict:
         "governor": rep.get("governor", state.run.get("governor")),
         "source": "companion",
         "ground_truth": False,
-        "sr_commands": bool(state.kinds.get("rollback")) and not state.kinds.get("step"),
+        "sr_commands": audit["sr_commands"],
         "reached_goal": bool(rep.get("SR_DONE", 0)),
         "mission_time_s": round((rep["SR_END"] - rep["SR_START"]) * t.dt_ms / 1000, 9) if has_report else None,
         "cycles": int(rep["SR_CYCLES"]) if "SR_CYCLES" in rep else len(rows),

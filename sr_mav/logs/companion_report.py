@@ -29,7 +29,7 @@ import numpy as np
 
 from sr_mav.errors import UsageError
 from sr_mav.logs.audit_rows import AuditTiming
-from sr_mav.logs.log_reader import LogStream
+from sr_mav.logs.log_reader import LogStream, logged_config
 from sr_mav.vehicle.frames import paper_to_ned
 
 PAIR_TOLERANCE_MS = 25
@@ -62,7 +62,7 @@ class CompanionPass:
             run, design = metadata["run"], metadata["design"]
             self.timing = AuditTiming.from_metadata(run, design)
             self.p = np.array(json.loads(design["P"]), dtype=np.float64)
-            self.config = {k: json.loads(v) for k, v in metadata.get("config", {}).items()}
+            self.config = logged_config(metadata)
             self.origin = np.array(json.loads(run.get("origin_ned", "[0, 0, 0]")), dtype=np.float64)
             start = self.config["mission"]["start"]
         except (KeyError, ValueError, TypeError) as exc:

@@ -30,6 +30,9 @@ def format_companion_audit(audit: dict, max_rows: int = 12) -> str:
              (f"{audit['cycles']} steps; checked against T_est {t['n_est']}, T_MC {t['n_mc']}, T_RB {t['n_rb']} "
               f"ticks of {t['dt_control_s'] * 1000:g} ms, rho_s {t['rho_s']:g}, rho_m {t['rho_m']:g}; mission from "
               f"tick {audit['mission_start_tick']} to {audit['mission_end_tick']} ({audit['mission_start_from']})")]
+    if audit["sr_commands"]:
+        lines.append("the autopilot took the SR commands: what its rollbacks did is in its own log (sr-mav report "
+                     "on the FC's log); here only the supervisor's steps")
     if audit["steps_from_wire"]:
         lines.append(f"{audit['steps_from_wire']} steps read from the setpoints on the wire (the log has no "
                      f"'step' records)")

@@ -9,6 +9,7 @@ is sent. The ``--start``/``--end`` window of flight seconds is checked here for 
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -80,6 +81,12 @@ def check_run_metadata(path: Path, metadata: dict) -> None:
     if version != LOG_FORMAT_VERSION:
         raise UsageError(f"{path} is log format {version!r}; this sr-mav reads format {LOG_FORMAT_VERSION!r} "
                          f"(its raw MAVLink frames do not depend on it: `sr-mav export-tlog` still exports them)")
+
+
+def logged_config(metadata: dict) -> dict:
+    """The flight's configuration from a log's ``config`` metadata (one JSON text per section) as a dict of
+    sections (``SRMavConfig().replace(**it)`` rebuilds it); ``KeyError`` or ``ValueError`` if absent or damaged."""
+    return {k: json.loads(v) for k, v in metadata["config"].items()}
 
 
 @dataclass

@@ -29,7 +29,7 @@ from mcap.stream_reader import StreamReader
 from sr_mav.errors import UsageError
 from sr_mav.logs.audit import SRAudit
 from sr_mav.logs.audit_rows import AuditTiming
-from sr_mav.logs.log_reader import check_run_metadata
+from sr_mav.logs.log_reader import check_run_metadata, logged_config
 from sr_mav.logs.recorder import LOG_DAMAGE_ERRORS, STATE_FIELDS, check_log_file
 from sr_mav.vehicle.frames import paper_to_ned
 
@@ -228,7 +228,7 @@ def read_log(path: str | Path, audit: bool = False, traces: bool = False) -> dic
 def _summary(log: dict, path: Path) -> dict:
     meta = log["metadata"]
     run, design = meta["run"], meta["design"]
-    config = {k: json.loads(v) for k, v in meta["config"].items()}
+    config = logged_config(meta)
     rho_m = json.loads(design["rho_m"])
     rho_terminate = config["sr"]["rho_terminate"]
     events = log["events"]

@@ -8,7 +8,6 @@ the log (the CLI writes ``summary.json``). Nothing is ever overwritten without `
 
 from __future__ import annotations
 
-import json
 import os
 import pickle
 import sys
@@ -205,11 +204,12 @@ def write_figures(out_dir: Path, summary: dict, traces: LogTraces, log: dict) ->
     if len(traces) < 2:
         return []
     from sr_mav.config import SRMavConfig
+    from sr_mav.logs.log_reader import logged_config
     from sr_mav.logs.plots import Run
     from sr_mav.logs.plots import write_figures as draw
 
     meta = log["metadata"]
-    config = SRMavConfig().replace(**{k: json.loads(v) for k, v in meta["config"].items()})
+    config = SRMavConfig().replace(**logged_config(meta))
     dt = config.control.dt_control_s
     comp = log["companion"]
     finish = comp.get("SR_END") if comp.get("SR_DONE") else None
