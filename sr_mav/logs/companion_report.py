@@ -29,6 +29,7 @@ import numpy as np
 
 from sr_mav.errors import UsageError
 from sr_mav.logs.audit_rows import AuditTiming
+from sr_mav.logs.companion_audit import build_audit, build_summary
 from sr_mav.logs.log_reader import LogStream, logged_config
 from sr_mav.vehicle.frames import paper_to_ned
 
@@ -47,10 +48,8 @@ def log_role(path: str | Path) -> str:
     """The ``role`` of a log's run metadata (``"fc"`` for logs that predate it); reads only the head, and
     raises the one-line errors of a missing, foreign or other-format log."""
     stream = LogStream(path)
-    for _ in stream.messages():
+    for _ in stream.messages():  # the run metadata is checked before the first message (or at the end)
         break
-    if "run" not in stream.metadata:  # an empty log: LogStream checked it after the (absent) messages
-        raise UsageError(f"{path} has no sr-mav run metadata")
     return stream.metadata["run"].get("role", "fc")
 
 
@@ -66,7 +65,8 @@ class CompanionPass:
             self.origin = np.array(json.loads(run.get("origin_ned", "[0, 0, 0]")), dtype=np.float64)
             start = self.config["mission"]["start"]
         except (KeyError, ValueError, TypeError) as exc:
-            raise UsageError(f"the companion log's metadata is incomplete or damaged ({exc}): no SR audit") from None
+            raise UsageError(f"the companion log's metadata is incomplete, damaged or cut off ({exc}): "
+                             f"no SR audit") from None
         self.run = run
         self.sp = np.zeros(12)
         self.sp[:3] = paper_to_ned(start)
@@ -194,8 +194,6 @@ class CompanionPass:
 
     def result(self, path: Path, truncated: bool) -> tuple[dict, dict]:
         """The summary (the FC report's keys where they make sense) and the governor-only audit."""
-        from sr_mav.logs.companion_audit import build_audit, build_summary
-
         audit = build_audit(self, truncated)
         return build_summary(self, audit, path, truncated), audit
 
@@ -214,9 +212,7 @@ def companion_report(path: str | Path) -> tuple[dict, dict, CompanionPass]:
             state.take(topic, record.data)
         except ValueError:
             continue  # a record damaged inside (its chunk's CRC held): skipped
-    if state is None:
-        if "run" not in stream.metadata:
-            raise UsageError(f"{path} has no sr-mav run metadata")
+    if state is None:  # no record of interest (the log was cut early): the metadata still says what it can
         state = CompanionPass(stream.metadata)
     summary, audit = state.result(path, stream.truncated)
     return summary, audit, state
