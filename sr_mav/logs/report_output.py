@@ -8,7 +8,6 @@ the log (the CLI writes ``summary.json``). Nothing is ever overwritten without `
 
 from __future__ import annotations
 
-import json
 import os
 import pickle
 import sys
@@ -97,20 +96,22 @@ def format_audit(audit: dict, max_rows: int = 12) -> str:
     return "\n".join(lines)
 
 
-def output_files(out_dir: str | Path) -> list[Path]:
-    """The files ``--out`` writes: the paper's figures, ``audit.csv``, ``summary.json``."""
+def output_files(out_dir: str | Path, names: tuple[str, ...] | None = None) -> list[Path]:
+    """The files ``--out`` writes: ``names`` (ending with ``audit.csv``, ``summary.json``), by default an FC
+    log's: the paper's figures, ``audit.csv``, ``summary.json``."""
     from sr_mav.logs.plots import FIGURES
 
     out = Path(out_dir)
-    return [out / name for name in (*FIGURES, AUDIT_CSV, SUMMARY_JSON)]
+    return [out / name for name in (names or (*FIGURES, AUDIT_CSV, SUMMARY_JSON))]
 
 
-def check_out_dir(out_dir: str | Path, force: bool) -> list[Path]:
-    """The target files; a one-line error if ``out_dir`` is a file or, without ``force``, a target exists."""
+def check_out_dir(out_dir: str | Path, force: bool, names: tuple[str, ...] | None = None) -> list[Path]:
+    """The target files (:func:`output_files`); a one-line error if ``out_dir`` is a file or, without
+    ``force``, a target exists."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} is not a folder")
-    files = output_files(out)
+    files = output_files(out, names)
     existing = [p.name for p in files if p.exists()]
     if existing and not force:
         raise UsageError(f"{out} already holds {', '.join(existing)}; sr-mav report never overwrites "
@@ -203,11 +204,12 @@ def write_figures(out_dir: Path, summary: dict, traces: LogTraces, log: dict) ->
     if len(traces) < 2:
         return []
     from sr_mav.config import SRMavConfig
+    from sr_mav.logs.log_reader import logged_config
     from sr_mav.logs.plots import Run
     from sr_mav.logs.plots import write_figures as draw
 
     meta = log["metadata"]
-    config = SRMavConfig().replace(**{k: json.loads(v) for k, v in meta["config"].items()})
+    config = SRMavConfig().replace(**logged_config(meta))
     dt = config.control.dt_control_s
     comp = log["companion"]
     finish = comp.get("SR_END") if comp.get("SR_DONE") else None
