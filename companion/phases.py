@@ -228,6 +228,8 @@ class AutopilotPhases:
         """``--land``: land and wait for the disarm; else PX4 switches to its hold mode, GUIDED holds by itself."""
         a = self.autopilot
         a.flight_mode = None  # landing changes the mode and disarms
+        if self.hold_target is None:  # the waits below stream (PX4): the goal now, not the start
+            self.hold_target = self.supervisor.setpoint.copy()
         if self.options.land:
             a.land()
             self._await_acks("the landing")
