@@ -146,3 +146,12 @@ def test_a_companion_log_without_its_design_is_one_line(tmp_path):
     out = run_sr_mav("report", str(path))
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert out.stderr.strip().splitlines() == [out.stderr.strip()] and "no SR audit" in out.stderr
+
+
+def test_summary_from_log_reads_a_companion_log_too(companion_log):
+    from sr_mav.logs.report import summary_from_log
+
+    log, live = companion_log
+    summary = summary_from_log(log)
+    assert summary["source"] == "companion" and summary["cycles"] == live["cycles"]
+    assert summary["reached_goal"] == live["reached_goal"] and summary["mission_time_s"] == live["mission_time_s"]

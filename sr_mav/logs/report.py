@@ -270,7 +270,12 @@ def _summary(log: dict, path: Path) -> dict:
 
 
 def summary_from_log(path: str | Path) -> dict:
-    """The mission summary (the keys of ``sr-mav fly``) from the log alone."""
+    """The mission summary (the keys of ``sr-mav fly``) from the log alone: the FC's log, or the companion's
+    (``role: companion``, its governor-only summary on the estimate)."""
+    from sr_mav.logs.companion_report import companion_report, log_role
+
+    if log_role(path) == "companion":
+        return companion_report(path)[0]
     return _summary(read_log(path), Path(path))
 
 
