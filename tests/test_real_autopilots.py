@@ -175,10 +175,15 @@ def test_the_companion_flies_a_short_mission_on_px4_with_its_identified_design_a
     (docs/autopilots.md: with the reference design the SC condition almost never holds there)."""
     config = tmp_path / "px4.toml"
     config.write_text(SHORT_MISSION + PX4_BOX.read_text())
-    with px4(tmp_path / "px4") as ap:
-        t0 = time.monotonic()
-        rc, summary, err = finish(companion(ap.url, "px4", config, "--land", "--design", str(PX4_DESIGN)), 300)
-        wall_s = time.monotonic() - t0
+    for attempt in range(2):
+        with px4(tmp_path / f"px4-{attempt}") as ap:
+            t0 = time.monotonic()
+            rc, summary, err = finish(companion(ap.url, "px4", config, "--land", "--design", str(PX4_DESIGN)), 300)
+            wall_s = time.monotonic() - t0
+        # PX4's own quirk, about 1 boot in 25 (docs/autopilots.md): it takes off but hovers 1.5-2.4 m from the
+        # start ("High Accelerometer Bias"); the companion's settle timeout says so. A fresh boot, once.
+        if not (rc == 2 and "flying to the mission start: not done" in err):
+            break
     assert rc == 0, err[-3000:]
     assert "OFFBOARD, armed and at the start; flying baseline" in err
     assert "landed and disarmed" in err  # (PX4 answers SIM_STATE's interval FAILED on some boots, not on all)
