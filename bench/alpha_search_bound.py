@@ -54,8 +54,7 @@ def searcher(grid: int, rho_m: float):
             trial = copy.deepcopy(loop)
             trial.decide(f * a0)
             result = trial.advance()
-            # the MC window's maximum on ground truth, B point included (MissionLoop.cycle_max_pnorm leaves the
-            # B point out: it is sampled at the checkpoint, before the tick whose end the loop records)
+            # the MC window's maximum on ground truth, B point included, and the cycle's (which holds it too)
             mc = trial.fc.monitor.mc_max
             if result == "terminated" or (mc and mc[-1] > rho_m) or trial.cycle_max_pnorm > rho_m:
                 continue

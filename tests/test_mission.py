@@ -83,3 +83,19 @@ def test_a_goal_float32_cannot_hold_is_still_reached():
     summary, _ = run_mission("baseline", 0, config)
     assert summary.reached_goal and summary.mission_time_s < 30.0
     assert abs(summary.final_error_m) < 0.2
+
+
+def test_the_cycle_maximum_holds_its_mc_window_b_point_included():
+    """r_mpn (the env's reward) is the cycle's largest ||x - x_sp||_P^2: never below its MC window's maximum,
+    whose first sample is the B point taken at the checkpoint itself."""
+    from sr_mav.control.design import build_design
+    from sr_mav.sr.governors import AnalyticGovernor
+    from sr_mav.sr.mission import MissionLoop
+
+    loop, governor, cycles = MissionLoop(build_design(), 0, None, "analytic"), AnalyticGovernor(margin=0.0), 0
+    while loop.advance() == "decision" and cycles < 15:
+        if loop.fc.monitor.mc_max:
+            assert loop.cycle_max_pnorm >= loop.fc.monitor.mc_max[-1]
+            cycles += 1
+        loop.decide(governor.alpha(loop.pending))
+    assert cycles == 15

@@ -150,7 +150,8 @@ class MissionLoop:
         self._kernel_args = None
         self._plant_args = None
         self.cycle_max_pnorm = 0.0
-        """Max of ``||x - x_sp||_P^2`` on ground truth since the last decision (the paper's r_mpn)."""
+        """Max of ``||x - x_sp||_P^2`` on ground truth since the last decision (the paper's r_mpn), the B point
+        at the checkpoint included."""
 
     def advance(self) -> str:
         fc, sup = self.fc, self.sup
@@ -171,6 +172,8 @@ class MissionLoop:
             if sup.done:
                 return "done"
             apply_commands(fc, sup, commands)
+            if any(cmd.kind == "checkpoint" for cmd in commands):  # the B point, sampled at the CP itself
+                self.cycle_max_pnorm = max(self.cycle_max_pnorm, fc.monitor.last)
             fc.step()
             self.cycle_max_pnorm = max(self.cycle_max_pnorm, fc.monitor.last)
             if self.on_tick is not None:
