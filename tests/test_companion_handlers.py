@@ -155,17 +155,29 @@ def test_a_refused_mode_or_arming_ends_the_companion(companion, lines, command, 
 
 # --- retries ---------------------------------------------------------------------------------------
 def test_a_late_ack_gets_three_resends_then_a_failure(companion, lines):
-    companion.arm()
+    companion.request_stream(mavlink.MAVLINK_MSG_ID_ATTITUDE, 0)
     companion.check_timeouts()  # not due yet
     assert len(companion.link.sent()) == 1 and companion.ack_retries == 0
     for tries in (1, 2, 3):
         companion.fc_tick += 10  # ten autopilot ticks without an answer
         companion.check_timeouts()
         assert companion.link.sent()[-1].confirmation == tries and companion.ack_retries == tries
-    companion.pending[mavlink.MAV_CMD_COMPONENT_ARM_DISARM].sent_wall -= 0.5  # or half a second
+    companion.pending[mavlink.MAV_CMD_SET_MESSAGE_INTERVAL].sent_wall -= 0.5  # or half a second
     companion.check_timeouts()
     assert len(companion.link.sent()) == 4 and companion.pending == {} and companion.ack_failures == 1
-    assert lines == ["no ACK for arm after 4 tries"]
+    assert lines == ["no ACK for set message interval after 4 tries"]
+
+
+def test_a_command_the_flight_needs_is_sent_until_acknowledged(companion, lines):
+    """Giving up on an arm whose ACKs were lost would fly on as if armed (the take-off then DENIED)."""
+    companion.arm()
+    for tries in range(1, 9):
+        companion.fc_tick += 10
+        companion.check_timeouts()
+        assert companion.link.sent()[-1].confirmation == tries
+    assert set(companion.pending) == {mavlink.MAV_CMD_COMPONENT_ARM_DISARM} and companion.ack_failures == 0
+    on_command_ack(companion, ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM))
+    assert companion.pending == {} and lines == []
 
 
 # --- the estimate ----------------------------------------------------------------------------------

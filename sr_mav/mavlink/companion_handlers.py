@@ -23,14 +23,16 @@ from collections.abc import Callable
 import numpy as np
 
 from sr_mav.mavlink import validate as v
-from sr_mav.mavlink.companion_link import COMMAND_NAMES, CommandRefused, CompanionError, CompanionLink
+from sr_mav.mavlink.companion_link import (
+    COMMAND_NAMES,
+    REQUIRED_COMMANDS,
+    CommandRefused,
+    CompanionError,
+    CompanionLink,
+)
 from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK, estimate_from_messages, mavlink
 
 Handler = Callable[[CompanionLink, object], None]
-
-#: Commands the flight cannot go on without: refusing them ends the companion.
-REQUIRED_COMMANDS = (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_NAV_TAKEOFF,
-                     mavlink.MAV_CMD_NAV_LAND)
 
 #: Autopilot time may jump ahead by at most this much between two estimates (ms): a frame further ahead is
 #: implausible (a stranger's, or a replay from another flight) and refused.

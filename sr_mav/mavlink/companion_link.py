@@ -84,8 +84,14 @@ RETRY_AFTER_TICKS = 10
 RETRY_AFTER_S = 0.5
 #: SR commands sooner (a checkpoint late by a retry is taken late): after this many ticks, until acknowledged
 SR_RETRY_AFTER_TICKS = 3
-#: ... the others at most this many times (``confirmation`` counts the resends, as COMMAND_LONG wants).
+#: ... the others at most this many times (``confirmation`` counts the resends, as COMMAND_LONG wants) ...
 MAX_RESENDS = 3
+#: ... except the commands the flight cannot go on without: refusing them ends the companion, and they are
+#: sent again until acknowledged (the process's wait bounds it). Giving up on an arm whose ACKs were lost
+#: flew on as if armed, and the take-off came back DENIED: with 30 % loss each way all four tries fail with
+#: probability 0.51^4 = 7 % (a CI run of tests/test_lossy_links.py met it).
+REQUIRED_COMMANDS = (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_NAV_TAKEOFF,
+                     mavlink.MAV_CMD_NAV_LAND)
 
 
 class CompanionError(SRMavError):
@@ -220,7 +226,8 @@ class CompanionLink:
 
     def check_timeouts(self) -> None:
         """Send again what waited too long for its ACK; give up (one ACK failure) after the last resend. SR
-        commands are never given up: they are retried on the FC clock until acknowledged or superseded."""
+        commands and :data:`REQUIRED_COMMANDS` are never given up: they are retried until acknowledged (SR:
+        or superseded)."""
         now = time.monotonic()
         for cmd, p in list(self.pending.items()):
             sr = cmd in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK)
@@ -233,12 +240,12 @@ class CompanionLink:
                 self.ack_retries += 1
                 self._resend(p)
                 continue
-            if p.confirmation >= MAX_RESENDS:
+            if p.confirmation >= MAX_RESENDS and cmd not in REQUIRED_COMMANDS:
                 self.pending.pop(cmd)
                 self.ack_failures += 1
                 self.log(f"no ACK for {COMMAND_NAMES.get(cmd, cmd)} after {MAX_RESENDS + 1} tries")
                 continue
-            p.confirmation += 1
+            p.confirmation = min(p.confirmation + 1, 255)
             p.sent_tick, p.sent_wall = self.fc_tick, now
             self.ack_retries += 1
             self._resend(p)
