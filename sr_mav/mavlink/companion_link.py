@@ -47,8 +47,7 @@ class AutopilotProfile:
     stream_setpoints: bool = False
     """Stream the setpoint in every phase (PX4 leaves OFFBOARD when the stream pauses for COM_OF_LOSS_T)."""
     takeoff_command: bool = True
-    """Arming is followed by MAV_CMD_NAV_TAKEOFF (ArduCopter disarms an idle vehicle on the ground); PX4's
-    OFFBOARD climbs to the streamed setpoint by itself."""
+    """Arming is followed by NAV_TAKEOFF (an idle ArduCopter disarms); PX4's OFFBOARD climbs by itself."""
     hold_mode_params: tuple[float, ...] | None = None
     """DO_SET_MODE to a mode that holds position without the companion, sent at the goal (PX4: AUTO.LOITER,
     else the offboard-loss failsafe fires once the stream stops); None: the mode holds by itself (GUIDED)."""
@@ -84,12 +83,10 @@ RETRY_AFTER_TICKS = 10
 RETRY_AFTER_S = 0.5
 #: SR commands sooner (a checkpoint late by a retry is taken late): after this many ticks, until acknowledged
 SR_RETRY_AFTER_TICKS = 3
-#: ... the others at most this many times (``confirmation`` counts the resends, as COMMAND_LONG wants) ...
+#: ... the others at most this many times (``confirmation`` counts the resends, as COMMAND_LONG wants), but
+#: those the flight needs: their refusal ends the companion, and they go again until acknowledged (the
+#: process's wait bounds it; giving up on a lost arm flew on unarmed: 30 % loss, 7 % of flights).
 MAX_RESENDS = 3
-#: ... except the commands the flight cannot go on without: refusing them ends the companion, and they are
-#: sent again until acknowledged (the process's wait bounds it). Giving up on an arm whose ACKs were lost
-#: flew on as if armed, and the take-off came back DENIED: with 30 % loss each way all four tries fail with
-#: probability 0.51^4 = 7 % (a CI run of tests/test_lossy_links.py met it).
 REQUIRED_COMMANDS = (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_NAV_TAKEOFF,
                      mavlink.MAV_CMD_NAV_LAND)
 
@@ -202,8 +199,7 @@ class CompanionLink:
         """The autopilot's last pre-arm / arming / mode complaint: the reason a timeout names."""
         self.flight_mode: AutopilotProfile | None = None
         """Set once the vehicle flies in the profile's mode: leaving it, or disarming, ends the companion."""
-        self.refused_streams: list[str] = []
-        """SET_MESSAGE_INTERVAL requests the autopilot refused, as ``NAME off (DENIED)``."""
+        self.refused_streams: list[str] = []  # SET_MESSAGE_INTERVAL requests refused, as "NAME off (DENIED)"
         self.retry_refused: set[int] = set()
         """Commands whose refusal is kept in :attr:`refused_commands` for the process to try again (not the end)."""
         self.refused_commands: dict[int, str] = {}
