@@ -22,7 +22,7 @@ from sr_mav.config import SRMavConfig
 from sr_mav.control.design_file import design_document, write_design
 from sr_mav.control.identify import IdentifyConfig, TelemetrySample, fit_closed_loop, identified_p, step_plan
 from sr_mav.errors import UsageError
-from sr_mav.mavlink.companion_handlers import checked_estimate
+from sr_mav.mavlink.companion_handlers import checked_estimate, paired
 from sr_mav.mavlink.companion_link import CompanionError
 from sr_mav.mavlink.validate import Refused
 from sr_mav.sr.governors import make_governor
@@ -53,8 +53,7 @@ class IdentifyProcess(CompanionProcess):
             if kind == "LOCAL_POSITION_NED":
                 self._lpos = msg
             elif kind == "ATTITUDE" and self._lpos is not None:
-                age = msg.time_boot_ms - self._lpos.time_boot_ms
-                if 0 <= age <= max(a.pair_tolerance_ms, 0):
+                if paired(self._lpos.time_boot_ms, msg.time_boot_ms, a.pair_tolerance_ms):
                     try:
                         x_hat = checked_estimate(self._lpos, msg)
                     except Refused:  # a non-finite or absurd estimate is no sample

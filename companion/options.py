@@ -48,6 +48,3 @@ MANEUVER_TIMEOUT_S = 90.0
 PROGRESS_EVERY_S = 5.0
 #: ... and arming is tried again this often while the autopilot refuses it (autopilot s).
 ARM_RETRY_S = 2.0
-#: A real autopilot stamps ATTITUDE and LOCAL_POSITION_NED apart (ArduCopter SITL 10 ms, PX4 SITL up to 12 ms):
-#: outside lockstep an ATTITUDE completes the estimate with a position at most this much older (ms).
-PAIR_TOLERANCE_MS = 25

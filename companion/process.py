@@ -18,7 +18,7 @@ import signal
 import sys
 import time
 
-from companion.options import PAIR_TOLERANCE_MS, CompanionOptions
+from companion.options import CompanionOptions
 from companion.phases import AutopilotPhases
 from sr_mav.config import SRMavConfig
 from sr_mav.control.design import build_design
@@ -28,6 +28,7 @@ from sr_mav.mavlink.companion_handlers import (
     CONNECT_HANDLERS,
     FLIGHT_HANDLERS,
     MESSAGE_HANDLERS,
+    PAIR_TOLERANCE_MS,
     STATE_HANDLERS,
     dispatch,
 )

@@ -263,21 +263,17 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 def _report_companion(args: argparse.Namespace) -> int:
     """``sr-mav report`` on a companion log: the governor-only audit on its estimate."""
+    from sr_mav.logs.companion_audit import AUDIT_COLUMNS
     from sr_mav.logs.companion_report import companion_report
-    from sr_mav.logs.companion_report_output import (
-        OUTPUT_NAMES,
-        format_companion_audit,
-        write_companion_csv,
-        write_companion_figures,
-    )
-    from sr_mav.logs.report_output import check_out_dir
+    from sr_mav.logs.companion_report_output import OUTPUT_NAMES, format_companion_audit, write_companion_figures
+    from sr_mav.logs.report_output import check_out_dir, write_audit_csv
 
     files = check_out_dir(args.out, args.force, OUTPUT_NAMES) if args.out else None  # refuse before reading
     summary, audit, state = companion_report(args.log)
     result = {**summary, "audit": audit}
     if files is not None:
         _write_report_files(args, files, result, lambda out: write_companion_figures(out, summary, audit, state),
-                            lambda path: write_companion_csv(path, audit, args.force))
+                            lambda path: write_audit_csv(path, audit, args.force, AUDIT_COLUMNS))
     _print_report(args, summary, result, format_companion_audit(audit), files is not None)
     return 0
 

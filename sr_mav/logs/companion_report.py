@@ -31,11 +31,9 @@ from sr_mav.errors import UsageError
 from sr_mav.logs.audit_rows import AuditTiming
 from sr_mav.logs.companion_audit import build_audit, build_summary
 from sr_mav.logs.log_reader import LogStream, logged_config
+from sr_mav.mavlink.companion_handlers import PAIR_TOLERANCE_MS, paired
 from sr_mav.vehicle.frames import paper_to_ned
 
-PAIR_TOLERANCE_MS = 25
-"""An ATTITUDE completes the estimate with a LOCAL_POSITION_NED at most this much older (the companion's
-``PAIR_TOLERANCE_MS``: ArduCopter sends ATTITUDE at 100 Hz, LOCAL_POSITION_NED at ~50 Hz)."""
 SETPOINT_TOL_M = 1e-5
 """Two setpoints closer than this are one (the wire carries float32)."""
 _RECENT = 64  # estimates kept by tick, for a step recorded a little after its estimate
@@ -95,7 +93,7 @@ class CompanionPass:
                 self.lpos = rec
         elif topic.endswith("/ATTITUDE"):
             t = rec.get("time_boot_ms", -1)
-            if rx and self.lpos is not None and 0 <= t - self.lpos["time_boot_ms"] <= PAIR_TOLERANCE_MS:
+            if rx and self.lpos is not None and paired(self.lpos["time_boot_ms"], t, PAIR_TOLERANCE_MS):
                 self._on_estimate(t, rec)
         elif topic.endswith("/SET_POSITION_TARGET_LOCAL_NED"):
             if not rx:

@@ -12,8 +12,6 @@ from pathlib import Path
 
 import numpy as np
 
-from sr_mav.logs.audit_rows import csv_value
-from sr_mav.logs.companion_audit import AUDIT_COLUMNS
 from sr_mav.logs.report_output import AUDIT_CSV, SUMMARY_JSON, _flag, _num
 
 FIGURES = ("pnorm_estimate.png", "xyz_estimate.png")
@@ -64,16 +62,6 @@ def format_companion_audit(audit: dict, max_rows: int = 12) -> str:
         verdict += "; the log is TRUNCATED"
     lines.append(verdict)
     return "\n".join(lines)
-
-
-def write_companion_csv(path: Path, audit: dict, force: bool = False) -> None:
-    import csv
-
-    with open(path, "w" if force else "x", newline="", encoding="utf-8") as fh:
-        w = csv.writer(fh)
-        w.writerow(AUDIT_COLUMNS)
-        for row in audit["rows"]:
-            w.writerow([csv_value(row[c]) for c in AUDIT_COLUMNS])
 
 
 def write_companion_figures(out_dir: Path, summary: dict, audit: dict, state) -> list[str]:

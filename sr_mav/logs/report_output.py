@@ -119,14 +119,15 @@ def check_out_dir(out_dir: str | Path, force: bool, names: tuple[str, ...] | Non
     return files
 
 
-def write_audit_csv(path: Path, audit: dict, force: bool = False) -> None:
+def write_audit_csv(path: Path, audit: dict, force: bool = False, columns: tuple[str, ...] = CSV_COLUMNS) -> None:
+    """One row per audited cycle; ``columns``: the FC audit's, or the companion audit's."""
     import csv
 
     with open(path, "w" if force else "x", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
-        w.writerow(CSV_COLUMNS)
+        w.writerow(columns)
         for row in audit["rows"]:
-            w.writerow([csv_value(row[c]) for c in CSV_COLUMNS])
+            w.writerow([csv_value(row[c]) for c in columns])
 
 
 class FigureWorker:

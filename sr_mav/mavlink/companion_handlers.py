@@ -38,6 +38,17 @@ Handler = Callable[[CompanionLink, object], None]
 #: implausible (a stranger's, or a replay from another flight) and refused.
 MAX_TIME_JUMP_MS = 5000
 
+#: A real autopilot stamps ATTITUDE and LOCAL_POSITION_NED apart (ArduCopter SITL 10 ms, PX4 SITL up to 12 ms):
+#: outside lockstep an ATTITUDE completes the estimate with a position at most this much older (ms).
+PAIR_TOLERANCE_MS = 25
+
+
+def paired(position_ms: int, attitude_ms: int, tolerance_ms: int) -> bool:
+    """Do a LOCAL_POSITION_NED and an ATTITUDE make one estimate? The position at most ``tolerance_ms`` older
+    (0: the same ``time_boot_ms``, lockstep's one tick). The companion, identify and the log's report agree."""
+    return 0 <= attitude_ms - position_ms <= tolerance_ms
+
+
 #: An estimate component beyond this (m, m/s, rad, rad/s) is no estimate of a quadrotor: refused.
 ESTIMATE_LIMIT = 1e6
 
@@ -204,7 +215,7 @@ def on_attitude(c: CompanionLink, msg) -> None:
     if not _from_autopilot(c, msg):
         return
     t_ms = v.integer(msg.time_boot_ms, "time_boot_ms", v.UINT32)
-    if c.lpos is not None and 0 <= t_ms - c.lpos.time_boot_ms <= c.pair_tolerance_ms:
+    if c.lpos is not None and paired(c.lpos.time_boot_ms, t_ms, c.pair_tolerance_ms):
         on_estimate(c, c.lpos, msg)
 
 
