@@ -21,6 +21,7 @@ from companion.options import (
     SETTLE_RADIUS_M,
     SETTLE_SPEED_M_S,
 )
+from sr_mav.mavlink.companion_handlers import awaiting_echoes
 from sr_mav.mavlink.companion_link import STREAMS, CommandRefused, CompanionError
 from sr_mav.mavlink.protocol import mavlink
 
@@ -109,7 +110,8 @@ class AutopilotPhases:
 
     def _await_acks(self, what: str, timeout_s: float = 5.0) -> None:
         deadline = time.monotonic() + timeout_s
-        while self.autopilot.pending and time.monotonic() < deadline and not self._stop:
+        a = self.autopilot  # (a resent command's late ACKs drain before the next command of its kind)
+        while (a.pending or awaiting_echoes(a)) and time.monotonic() < deadline and not self._stop:
             try:
                 self._receive(0.05)
             except CommandRefused as refused:

@@ -9,6 +9,7 @@ from sr_mav.mavlink.companion_handlers import (
     CONNECT_HANDLERS,
     FLIGHT_HANDLERS,
     MESSAGE_HANDLERS,
+    awaiting_echoes,
     dispatch,
     on_attitude,
     on_autopilot_clock,
@@ -178,6 +179,36 @@ def test_a_command_the_flight_needs_is_sent_until_acknowledged(companion, lines)
     assert set(companion.pending) == {mavlink.MAV_CMD_COMPONENT_ARM_DISARM} and companion.ack_failures == 0
     on_command_ack(companion, ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM))
     assert companion.pending == {} and lines == []
+
+
+def test_the_late_acks_of_a_resent_command_are_awaited_before_the_next_of_its_kind(companion, lines):
+    """Every copy of a SET_MESSAGE_INTERVAL may be acknowledged: a late ACCEPTED of one stream answering the
+    next request hid ArduCopter's DENIED of ODOMETRY (a CI run at SPEEDUP 10, where 10 ticks are 10 ms)."""
+    interval = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+    companion.request_stream(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0)
+    assert not awaiting_echoes(companion)
+    companion.fc_tick += 10
+    companion.check_timeouts()  # one copy
+    on_command_ack(companion, ack(interval))
+    assert companion.pending == {} and awaiting_echoes(companion)  # the copy's ACK may still come
+    on_command_ack(companion, ack(interval))  # it came
+    assert not awaiting_echoes(companion)
+    companion.request_stream(mavlink.MAVLINK_MSG_ID_ODOMETRY, -1)
+    on_command_ack(companion, ack(interval, mavlink.MAV_RESULT_DENIED))
+    assert companion.refused_streams == ["ODOMETRY off (MAV_RESULT_DENIED)"] and lines == []
+
+
+def test_a_lost_copy_ack_is_awaited_only_for_the_echo_window(companion, monkeypatch):
+    import sr_mav.mavlink.companion_handlers as handlers
+
+    companion.arm()
+    companion.fc_tick += 10
+    companion.check_timeouts()
+    on_command_ack(companion, ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM))
+    assert awaiting_echoes(companion)
+    later = handlers.time.monotonic() + handlers.ECHO_WINDOW_S + 0.01
+    monkeypatch.setattr(handlers.time, "monotonic", lambda: later)
+    assert not awaiting_echoes(companion) and companion.echoes == {}
 
 
 # --- the estimate ----------------------------------------------------------------------------------

@@ -160,6 +160,24 @@ def test_player_paces_without_sockets():
     assert fast.wall_s < 0.1
 
 
+def test_ctrl_c_inside_a_send_still_counts_the_frame_sent():
+    """A Ctrl-C that lands between a send and its count made frames_sent one short of what the ground station
+    got (a CI run: 61 vs 62): the player takes the signal as a request and stops between frames."""
+    frames = [(i * 1_000_000, bytes([i])) for i in range(10)]
+    sent: list[bytes] = []
+
+    def send(data: bytes) -> None:
+        sent.append(data)
+        if len(sent) == 4:
+            os.kill(os.getpid(), signal.SIGINT)  # delivered before send returns
+
+    player = Player(send, speed=0.0)
+    with pytest.raises(KeyboardInterrupt):
+        player.play(frames)
+    assert player.frames == len(sent) == 4 and not player.quit
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+
+
 def test_what_if_with_the_flights_own_governor_reproduces_every_decision(flight):
     path, live = flight
     out = replay(str(path), "--governor", "baseline", "--json")

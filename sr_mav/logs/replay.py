@@ -16,8 +16,10 @@ import math
 import os
 import re
 import select
+import signal
 import socket
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -164,8 +166,19 @@ class Player:
 
     def play(self, frames: Iterable[tuple[int, bytes]]) -> None:
         """Send ``(log_time_ns, frame)`` pairs until they run out or ``q``; Ctrl-C propagates, with the
-        counters kept."""
+        counters kept.
+
+        In the main thread Ctrl-C only asks to stop, and the loop raises it between frames: a frame sent
+        is a frame counted (a KeyboardInterrupt between ``send`` and the count made them differ by one)."""
         wall0 = self.clock()
+        interrupted = []
+
+        def on_sigint(signum, frame) -> None:
+            interrupted.append(signum)
+            self.quit = True
+
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, on_sigint) if main else None
         try:
             for t_ns, data in frames:
                 if not self._wait_until_due(t_ns):
@@ -177,6 +190,11 @@ class Player:
                 self._progress()
         finally:
             self.wall_s = self.clock() - wall0
+            if main:
+                signal.signal(signal.SIGINT, previous)
+        if interrupted:
+            self.quit = False  # not the user's ``q``: the caller sees a Ctrl-C
+            raise KeyboardInterrupt
 
     def _wait_until_due(self, t_ns: int) -> bool:
         """Wait for the frame's time (handling keys meanwhile); True to send it, False to stop."""

@@ -43,6 +43,18 @@ MAX_TIME_JUMP_MS = 5000
 PAIR_TOLERANCE_MS = 25
 
 
+#: A command sent again may be acknowledged once per copy: the next one of its kind waits this long (s) for
+#: those ACKs, so a late one cannot answer it (ODOMETRY's DENIED taken by LOCAL_POSITION_NED's late ACCEPTED)
+ECHO_WINDOW_S = 0.5
+
+
+def awaiting_echoes(c: CompanionLink) -> bool:
+    """True while an ACK of a resent command's copy may still come (:data:`ECHO_WINDOW_S`)."""
+    now = time.monotonic()
+    c.echoes = {cmd: e for cmd, e in c.echoes.items() if e[1] > now}
+    return bool(c.echoes)
+
+
 def paired(position_ms: int, attitude_ms: int, tolerance_ms: int) -> bool:
     """Do a LOCAL_POSITION_NED and an ATTITUDE make one estimate? The position at most ``tolerance_ms`` older
     (0: the same ``time_boot_ms``, lockstep's one tick). The companion, identify and the log's report agree."""
@@ -72,7 +84,14 @@ def on_command_ack(c: CompanionLink, msg) -> None:
     if sr and result != mavlink.MAV_RESULT_UNSUPPORTED and _sr_ack(c, pending, result, msg):
         return
     if pending is None:
+        count, until = c.echoes.get(command, (0, 0.0))
+        if count > 1:
+            c.echoes[command] = (count - 1, until)
+        else:
+            c.echoes.pop(command, None)
         return
+    if pending.confirmation > 0 and not sr:  # sent again: the copies' ACKs may still come (ECHO_WINDOW_S)
+        c.echoes[command] = (pending.confirmation, time.monotonic() + ECHO_WINDOW_S)
     c.acks += 1
     if result == mavlink.MAV_RESULT_ACCEPTED:
         return

@@ -145,6 +145,7 @@ class CompanionLink:
         """The autopilot's (system, component), from its first HEARTBEAT."""
         self.autopilot_found = False
         self.pending: dict[int, PendingCommand] = {}
+        self.echoes: dict[int, tuple[int, float]] = {}  # resent and acknowledged: (copies' ACKs due, until)
         self.acks = 0
         self.ack_failures = 0
         self.ack_retries = 0
@@ -160,8 +161,7 @@ class CompanionLink:
         self.time_limit_reached = False
         self.refusals: dict[str, int] = {}
         """Messages refused by :mod:`.validate`, by reason class."""
-        self.foreign_source = 0
-        """ACKs, estimates and answers from another sender than the autopilot, ignored."""
+        self.foreign_source = 0  # ACKs, estimates and answers from another sender than the autopilot, ignored
         self.timesync_sent: int | None = None
         """``ts1`` of our last TIMESYNC request until its answer."""
         self.hold_unacked = hold_unacked
