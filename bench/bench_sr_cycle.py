@@ -136,7 +136,7 @@ def fly_cycle(rig: CycleRig, step: TickStep) -> np.ndarray:
     """CP (baseline governor step + checkpoint), then n_mc MC, n_rb RB and n_est SC ticks; returns the state."""
     d, fsw, plant, sensors = rig.design, rig.fsw, rig.plant, rig.sensors
     sr = d.config.sr
-    inp = governor_input(fsw.estimate, fsw.setpoint, d.goal_state, d.p, sr.rho_s, sr.rho_m)
+    inp = governor_input(fsw.estimate, fsw.setpoint, d.goal_state, d.p, sr)
     setpoint, _ = next_setpoint(fsw.setpoint, d.goal_state, BaselineGovernor().alpha(inp), d.p)
     fsw.set_setpoint(setpoint)
     fsw.checkpoint()

@@ -35,6 +35,18 @@ class SRConfig:
     cp_max_age_s: float = 0.500
     """Not in the paper (a link over UDP): the FC refuses a checkpoint decided on an estimate older than this,
     so a step is never taken on a state the vehicle has long left (docs/protocol.md, late checkpoints)."""
+    step_margin: float = 0.15
+    """The analytic governor's and the shield's margin: a step keeps the estimate in E((1 - margin) rho_m)
+    around the new setpoint, the margin absorbing the estimation error (docs/sr.md, governors)."""
+    sc_exit: str = "paper"
+    """When SC may end (docs/sr.md, the SC exit rules): ``"paper"``, after T_est once
+    ``||x_hat - x_sp||_P^2 <= rho_s`` (eq. ``setpoint_condition``); ``"governed"``, after T_est whenever a
+    step of at least ``min_step_fraction`` of the conservative step keeps the estimate in
+    E((1 - step_margin) rho_m) around the new setpoint, at the moment the governor chooses."""
+    min_step_fraction: float = 0.5
+    """``"governed"``: a checkpoint must step at least this fraction of the conservative step
+    ``sqrt(rho_m) - sqrt(rho_s)`` (the last one may stop short at the goal), so that no MC window, an
+    attacker's chance, is spent on next to no progress (exits at T_est alone stalled under attack)."""
 
 
 @dataclass(frozen=True)

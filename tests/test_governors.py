@@ -19,7 +19,7 @@ RHO_S, RHO_M = 0.0012, 0.01
 
 def make_input(design, error):
     sp = design.start_state
-    return governor_input(sp + error, sp, design.goal_state, design.p, RHO_S, RHO_M)
+    return governor_input(sp + error, sp, design.goal_state, design.p, design.config.sr)
 
 
 def random_errors(design, n=200, level=RHO_S, seed=0):

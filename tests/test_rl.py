@@ -84,7 +84,7 @@ def test_env_terminates_on_instability_with_r_mpn_10():
 
 def test_shield_clips_to_the_analytic_bound_and_counts(design):
     shield = Shield(0.15)
-    inp = governor_input(design.start_state, design.start_state, design.goal_state, design.p, 0.0012, 0.01)
+    inp = governor_input(design.start_state, design.start_state, design.goal_state, design.p, design.config.sr)
     bound = AnalyticGovernor(0.15).alpha(inp)
     assert shield(1.0, inp) == pytest.approx(bound)
     assert shield(0.5 * bound, inp) == pytest.approx(0.5 * bound)

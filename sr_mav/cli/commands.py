@@ -23,6 +23,8 @@ def _load(args: argparse.Namespace):
     config = load_config(args.config)
     if getattr(args, "noise", None) is not None:
         config = config.replace(noise={"sigma": args.noise})
+    if getattr(args, "sc_exit", None) is not None:
+        config = config.replace(sr={"sc_exit": args.sc_exit})
     return config
 
 
@@ -146,6 +148,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         load_key_file(args.key)  # the children's checks, before anything starts
     options = FlyOptions(governor=args.governor, policy=args.policy, seed=args.seed, clock=args.clock,
                          speedup=args.speedup, attack=args.attack, noise=args.noise, config_path=args.config,
+                         sc_exit=args.sc_exit,
                          gcs_url=args.gcs, companion_port=args.port, timeout_s=args.timeout, verbose=args.verbose,
                          log_path=args.log, signed=not args.insecure,
                          key_path=str(Path(args.key).resolve()) if args.key else None,

@@ -47,6 +47,8 @@ class FlyOptions:
     attack: str | None = None
     noise: float | None = None
     config_path: str | None = None
+    sc_exit: str | None = None
+    """``--sc-exit``: given to both processes (None: the configuration's)."""
     companion_port: int | None = None
     gcs_url: str | None = None
     timeout_s: float | None = None
@@ -95,6 +97,8 @@ class Flight:
             out += ["--link-delay", f"{self.o.link_delay[0]!r}:{self.o.link_delay[1]!r}"]
         if self.o.config_path:
             out += ["--config", self.o.config_path]
+        if self.o.sc_exit:
+            out += ["--sc-exit", self.o.sc_exit]
         if self.o.verbose:
             out += ["--verbose"]
         return out

@@ -135,6 +135,11 @@ def build_parser() -> argparse.ArgumentParser:
                          help="delay each datagram sent on that link by MS plus a uniform 0-JITTER milliseconds")
     faulted.add_argument("--link-seed", type=_seed, default=None, metavar="N",
                          help="seed of the loss and jitter draws (default: --seed, or 0)")
+    ruled = _Parser(add_help=False)  # both processes of a flight must agree on it (fly passes it on)
+    ruled.add_argument("--sc-exit", choices=("paper", "governed"), default=None,
+                       help="when SC may end: paper (||x_hat - x_sp||_P^2 <= rho_s after T_est) or governed (after "
+                            "T_est, when the governor's step keeps the estimate in E((1 - margin) rho_m)); "
+                            "overrides [sr] sc_exit (default: paper; docs/sr.md)")
     flown = _Parser(add_help=False)
     flown.add_argument("--noise", type=_noise, default=None, metavar="SIGMA",
                        help="position measurement std in metres (attitude and gyro scale with it; default 0.005)")
@@ -148,7 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "time T_est.")
     p.set_defaults(func=_cmd_design)
 
-    p = sub.add_parser("mission", parents=[common, governed, seeded, flown],
+    p = sub.add_parser("mission", parents=[common, governed, seeded, flown, ruled],
                        help="fly the mission in one process (no sockets)",
                        description="Fly (1,1,1) -> (5,5,5) through the SR cycle in one process and print the "
                                    "mission summary. The same seed gives the same result.")
@@ -156,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from sr_mav.mavlink.protocol import DEFAULT_COMPANION_URL, DEFAULT_GCS_URL
 
-    p = sub.add_parser("sim", parents=[common, seeded, flown, faulted],
+    p = sub.add_parser("sim", parents=[common, seeded, flown, faulted, ruled],
                        help="the simulated flight controller alone (MAVLink on UDP)",
                        description="Run the simulated flight controller: plant, sensors, observer, LQR and the SR "
                                    "software image, speaking MAVLink 2 like an ArduCopter in GUIDED. It sends to "
@@ -201,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(x north, y east, altitude up, m; default 0,0,0: the autopilot's local origin, its home)")
     autopilot.add_argument("--verbose", action="store_true", help="print the autopilot's status texts")
 
-    p = sub.add_parser("companion", parents=[common, governed, faulted, autopilot],
+    p = sub.add_parser("companion", parents=[common, governed, faulted, autopilot, ruled],
                        help="the companion computer alone (SR supervisor)",
                        description="Connect to an autopilot (sr-mav sim, ArduCopter, PX4), wait until it is ready, "
                                    "set GUIDED (or PX4 OFFBOARD), arm, take off, fly to the mission start and fly "
@@ -249,7 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("path", help="the key file to create")
     p.set_defaults(func=_cmd_keygen)
 
-    p = sub.add_parser("train", parents=[common, seeded, flown], help="train the SAC governor (stable-baselines3)",
+    p = sub.add_parser("train", parents=[common, seeded, flown, ruled],
+                       help="train the SAC governor (stable-baselines3)",
                        description="Train Soft Actor-Critic on SRMav-v0 (one decision per SR cycle) with 2 x 256 "
                                    "networks, as the paper. Logs (CSV, TensorBoard if installed), evaluations, "
                                    "checkpoints with replay buffer, policy.npz and report.json go to --out.")
@@ -262,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--export", default=None, metavar="NPZ", help="copy the best (else final) policy here")
     p.set_defaults(func=_cmd_train)
 
-    p = sub.add_parser("eval", parents=[common, flown], help="Monte-Carlo comparison of governors",
+    p = sub.add_parser("eval", parents=[common, flown, ruled], help="Monte-Carlo comparison of governors",
                        description="Fly every governor on the same seeds (in parallel on all cores) and compare "
                                    "mission time, cycles, B points and safety; --plots writes the paper's figures.")
     p.add_argument("--governors", default="conservative,baseline,analytic,rl", metavar="LIST",
@@ -327,7 +333,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     p.set_defaults(func=_cmd_replay)
 
-    p = sub.add_parser("fly", parents=[common, governed, seeded, flown, faulted],
+    p = sub.add_parser("fly", parents=[common, governed, seeded, flown, faulted, ruled],
                        help="the main job: FC and companion as two processes over UDP",
                        description="Start the flight controller and the companion as two processes on localhost "
                                    "UDP (free ports), fly the mission, print the summary and exit cleanly.")

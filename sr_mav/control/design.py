@@ -200,6 +200,12 @@ def _check_timing(config: SRMavConfig) -> None:
     if not 0 < sr.rho_s < sr.rho_m < 1:
         raise ConfigError(f"need 0 < rho_s < rho_m < 1 (paper, section Safety), "
                           f"got rho_s={sr.rho_s:g}, rho_m={sr.rho_m:g}")
+    if sr.sc_exit not in ("paper", "governed"):
+        raise ConfigError(f"sr.sc_exit must be \"paper\" or \"governed\", got {sr.sc_exit!r}")
+    if not 0 <= sr.step_margin < 1:
+        raise ConfigError(f"sr.step_margin must be in [0, 1), got {sr.step_margin:g}")
+    if not 0 < sr.min_step_fraction <= 1:
+        raise ConfigError(f"sr.min_step_fraction must be in (0, 1], got {sr.min_step_fraction:g}")
     if sr.rho_terminate <= 1:
         raise ConfigError("sr.rho_terminate must be above 1 (outside the safe set E(1))")
     if config.noise.sigma < 0:

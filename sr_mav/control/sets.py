@@ -34,6 +34,19 @@ def max_step_p(rho_s: float, rho_m: float) -> float:
     return math.sqrt(rho_s) + math.sqrt(rho_m)
 
 
+def largest_step(error: np.ndarray, direction: np.ndarray, p: np.ndarray, level: float) -> float | None:
+    """The largest ``alpha >= 0`` with ``||e - alpha v||_P^2 <= level`` (v a P-unit direction), or None if none.
+
+    ``||e - alpha v||_P^2 = e'Pe - 2 alpha e'Pv + alpha^2``, so the roots are ``e'Pv +- sqrt((e'Pv)^2 - e'Pe +
+    level)``: the larger one, if real and not negative (e = x_hat - x_sp, x_sp' = x_sp + alpha v)."""
+    e_pv = float(error @ p @ direction)
+    disc = e_pv * e_pv - float(error @ p @ error) + level
+    if disc < 0.0:
+        return None
+    alpha = e_pv + math.sqrt(disc)
+    return alpha if alpha >= 0.0 else None
+
+
 def support(p: np.ndarray, rho: float, row: np.ndarray) -> float:
     """``max c'v over E(rho, 0)`` = ``sqrt(rho c' P^-1 c)``: how far a linear function reaches on an ellipsoid."""
     return float(np.sqrt(rho * row @ np.linalg.solve(p, row)))

@@ -79,6 +79,8 @@ class SRAudit:
         self._last_pnorm: tuple[int, float] | None = None
         self._test: tuple[int, float | None] | None = None   # (tick, SC test value on the estimate at that tick)
         self._recent_tests: deque = deque(maxlen=1024)         # for the finish check
+        self._recent_estimates: deque = deque(maxlen=64)       # governed: (tick, float32 estimate) for the MC start
+        self._mc_start: tuple[CycleRow, np.ndarray] | None = None  # governed: judged on the CP tick's setpoint
         self._hold = 0
         self._first_eligible: int | None = None  # first tick of this SC at which a CP was allowed
         self.findings: list[Finding] = []
@@ -159,8 +161,12 @@ class SRAudit:
                 row.sc_hold_ticks = self._hold
             elif decided < tick:
                 row.sc_test_pnorm = next((value for k, value in reversed(self._recent_tests) if k == decided), None)
-            if self._sc_start is not None and self._p is not None and self._first_eligible is not None:
+            if (self._sc_start is not None and self._p is not None and self._first_eligible is not None
+                    and t.sc_exit == "paper"):  # governed: the governor chooses the moment
                 row.cp_delay_ticks = decided - self._first_eligible
+            if t.sc_exit == "governed":
+                est = next((x for k, x in reversed(self._recent_estimates) if k == decided), None)
+                self._mc_start = None if est is None else (row, est)
             if self._last_pnorm is not None and self._last_pnorm[0] == tick - 1:
                 row.truth_pnorm_at_cp = self._last_pnorm[1]
             self.rows.append(row)
@@ -228,7 +234,7 @@ class SRAudit:
         if self._p is not None:
             if row.sc_test_pnorm is None:
                 self._find(row.cp_tick, "no_estimate", "", row)
-            elif row.sc_test_pnorm > t.rho_s:
+            elif t.sc_exit == "paper" and row.sc_test_pnorm > t.rho_s:
                 self._find(row.cp_tick, "sc_condition", f"{row.sc_test_pnorm:.6g} > rho_s {t.rho_s:g}", row)
         if row.cp_delay_ticks:
             allowed = row.cp_tick - (row.cp_age_ticks or 0) - row.cp_delay_ticks
@@ -258,6 +264,14 @@ class SRAudit:
                 self._early_sp_overflow += 1
         if self._sp_moves:
             self._sp_moves = {k for k in self._sp_moves if k > tick}
+        if self._mc_start is not None and self._mc_start[0].cp_tick == tick:  # this sample has the new setpoint
+            row, est = self._mc_start
+            self._mc_start = None
+            self._sp_full[:3] = sp
+            err = est - self._sp_full
+            row.mc_start_pnorm = float(err @ self._p @ err)
+            if not self.timing.cp_condition_ok(None, row.mc_start_pnorm):
+                self._find(tick, "mc_start", f"{row.mc_start_pnorm:.6g} > rho_m {self.timing.rho_m:g}", row)
         if during == "MC" and self._open is not None:
             row = self._open
             row.mc_max_samples = pnorm if row.mc_max_samples is None else max(row.mc_max_samples, pnorm)
@@ -271,6 +285,8 @@ class SRAudit:
             self._sp_full[:3] = sp
             err = np.asarray(estimate, dtype=np.float32).astype(np.float64) - self._sp_full
             value = float(err @ self._p @ err)
+            if self.timing.sc_exit == "governed":
+                self._recent_estimates.append((tick + 1, err + self._sp_full))
             self._hold = self._hold + 1 if value <= self.timing.rho_s else 0
             if (self._hold and self._first_eligible is None and self._sc_start is not None
                     and tick + 1 - self._sc_start >= self.timing.n_est):

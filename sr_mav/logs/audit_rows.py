@@ -11,10 +11,12 @@ import json
 from dataclasses import dataclass, field
 
 from sr_mav.sr.fc_core import DEFAULT_PROTECTED_MARGIN_TICKS
+from sr_mav.sr.sc_exit import CHECK_TOLERANCE
 
 VIOLATIONS = {
     "t_est": "setpoint updated (CP) less than T_est after the refresh",
     "sc_condition": "setpoint updated while ||x_hat - x_sp||_P^2 > rho_s on the estimate",
+    "mc_start": "sc_exit governed: the CP started MC with ||x_hat - x_sp'||_P^2 > rho_m on the decision's estimate",
     "b_point": "B point above rho_m",
     "mc_max": "MC window above rho_m",
     "mc_too_long": "MC longer than T_MC (the certified window)",
@@ -53,8 +55,8 @@ NOTICES = {
 
 CSV_COLUMNS = ("cycle", "complete", "t_start_s", "sc_start_tick", "cp_tick", "rb_tick", "resume_tick", "cut_at_tick",
                "sc_s", "mc_s", "rb_s", "sc_ticks", "mc_ticks", "rb_ticks", "t_est_ok", "sc_test_pnorm",
-               "sc_condition_ok", "sc_hold_ticks", "cp_delay_ticks", "cp_age_ticks", "truth_pnorm_at_cp", "b_point",
-               "b_ok", "mc_max", "mc_ok", "rollback_by", "attack", "findings")
+               "mc_start_pnorm", "sc_condition_ok", "sc_hold_ticks", "cp_delay_ticks", "cp_age_ticks",
+               "truth_pnorm_at_cp", "b_point", "b_ok", "mc_max", "mc_ok", "rollback_by", "attack", "findings")
 
 
 def _ticks_of(seconds: float, dt_s: float, name: str) -> int:
@@ -75,6 +77,7 @@ class AuditTiming:
     :param rho_s: SC exit level (eq. ``setpoint_condition``)
     :param rho_m: MC safety level
     :param protected_margin_ticks: the protected timer fires ``n_mc`` plus this many ticks after a CP
+    :param sc_exit: the flight's SC exit rule (``[sr] sc_exit``; logs from before it: ``paper``)
     """
 
     dt_ms: int
@@ -84,6 +87,14 @@ class AuditTiming:
     rho_s: float
     rho_m: float
     protected_margin_ticks: int = DEFAULT_PROTECTED_MARGIN_TICKS
+    sc_exit: str = "paper"
+
+    def cp_condition_ok(self, sc_test_pnorm: float | None, mc_start_pnorm: float | None) -> bool | None:
+        """The state half of a CP's SC exit: ``paper``, the SC test within rho_s; ``governed``, MC started with
+        the estimate inside E(rho_m) around the new setpoint (sr_mav/sr/sc_exit.py; None: not known)."""
+        if self.sc_exit == "governed":
+            return None if mc_start_pnorm is None else mc_start_pnorm <= self.rho_m * (1.0 + CHECK_TOLERANCE)
+        return None if sc_test_pnorm is None else sc_test_pnorm <= self.rho_s
 
     @classmethod
     def from_metadata(cls, run: dict, design: dict) -> AuditTiming:
@@ -94,9 +105,11 @@ class AuditTiming:
         # the flight's protected-timer margin at take-off (logs before it was recorded: the default);
         # a change in flight comes as a PARAM_VALUE the FC sent (SRAudit.parameter)
         margin = int(run.get("protected_margin_ticks", DEFAULT_PROTECTED_MARGIN_TICKS))
+        sc_exit = json.loads(design["sc_exit"]) if "sc_exit" in design else "paper"
         return cls(dt_ms=dt_ms, n_est=_ticks_of(get["T_est"], dt_s, "T_est"),
                    n_mc=_ticks_of(get["T_MC"], dt_s, "T_MC"), n_rb=_ticks_of(get["T_RB"], dt_s, "T_RB"),
-                   rho_s=float(get["rho_s"]), rho_m=float(get["rho_m"]), protected_margin_ticks=margin)
+                   rho_s=float(get["rho_s"]), rho_m=float(get["rho_m"]), protected_margin_ticks=margin,
+                   sc_exit="governed" if sc_exit == "governed" else "paper")
 
     def seconds(self, ticks: int | None) -> float | None:
         """Ticks as seconds, exact to the millisecond grid (170 ticks of 10 ms -> 1.7)."""
@@ -130,6 +143,8 @@ class CycleRow:
     sc_start_tick: int | None
     b_point: float | None
     sc_test_pnorm: float | None = None
+    mc_start_pnorm: float | None = None
+    """``||x_hat - x_sp'||_P^2`` on the decision's estimate and the new setpoint (``governed`` flights)."""
     sc_hold_ticks: int | None = None
     cp_delay_ticks: int | None = None
     """From the first tick a CP was allowed to the tick it was decided on (the companion's delay)."""
@@ -179,8 +194,8 @@ class CycleRow:
             "rb_s": timing.seconds(self.rb_ticks),
             "sc_ticks": sc_ticks, "mc_ticks": self.mc_ticks, "rb_ticks": self.rb_ticks,
             "t_est_ok": None if sc_ticks is None else sc_ticks >= timing.n_est,
-            "sc_test_pnorm": self.sc_test_pnorm,
-            "sc_condition_ok": None if self.sc_test_pnorm is None else self.sc_test_pnorm <= timing.rho_s,
+            "sc_test_pnorm": self.sc_test_pnorm, "mc_start_pnorm": self.mc_start_pnorm,
+            "sc_condition_ok": timing.cp_condition_ok(self.sc_test_pnorm, self.mc_start_pnorm),
             "sc_hold_ticks": self.sc_hold_ticks, "cp_delay_ticks": self.cp_delay_ticks,
             "cp_age_ticks": self.cp_age_ticks,
             "truth_pnorm_at_cp": self.truth_pnorm_at_cp,

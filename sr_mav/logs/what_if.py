@@ -67,6 +67,7 @@ def what_if(path: str | Path, governor_name: str, policy: str | None = None, tol
     """
     from sr_mav.control.sets import pnorm
     from sr_mav.sr.governors import make_governor
+    from sr_mav.sr.sc_exit import SCExitRule
     from sr_mav.sr.supervisor import governed_step
 
     check_window(start_s, end_s)
@@ -91,7 +92,7 @@ def what_if(path: str | Path, governor_name: str, policy: str | None = None, tol
             run = stream.metadata["run"]
             t0 = int(run.get("boot_epoch_ns", msg.log_time))
             previous = design.start_state
-            sr = design.config.sr
+            rule = SCExitRule.from_design(design)
         if topic == "/fc/estimate":
             recent[(msg.log_time - t0) // 1_000_000] = msg.data
             if len(recent) > 2000:
@@ -128,8 +129,7 @@ def what_if(path: str | Path, governor_name: str, policy: str | None = None, tol
                 elif in_window:
                     est = json.loads(data)
                     estimate = wire_round(np.array([est[f] for f in STATE_FIELDS], dtype=np.float64))
-                    new, _ = governed_step(governor, estimate, previous, design.goal_state, design.p, sr.rho_s,
-                                           sr.rho_m)
+                    new, _, _ = governed_step(governor, estimate, previous, design.goal_state, design.p, rule)
                     diff = float(np.linalg.norm(new[:3] - recorded[:3]))
                     row = {"cycle": cycle, "t_s": t_s, "recorded": recorded[:3].tolist(), "what_if": new[:3].tolist(),
                            "diff_m": diff, "differs": diff > tol_m,

@@ -10,6 +10,13 @@
   ``-time_weight * cycle seconds``;
 * termination: instability or the goal reached; truncation: ``max_cycles`` decisions or the mission
   time limit.
+
+Under ``[sr] sc_exit = "governed"`` (docs/rl.md, the early-exit governor) the agent also times the next SC
+exit: the observation adds the path left (``||x_goal - x_sp||_P`` over the whole path's), the action adds a
+second component mapped onto the exit level ``c rho_s`` (:func:`~sr_mav.sr.governors.exit_level_from_action`),
+the step is bounded by the rule (:class:`~sr_mav.sr.sc_exit.SCExitRule`), and the reward is the time:
+``-cycle seconds - VIOLATION_WEIGHT * max(r_mpn / rho_m - 1, 0)``, so the return is minus the mission time
+while no window leaves E(rho_m) on ground truth.
 """
 
 from __future__ import annotations
@@ -21,14 +28,16 @@ import numpy as np
 
 from sr_mav.config import SRMavConfig
 from sr_mav.control.design import build_design
-from sr_mav.control.sets import max_step_p
+from sr_mav.control.sets import max_step_p, pnorm
 from sr_mav.sr.attacks import make_attack
-from sr_mav.sr.governors import Shield, alpha_from_action
+from sr_mav.sr.governors import Shield, alpha_from_action, exit_level_from_action
 from sr_mav.sr.mission import MissionLoop
 from sr_mav.sr.wire import wire_round
 
 #: Observation bound: a state still inside the termination level 10 is within sqrt(10 / rho_m) ~ 32.
 OBS_LIMIT = 1000.0
+#: ``governed``: seconds of reward lost per unit of ``r_mpn / rho_m - 1`` above rho_m (0.1 % above: 0.01 s).
+VIOLATION_WEIGHT = 10.0
 
 
 def observation_scale(p: np.ndarray, rho_m: float) -> np.ndarray:
@@ -51,7 +60,8 @@ class SRMavEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, config: SRMavConfig | None = None, attack: str | None = None, noise: float | None = None,
-                 max_cycles: int = 150, shield: bool = True, shield_margin: float = 0.15, time_weight: float = 0.0):
+                 max_cycles: int = 150, shield: bool = True, shield_margin: float | None = None,
+                 time_weight: float = 0.0):
         config = config or SRMavConfig()
         if noise is not None:
             config = config.replace(noise={"sigma": float(noise)})
@@ -60,26 +70,36 @@ class SRMavEnv(gym.Env):
         self.attack_name = attack
         make_attack(attack, self.design)  # validate the name now
         self.max_cycles = int(max_cycles)
-        self.shield = Shield(shield_margin) if shield else None
         self.time_weight = float(time_weight)
         self.alpha_max = max_step_p(sr.rho_s, sr.rho_m)
         self.obs_scale = observation_scale(self.design.p, sr.rho_m)
         self.rho_terminate = sr.rho_terminate
-        self.observation_space = gym.spaces.Box(-OBS_LIMIT, OBS_LIMIT, shape=(12,), dtype=np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.rho_s, self.rho_m = sr.rho_s, sr.rho_m
+        self.governed = sr.sc_exit == "governed"
+        """The agent also times the SC exit (a second action) and is rewarded by time."""
+        self.path_p = pnorm(self.design.goal_state - self.design.start_state, self.design.p)
+        self.shield_margin = sr.step_margin if shield_margin is None else float(shield_margin)
+        self.shield = Shield(self.shield_margin) if shield else None
+        n_obs, n_act = (13, 2) if self.governed else (12, 1)
+        self.observation_space = gym.spaces.Box(-OBS_LIMIT, OBS_LIMIT, shape=(n_obs,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(n_act,), dtype=np.float32)
         self.loop: MissionLoop | None = None
         self._cycles = 0
         self._last_tick = 0
 
     def _observation(self) -> np.ndarray:
         error = wire_round(self.loop.fc.estimate) - self.loop.sup.setpoint
-        return np.clip(error / self.obs_scale, -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
+        obs = error / self.obs_scale
+        if self.governed:
+            obs = np.append(obs, pnorm(self.loop.sup.goal - self.loop.sup.setpoint, self.design.p) / self.path_p)
+        return np.clip(obs, -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         mission_seed = int(self.np_random.integers(0, 2**31 - 1))
         attack = make_attack(self.attack_name, self.design)
-        self.loop = MissionLoop(self.design, mission_seed, attack, "rl")
+        self.loop = MissionLoop(self.design, mission_seed, attack, "rl-early-exit" if self.governed else "rl",
+                                times_exit=self.governed)
         self._cycles = 0
         if self.shield is not None:
             self.shield.interventions = self.shield.decisions = 0
@@ -91,9 +111,11 @@ class SRMavEnv(gym.Env):
 
     def step(self, action):
         loop = self.loop
-        requested = alpha_from_action(np.asarray(action, dtype=np.float64).reshape(-1)[0], self.alpha_max)
+        action = np.asarray(action, dtype=np.float64).reshape(-1)
+        requested = alpha_from_action(action[0], self.alpha_max)
         alpha = self.shield(requested, loop.pending) if self.shield is not None else requested
-        loop.decide(alpha)
+        level = exit_level_from_action(action[1], self.rho_s) if self.governed else None
+        loop.decide(alpha, level)
         status = loop.advance()
         self._cycles += 1
         fc = loop.fc
@@ -101,10 +123,13 @@ class SRMavEnv(gym.Env):
         dist = fc.monitor.pnorm2(fc.truth, self.design.goal_state)
         cycle_s = (fc.tick - self._last_tick) * self.design.ticks.dt_control_s
         self._last_tick = fc.tick
-        reward = -r_mpn - dist - self.time_weight * cycle_s
+        if self.governed:
+            reward = -cycle_s - VIOLATION_WEIGHT * max(r_mpn / self.rho_m - 1.0, 0.0)
+        else:
+            reward = -r_mpn - dist - self.time_weight * cycle_s
         terminated = status in ("done", "terminated")
         truncated = not terminated and (status == "timeout" or self._cycles >= self.max_cycles)
-        info = {"alpha": alpha, "alpha_requested": requested, "shielded": alpha < requested,
+        info = {"alpha": alpha, "alpha_requested": requested, "exit_level": level, "shielded": alpha < requested,
                 "r_mpn": r_mpn, "cycle_s": cycle_s, "status": status}
         if terminated or truncated:
             summary = loop.summary(0.0)
@@ -112,5 +137,5 @@ class SRMavEnv(gym.Env):
                         cycles=summary.cycles, safety_violations=summary.safety_violations,
                         left_safe_set=summary.left_safe_set,
                         shield_interventions=self.shield.interventions if self.shield else 0)
-        obs = self._observation() if math.isfinite(reward) else np.zeros(12, np.float32)
+        obs = self._observation() if math.isfinite(reward) else np.zeros(self.observation_space.shape, np.float32)
         return obs, float(reward), terminated, truncated, info

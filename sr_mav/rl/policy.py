@@ -14,10 +14,12 @@ import numpy as np
 
 from sr_mav.control.sets import max_step_p
 from sr_mav.errors import UsageError
-from sr_mav.sr.governors import Governor, GovernorInput, Shield, alpha_from_action
+from sr_mav.sr.governors import Governor, GovernorInput, Shield, alpha_from_action, exit_level_from_action
 
 FORMAT = "sr-mav-actor/1"
 SHIPPED = "sac_default.npz"
+SHIPPED_EARLY_EXIT = "sac_early_exit.npz"
+"""The policy of ``--governor rl-early-exit`` (trained under ``sc_exit = "governed"``, docs/rl.md)."""
 
 
 class NumpyActor:
@@ -50,32 +52,35 @@ def export_actor(model, meta: dict) -> NumpyActor:
     return NumpyActor(weights, biases, {"format": FORMAT, **meta})
 
 
-def load_actor(path: str | Path | None = None) -> NumpyActor:
+def load_actor(path: str | Path | None = None, shipped: str = SHIPPED, actions: int = 1) -> NumpyActor:
     """Load an exported actor (the shipped one if ``path`` is None); bad files are a one-line error."""
     try:
         if path is None:
-            source = resources.files("sr_mav.rl.policies").joinpath(SHIPPED)
+            source = resources.files("sr_mav.rl.policies").joinpath(shipped)
             with resources.as_file(source) as real:
-                return _read(real)
-        return _read(Path(path))
+                return _read(real, actions)
+        return _read(Path(path), actions)
     except UsageError:
         raise
     except FileNotFoundError:
-        raise UsageError(f"policy file {path or SHIPPED} not found") from None
+        raise UsageError(f"policy file {path or shipped} not found") from None
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the user's input
-        raise UsageError(f"policy file {path or SHIPPED} is not an sr-mav policy "
+        raise UsageError(f"policy file {path or shipped} is not an sr-mav policy "
                          f"({type(exc).__name__}: {exc})") from None
 
 
-def _read(path: Path) -> NumpyActor:
+def _read(path: Path, actions: int) -> NumpyActor:
     with np.load(path, allow_pickle=False) as data:
         meta = json.loads(str(data["meta"]))
         if meta.get("format") != FORMAT:
             raise UsageError(f"policy file {path} has format {meta.get('format')!r}, expected {FORMAT!r}")
         n = sum(1 for k in data.files if k.startswith("w"))
         actor = NumpyActor([data[f"w{i}"] for i in range(n)], [data[f"b{i}"] for i in range(n)], meta)
-    if actor.weights[-1].shape[0] != 1:
-        raise UsageError(f"policy file {path} has {actor.weights[-1].shape[0]} actions, the governor needs 1")
+    if actor.weights[-1].shape[0] != actions:
+        raise UsageError(f"policy file {path} has {actor.weights[-1].shape[0]} actions, the governor needs "
+                         f"{actions}" + (" (a policy trained under sc_exit = \"governed\" is for --governor "
+                                         "rl-early-exit)" if actions == 1 else " (trained under sc_exit = "
+                                         "\"paper\"? that is --governor rl)"))
     return actor
 
 
@@ -87,17 +92,43 @@ class RLGovernor(Governor):
     """
 
     name = "rl"
+    shipped = SHIPPED
+    observations = 12
+    actions = 1
 
     def __init__(self, path: str | Path | None = None):
-        self.actor = load_actor(path)
+        self.actor = load_actor(path, self.shipped, self.actions)
         meta = self.actor.meta
         self.obs_scale = np.asarray(meta["obs_scale"], dtype=np.float64)
-        if self.actor.obs_dim != self.obs_scale.size or self.obs_scale.size != 12:
-            raise UsageError(f"policy {path or SHIPPED} was trained for {self.actor.obs_dim} observations; "
-                             f"this sr-mav observes 12 (x_hat - x_sp)")
-        self.shield = Shield(float(meta.get("shield_margin", 0.15)))
+        if self.actor.obs_dim != self.observations or self.obs_scale.size != 12:
+            raise UsageError(f"policy {path or self.shipped} was trained for {self.actor.obs_dim} observations; "
+                             f"--governor {self.name} observes {self.observations}")
+        margin = meta.get("shield_margin")
+        self.shield = Shield(None if margin is None else float(margin))
+        self.path_p = float(meta.get("path_p", 1.0))
+
+    def _action(self, inp: GovernorInput) -> np.ndarray:
+        obs = inp.error / self.obs_scale
+        if self.observations == 13:
+            obs = np.append(obs, inp.remaining_p / self.path_p)
+        return self.actor(obs)
 
     def alpha(self, inp: GovernorInput) -> float:
-        obs = inp.error / self.obs_scale
-        action = float(self.actor(obs)[0])
+        action = float(self._action(inp)[0])
         return self.shield(alpha_from_action(action, max_step_p(inp.rho_s, inp.rho_m)), inp)
+
+
+class RLEarlyExitGovernor(RLGovernor):
+    """The SAC policy trained under ``sc_exit = "governed"``: the step (shielded, then bounded by the rule) and
+    the next SC's exit level, from one forward pass (``SRMav-v0`` with the governed rule, docs/rl.md)."""
+
+    name = "rl-early-exit"
+    times_exit = True
+    shipped = SHIPPED_EARLY_EXIT
+    observations = 13
+    actions = 2
+
+    def decide(self, inp: GovernorInput) -> tuple[float, float | None]:
+        action = self._action(inp)
+        alpha = self.shield(alpha_from_action(float(action[0]), max_step_p(inp.rho_s, inp.rho_m)), inp)
+        return alpha, exit_level_from_action(float(action[1]), inp.rho_s)

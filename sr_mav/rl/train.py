@@ -104,7 +104,8 @@ def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
                     policy_kwargs={"net_arch": [256, 256]}, seed=options.seed, device="cpu", verbose=0)
     model.set_logger(configure(str(out), formats))
     inner = env.env
-    meta = {"obs_scale": inner.obs_scale.tolist(), "alpha_max": inner.alpha_max, "shield_margin": inner.shield.margin,
+    meta = {"obs_scale": inner.obs_scale.tolist(), "alpha_max": inner.alpha_max, "shield_margin": inner.shield_margin,
+            "sc_exit": config.sr.sc_exit, "path_p": inner.path_p,
             "trained_decisions": options.decisions, "seed": options.seed, "time_weight": options.time_weight}
     evaluations: list[dict] = []
     best = {"mission_time_mean_s": float("inf")}

@@ -23,7 +23,7 @@ HINT_MARGIN = 1.0 + 1e-6
 
 @njit(cache=True)
 def sc_ticks(truth, estimate, setpoint, last_input, k, ad, bd, l_gain, u_hover, c_idx, stds, noise, row,
-             mixer, mixer_inv, f_max, params, dt_plant, n_steps, p, rho_s_hint, elapsed, n_est, max_ticks,
+             mixer, mixer_inv, f_max, params, dt_plant, n_steps, p, exit_hint, elapsed, n_est, max_ticks,
              rho_terminate, stats):
     """Run up to ``max_ticks`` SC ticks; returns (ticks run, next noise row, terminated).
 
@@ -42,7 +42,7 @@ def sc_ticks(truth, estimate, setpoint, last_input, k, ad, bd, l_gain, u_hover, 
                 ei = np.float64(np.float32(estimate[i])) - setpoint[i]
                 for j in range(n):
                     v_est += ei * p[i, j] * (np.float64(np.float32(estimate[j])) - setpoint[j])
-            if v_est <= rho_s_hint:
+            if v_est <= exit_hint:
                 break
         for j in range(c_idx.shape[0]):
             y[j] = truth[c_idx[j]] + stds[j] * noise[row, j]

@@ -16,7 +16,8 @@ from sr_mav.control.design import Design
 from sr_mav.control.flight_software import FlightSoftware
 from sr_mav.sr.attacks import Attack
 from sr_mav.sr.monitor import SafetyMonitor
-from sr_mav.sr.wire import GUIDED, MODE_NAMES
+from sr_mav.sr.sc_exit import SCExitRule
+from sr_mav.sr.wire import GUIDED, MODE_NAMES, wire_round
 from sr_mav.vehicle.plant import QuadrotorPlant
 from sr_mav.vehicle.sensors import Sensors
 
@@ -73,6 +74,10 @@ class FlightControllerCore:
         self.mode = 0  # STABILIZE, as ArduCopter boots
         self.legit_setpoint = self.fsw.setpoint.copy()
         self.sr_mode = "SC"
+        self.sc_start_tick = 0
+        """The first tick of the current SC (0: since boot; a resume: the tick after the rollback's)."""
+        self.sc_rule = SCExitRule.from_design(design)
+        self._goal = wire_round(design.goal_state)
         self.cp_tick = -1
         self.last_checkpoint_id = -1
         self.last_rollback_id = -1
@@ -188,6 +193,13 @@ class FlightControllerCore:
         if self.sr_mode != "SC":
             self._event("refused", f"checkpoint refused during {self.sr_mode}")
             return TEMPORARILY_REJECTED
+        decided = self.tick if decided_tick is None else decided_tick
+        problem = self.sc_rule.checkpoint_problem(decided - self.sc_start_tick, self.fsw.estimate,
+                                                  self.legit_setpoint, np.asarray(setpoint, dtype=float),
+                                                  self._goal, self.design.p)
+        if problem is not None:  # sc_exit = "governed": the rule every path shares (sr_mav/sr/sc_exit.py)
+            self._event("refused", f"checkpoint {cycle_id} refused: {problem}")
+            return DENIED
         self.position_target(setpoint)
         self.fsw.checkpoint()
         self.last_checkpoint_id = cycle_id
@@ -253,6 +265,7 @@ class FlightControllerCore:
             self.plant.advance(self.last_output, self.design.plant_steps_per_tick)
             if self.sr_mode == "RB" and not self.fsw.in_rollback:
                 self.sr_mode = "SC"
+                self.sc_start_tick = self.tick + 1
                 self._event("restored")
             self.monitor.sample(self.plant.state, self.legit_setpoint, phase)
         self.tick += 1

@@ -15,7 +15,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from sr_mav.control.sets import p_unit, pnorm
+from sr_mav.config import SRConfig
+from sr_mav.control.sets import largest_step, p_unit, pnorm
 from sr_mav.errors import UsageError
 
 
@@ -32,16 +33,27 @@ class GovernorInput:
     p: np.ndarray
     rho_s: float
     rho_m: float
+    margin: float
+    """``[sr] step_margin``: the analytic step and the shield keep the estimate in E((1 - margin) rho_m)."""
 
 
 class Governor(ABC):
-    """Chooses ``alpha >= 0`` (P-norm units) from a :class:`GovernorInput`."""
+    """Chooses ``alpha >= 0`` (P-norm units) from a :class:`GovernorInput`.
+
+    Under ``[sr] sc_exit = "governed"`` a governor may also time the next SC exit (:meth:`decide`)."""
 
     name: ClassVar[str]
+    times_exit: ClassVar[bool] = False
+    """True if :meth:`decide` returns an SC exit level: such a governor needs ``sc_exit = "governed"``."""
 
     @abstractmethod
     def alpha(self, inp: GovernorInput) -> float:
         """The step length; the caller clamps it at the goal."""
+
+    def decide(self, inp: GovernorInput) -> tuple[float, float | None]:
+        """The step, and the level ``||x_hat - x_sp'||_P^2`` below which the next SC may end (None: the rule's
+        default, rho_s). Only the ``governed`` rule reads the level; the rule's own checks still apply."""
+        return self.alpha(inp), None
 
 
 class ConservativeGovernor(Governor):
@@ -78,23 +90,38 @@ class AnalyticGovernor(Governor):
     ``margin`` shrinks the target level to ``(1 - margin) rho_m``: the step is computed on the estimate,
     and the truth differs from it by the estimation error. Measured with ``sr-mav mission`` at the
     default noise on seeds 0-9: margin 0.02 -> 97 MC windows above rho_m, 0.05 -> 25, 0.10 -> 1,
-    0.15 -> 0 (the default).
+    0.15 -> 0 (``[sr] step_margin``, the default: None reads it from the input).
     """
 
     name = "analytic"
 
-    def __init__(self, margin: float = 0.15):
-        if not 0.0 <= margin < 1.0:
+    def __init__(self, margin: float | None = None):
+        if margin is not None and not 0.0 <= margin < 1.0:
             raise UsageError(f"analytic governor margin must be in [0, 1), got {margin}")
         self.margin = margin
 
     def alpha(self, inp: GovernorInput) -> float:
-        e_pv = float(inp.error @ inp.p @ inp.direction)
-        e_pe = float(inp.error @ inp.p @ inp.error)
-        disc = e_pv * e_pv - e_pe + (1.0 - self.margin) * inp.rho_m
-        if disc < 0.0:  # already outside E(rho_m): no step is safe
-            return 0.0
-        return max(e_pv + math.sqrt(disc), 0.0)
+        margin = inp.margin if self.margin is None else self.margin
+        return largest_step(inp.error, inp.direction, inp.p, (1.0 - margin) * inp.rho_m) or 0.0  # None: no safe step
+
+
+class EarlyExitGovernor(AnalyticGovernor):
+    """The analytic step, and SC ends (``sc_exit = "governed"``) once ``||x_hat - x_sp||_P^2 <= c rho_s``
+    instead of rho_s: a heuristic for the governed rule (c measured in docs/sr.md)."""
+
+    name = "early-exit"
+    times_exit = True
+    LEVEL_FACTOR = 2.0
+    """c: exit at 2 rho_s (docs/sr.md: the sweep over c)."""
+
+    def __init__(self, level_factor: float | None = None):
+        super().__init__()
+        self.level_factor = self.LEVEL_FACTOR if level_factor is None else float(level_factor)
+        if not self.level_factor > 0:
+            raise UsageError(f"early-exit level factor must be > 0, got {level_factor}")
+
+    def decide(self, inp: GovernorInput) -> tuple[float, float | None]:
+        return self.alpha(inp), self.level_factor * inp.rho_s
 
 
 class Shield:
@@ -104,9 +131,10 @@ class Shield:
     SR safety condition allows on the estimate; ``interventions`` counts the clipped requests.
     """
 
-    def __init__(self, margin: float = 0.15):
+    def __init__(self, margin: float | None = None):
         self._bound = AnalyticGovernor(margin)
         self.margin = margin
+        """None: ``[sr] step_margin`` (from the input)."""
         self.interventions = 0
         self.decisions = 0
 
@@ -122,6 +150,18 @@ class Shield:
 def alpha_from_action(action: float, alpha_max: float) -> float:
     """The RL action in [-1, 1] mapped linearly onto [0, alpha_max]."""
     return (min(max(float(action), -1.0), 1.0) + 1.0) * 0.5 * alpha_max
+
+
+#: The RL exit action maps onto SC exit levels ``c rho_s`` with c from 0.5 to 8 on a log scale (8 rho_s is
+#: above (1 - margin) rho_m: the level no longer binds and SC ends once T_est and the rule allow).
+EXIT_LEVEL_FACTORS = (0.5, 8.0)
+
+
+def exit_level_from_action(action: float, rho_s: float) -> float:
+    """The RL exit action in [-1, 1] mapped log-linearly onto ``[0.5, 8] rho_s``."""
+    lo, hi = (math.log(c) for c in EXIT_LEVEL_FACTORS)
+    u = (min(max(float(action), -1.0), 1.0) + 1.0) * 0.5
+    return math.exp(lo + u * (hi - lo)) * rho_s
 
 
 @dataclass(frozen=True)
@@ -156,8 +196,10 @@ def register_governor(name: str, entry_point: type[Governor] | str, takes_policy
 register_governor("conservative", ConservativeGovernor)
 register_governor("baseline", BaselineGovernor)
 register_governor("analytic", AnalyticGovernor)
+register_governor("early-exit", EarlyExitGovernor)
 # The SAC policy's numpy actor lives with its training in sr_mav.rl.
 register_governor("rl", "sr_mav.rl.policy:RLGovernor", takes_policy=True)
+register_governor("rl-early-exit", "sr_mav.rl.policy:RLEarlyExitGovernor", takes_policy=True)
 
 
 def governor_names() -> tuple[str, ...]:
@@ -179,9 +221,10 @@ def make_governor(name: str, policy: str | None = None) -> Governor:
 
 
 def governor_input(estimate: np.ndarray, setpoint: np.ndarray, goal: np.ndarray, p: np.ndarray,
-                   rho_s: float, rho_m: float) -> GovernorInput:
+                   sr: SRConfig) -> GovernorInput:
     to_goal = goal - setpoint
-    return GovernorInput(estimate - setpoint, p_unit(to_goal, p), pnorm(to_goal, p), p, rho_s, rho_m)
+    return GovernorInput(estimate - setpoint, p_unit(to_goal, p), pnorm(to_goal, p), p, sr.rho_s, sr.rho_m,
+                         sr.step_margin)
 
 
 def next_setpoint(setpoint: np.ndarray, goal: np.ndarray, alpha: float, p: np.ndarray) -> tuple[np.ndarray, float]:

@@ -110,15 +110,21 @@ def apply_commands(fc: FlightControllerCore, supervisor: Supervisor, commands) -
 
 
 class _ExternalAlpha(Governor):
-    """Hands the supervisor the alpha its owner decided (the mission's governor or the RL agent)."""
+    """Hands the supervisor the alpha (and exit level) its owner decided (the mission's governor or the RL
+    agent)."""
 
     name = "external"
 
-    def __init__(self) -> None:
+    def __init__(self, times_exit: bool = False) -> None:
         self.value = 0.0
+        self.level: float | None = None
+        self.times_exit = times_exit
 
     def alpha(self, inp) -> float:
         return self.value
+
+    def decide(self, inp) -> tuple[float, float | None]:
+        return self.value, self.level
 
 
 class MissionLoop:
@@ -133,15 +139,17 @@ class MissionLoop:
     :param seed: seeds the sensor noise
     :param attack: an attack during MC windows, or None
     :param governor_name: reported in the summary
+    :param times_exit: the governor also decides the SC exit level (``sc_exit = "governed"``)
     """
 
-    def __init__(self, design, seed: int, attack=None, governor_name: str = "external", on_tick=None):
+    def __init__(self, design, seed: int, attack=None, governor_name: str = "external", on_tick=None,
+                 times_exit: bool = False):
         self.design = design
         self.seed = seed
         self.fc = FlightControllerCore(design, seed, attack)
         self.fc.set_mode(GUIDED)
         self.fc.arm(True)
-        self._alpha = _ExternalAlpha()
+        self._alpha = _ExternalAlpha(times_exit)
         self._alpha.name = governor_name
         self.sup = Supervisor(design, self._alpha)
         self.max_ticks = int(math.ceil(design.config.mission.max_time_s / design.ticks.dt_control_s))
@@ -172,6 +180,8 @@ class MissionLoop:
             if sup.done:
                 return "done"
             apply_commands(fc, sup, commands)
+            if commands and fc.events and fc.events[-1].kind == "refused" and fc.events[-1].tick == fc.tick:
+                raise RuntimeError(f"the FC refused the supervisor: {fc.events[-1].detail}")  # one rule: cannot be
             if any(cmd.kind == "checkpoint" for cmd in commands):  # the B point, sampled at the CP itself
                 self.cycle_max_pnorm = max(self.cycle_max_pnorm, fc.monitor.last)
             fc.step()
@@ -196,14 +206,14 @@ class MissionLoop:
             plant = fc.plant
             self._kernel_args = (d.k, d.ad, d.bd, d.l, d.u_hover, sensors.c_idx, sensors.stds)
             self._plant_args = (plant._mixer, plant._mixer_inv, plant._f_max, plant.params, plant.dt_plant_s,
-                                d.plant_steps_per_tick, d.p, d.config.sr.rho_s * HINT_MARGIN)
+                                d.plant_steps_per_tick, d.p)
         sensors.rows_left()
         elapsed = fc.tick - sup.start_tick - sup.machine.mode_start_tick
         stats = np.array([monitor.max_pnorm, monitor.phase_max["SC"], self.cycle_max_pnorm, monitor.last])
         done, row, terminated = sc_ticks(
             fc.plant.state, fsw.estimate, fsw.setpoint, fsw.last_input, *self._kernel_args, sensors.block,
-            sensors.row, *self._plant_args, elapsed, d.ticks.n_est, self.max_ticks - fc.tick,
-            monitor.rho_terminate, stats)
+            sensors.row, *self._plant_args, sup.exit_hint() * HINT_MARGIN, elapsed, d.ticks.n_est,
+            self.max_ticks - fc.tick, monitor.rho_terminate, stats)
         if done == 0:
             return False
         sensors.row = row
@@ -214,9 +224,11 @@ class MissionLoop:
         monitor.terminated = monitor.terminated or terminated
         return True
 
-    def decide(self, alpha: float) -> None:
-        """The step for the pending decision; the CP happens on the next :meth:`advance`."""
+    def decide(self, alpha: float, exit_level: float | None = None) -> None:
+        """The step for the pending decision (and the next SC's exit level: ``times_exit`` governors); the CP
+        happens on the next :meth:`advance`."""
         self._alpha.value = float(alpha)
+        self._alpha.level = exit_level
         self.cycle_max_pnorm = 0.0
 
     def summary(self, wall_s: float) -> MissionSummary:
@@ -245,9 +257,10 @@ class MissionRunner:
     def run(self) -> MissionSummary:
         wall0 = time.perf_counter()
         loop = MissionLoop(self.design, self.seed, self.attack, self.governor.name,
-                           on_tick=self._record if self.trace is not None else None)
+                           on_tick=self._record if self.trace is not None else None,
+                           times_exit=self.governor.times_exit)
         while loop.advance() == "decision":
-            loop.decide(self.governor.alpha(loop.pending))
+            loop.decide(*self.governor.decide(loop.pending))
         if self.trace is not None:
             trace, sup, fc = self.trace, loop.sup, loop.fc
             trace.events = [(tick, action.value) for tick, action in sup.machine.history]

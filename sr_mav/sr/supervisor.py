@@ -11,7 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from sr_mav.control.design import Design
+from sr_mav.errors import UsageError
 from sr_mav.sr.governors import Governor, GovernorInput, governor_input, next_setpoint
+from sr_mav.sr.sc_exit import SCExitRule
 from sr_mav.sr.state_machine import SRAction, SRMode, SRStateMachine
 from sr_mav.sr.wire import wire_round, wire_round_toward
 
@@ -30,17 +32,19 @@ class SRCommand:
 
 
 def governed_step(governor: Governor, estimate: np.ndarray, setpoint: np.ndarray, goal: np.ndarray,
-                  p: np.ndarray, rho_s: float, rho_m: float) -> tuple[np.ndarray, float]:
-    """One CP decision: the governor's alpha on the estimate, the step clamped at the goal and rounded
-    for the wire; returns the new setpoint and the alpha applied.
+                  p: np.ndarray, rule: SCExitRule) -> tuple[np.ndarray, float, float | None]:
+    """One CP decision: the governor's alpha on the estimate, bounded by the SC exit rule, the step clamped
+    at the goal and rounded for the wire; returns the new setpoint, the alpha applied and the governor's
+    exit level for the next SC (None: the rule's default).
 
     The supervisor and ``sr-mav replay --governor`` (the what-if on a log) both decide through this one
     function, so a what-if with the flight's own governor reproduces the recorded setpoints bit for bit.
     """
     goal = wire_round(goal)  # the goal as a setpoint can reach it (see Supervisor.goal)
-    inp = governor_input(estimate, setpoint, goal, p, rho_s, rho_m)
-    new, alpha = next_setpoint(setpoint, goal, float(governor.alpha(inp)), p)
-    return wire_round_toward(new, setpoint), alpha  # what the FC will receive, bit for bit
+    inp = governor_input(estimate, setpoint, goal, p, rule.sr)
+    alpha, level = governor.decide(inp)
+    new, alpha = next_setpoint(setpoint, goal, rule.bound(float(alpha), inp), p)
+    return wire_round_toward(new, setpoint), alpha, level  # what the FC will receive, bit for bit
 
 
 class Supervisor:
@@ -56,6 +60,12 @@ class Supervisor:
         self.design = design
         self.governor = governor
         self.sr_commands = sr_commands
+        self.rule = SCExitRule.from_design(design)
+        if governor.times_exit and not self.rule.governed:
+            raise UsageError(f"governor {governor.name} times the SC exit: it needs [sr] sc_exit = \"governed\" "
+                             "(--sc-exit governed)")
+        self.exit_level: float | None = None
+        """The governor's level for this SC's exit (``governed`` only; None: rho_s)."""
         self.machine = SRStateMachine(design.ticks)
         self.setpoint = design.start_state
         self.goal = wire_round(design.goal_state)
@@ -67,8 +77,6 @@ class Supervisor:
         self.last_tick: int | None = None
         self.alphas: list[float] = []
         self._p = design.p
-        sr = design.config.sr
-        self._rho_s, self._rho_m = sr.rho_s, sr.rho_m
         self._aligned_cycle = -1
         """The cycle whose timeline :meth:`align` last moved (only the current cycle can be moved)."""
 
@@ -80,17 +88,27 @@ class Supervisor:
     def mode(self) -> SRMode:
         return self.machine.mode
 
+    @property
+    def at_goal(self) -> bool:
+        return bool(np.array_equal(self.setpoint, self.goal))
+
     def _sc_condition(self, estimate: np.ndarray) -> bool:
-        """Eq. ``setpoint_condition`` on the estimate."""
-        err = estimate - self.setpoint
-        return float(err @ self._p @ err) <= self._rho_s
+        """The state half of the SC exit (:class:`SCExitRule`): at the goal the paper's, else the rule's."""
+        if self.at_goal:
+            return self.rule.finish_ready(estimate - self.setpoint, self._p)
+        inp = governor_input(estimate, self.setpoint, self.goal, self._p, self.rule.sr)
+        return self.rule.exit_ready(inp, self.exit_level)
+
+    def exit_hint(self) -> float:
+        """Below this ``||x_hat - x_sp||_P^2`` SC may end now (the compiled SC ticks stop there)."""
+        return self.rule.hint(self.exit_level, self.at_goal)
 
     def decision_input(self, tick: int, estimate: np.ndarray) -> GovernorInput | None:
         """If :meth:`update` at ``tick`` would ask the governor for a step, what the governor will see."""
         rel = tick - (tick if self.start_tick is None else self.start_tick)
-        if np.array_equal(self.setpoint, self.goal) or not self.machine.sc_exit_due(rel, self._sc_condition(estimate)):
+        if self.at_goal or not self.machine.sc_exit_due(rel, self._sc_condition(estimate)):
             return None
-        return governor_input(estimate, self.setpoint, self.goal, self._p, self._rho_s, self._rho_m)
+        return governor_input(estimate, self.setpoint, self.goal, self._p, self.rule.sr)
 
     def update(self, tick: int, estimate: np.ndarray) -> list[SRCommand]:
         """Called once per FC tick with the estimate of that tick; returns the commands to send now."""
@@ -98,13 +116,13 @@ class Supervisor:
             self.start_tick = tick
         self.last_tick = tick
         rel = tick - self.start_tick
-        at_goal = bool(np.array_equal(self.setpoint, self.goal))
-        action = self.machine.update(rel, self._sc_condition(estimate), at_goal)
+        due = self.machine.sc_exit_due(rel, True)  # (the state test only where the timeline allows an exit)
+        action = self.machine.update(rel, due and self._sc_condition(estimate), self.at_goal)
         if action is SRAction.FINISH:
             self.finish_tick = tick
         elif action is SRAction.CHECKPOINT:
-            self.setpoint, alpha = governed_step(self.governor, estimate, self.setpoint, self.goal, self._p,
-                                                 self._rho_s, self._rho_m)
+            self.setpoint, alpha, self.exit_level = governed_step(self.governor, estimate, self.setpoint,
+                                                                  self.goal, self._p, self.rule)
             self.alphas.append(alpha)
             if self.sr_commands:
                 return [SRCommand("checkpoint", self.machine.cycle, tick, self.setpoint, float(alpha))]

@@ -1,0 +1,114 @@
+"""When secure control may end, and which checkpoint steps may follow: the rules of ``[sr] sc_exit``.
+
+Pure logic with one implementation for every path: the supervisor (in-process mission, gym env, companion)
+asks it at each SC tick, the simulated FC asks it of each checkpoint it receives, and the log audit of each
+recorded one. T_est is the timeline's (the state machine, the FC's SC clock); this module judges the state.
+The safety argument is in docs/sr.md ("The SC exit rules").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sr_mav.config import SRConfig
+from sr_mav.control.sets import largest_step, pnorm, pnorm2
+from sr_mav.sr.governors import GovernorInput
+
+PAPER = "paper"
+GOVERNED = "governed"
+SC_EXIT_RULES = (PAPER, GOVERNED)
+
+#: Relative slack of the FC's and the audit's checks: the companion decides on the float32 estimate and
+#: sends float32 setpoints rounded toward the old one (a step of 0.0327 loses up to ~1e-5 of itself), the FC
+#: judges its float64 estimate. The supervisor aims that much inside (:meth:`SCExitRule.bound`).
+CHECK_TOLERANCE = 1e-4
+
+
+@dataclass(frozen=True)
+class SCExitRule:
+    """The configured rule, with its levels.
+
+    :param sr: the ``[sr]`` section (rho_s, rho_m, step_margin, sc_exit, min_step_fraction)
+    :param n_est: T_est in control ticks
+    """
+
+    sr: SRConfig
+    n_est: int
+
+    @classmethod
+    def from_design(cls, design) -> SCExitRule:
+        return cls(design.config.sr, design.ticks.n_est)
+
+    @property
+    def governed(self) -> bool:
+        return self.sr.sc_exit == GOVERNED
+
+    @property
+    def step_level(self) -> float:
+        """``(1 - step_margin) rho_m``: under ``governed`` MC starts with the estimate inside E(step_level)."""
+        return (1.0 - self.sr.step_margin) * self.sr.rho_m
+
+    @property
+    def min_step(self) -> float:
+        """The shortest step (P-norm) a governed checkpoint may take, unless it reaches the goal."""
+        return self.sr.min_step_fraction * (math.sqrt(self.sr.rho_m) - math.sqrt(self.sr.rho_s))
+
+    def _floor(self, inp: GovernorInput) -> float:
+        return min(self.min_step, inp.remaining_p)
+
+    def exit_ready(self, inp: GovernorInput, level: float | None = None) -> bool:
+        """May SC end at this tick with a checkpoint (T_est elapsed is the caller's to check)?
+
+        ``paper``: ``||x_hat - x_sp||_P^2 <= rho_s``. ``governed``: ``||x_hat - x_sp||_P^2 <= level`` (the
+        governor's, default rho_s) and a step of at least :attr:`min_step` (or to the goal) keeps the estimate
+        in E(:attr:`step_level`) around the new setpoint."""
+        e_pe = pnorm2(inp.error, inp.p)
+        if not self.governed:
+            return e_pe <= self.sr.rho_s
+        if e_pe > (self.sr.rho_s if level is None else level):
+            return False
+        bound = largest_step(inp.error, inp.direction, inp.p, self.step_level)
+        return bound is not None and bound >= self._floor(inp)
+
+    def finish_ready(self, error: np.ndarray, p: np.ndarray) -> bool:
+        """At the goal the mission ends under both rules as in the paper: ``||x_hat - x_goal||_P^2 <= rho_s``."""
+        return pnorm2(error, p) <= self.sr.rho_s
+
+    def hint(self, level: float | None, at_goal: bool) -> float:
+        """The largest ``||x_hat - x_sp||_P^2`` at which SC could end now: below it the compiled SC ticks stop."""
+        if at_goal or not self.governed or level is None:
+            return self.sr.rho_s
+        return level
+
+    def bound(self, alpha: float, inp: GovernorInput) -> float:
+        """``governed``: the governor's step clipped to [min step, largest step in E(step_level)] (both admissible
+        once :meth:`exit_ready` said yes); ``paper``: unchanged (the paper's governors bound themselves)."""
+        if not self.governed:
+            return alpha
+        largest = largest_step(inp.error, inp.direction, inp.p, self.step_level)
+        if largest is None:  # exit_ready was not asked: take no step rather than an unsafe one
+            return 0.0
+        return min(max(alpha, self._floor(inp) * (1.0 + CHECK_TOLERANCE)), largest)
+
+    def checkpoint_problem(self, sc_ticks: int, estimate: np.ndarray, setpoint: np.ndarray,
+                           new_setpoint: np.ndarray, goal: np.ndarray, p: np.ndarray) -> str | None:
+        """Why a checkpoint breaks the ``governed`` rule (None: it keeps it; ``paper``: always None).
+
+        The check of the one who starts MC (the FC, on its own estimate; the audit, on the logged one): at least
+        T_est of SC (``sc_ticks`` on the decision's estimate), the estimate inside E(rho_m) around the new
+        setpoint (the T_MC certification's start; the companion aimed at E(step_level), the rest is slack for
+        the ticks between its decision and the FC), and a step of at least :attr:`min_step` unless to the goal."""
+        if not self.governed:
+            return None
+        if sc_ticks < self.n_est:
+            return f"after {sc_ticks} ticks of SC (T_est {self.n_est})"
+        start = pnorm2(estimate - new_setpoint, p)
+        if not start <= self.sr.rho_m * (1.0 + CHECK_TOLERANCE):
+            return f"MC would start at ||x_hat - x_sp'||_P^2 = {start:.6g} > rho_m {self.sr.rho_m:g}"
+        step = pnorm(new_setpoint - setpoint, p)
+        if not np.array_equal(new_setpoint, goal) and step < self.min_step * (1.0 - CHECK_TOLERANCE):
+            return f"a step of {step:.6g} (P-norm) < the governed minimum {self.min_step:.6g}"
+        return None
