@@ -53,6 +53,11 @@ def test_mission_table_without_json():
         (["fly", "--governor", "warp"], "unknown governor 'warp'"),
         (["mission", "--governor", "rl", "--policy", "/nonexistent.npz"], "not found"),
         (["eval", "--seeds", "9-2"], "empty range"),
+        (["mission", "--governor", "early-exit"], "needs [sr] sc_exit = \"governed\" (--sc-exit governed)"),
+        (["fly", "--governor", "early-exit"], "needs [sr] sc_exit = \"governed\""),
+        (["mission", "--sc-exit", "fast"], "invalid choice: 'fast'"),
+        (["eval", "--governors", "early-exit@paper", "--seeds", "0"], "flies under governed only"),
+        (["mission", "--governor", "baseline", "--policy", "x.npz"], "rl, rl-early-exit"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(args, fragment):
@@ -72,6 +77,9 @@ def test_bad_input_is_one_line_exit_2(args, fragment):
         ("[sr]\nt_mc_s = 'long'\n", "must be a finite number"),
         ("[sr\n", "not valid TOML"),
         ("[warp]\nfactor = 9\n", "unknown setting config.warp"),
+        ("[sr]\nsc_exit = 'early'\n", "sr.sc_exit must be \"paper\" or \"governed\""),
+        ("[sr]\nstep_margin = 1.5\n", "sr.step_margin must be in [0, 1)"),
+        ("[sr]\nmin_step_fraction = 0\n", "sr.min_step_fraction must be in (0, 1]"),
     ],
 )
 def test_bad_config_is_one_line_exit_2(tmp_path, text, fragment):

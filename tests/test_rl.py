@@ -8,7 +8,7 @@ import pytest
 
 import sr_mav  # noqa: F401  (registers SRMav-v0)
 from sr_mav.errors import UsageError
-from sr_mav.rl.env import SRMavEnv
+from sr_mav.rl.env import GAMMA_SHAPING, SRMavEnv
 from sr_mav.rl.evaluate import evaluate, parse_seeds
 from sr_mav.rl.policy import FORMAT, NumpyActor, RLGovernor, export_actor, load_actor
 from sr_mav.sr.governors import AnalyticGovernor, Shield, governor_input
@@ -167,3 +167,85 @@ def test_train_writes_its_outputs_and_resumes(tmp_path):
     with pytest.raises(UsageError, match="cannot resume"):
         train(TrainOptions(decisions=5, out_dir=str(tmp_path / "c"), resume=str(tmp_path / "nope.zip"),
                            progress=False))
+
+
+# --- the governed SC exit rule (sc_exit = "governed"): the second action and rl-early-exit ------------------
+GOVERNED = {"sr": {"sc_exit": "governed"}}
+
+
+def governed_env(**kwargs) -> SRMavEnv:
+    """``SRMav-v0`` under the governed rule."""
+    from sr_mav.config import SRMavConfig
+
+    return SRMavEnv(SRMavConfig().replace(**GOVERNED), **kwargs)
+
+
+def test_the_governed_env_has_two_actions_and_passes_the_checkers():
+    from gymnasium.utils.env_checker import check_env as gym_check
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    env = governed_env()
+    assert env.action_space.shape == (2,) and env.observation_space.shape == (13,)
+    gym_check(env, skip_render_check=True)
+    sb3_check(env)
+
+
+def test_the_governed_env_rewards_time_and_flies_the_early_exit_mission():
+    """Largest step, level 8 rho_s: the early-exit governor at c = 8 (SC ends at T_est when the step fits)."""
+    from sr_mav.config import SRMavConfig
+    from sr_mav.sr.governors import EarlyExitGovernor
+    from sr_mav.sr.mission import run_mission
+
+    env = governed_env()
+    obs, _ = env.reset(seed=4)
+    assert obs[12] == pytest.approx(1.0)  # the whole path is left
+    done, info, before = False, {}, env.path_p
+    while not done:
+        obs, reward, term, trunc, info = env.step(np.array([1.0, 1.0], np.float32))
+        after = 0.0 if term else float(obs[12]) * env.path_p
+        # the cycle's seconds, and the potential-based credit for the path it covered
+        shaping = env.seconds_per_path * (before - GAMMA_SHAPING * after)
+        assert reward == pytest.approx(-info["cycle_s"] + shaping, abs=1e-4)
+        before, done = after, term or trunc
+    assert info["reached_goal"] and info["safety_violations"] == 0
+    mission = env.loop.summary(0.0)
+    heuristic, _ = run_mission(EarlyExitGovernor(8.0), env.loop.seed, SRMavConfig().replace(**GOVERNED))
+    assert mission.cycles == heuristic.cycles and mission.mission_time_s == heuristic.mission_time_s
+
+
+def test_a_paper_policy_is_refused_by_rl_early_exit_and_the_other_way_round(tmp_path, tiny_model):
+    from sr_mav.rl.policy import RLEarlyExitGovernor
+
+    with pytest.raises(UsageError, match="needs 2.*trained under sc_exit"):
+        RLEarlyExitGovernor(tiny_model[1])
+    actor = NumpyActor([np.zeros((8, 13)), np.zeros((2, 8))], [np.zeros(8), np.zeros(2)],
+                       {"format": FORMAT, "obs_scale": [1.0] * 12})
+    actor.save(tmp_path / "governed.npz")
+    with pytest.raises(UsageError, match="needs 1.*rl-early-exit"):
+        RLGovernor(tmp_path / "governed.npz")
+    assert RLEarlyExitGovernor(tmp_path / "governed.npz").times_exit
+
+
+def test_the_shipped_early_exit_policy_flies_the_governed_rule_safely():
+    from sr_mav.config import SRMavConfig
+    from sr_mav.rl.policy import RLEarlyExitGovernor
+    from sr_mav.sr.mission import run_mission
+
+    governor = RLEarlyExitGovernor()
+    assert governor.actor.meta["sc_exit"] == "governed"
+    summary, _ = run_mission(governor, 0, SRMavConfig().replace(**GOVERNED))
+    assert summary.reached_goal and summary.safety_violations == 0 and not summary.left_safe_set
+    with pytest.raises(UsageError, match="needs \\[sr\\] sc_exit"):
+        run_mission(governor, 0)
+
+
+def test_eval_flies_both_rules_side_by_side():
+    result = evaluate(["baseline", "baseline@governed", "early-exit"], [0], workers=1, progress=False)
+    g = result["governors"]
+    assert [g[k]["sc_exit"] for k in ("baseline", "baseline@governed", "early-exit")] == ["paper", "governed",
+                                                                                          "governed"]
+    assert g["early-exit"]["mission_time_mean_s"] < 0.9 * g["baseline"]["mission_time_mean_s"]
+    with pytest.raises(UsageError, match="governed only"):
+        evaluate(["early-exit@paper"], [0], workers=1, progress=False)
+    with pytest.raises(UsageError, match="paper or governed"):
+        evaluate(["baseline@fast"], [0], workers=1, progress=False)

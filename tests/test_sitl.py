@@ -34,6 +34,19 @@ def test_lockstep_fly_reproduces_the_in_process_mission(governor, noise):
     assert fly["companion"]["ack_failures"] == 0 and fly["fc"]["counters"]["bad_frames"] == 0
 
 
+@pytest.mark.parametrize("governor", ["rl-early-exit"])
+def test_lockstep_fly_reproduces_the_in_process_mission_under_the_governed_rule(governor):
+    """The governor times the SC exit: the companion and the FC's checkpoint check apply the one rule over UDP
+    as the in-process loop does (``early-exit``: tests/test_sc_exit.py, with the log's audit)."""
+    rule = ["--sc-exit", "governed"]
+    fly = summary_of("fly", "--governor", governor, "--seed", "3", *rule)
+    mission = summary_of("mission", "--governor", governor, "--seed", "3", *rule)
+    assert fly["reached_goal"] and mission["reached_goal"] and fly["cycles"] == mission["cycles"]
+    assert abs(fly["mission_time_s"] - mission["mission_time_s"]) <= 0.01 + 1e-9
+    assert fly["max_pnorm_mc"] == pytest.approx(mission["max_pnorm_mc"], rel=1e-3)
+    assert fly["companion"]["ack_failures"] == 0 and fly["fc"]["counters"]["bad_frames"] == 0
+
+
 def test_fly_under_attack_stays_in_the_safe_set():
     fly = summary_of("fly", "--governor", "baseline", "--attack", "hijack")
     mission = summary_of("mission", "--governor", "baseline", "--attack", "hijack")

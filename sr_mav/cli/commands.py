@@ -137,9 +137,10 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     from sr_mav.control.design import build_design, min_mission_time_s
     from sr_mav.sr.attacks import ATTACKS
     from sr_mav.sr.governors import make_governor
+    from sr_mav.sr.sc_exit import check_governor_rule
 
     config = _load(args)
-    make_governor(args.governor, args.policy)  # fails before anything starts
+    check_governor_rule(make_governor(args.governor, args.policy), config.sr)  # fails before anything starts
     if args.attack not in (None, "none", *ATTACKS):
         raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
     if args.key is not None:
@@ -227,11 +228,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     seeds = parse_seeds(args.seeds)
     governors = [g.strip() for g in args.governors.split(",") if g.strip()]
-    result = evaluate(governors, seeds, _load(args), args.attack, args.policy, args.workers, progress=not args.json)
+    result = evaluate(governors, seeds, _load(args), args.attack, args.policy, args.workers, progress=not args.json,
+                      early_exit_policy=args.early_exit_policy)
     if args.plots:
+        from sr_mav.logs.plot_eval import EVAL_FIGURE, plot_eval_times
         from sr_mav.logs.plots import paper_figures
 
         result["plots"] = paper_figures(args.plots, governors, seeds[0], _load(args), args.policy, args.attack)
+        result["plots"].append(plot_eval_times(result, Path(args.plots) / EVAL_FIGURE))
     if args.json:
         print(json.dumps(result))
     else:

@@ -124,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     governed.add_argument("--governor", default="baseline", metavar="NAME",
                           help=f"setpoint governor: {', '.join(GOVERNORS)} (default: baseline)")
     governed.add_argument("--policy", default=None, metavar="NPZ",
-                          help="with --governor rl: an exported policy (default: the shipped one)")
+                          help="with --governor rl or rl-early-exit: an exported policy (default: the shipped one)")
     seeded = _Parser(add_help=False)
     seeded.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (default: 0)")
     faulted = _Parser(add_help=False)  # fault injection on the FC-companion link (sr_mav/mavlink/faults.py)
@@ -271,10 +271,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", parents=[common, flown, ruled], help="Monte-Carlo comparison of governors",
                        description="Fly every governor on the same seeds (in parallel on all cores) and compare "
                                    "mission time, cycles, B points and safety; --plots writes the paper's figures.")
-    p.add_argument("--governors", default="conservative,baseline,analytic,rl", metavar="LIST",
-                   help="comma-separated governors (default conservative,baseline,analytic,rl)")
+    p.add_argument("--governors", default="conservative,baseline,analytic,rl,early-exit,rl-early-exit",
+                   metavar="LIST",
+                   help="comma-separated governors, each NAME or NAME@RULE (paper, governed): the rule they fly "
+                        "under; without one early-exit and rl-early-exit fly under governed, the others under "
+                        "the configuration's rule (default conservative,baseline,analytic,rl,early-exit,"
+                        "rl-early-exit: both rules side by side)")
     p.add_argument("--seeds", default="0-19", metavar="A-B", help="seed range, inclusive (default 0-19)")
     p.add_argument("--policy", default=None, metavar="NPZ", help="policy for the rl governor (default: shipped)")
+    p.add_argument("--early-exit-policy", default=None, metavar="NPZ",
+                   help="policy for the rl-early-exit governor (default: shipped)")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures (PNG) here")
     p.set_defaults(func=_cmd_eval)

@@ -47,6 +47,12 @@ def largest_step(error: np.ndarray, direction: np.ndarray, p: np.ndarray, level:
     return alpha if alpha >= 0.0 else None
 
 
+def min_governed_step_p(rho_s: float, rho_m: float, fraction: float) -> float:
+    """``sc_exit = "governed"``: the shortest step a checkpoint may take, ``fraction`` of the conservative
+    step ``sqrt(rho_m) - sqrt(rho_s)`` (docs/sr.md, the SC exit rules)."""
+    return fraction * (math.sqrt(rho_m) - math.sqrt(rho_s))
+
+
 def support(p: np.ndarray, rho: float, row: np.ndarray) -> float:
     """``max c'v over E(rho, 0)`` = ``sqrt(rho c' P^-1 c)``: how far a linear function reaches on an ellipsoid."""
     return float(np.sqrt(rho * row @ np.linalg.solve(p, row)))

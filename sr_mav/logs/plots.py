@@ -61,6 +61,8 @@ _STYLES = {
     "analytic": ("tab:green", "tab:orange"),
     "rl": ("tab:purple", "magenta"),
     "conservative": ("tab:gray", "black"),
+    "early-exit": ("tab:cyan", "tab:olive"),
+    "rl-early-exit": ("tab:red", "tab:brown"),
 }
 _FALLBACK = (("tab:brown", "tab:pink"), ("tab:olive", "tab:cyan"))
 
@@ -79,16 +81,19 @@ class Run:
 
 def record_runs(governors: list[str], seed: int, config: SRMavConfig | None = None,
                 policy: str | None = None, attack: str | None = None) -> list[Run]:
-    """Fly and record one mission per governor (``policy`` goes to the ``rl`` governor only)."""
+    """Fly and record one mission per governor, each ``NAME`` or ``NAME@RULE`` as ``sr-mav eval`` takes them
+    (``policy`` goes to the ``rl`` governor only)."""
+    from sr_mav.rl.evaluate import parse_entry
     from sr_mav.sr.governors import make_governor
     from sr_mav.sr.mission import run_mission
 
     config = config or SRMavConfig()
     runs = []
-    for name in governors:
+    for entry in governors:
+        label, name, rule = parse_entry(entry, config)
         gov = make_governor(name, policy if name == "rl" else None)
-        summary, trace = run_mission(gov, seed, config, record=True, attack=attack)
-        runs.append(Run(name, summary, trace))
+        summary, trace = run_mission(gov, seed, config.replace(sr={"sc_exit": rule}), record=True, attack=attack)
+        runs.append(Run(label, summary, trace))
     return runs
 
 

@@ -14,9 +14,11 @@
 Under ``[sr] sc_exit = "governed"`` (docs/rl.md, the early-exit governor) the agent also times the next SC
 exit: the observation adds the path left (``||x_goal - x_sp||_P`` over the whole path's), the action adds a
 second component mapped onto the exit level ``c rho_s`` (:func:`~sr_mav.sr.governors.exit_level_from_action`),
-the step is bounded by the rule (:class:`~sr_mav.sr.sc_exit.SCExitRule`), and the reward is the time:
-``-cycle seconds - VIOLATION_WEIGHT * max(r_mpn / rho_m - 1, 0)``, so the return is minus the mission time
-while no window leaves E(rho_m) on ground truth.
+the step is the first action's fraction of the range the rule admits (:meth:`~sr_mav.sr.sc_exit.SCExitRule.
+step_range`: -1 the shortest, +1 the largest), and the reward is the time:
+``-cycle seconds - VIOLATION_WEIGHT * max(r_mpn / rho_m - 1, 0)`` plus a potential-based credit for the path
+covered (``seconds_per_path``), so the return is minus the mission time (up to the constant potential of the
+start) while no window leaves E(rho_m) on ground truth.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from sr_mav.config import SRMavConfig
 from sr_mav.control.design import build_design
 from sr_mav.control.sets import max_step_p, pnorm
 from sr_mav.sr.attacks import make_attack
-from sr_mav.sr.governors import Shield, alpha_from_action, exit_level_from_action
+from sr_mav.sr.governors import Shield, alpha_from_action, exit_level_from_action, step_from_action
 from sr_mav.sr.mission import MissionLoop
 from sr_mav.sr.wire import wire_round
 
@@ -38,6 +40,8 @@ from sr_mav.sr.wire import wire_round
 OBS_LIMIT = 1000.0
 #: ``governed``: seconds of reward lost per unit of ``r_mpn / rho_m - 1`` above rho_m (0.1 % above: 0.01 s).
 VIOLATION_WEIGHT = 10.0
+#: ``governed``: the discount the path potential is shaped with (SB3 SAC's default gamma, ``TrainOptions``).
+GAMMA_SHAPING = 0.99
 
 
 def observation_scale(p: np.ndarray, rho_m: float) -> np.ndarray:
@@ -78,6 +82,13 @@ class SRMavEnv(gym.Env):
         self.governed = sr.sc_exit == "governed"
         """The agent also times the SC exit (a second action) and is rewarded by time."""
         self.path_p = pnorm(self.design.goal_state - self.design.start_state, self.design.p)
+        t = self.design.ticks
+        self.seconds_per_path = ((t.n_est + t.n_mc + t.n_rb) * t.dt_control_s
+                                 / (math.sqrt((1 - sr.step_margin) * sr.rho_m) - math.sqrt(sr.rho_s)))
+        """``governed`` shaping: the potential is ``-seconds_per_path * ||x_goal - x_sp||_P``, the shortest cycle
+        per step of the analytic bound from E(rho_s) (33 s per unit): the agent is credited for path at once,
+        and potential-based shaping leaves the optimal policy unchanged (Ng et al., 1999)."""
+        self._remaining = self.path_p
         self.shield_margin = sr.step_margin if shield_margin is None else float(shield_margin)
         self.shield = Shield(self.shield_margin) if shield else None
         n_obs, n_act = (13, 2) if self.governed else (12, 1)
@@ -101,6 +112,7 @@ class SRMavEnv(gym.Env):
         self.loop = MissionLoop(self.design, mission_seed, attack, "rl-early-exit" if self.governed else "rl",
                                 times_exit=self.governed)
         self._cycles = 0
+        self._remaining = self.path_p
         if self.shield is not None:
             self.shield.interventions = self.shield.decisions = 0
         status = self.loop.advance()
@@ -112,9 +124,13 @@ class SRMavEnv(gym.Env):
     def step(self, action):
         loop = self.loop
         action = np.asarray(action, dtype=np.float64).reshape(-1)
-        requested = alpha_from_action(action[0], self.alpha_max)
-        alpha = self.shield(requested, loop.pending) if self.shield is not None else requested
-        level = exit_level_from_action(action[1], self.rho_s) if self.governed else None
+        if self.governed:  # the step as a fraction of the range the rule admits (the rule is the shield)
+            requested = alpha = step_from_action(action[0], *loop.sup.rule.step_range(loop.pending))
+            level = exit_level_from_action(action[1], self.rho_s)
+        else:
+            requested = alpha_from_action(action[0], self.alpha_max)
+            alpha = self.shield(requested, loop.pending) if self.shield is not None else requested
+            level = None
         loop.decide(alpha, level)
         status = loop.advance()
         self._cycles += 1
@@ -123,8 +139,11 @@ class SRMavEnv(gym.Env):
         dist = fc.monitor.pnorm2(fc.truth, self.design.goal_state)
         cycle_s = (fc.tick - self._last_tick) * self.design.ticks.dt_control_s
         self._last_tick = fc.tick
-        if self.governed:
-            reward = -cycle_s - VIOLATION_WEIGHT * max(r_mpn / self.rho_m - 1.0, 0.0)
+        if self.governed:  # the time, the violations, and the potential-based credit for the path covered
+            remaining = 0.0 if status == "done" else pnorm(loop.sup.goal - loop.sup.setpoint, self.design.p)
+            shaping = self.seconds_per_path * (self._remaining - GAMMA_SHAPING * remaining)
+            self._remaining = remaining
+            reward = -cycle_s - VIOLATION_WEIGHT * max(r_mpn / self.rho_m - 1.0, 0.0) + shaping
         else:
             reward = -r_mpn - dist - self.time_weight * cycle_s
         terminated = status in ("done", "terminated")

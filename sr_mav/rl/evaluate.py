@@ -11,8 +11,9 @@ import numpy as np
 from sr_mav.config import SRMavConfig
 from sr_mav.control.design import build_design, min_mission_time_s
 from sr_mav.errors import UsageError
-from sr_mav.sr.governors import make_governor
+from sr_mav.sr.governors import governor_names, governor_spec, make_governor
 from sr_mav.sr.mission import run_mission
+from sr_mav.sr.sc_exit import GOVERNED, SC_EXIT_RULES
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -27,11 +28,25 @@ def parse_seeds(text: str) -> list[int]:
     return list(range(first, last + 1))
 
 
+def parse_entry(text: str, config: SRMavConfig) -> tuple[str, str, str]:
+    """``NAME`` or ``NAME@RULE`` -> (label, governor, sc_exit rule). Without a rule a governor that times the SC
+    exit flies under ``governed`` and the others under the configuration's rule."""
+    name, _, rule = text.partition("@")
+    if rule and rule not in SC_EXIT_RULES:
+        raise UsageError(f"--governors {text!r}: the rule after @ is paper or governed")
+    if not rule:
+        return name, name, GOVERNED if _times_exit(name) else config.sr.sc_exit
+    return text, name, rule
+
+
+def _times_exit(name: str) -> bool:
+    return name in governor_names() and governor_spec(name).load().times_exit
+
+
 def _one(task: tuple) -> dict:
-    governor, policy, seed, config, attack = task
-    summary, _ = run_mission(make_governor(governor, policy if governor == "rl" else None), seed, config,
-                             attack=attack)
-    return summary.to_dict()
+    label, governor, policy, seed, config, attack = task
+    summary, _ = run_mission(make_governor(governor, policy), seed, config, attack=attack)
+    return summary.to_dict() | {"label": label, "sc_exit": config.sr.sc_exit}
 
 
 def aggregate(runs: list[dict]) -> dict:
@@ -52,13 +67,24 @@ def aggregate(runs: list[dict]) -> dict:
 
 
 def evaluate(governors: list[str], seeds: list[int], config: SRMavConfig | None = None, attack: str | None = None,
-             policy: str | None = None, workers: int | None = None, progress: bool = True) -> dict:
+             policy: str | None = None, workers: int | None = None, progress: bool = True,
+             early_exit_policy: str | None = None) -> dict:
+    """Every entry of ``governors`` (``NAME`` or ``NAME@RULE``, :func:`parse_entry`) on the same seeds.
+
+    :param policy: the ``rl`` governor's policy (default: shipped)
+    :param early_exit_policy: the ``rl-early-exit`` governor's policy (default: shipped)
+    """
     config = config or SRMavConfig()
-    for name in governors:  # fail fast, before any worker starts
-        make_governor(name, policy if name == "rl" else None)
     if not governors:
         raise UsageError("--governors is empty")
-    tasks = [(g, policy, s, config, attack) for g in governors for s in seeds]
+    policies = {"rl": policy, "rl-early-exit": early_exit_policy}
+    entries = [parse_entry(g, config) for g in governors]
+    for _, name, rule in entries:  # fail fast, before any worker starts
+        governor = make_governor(name, policies.get(name))
+        if governor.times_exit and rule != GOVERNED:
+            raise UsageError(f"governor {name} times the SC exit: it flies under governed only")
+    tasks = [(label, name, policies.get(name), s, config.replace(sr={"sc_exit": rule}), attack)
+             for label, name, rule in entries for s in seeds]
     workers = workers or min(os.cpu_count() or 1, len(tasks))
     if workers > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
@@ -67,7 +93,8 @@ def evaluate(governors: list[str], seeds: list[int], config: SRMavConfig | None 
     else:
         runs = list(_progress(map(_one, tasks), len(tasks), progress))
     result = {
-        "governors": {g: aggregate([r for r in runs if r["governor"] == g]) for g in governors},
+        "governors": {label: aggregate([r for r in runs if r["label"] == label]) | {"sc_exit": rule}
+                      for label, _, rule in entries},
         "min_mission_time_s": min_mission_time_s(build_design(config)),
         "attack": attack or "none",
         "noise_sigma": config.noise.sigma,
@@ -84,7 +111,7 @@ def _progress(iterator, total: int, enabled: bool):
 
 
 def format_eval(result: dict) -> str:
-    head = (f"{'governor':<13} {'reached':>8} {'time mean (s)':>13} {'std':>5} {'cycles':>6} {'B mean':>8} "
+    head = (f"{'governor':<22} {'rule':<8} {'reached':>8} {'time mean (s)':>13} {'std':>5} {'cycles':>6} {'B mean':>8} "
             f"{'max MC':>8} {'viol.':>5} {'left E1':>7} {'shield':>6}")
     lines = [f"seeds {result['seeds'][0]}-{result['seeds'][1]}, noise {result['noise_sigma']:g} m, "
              f"attack {result['attack']}; bound for any safe governor {result['min_mission_time_s']:.2f} s", head]
@@ -92,7 +119,8 @@ def format_eval(result: dict) -> str:
     for name, g in result["governors"].items():
         t = g["mission_time_mean_s"]
         t_txt = f"{t:13.2f}" if t is not None else f"{'-':>13}"
-        lines.append(f"{name:<13} {g['reached']:>4}/{g['missions']:<3} {t_txt} {g['mission_time_std_s'] or 0:5.2f} "
+        lines.append(f"{name:<22} {g.get('sc_exit', 'paper'):<8} {g['reached']:>4}/{g['missions']:<3} {t_txt} "
+                     f"{g['mission_time_std_s'] or 0:5.2f} "
                      f"{g['cycles_mean']:6.1f} {g['b_point_mean']:8.5f} {g['max_pnorm_mc']:8.5f} "
                      f"{g['safety_violations']:5d} {g['left_safe_set']:7d} {g['shield_interventions']:6d}"
                      + (f"   {100 * (t - base) / base:+.1f} % vs baseline"

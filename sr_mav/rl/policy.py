@@ -14,7 +14,15 @@ import numpy as np
 
 from sr_mav.control.sets import max_step_p
 from sr_mav.errors import UsageError
-from sr_mav.sr.governors import Governor, GovernorInput, Shield, alpha_from_action, exit_level_from_action
+from sr_mav.sr.governors import (
+    Governor,
+    GovernorInput,
+    Shield,
+    alpha_from_action,
+    exit_level_from_action,
+    step_from_action,
+)
+from sr_mav.sr.sc_exit import admitted_steps
 
 FORMAT = "sr-mav-actor/1"
 SHIPPED = "sac_default.npz"
@@ -129,6 +137,7 @@ class RLEarlyExitGovernor(RLGovernor):
     actions = 2
 
     def decide(self, inp: GovernorInput) -> tuple[float, float | None]:
+        """The step as a fraction of the range the rule admits (as in the env), and the exit level."""
         action = self._action(inp)
-        alpha = self.shield(alpha_from_action(float(action[0]), max_step_p(inp.rho_s, inp.rho_m)), inp)
+        alpha = step_from_action(float(action[0]), *admitted_steps(inp))
         return alpha, exit_level_from_action(float(action[1]), inp.rho_s)

@@ -16,7 +16,7 @@ from typing import ClassVar
 import numpy as np
 
 from sr_mav.config import SRConfig
-from sr_mav.control.sets import largest_step, p_unit, pnorm
+from sr_mav.control.sets import largest_step, min_governed_step_p, p_unit, pnorm
 from sr_mav.errors import UsageError
 
 
@@ -35,6 +35,8 @@ class GovernorInput:
     rho_m: float
     margin: float
     """``[sr] step_margin``: the analytic step and the shield keep the estimate in E((1 - margin) rho_m)."""
+    min_step: float
+    """``sc_exit = "governed"``: the shortest step the rule admits (0 under ``paper``)."""
 
 
 class Governor(ABC):
@@ -152,6 +154,19 @@ def alpha_from_action(action: float, alpha_max: float) -> float:
     return (min(max(float(action), -1.0), 1.0) + 1.0) * 0.5 * alpha_max
 
 
+#: ``governed``: the top of the RL step action's range is a plateau at the largest admitted step. SAC's tanh-
+#: squashed actions approach +1 only asymptotically, and the largest step is often the best one (0.95 of it
+#: costs 3 %: 125.85 against 122.13 s, bench/sc_exit_decomposition.py).
+STEP_ACTION_PLATEAU = 0.2
+
+
+def step_from_action(action: float, lo: float, hi: float) -> float:
+    """The RL step action in [-1, 1] mapped linearly onto the admitted steps [lo, hi] (``governed``), the top
+    :data:`STEP_ACTION_PLATEAU` of the action range all at ``hi``."""
+    u = (min(max(float(action), -1.0), 1.0) + 1.0) * 0.5 / (1.0 - STEP_ACTION_PLATEAU)
+    return lo + min(u, 1.0) * max(hi - lo, 0.0)
+
+
 #: The RL exit action maps onto SC exit levels ``c rho_s`` with c from 0.5 to 8 on a log scale (8 rho_s is
 #: above (1 - margin) rho_m: the level no longer binds and SC ends once T_est and the rule allow).
 EXIT_LEVEL_FACTORS = (0.5, 8.0)
@@ -202,6 +217,13 @@ register_governor("rl", "sr_mav.rl.policy:RLGovernor", takes_policy=True)
 register_governor("rl-early-exit", "sr_mav.rl.policy:RLEarlyExitGovernor", takes_policy=True)
 
 
+def governor_spec(name: str) -> GovernorSpec:
+    """The registration of ``name`` (a :class:`UsageError` if none)."""
+    if name not in _REGISTRY:
+        raise UsageError(f"unknown governor {name!r} (choose from: {', '.join(_REGISTRY)})")
+    return _REGISTRY[name]
+
+
 def governor_names() -> tuple[str, ...]:
     """The registered governor names, in registration order."""
     return tuple(_REGISTRY)
@@ -216,15 +238,17 @@ def make_governor(name: str, policy: str | None = None) -> Governor:
     if spec.takes_policy:
         return spec.load()(policy)
     if policy is not None:
-        raise UsageError("--policy applies to --governor rl only")
+        raise UsageError("--policy applies to the governors that fly a trained policy: "
+                         + ", ".join(n for n, spec in _REGISTRY.items() if spec.takes_policy))
     return spec.load()()
 
 
 def governor_input(estimate: np.ndarray, setpoint: np.ndarray, goal: np.ndarray, p: np.ndarray,
                    sr: SRConfig) -> GovernorInput:
     to_goal = goal - setpoint
+    min_step = min_governed_step_p(sr.rho_s, sr.rho_m, sr.min_step_fraction) if sr.sc_exit == "governed" else 0.0
     return GovernorInput(estimate - setpoint, p_unit(to_goal, p), pnorm(to_goal, p), p, sr.rho_s, sr.rho_m,
-                         sr.step_margin)
+                         sr.step_margin, min_step)
 
 
 def next_setpoint(setpoint: np.ndarray, goal: np.ndarray, alpha: float, p: np.ndarray) -> tuple[np.ndarray, float]:

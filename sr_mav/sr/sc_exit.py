@@ -8,13 +8,13 @@ The safety argument is in docs/sr.md ("The SC exit rules").
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from sr_mav.config import SRConfig
-from sr_mav.control.sets import largest_step, pnorm, pnorm2
+from sr_mav.control.sets import largest_step, min_governed_step_p, pnorm, pnorm2
+from sr_mav.errors import UsageError
 from sr_mav.sr.governors import GovernorInput
 
 PAPER = "paper"
@@ -25,6 +25,23 @@ SC_EXIT_RULES = (PAPER, GOVERNED)
 #: sends float32 setpoints rounded toward the old one (a step of 0.0327 loses up to ~1e-5 of itself), the FC
 #: judges its float64 estimate. The supervisor aims that much inside (:meth:`SCExitRule.bound`).
 CHECK_TOLERANCE = 1e-4
+
+
+def check_governor_rule(governor, sr: SRConfig) -> None:
+    """A governor that times the SC exit flies only under ``governed``: a one-line :class:`UsageError` if not."""
+    if governor.times_exit and sr.sc_exit != GOVERNED:
+        raise UsageError(f"governor {governor.name} times the SC exit: it needs [sr] sc_exit = \"governed\" "
+                         "(--sc-exit governed)")
+
+
+def admitted_steps(inp: GovernorInput) -> tuple[float, float]:
+    """``governed``: the steps the rule admits from this decision, [min step, largest step keeping the estimate
+    in E((1 - margin) rho_m)] (the minimum aimed a little above, for the float32 wire); (0, 0) when none is
+    (:meth:`SCExitRule.exit_ready` was not asked). The input carries the rule's levels."""
+    largest = largest_step(inp.error, inp.direction, inp.p, (1.0 - inp.margin) * inp.rho_m)
+    if largest is None:
+        return 0.0, 0.0
+    return min(min(inp.min_step, inp.remaining_p) * (1.0 + CHECK_TOLERANCE), largest), largest
 
 
 @dataclass(frozen=True)
@@ -54,7 +71,7 @@ class SCExitRule:
     @property
     def min_step(self) -> float:
         """The shortest step (P-norm) a governed checkpoint may take, unless it reaches the goal."""
-        return self.sr.min_step_fraction * (math.sqrt(self.sr.rho_m) - math.sqrt(self.sr.rho_s))
+        return min_governed_step_p(self.sr.rho_s, self.sr.rho_m, self.sr.min_step_fraction)
 
     def _floor(self, inp: GovernorInput) -> float:
         return min(self.min_step, inp.remaining_p)
@@ -83,15 +100,17 @@ class SCExitRule:
             return self.sr.rho_s
         return level
 
+    def step_range(self, inp: GovernorInput) -> tuple[float, float]:
+        """``governed``: the steps the rule admits (:func:`admitted_steps`)."""
+        return admitted_steps(inp)
+
     def bound(self, alpha: float, inp: GovernorInput) -> float:
-        """``governed``: the governor's step clipped to [min step, largest step in E(step_level)] (both admissible
-        once :meth:`exit_ready` said yes); ``paper``: unchanged (the paper's governors bound themselves)."""
+        """``governed``: the governor's step clipped to :meth:`step_range`; ``paper``: unchanged (the paper's
+        governors bound themselves)."""
         if not self.governed:
             return alpha
-        largest = largest_step(inp.error, inp.direction, inp.p, self.step_level)
-        if largest is None:  # exit_ready was not asked: take no step rather than an unsafe one
-            return 0.0
-        return min(max(alpha, self._floor(inp) * (1.0 + CHECK_TOLERANCE)), largest)
+        lo, hi = self.step_range(inp)
+        return min(max(alpha, lo), hi)
 
     def checkpoint_problem(self, sc_ticks: int, estimate: np.ndarray, setpoint: np.ndarray,
                            new_setpoint: np.ndarray, goal: np.ndarray, p: np.ndarray) -> str | None:

@@ -11,9 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from sr_mav.control.design import Design
-from sr_mav.errors import UsageError
 from sr_mav.sr.governors import Governor, GovernorInput, governor_input, next_setpoint
-from sr_mav.sr.sc_exit import SCExitRule
+from sr_mav.sr.sc_exit import SCExitRule, check_governor_rule
 from sr_mav.sr.state_machine import SRAction, SRMode, SRStateMachine
 from sr_mav.sr.wire import wire_round, wire_round_toward
 
@@ -61,9 +60,7 @@ class Supervisor:
         self.governor = governor
         self.sr_commands = sr_commands
         self.rule = SCExitRule.from_design(design)
-        if governor.times_exit and not self.rule.governed:
-            raise UsageError(f"governor {governor.name} times the SC exit: it needs [sr] sc_exit = \"governed\" "
-                             "(--sc-exit governed)")
+        check_governor_rule(governor, self.rule.sr)
         self.exit_level: float | None = None
         """The governor's level for this SC's exit (``governed`` only; None: rho_s)."""
         self.machine = SRStateMachine(design.ticks)
