@@ -5,10 +5,10 @@ streams). Memory stays flat: one row per SR cycle, a reorder buffer of a few tic
 
 What is checked, per cycle (``docs/sr.md`` has the timeline, ``docs/logs.md`` the columns):
 
-* the setpoint moved (CP) only after at least T_est of SC since the refresh (``n_est`` ticks: the first
-  cycle counts from the mission start) and while eq. ``setpoint_condition`` held on the estimate,
-  ``||x_hat - x_sp||_P^2 <= rho_s``, evaluated as the supervisor does (the estimate of the CP tick as
-  the wire carries it, float32, against the setpoint in force);
+* the setpoint moved (CP) only after at least T_est of SC since the refresh (the first cycle counts from the
+  mission start) and, under ``sc_exit = "paper"``, while ``||x_hat - x_sp||_P^2 <= rho_s`` held on the float32
+  estimate of the decision (as the supervisor tests it); under ``"governed"``, with the estimate inside
+  E(rho_m) around the new setpoint (``mc_start_pnorm``, ``sr_mav/sr/sc_exit.py``);
 * the B point (ground truth, new setpoint) and the MC window's maximum against rho_m;
 * MC lasted T_MC (``n_mc`` ticks; any longer window is a violation, whatever the protected-timer
   margin), RB lasted T_RB (``n_rb``), the rollback came by command or by the protected timer;
@@ -35,7 +35,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from sr_mav.logs.audit_rows import SAFETY_KINDS, VIOLATIONS, AuditTiming, CycleRow, Finding
+from sr_mav.logs.audit_rows import SAFETY_KINDS, VIOLATIONS, AuditTiming, CycleRow, Finding, relabel_after
 
 REORDER_TICKS = 8
 """Samples are held back this many ticks so that the events of their tick, written later, come first."""
@@ -79,8 +79,8 @@ class SRAudit:
         self._last_pnorm: tuple[int, float] | None = None
         self._test: tuple[int, float | None] | None = None   # (tick, SC test value on the estimate at that tick)
         self._recent_tests: deque = deque(maxlen=1024)         # for the finish check
-        self._recent_estimates: deque = deque(maxlen=64)       # governed: (tick, float32 estimate) for the MC start
-        self._mc_start: tuple[CycleRow, np.ndarray] | None = None  # governed: judged on the CP tick's setpoint
+        self._recent_estimates: deque = deque(maxlen=64)  # governed: (tick, estimate); the CP judged on its tick:
+        self._mc_start: tuple[CycleRow, np.ndarray] | None = None
         self._hold = 0
         self._first_eligible: int | None = None  # first tick of this SC at which a CP was allowed
         self.findings: list[Finding] = []
@@ -161,12 +161,11 @@ class SRAudit:
                 row.sc_hold_ticks = self._hold
             elif decided < tick:
                 row.sc_test_pnorm = next((value for k, value in reversed(self._recent_tests) if k == decided), None)
-            if (self._sc_start is not None and self._p is not None and self._first_eligible is not None
-                    and t.sc_exit == "paper"):  # governed: the governor chooses the moment
-                row.cp_delay_ticks = decided - self._first_eligible
-            if t.sc_exit == "governed":
+            if t.sc_exit == "governed":  # the governor chooses the moment: no delay, the MC start is judged
                 est = next((x for k, x in reversed(self._recent_estimates) if k == decided), None)
                 self._mc_start = None if est is None else (row, est)
+            elif self._sc_start is not None and self._p is not None and self._first_eligible is not None:
+                row.cp_delay_ticks = decided - self._first_eligible
             if self._last_pnorm is not None and self._last_pnorm[0] == tick - 1:
                 row.truth_pnorm_at_cp = self._last_pnorm[1]
             self.rows.append(row)
@@ -265,11 +264,8 @@ class SRAudit:
         if self._sp_moves:
             self._sp_moves = {k for k in self._sp_moves if k > tick}
         if self._mc_start is not None and self._mc_start[0].cp_tick == tick:  # this sample has the new setpoint
-            row, est = self._mc_start
-            self._mc_start = None
-            self._sp_full[:3] = sp
-            err = est - self._sp_full
-            row.mc_start_pnorm = float(err @ self._p @ err)
+            (row, est), self._mc_start, self._sp_full[:3] = self._mc_start, None, sp
+            row.mc_start_pnorm = float((est - self._sp_full) @ self._p @ (est - self._sp_full))
             if not self.timing.cp_condition_ok(None, row.mc_start_pnorm):
                 self._find(tick, "mc_start", f"{row.mc_start_pnorm:.6g} > rho_m {self.timing.rho_m:g}", row)
         if during == "MC" and self._open is not None:
@@ -338,14 +334,7 @@ class SRAudit:
         for _ in range(self._early_sp_overflow):
             self._find(self._last_tick or 0, "setpoint_outside_cp", "", None)
         if mission_end_tick is not None:
-            for f in self.findings:
-                if f.kind == "failsafe" and f.tick > mission_end_tick:
-                    f.kind = "failsafe_after_mission"
-                    self.counts["failsafe"] -= 1
-                    self.counts["failsafe_after_mission"] = self.counts.get("failsafe_after_mission", 0) + 1
-                    if f.cycle is not None:
-                        kinds = self.rows[f.cycle - 1].findings
-                        kinds[kinds.index("failsafe")] = "failsafe_after_mission"
+            relabel_after(self, "failsafe", "failsafe_after_mission", mission_end_tick)
         last = self.rows[-1] if self.rows else None
         if last is not None and last.rb_tick is None:
             self._check_mc_max(last)  # a window still open at the end: what was recorded of it

@@ -214,3 +214,16 @@ def csv_value(value) -> str:
     if isinstance(value, list):
         return ";".join(map(str, value))
     return repr(value) if isinstance(value, float) else str(value)
+
+
+def relabel_after(audit, kind: str, new: str, after_tick: int) -> None:
+    """An :class:`~sr_mav.logs.audit.SRAudit`'s findings of ``kind`` after ``after_tick`` become ``new`` (its counts
+    and the cycles' finding lists follow): a failsafe after the mission's end is not the mission's."""
+    for f in audit.findings:
+        if f.kind == kind and f.tick > after_tick:
+            f.kind = new
+            audit.counts[kind] -= 1
+            audit.counts[new] = audit.counts.get(new, 0) + 1
+            if f.cycle is not None:
+                kinds = audit.rows[f.cycle - 1].findings
+                kinds[kinds.index(kind)] = new

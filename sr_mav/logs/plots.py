@@ -83,9 +83,9 @@ def record_runs(governors: list[str], seed: int, config: SRMavConfig | None = No
                 policy: str | None = None, attack: str | None = None) -> list[Run]:
     """Fly and record one mission per governor, each ``NAME`` or ``NAME@RULE`` as ``sr-mav eval`` takes them
     (``policy`` goes to the ``rl`` governor only)."""
-    from sr_mav.rl.evaluate import parse_entry
     from sr_mav.sr.governors import make_governor
     from sr_mav.sr.mission import run_mission
+    from sr_mav.sr.sc_exit import parse_entry
 
     config = config or SRMavConfig()
     runs = []

@@ -16,7 +16,8 @@ exit: the observation adds the path left (``||x_goal - x_sp||_P`` over the whole
 second component mapped onto the exit level ``c rho_s`` (:func:`~sr_mav.sr.governors.exit_level_from_action`),
 the step is the first action's fraction of the range the rule admits (:meth:`~sr_mav.sr.sc_exit.SCExitRule.
 step_range`: -1 the shortest, +1 the largest), and the reward is the time:
-``-cycle seconds - VIOLATION_WEIGHT * max(r_mpn / rho_m - 1, 0)`` plus a potential-based credit for the path
+``-cycle seconds - VIOLATION_WEIGHT * max(B / rho_m - 1, 0)`` (B the cycle's B point on ground truth: the MC
+start the governor answers for, not an attacker's excursion after it) plus a potential-based credit for the path
 covered (``seconds_per_path``), so the return is minus the mission time (up to the constant potential of the
 start) while no window leaves E(rho_m) on ground truth.
 """
@@ -38,7 +39,7 @@ from sr_mav.sr.wire import wire_round
 
 #: Observation bound: a state still inside the termination level 10 is within sqrt(10 / rho_m) ~ 32.
 OBS_LIMIT = 1000.0
-#: ``governed``: seconds of reward lost per unit of ``r_mpn / rho_m - 1`` above rho_m (0.1 % above: 0.01 s).
+#: ``governed``: seconds of reward lost per unit of ``B / rho_m - 1`` above rho_m (0.1 % above: 0.01 s).
 VIOLATION_WEIGHT = 10.0
 #: ``governed``: the discount the path potential is shaped with (SB3 SAC's default gamma, ``TrainOptions``).
 GAMMA_SHAPING = 0.99
@@ -53,7 +54,8 @@ class SRMavEnv(gym.Env):
     """One episode = one mission (1,1,1) -> (5,5,5); one step = one SR cycle.
 
     :param config: configuration (reference by default)
-    :param attack: attack during MC windows (``hijack``, ``freeze``, ``spoof``) or None
+    :param attack: attack during MC windows (``hijack``, ``freeze``, ``spoof``) or None; a comma-separated list
+        (``none,hijack,freeze,spoof``) draws one per episode, uniformly, from the env's seeded generator
     :param noise: position noise std (m), overriding the config
     :param max_cycles: truncation limit in decisions
     :param shield: clip unsafe steps (on by default; off only to study the raw policy)
@@ -71,8 +73,9 @@ class SRMavEnv(gym.Env):
             config = config.replace(noise={"sigma": float(noise)})
         self.design = build_design(config)
         sr = config.sr
-        self.attack_name = attack
-        make_attack(attack, self.design)  # validate the name now
+        self.attack_names = [name.strip() for name in (attack or "none").split(",")]
+        for name in self.attack_names:
+            make_attack(name, self.design)  # validate the names now
         self.max_cycles = int(max_cycles)
         self.time_weight = float(time_weight)
         self.alpha_max = max_step_p(sr.rho_s, sr.rho_m)
@@ -108,7 +111,9 @@ class SRMavEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         mission_seed = int(self.np_random.integers(0, 2**31 - 1))
-        attack = make_attack(self.attack_name, self.design)
+        name = self.attack_names[int(self.np_random.integers(len(self.attack_names)))] if len(
+            self.attack_names) > 1 else self.attack_names[0]
+        attack = make_attack(name, self.design)
         self.loop = MissionLoop(self.design, mission_seed, attack, "rl-early-exit" if self.governed else "rl",
                                 times_exit=self.governed)
         self._cycles = 0
@@ -143,7 +148,9 @@ class SRMavEnv(gym.Env):
             remaining = 0.0 if status == "done" else pnorm(loop.sup.goal - loop.sup.setpoint, self.design.p)
             shaping = self.seconds_per_path * (self._remaining - GAMMA_SHAPING * remaining)
             self._remaining = remaining
-            reward = -cycle_s - VIOLATION_WEIGHT * max(r_mpn / self.rho_m - 1.0, 0.0) + shaping
+            # the MC start on ground truth (the B point) is the governor's; the rest of an attacked window is not
+            start = self.rho_terminate if status == "terminated" else fc.monitor.b_points[-1]
+            reward = -cycle_s - VIOLATION_WEIGHT * max(start / self.rho_m - 1.0, 0.0) + shaping
         else:
             reward = -r_mpn - dist - self.time_weight * cycle_s
         terminated = status in ("done", "terminated")

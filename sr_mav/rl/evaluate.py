@@ -11,9 +11,9 @@ import numpy as np
 from sr_mav.config import SRMavConfig
 from sr_mav.control.design import build_design, min_mission_time_s
 from sr_mav.errors import UsageError
-from sr_mav.sr.governors import governor_names, governor_spec, make_governor
+from sr_mav.sr.governors import make_governor
 from sr_mav.sr.mission import run_mission
-from sr_mav.sr.sc_exit import GOVERNED, SC_EXIT_RULES
+from sr_mav.sr.sc_exit import GOVERNED, parse_entry
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -26,21 +26,6 @@ def parse_seeds(text: str) -> list[int]:
     if last < first:
         raise UsageError(f"--seeds {text} is an empty range (the last seed is below the first)")
     return list(range(first, last + 1))
-
-
-def parse_entry(text: str, config: SRMavConfig) -> tuple[str, str, str]:
-    """``NAME`` or ``NAME@RULE`` -> (label, governor, sc_exit rule). Without a rule a governor that times the SC
-    exit flies under ``governed`` and the others under the configuration's rule."""
-    name, _, rule = text.partition("@")
-    if rule and rule not in SC_EXIT_RULES:
-        raise UsageError(f"--governors {text!r}: the rule after @ is paper or governed")
-    if not rule:
-        return name, name, GOVERNED if _times_exit(name) else config.sr.sc_exit
-    return text, name, rule
-
-
-def _times_exit(name: str) -> bool:
-    return name in governor_names() and governor_spec(name).load().times_exit
 
 
 def _one(task: tuple) -> dict:

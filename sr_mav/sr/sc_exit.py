@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sr_mav.config import SRConfig
+from sr_mav.config import SRConfig, SRMavConfig
 from sr_mav.control.sets import largest_step, min_governed_step_p, pnorm, pnorm2
 from sr_mav.errors import UsageError
-from sr_mav.sr.governors import GovernorInput
+from sr_mav.sr.governors import GovernorInput, governor_names, governor_spec
 
 PAPER = "paper"
 GOVERNED = "governed"
@@ -32,6 +32,21 @@ def check_governor_rule(governor, sr: SRConfig) -> None:
     if governor.times_exit and sr.sc_exit != GOVERNED:
         raise UsageError(f"governor {governor.name} times the SC exit: it needs [sr] sc_exit = \"governed\" "
                          "(--sc-exit governed)")
+
+
+def parse_entry(text: str, config: SRMavConfig) -> tuple[str, str, str]:
+    """``NAME`` or ``NAME@RULE`` -> (label, governor, sc_exit rule). Without a rule a governor that times the SC
+    exit flies under ``governed`` and the others under the configuration's rule."""
+    name, _, rule = text.partition("@")
+    if rule and rule not in SC_EXIT_RULES:
+        raise UsageError(f"--governors {text!r}: the rule after @ is paper or governed")
+    if not rule:
+        return name, name, GOVERNED if _times_exit(name) else config.sr.sc_exit
+    return text, name, rule
+
+
+def _times_exit(name: str) -> bool:
+    return name in governor_names() and governor_spec(name).load().times_exit
 
 
 def admitted_steps(inp: GovernorInput) -> tuple[float, float]:
