@@ -20,7 +20,7 @@ from sr_mav.mavlink import validate
 from sr_mav.mavlink.companion_handlers import FLIGHT_HANDLERS, MESSAGE_HANDLERS, dispatch
 from sr_mav.mavlink.companion_link import PROFILES, CompanionError, CompanionLink
 from sr_mav.mavlink.fc_messages import handle
-from sr_mav.mavlink.protocol import mavlink
+from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, SR_PROTOCOL_TAG, mavlink
 from sr_mav.sr.governors import make_governor
 from sr_mav.sr.supervisor import Supervisor
 
@@ -158,3 +158,33 @@ def test_a_timesync_answer_counts_only_for_our_own_request(design):
     c.keepalive()
     dispatch(c, [from_autopilot(mavlink.MAVLink_timesync_message(5, c.timesync_sent))] * 2, MESSAGE_HANDLERS)
     assert len(c.rtt_ms) == 1
+
+
+@pytest.fixture(scope="module")
+def governed_design():
+    from sr_mav.config import SRMavConfig
+    from sr_mav.control.design import build_design
+
+    return build_design(SRMavConfig().replace(sr={"sc_exit": "governed"}))
+
+
+def test_any_params_of_a_checkpoint_under_the_governed_rule_are_answered_once(governed_design):
+    """The FC's governed checkpoint check (sr_mav/sr/sc_exit.py) judges the setpoint the command carries after
+    T_est of SC: NaN, infinities, absurd or wrong-typed values get one ACK, nothing raises, the FC stays sane."""
+    base = mavlink.MAVLink_command_long_message(1, 1, CMD_SR_CHECKPOINT, 0, SR_PROTOCOL_TAG, 1, 0, 0, 1.0, 1.0, -1.0)
+
+    @FAST
+    @given(st.dictionaries(st.sampled_from([f"param{i}" for i in range(2, 8)]), ANY_VALUE, min_size=1, max_size=6))
+    def check(changes):
+        ep = make_endpoint(governed_design)
+        _setup(ep, "guided")
+        ep.core.tick = governed_design.ticks.n_est  # SC long enough: the state checks decide
+        ep.companion.clear()
+        msg = received(base)
+        for field, value in changes.items():
+            setattr(msg, field, value)
+        handle(ep, ep.companion, msg)
+        assert len(ep.companion.only("COMMAND_ACK")) == 1
+        assert state_is_sane(ep)
+
+    check()

@@ -249,3 +249,17 @@ def test_eval_flies_both_rules_side_by_side():
         evaluate(["early-exit@paper"], [0], workers=1, progress=False)
     with pytest.raises(UsageError, match="paper or governed"):
         evaluate(["baseline@fast"], [0], workers=1, progress=False)
+
+
+def test_a_list_of_attacks_is_drawn_per_episode_from_the_seeded_generator():
+    env = SRMavEnv(attack="none,hijack")
+    drawn = []
+    for seed in range(8):
+        env.reset(seed=seed)
+        drawn.append(env.loop.fc.attack.name if env.loop.fc.attack else "none")
+    assert set(drawn) == {"none", "hijack"}
+    again = SRMavEnv(attack="none,hijack")
+    again.reset(seed=5)
+    assert (again.loop.fc.attack.name if again.loop.fc.attack else "none") == drawn[5]
+    with pytest.raises(UsageError, match="unknown attack 'warp'"):
+        SRMavEnv(attack="none,warp")

@@ -258,7 +258,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="train the SAC governor (stable-baselines3)",
                        description="Train Soft Actor-Critic on SRMav-v0 (one decision per SR cycle) with 2 x 256 "
                                    "networks, as the paper. Logs (CSV, TensorBoard if installed), evaluations, "
-                                   "checkpoints with replay buffer, policy.npz and report.json go to --out.")
+                                   "checkpoints with replay buffer, policy.npz and report.json go to --out. "
+                                   "--sc-exit governed trains the rl-early-exit policy; --attack may be a comma "
+                                   "list (none,hijack,...), one drawn per episode.")
     p.add_argument("--decisions", type=int, default=20_000, help="training decisions (SR cycles; default 20000)")
     p.add_argument("--out", default="runs/sac", metavar="DIR", help="output folder (default runs/sac)")
     p.add_argument("--eval-every", type=int, default=2_000, metavar="N", help="evaluate every N decisions")

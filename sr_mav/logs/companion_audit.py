@@ -62,7 +62,7 @@ def build_audit(state, truncated: bool) -> dict:
                "sc_ticks": sc_ticks, "sc_s": None if sc_ticks is None else round(sc_ticks * dt, 9),
                "t_est_ok": None if sc_ticks is None else sc_ticks >= t.n_est,
                "sc_test_pnorm": s["sc_test_pnorm"],
-               "sc_condition_ok": None if s["sc_test_pnorm"] is None else s["sc_test_pnorm"] <= t.rho_s,
+               "sc_condition_ok": t.cp_condition_ok(s["sc_test_pnorm"], s["b_point"]),  # governed: the MC start
                "b_point": s["b_point"], "b_ok": None if s["b_point"] is None else s["b_point"] <= t.rho_m,
                "mc_max": s["mc_max"], "mc_samples": s["mc_samples"],
                "mc_ok": None if s["mc_max"] is None else s["mc_max"] <= t.rho_m,
@@ -87,7 +87,7 @@ def build_audit(state, truncated: bool) -> dict:
         "source": "estimate",
         "sr_commands": bool(state.kinds.get("rollback")) and not state.kinds.get("step"),
         "timing": {"dt_control_s": dt, "n_est": t.n_est, "n_mc": t.n_mc, "n_rb": t.n_rb, "rho_s": t.rho_s,
-                   "rho_m": t.rho_m},
+                   "rho_m": t.rho_m, "sc_exit": t.sc_exit},
         "mission_start_tick": start, "mission_end_tick": end, "mission_start_from": start_from,
         "cycles": len(rows),
         "steps_from_wire": sum(r["kind"] == "setpoint" for r in rows),
