@@ -25,7 +25,8 @@ import struct
 import sys
 import time
 
-from sr_mav.logs.mcap_records import JsonDecoder, McapFile, RowChannel
+from sr_mav.logs.mcap_foxglove import FoxgloveMcapFile
+from sr_mav.logs.mcap_records import JsonDecoder, RowChannel
 from sr_mav.logs.recorder import FlightRecorder
 
 _LEN = struct.Struct("<I")
@@ -158,7 +159,7 @@ class FeedSink:
     def __init__(self, fd: int):
         self.fd = fd
         os.set_blocking(fd, False)
-        self.file: McapFile | None = None
+        self.file: FoxgloveMcapFile | None = None
         self.eof = False
         self.finished = False
         self.error: str | None = None
@@ -255,7 +256,7 @@ class FeedSink:
             self.finished = True
         elif kind == OPEN:
             try:
-                self.file = McapFile(record[1])
+                self.file = FoxgloveMcapFile(record[1])
             except Exception as exc:  # noqa: BLE001 - reported, and the feed is read to its end regardless
                 self.error = str(exc)
                 print(f"[log] {exc}", file=sys.stderr, flush=True)

@@ -1,6 +1,6 @@
-"""The flight log's file written by Foxglove's compiled MCAP writer (``foxglove-sdk``), same interface as
-:class:`sr_mav.logs.mcap_records.McapFile` (issue 14; not the default yet: the recorder still writes through
-mcap's writer until the switch is measured in ``bench/bench_logging.py``).
+"""The flight log's file written by Foxglove's compiled MCAP writer (``foxglove-sdk``), the same interface as
+:class:`sr_mav.logs.mcap_records.McapFile` (mcap's pure-Python writer, kept as the reference): the recorder's
+default and the feed sink's file (issue 14).
 
 The same format: zstd chunks of 512 KiB, chunk, data-section and summary CRCs, message and chunk indexes,
 statistics and summary offsets, schemas and channels repeated in the summary; the raw MAVLink channels have

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from sr_mav.errors import UsageError
-from sr_mav.logs.mcap_records import JsonDecoder, McapFile, RowChannel, decoded_properties, json_safe
+from sr_mav.logs.mcap_foxglove import FoxgloveMcapFile
+from sr_mav.logs.mcap_records import JsonDecoder, RowChannel, decoded_properties, json_safe
 from sr_mav.mavlink.protocol import mavlink
 
 LOG_FORMAT_VERSION = "1"
@@ -74,16 +75,17 @@ class FlightRecorder:
     :param metadata: name -> flat dict of strings, stored as MCAP metadata records
     :param flush_interval_s: close the chunk and flush at least this often (wall clock)
     :param clock: log time in ns for records stamped "now" (the FC passes its simulated clock, boot epoch +
-        ``time_boot_ms``); ``publish_time`` is always the wall clock
+        ``time_boot_ms``); ``publish_time`` is the writer's (foxglove-sdk: the log time)
     :param max_pending: queued records beyond which the queue is worked down at once
-    :param backend: where the encoded records go: an :class:`McapFile` on ``path`` (the default), or a
+    :param backend: where the encoded records go: a :class:`~sr_mav.logs.mcap_foxglove.FoxgloveMcapFile` on
+        ``path`` (the default; :class:`~sr_mav.logs.mcap_records.McapFile` is mcap's writer), or a
         :class:`sr_mav.logs.feed.FeedBackend` that has another process write that file
     """
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]], flush_interval_s: float = 1.0,
                  clock=time.time_ns, max_pending: int = 4096, backend=None):
         self.path = Path(path)
-        self._w = backend if backend is not None else McapFile(self.path)
+        self._w = backend if backend is not None else FoxgloveMcapFile(self.path)
         self._remote_decode = getattr(self._w, "decode", None)
         """The backend's decoder (it decodes in its process, when this one is short of time), else None."""
         self._remote_row = getattr(self._w, "add_row", None)
