@@ -35,6 +35,7 @@ from sr_mav.control.sets import max_step_p, pnorm
 from sr_mav.sr.attacks import make_attack
 from sr_mav.sr.governors import Shield, alpha_from_action, exit_level_from_action, step_from_action
 from sr_mav.sr.mission import MissionLoop
+from sr_mav.sr.sc_exit import SCExitRule
 from sr_mav.sr.wire import wire_round
 
 #: Observation bound: a state still inside the termination level 10 is within sqrt(10 / rho_m) ~ 32.
@@ -87,11 +88,10 @@ class SRMavEnv(gym.Env):
         self.path_p = pnorm(self.design.goal_state - self.design.start_state, self.design.p)
         t = self.design.ticks
         self.seconds_per_path = ((t.n_est + t.n_mc + t.n_rb) * t.dt_control_s
-                                 / (math.sqrt((1 - sr.step_margin) * sr.rho_m) - math.sqrt(sr.rho_s)))
+                                 / (math.sqrt(SCExitRule.from_design(self.design).step_level) - math.sqrt(sr.rho_s)))
         """``governed`` shaping: the potential is ``-seconds_per_path * ||x_goal - x_sp||_P``, the shortest cycle
         per step of the analytic bound from E(rho_s) (33 s per unit): the agent is credited for path at once,
         and potential-based shaping leaves the optimal policy unchanged (Ng et al., 1999)."""
-        self._remaining = self.path_p
         self.shield_margin = sr.step_margin if shield_margin is None else float(shield_margin)
         self.shield = Shield(self.shield_margin) if shield else None
         n_obs, n_act = (13, 2) if self.governed else (12, 1)
@@ -117,7 +117,6 @@ class SRMavEnv(gym.Env):
         self.loop = MissionLoop(self.design, mission_seed, attack, "rl-early-exit" if self.governed else "rl",
                                 times_exit=self.governed)
         self._cycles = 0
-        self._remaining = self.path_p
         if self.shield is not None:
             self.shield.interventions = self.shield.decisions = 0
         status = self.loop.advance()
@@ -129,6 +128,7 @@ class SRMavEnv(gym.Env):
     def step(self, action):
         loop = self.loop
         action = np.asarray(action, dtype=np.float64).reshape(-1)
+        before = loop.pending.remaining_p if self.governed else 0.0  # ||x_goal - x_sp||_P before the step
         if self.governed:  # the step as a fraction of the range the rule admits (the rule is the shield)
             requested = alpha = step_from_action(action[0], *loop.sup.rule.step_range(loop.pending))
             level = exit_level_from_action(action[1], self.rho_s)
@@ -146,8 +146,7 @@ class SRMavEnv(gym.Env):
         self._last_tick = fc.tick
         if self.governed:  # the time, the violations, and the potential-based credit for the path covered
             remaining = 0.0 if status == "done" else pnorm(loop.sup.goal - loop.sup.setpoint, self.design.p)
-            shaping = self.seconds_per_path * (self._remaining - GAMMA_SHAPING * remaining)
-            self._remaining = remaining
+            shaping = self.seconds_per_path * (before - GAMMA_SHAPING * remaining)
             # the MC start on ground truth (the B point) is the governor's; the rest of an attacked window is not
             start = self.rho_terminate if status == "terminated" else fc.monitor.b_points[-1]
             reward = -cycle_s - VIOLATION_WEIGHT * max(start / self.rho_m - 1.0, 0.0) + shaping

@@ -18,7 +18,7 @@ from sr_mav.control.design import build_design
 from sr_mav.errors import UsageError
 from sr_mav.sr.attacks import make_attack
 from sr_mav.sr.fast_sc import HINT_MARGIN, sc_ticks
-from sr_mav.sr.fc_core import FlightControllerCore
+from sr_mav.sr.fc_core import ACCEPTED, FlightControllerCore
 from sr_mav.sr.governors import Governor, make_governor
 from sr_mav.sr.state_machine import SRMode
 from sr_mav.sr.supervisor import Supervisor
@@ -102,9 +102,11 @@ def apply_commands(fc: FlightControllerCore, supervisor: Supervisor, commands) -
     """Hand the supervisor's commands and its setpoint stream to the FC as the wire would carry them."""
     for cmd in commands:
         if cmd.kind == "checkpoint":
-            fc.sr_checkpoint(cmd.cycle, wire_round(cmd.setpoint), cmd.tick)
+            result = fc.sr_checkpoint(cmd.cycle, wire_round(cmd.setpoint), cmd.tick)
         else:
-            fc.sr_rollback(cmd.cycle)
+            result = fc.sr_rollback(cmd.cycle)
+        if result != ACCEPTED:  # in one process the FC and the supervisor share the rule: it cannot happen
+            raise RuntimeError(f"the FC refused the supervisor: {fc.events[-1].detail}")
     fc.position_target(wire_round(supervisor.setpoint))
     fc.heard_from_companion()
 
@@ -180,8 +182,6 @@ class MissionLoop:
             if sup.done:
                 return "done"
             apply_commands(fc, sup, commands)
-            if commands and fc.events and fc.events[-1].kind == "refused" and fc.events[-1].tick == fc.tick:
-                raise RuntimeError(f"the FC refused the supervisor: {fc.events[-1].detail}")  # one rule: cannot be
             if any(cmd.kind == "checkpoint" for cmd in commands):  # the B point, sampled at the CP itself
                 self.cycle_max_pnorm = max(self.cycle_max_pnorm, fc.monitor.last)
             fc.step()

@@ -15,7 +15,7 @@ import numpy as np
 from sr_mav.config import SRConfig, SRMavConfig
 from sr_mav.control.sets import largest_step, min_governed_step_p, pnorm, pnorm2
 from sr_mav.errors import UsageError
-from sr_mav.sr.governors import GovernorInput, governor_names, governor_spec
+from sr_mav.sr.governors import GovernorInput, governor_input, governor_names, governor_spec
 
 PAPER = "paper"
 GOVERNED = "governed"
@@ -105,9 +105,14 @@ class SCExitRule:
         bound = largest_step(inp.error, inp.direction, inp.p, self.step_level)
         return bound is not None and bound >= self._floor(inp)
 
-    def finish_ready(self, error: np.ndarray, p: np.ndarray) -> bool:
-        """At the goal the mission ends under both rules as in the paper: ``||x_hat - x_goal||_P^2 <= rho_s``."""
-        return pnorm2(error, p) <= self.sr.rho_s
+    def ready(self, estimate: np.ndarray, setpoint: np.ndarray, goal: np.ndarray, p: np.ndarray,
+              level: float | None = None) -> bool:
+        """The state half of an SC exit at this tick. At the goal the mission ends under both rules as in the
+        paper, and ``paper`` exits the same way: ``||x_hat - x_sp||_P^2 <= rho_s``, one quadratic form on the
+        per-tick path; ``governed`` away from the goal: :meth:`exit_ready` on the governor's input."""
+        if not self.governed or np.array_equal(setpoint, goal):
+            return pnorm2(estimate - setpoint, p) <= self.sr.rho_s
+        return self.exit_ready(governor_input(estimate, setpoint, goal, p, self.sr), level)
 
     def hint(self, level: float | None, at_goal: bool) -> float:
         """The largest ``||x_hat - x_sp||_P^2`` at which SC could end now: below it the compiled SC ticks stop."""

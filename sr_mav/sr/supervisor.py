@@ -90,11 +90,8 @@ class Supervisor:
         return bool(np.array_equal(self.setpoint, self.goal))
 
     def _sc_condition(self, estimate: np.ndarray) -> bool:
-        """The state half of the SC exit (:class:`SCExitRule`): at the goal the paper's, else the rule's."""
-        if self.at_goal:
-            return self.rule.finish_ready(estimate - self.setpoint, self._p)
-        inp = governor_input(estimate, self.setpoint, self.goal, self._p, self.rule.sr)
-        return self.rule.exit_ready(inp, self.exit_level)
+        """The state half of the SC exit: the rule's (:meth:`SCExitRule.ready`)."""
+        return self.rule.ready(estimate, self.setpoint, self.goal, self._p, self.exit_level)
 
     def exit_hint(self) -> float:
         """Below this ``||x_hat - x_sp||_P^2`` SC may end now (the compiled SC ticks stop there)."""
@@ -103,8 +100,8 @@ class Supervisor:
     def decision_input(self, tick: int, estimate: np.ndarray) -> GovernorInput | None:
         """If :meth:`update` at ``tick`` would ask the governor for a step, what the governor will see."""
         rel = tick - (tick if self.start_tick is None else self.start_tick)
-        if self.at_goal or not self.machine.sc_exit_due(rel, self._sc_condition(estimate)):
-            return None
+        if self.at_goal or not self.machine.sc_exit_due(rel, True) or not self._sc_condition(estimate):
+            return None  # (the state test only where the timeline allows an exit)
         return governor_input(estimate, self.setpoint, self.goal, self._p, self.rule.sr)
 
     def update(self, tick: int, estimate: np.ndarray) -> list[SRCommand]:
