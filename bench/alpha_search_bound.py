@@ -31,12 +31,13 @@ from sr_mav.sr.governors import AnalyticGovernor, make_governor
 from sr_mav.sr.mission import MissionLoop
 
 
-def fly(design, seed: int, choose) -> dict:
-    """One mission where ``choose(loop)`` gives each decision's alpha."""
-    loop = MissionLoop(design, seed, None, "search")
+def fly(design, seed: int, choose, times_exit: bool = False) -> dict:
+    """One mission where ``choose(loop)`` gives each decision's ``(alpha, exit level)`` (a level only with
+    ``times_exit``, the governed rule: bench/governed_search_bound.py)."""
+    loop = MissionLoop(design, seed, None, "search", times_exit=times_exit)
     t0 = time.perf_counter()
     while (result := loop.advance()) == "decision":
-        loop.decide(choose(loop))
+        loop.decide(*choose(loop))
     s = loop.summary(time.perf_counter() - t0)
     return {"seed": seed, "result": result, "mission_time_s": s.mission_time_s, "cycles": s.cycles,
             "safety_violations": s.safety_violations, "max_pnorm_mc": s.max_pnorm_mc, "wall_s": s.wall_s}
@@ -54,28 +55,55 @@ def searcher(grid: int, rho_m: float):
             trial = copy.deepcopy(loop)
             trial.decide(f * a0)
             result = trial.advance()
-            # the MC window's maximum on ground truth, B point included, and the cycle's (which holds it too)
-            mc = trial.fc.monitor.mc_max
-            if result == "terminated" or (mc and mc[-1] > rho_m) or trial.cycle_max_pnorm > rho_m:
+            if not admissible(trial, result, rho_m):
                 continue
             ticks = max(trial.fc.tick - start, 1)
             # finishing is the best outcome (sooner is better); otherwise the most path per tick
             score = 1e9 - ticks if result == "done" else f * a0 / ticks
             if score > best_score:
                 best, best_score = f * a0, score
-        return best if best is not None else 0.3 * a0  # no admissible candidate: the smallest step tried
+        return (best if best is not None else 0.3 * a0), None  # none admissible: the smallest step tried
 
     return choose
 
 
+def admissible(trial: MissionLoop, result: str, rho_m: float) -> bool:
+    """A candidate flown to its next decision kept ground truth in E(rho_m): over its MC window (B point
+    included) and over the whole cycle (which holds the window too)."""
+    mc = trial.fc.monitor.mc_max
+    return not (result == "terminated" or (mc and mc[-1] > rho_m) or trial.cycle_max_pnorm > rho_m)
+
+
 def governor_choice(name: str):
     gov = make_governor(name)
-    return lambda loop: gov.alpha(loop.pending)
+    return lambda loop: gov.decide(loop.pending)
 
 
 def _seeds(text: str) -> list[int]:
     lo, _, hi = text.partition("-")
     return list(range(int(lo), int(hi or lo) + 1))
+
+
+def table(rows: dict[str, list[dict]], base: str) -> dict[str, dict]:
+    """Per row of missions: mean and std of the time, the ratio against row ``base``, cycles, reach, windows."""
+    base_s = np.mean([r["mission_time_s"] for r in rows[base]])
+    out = {}
+    for name, rs in rows.items():
+        t = np.array([r["mission_time_s"] for r in rs])
+        out[name] = {"mission_time_s": float(t.mean()), "std": float(t.std()),
+                     "vs_baseline_pct": float(100 * (t.mean() / base_s - 1)),
+                     "cycles": float(np.mean([r["cycles"] for r in rs])),
+                     "reached": sum(r["result"] == "done" for r in rs), "n": len(rs),
+                     "mc_windows_above_rho_m": int(sum(r["safety_violations"] for r in rs))}
+    return out
+
+
+def print_table(out: dict[str, dict]) -> None:
+    print("| governor | mission time (s) | vs baseline | cycles | reached | MC windows > rho_m |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    for name, r in out.items():
+        print(f"| {name} | {r['mission_time_s']:.2f} ± {r['std']:.2f} | {r['vs_baseline_pct']:+.1f} % | "
+              f"{r['cycles']:.1f} | {r['reached']}/{r['n']} | {r['mc_windows_above_rho_m']} |")
 
 
 def main() -> None:
@@ -92,25 +120,13 @@ def main() -> None:
     t0 = time.perf_counter()
     rows["search bound"] = [fly(design, seed, searcher(args.grid, rho_m)) for seed in _seeds(args.seeds)]
     search_wall = time.perf_counter() - t0
-    base = np.mean([r["mission_time_s"] for r in rows["baseline"]])
-    out = {}
-    for name, rs in rows.items():
-        t = np.array([r["mission_time_s"] for r in rs])
-        out[name] = {"mission_time_s": float(t.mean()), "std": float(t.std()),
-                     "vs_baseline_pct": float(100 * (t.mean() / base - 1)),
-                     "cycles": float(np.mean([r["cycles"] for r in rs])),
-                     "reached": sum(r["result"] == "done" for r in rs), "n": len(rs),
-                     "mc_windows_above_rho_m": int(sum(r["safety_violations"] for r in rs))}
+    out = table(rows, "baseline")
     if args.json:
         print(json.dumps({"seeds": args.seeds, "grid": args.grid, "search_wall_s": search_wall, "rows": out}))
         return
     print(f"seeds {args.seeds}, default noise; search grid {args.grid} candidates per decision "
           f"({search_wall:.0f} s of wall time)")
-    print("| governor | mission time (s) | vs baseline | cycles | reached | MC windows > rho_m |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
-    for name, r in out.items():
-        print(f"| {name} | {r['mission_time_s']:.2f} ± {r['std']:.2f} | {r['vs_baseline_pct']:+.1f} % | "
-              f"{r['cycles']:.1f} | {r['reached']}/{r['n']} | {r['mc_windows_above_rho_m']} |")
+    print_table(out)
 
 
 if __name__ == "__main__":

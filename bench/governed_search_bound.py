@@ -24,9 +24,9 @@ import argparse
 import copy
 import json
 import math
+import os
+import sys
 import time
-
-import numpy as np
 
 from sr_mav.config import SRMavConfig
 from sr_mav.control.design import build_design
@@ -34,41 +34,38 @@ from sr_mav.sr.governors import make_governor, step_from_action
 from sr_mav.sr.mission import MissionLoop
 from sr_mav.sr.sc_exit import admitted_steps
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from alpha_search_bound import _seeds, admissible, fly, governor_choice, print_table, table  # noqa: E402
+
 FRACTIONS = (0.8, 0.9, 0.95, 1.0)
 """Of the admitted range's top: ``lo + f (hi - lo)``."""
 LEVELS = (1.25, 1.5, 2.0, 2.5, 3.0, 8.0)
 """The next SC's exit level, in rho_s."""
 
 
-def fly(design, seed: int, choose, times_exit: bool) -> dict:
-    """One mission where ``choose(loop)`` gives each decision's (alpha, exit level)."""
-    loop = MissionLoop(design, seed, None, "search", times_exit=times_exit)
-    t0 = time.perf_counter()
-    while (result := loop.advance()) == "decision":
-        loop.decide(*choose(loop))
-    s = loop.summary(time.perf_counter() - t0)
-    return {"seed": seed, "result": result, "mission_time_s": s.mission_time_s, "cycles": s.cycles,
-            "safety_violations": s.safety_violations, "max_pnorm_mc": s.max_pnorm_mc}
+def candidates(loop: MissionLoop, fractions, levels, rho_s: float, rho_m: float):
+    """Each (alpha, exit level) of the grid, flown on a copy of the loop to its next decision: ``(alpha, level,
+    copy, result)`` for the admissible ones (:func:`alpha_search_bound.admissible`)."""
+    lo, hi = admitted_steps(loop.pending)
+    for f in fractions:
+        alpha = lo + f * (hi - lo)
+        for c in levels:
+            trial = copy.deepcopy(loop)
+            trial.decide(alpha, c * rho_s)
+            result = trial.advance()
+            if admissible(trial, result, rho_m):
+                yield alpha, c * rho_s, trial, result
 
 
 def searcher(rho_s: float, rho_m: float):
     def choose(loop: MissionLoop) -> tuple[float, float]:
-        lo, hi = admitted_steps(loop.pending)
         start = loop.fc.tick
-        best, best_score = (hi, 2.0 * rho_s), -math.inf
-        for f in FRACTIONS:
-            alpha = lo + f * (hi - lo)
-            for c in LEVELS:
-                trial = copy.deepcopy(loop)
-                trial.decide(alpha, c * rho_s)
-                result = trial.advance()
-                mc = trial.fc.monitor.mc_max
-                if result == "terminated" or (mc and mc[-1] > rho_m) or trial.cycle_max_pnorm > rho_m:
-                    continue
-                ticks = max(trial.fc.tick - start, 1)
-                score = 1e9 - ticks if result == "done" else alpha / ticks
-                if score > best_score:
-                    best, best_score = (alpha, c * rho_s), score
+        best, best_score = (admitted_steps(loop.pending)[1], 2.0 * rho_s), -math.inf
+        for alpha, level, trial, result in candidates(loop, FRACTIONS, LEVELS, rho_s, rho_m):
+            ticks = max(trial.fc.tick - start, 1)
+            score = 1e9 - ticks if result == "done" else alpha / ticks
+            if score > best_score:
+                best, best_score = (alpha, level), score
         return best
 
     return choose
@@ -81,36 +78,17 @@ def rollout_searcher(rho_s: float, rho_m: float, fractions=(0.9, 1.0), levels=(1
     base = make_governor("early-exit")
 
     def choose(loop: MissionLoop) -> tuple[float, float]:
-        lo, hi = admitted_steps(loop.pending)
         best, best_end = base.decide(loop.pending), math.inf
-        for f in fractions:
-            alpha = lo + f * (hi - lo)
-            for c in levels:
-                trial = copy.deepcopy(loop)
-                trial.decide(alpha, c * rho_s)
+        for alpha, level, trial, result in candidates(loop, fractions, levels, rho_s, rho_m):
+            while result == "decision":
+                trial.decide(*base.decide(trial.pending))
                 result = trial.advance()
-                mc = trial.fc.monitor.mc_max
-                if result == "terminated" or (mc and mc[-1] > rho_m) or trial.cycle_max_pnorm > rho_m:
-                    continue
-                while result == "decision":
-                    trial.decide(*base.decide(trial.pending))
-                    result = trial.advance()
-                end = trial.fc.tick if result == "done" else math.inf
-                if end < best_end:
-                    best, best_end = (alpha, c * rho_s), end
+            end = trial.fc.tick if result == "done" else math.inf
+            if end < best_end:
+                best, best_end = (alpha, level), end
         return best
 
     return choose
-
-
-def governor_choice(name: str):
-    gov = make_governor(name)
-    return lambda loop: gov.decide(loop.pending)
-
-
-def _seeds(text: str) -> list[int]:
-    lo, _, hi = text.partition("-")
-    return list(range(int(lo), int(hi or lo) + 1))
 
 
 def main() -> None:
@@ -138,25 +116,13 @@ def main() -> None:
     if args.rollout:
         rows["rollout on early-exit (governed)"] = [fly(governed, s, rollout_searcher(sr.rho_s, sr.rho_m), True)
                                                     for s in seeds]
-    base = np.mean([r["mission_time_s"] for r in rows["baseline (paper rule)"]])
-    out = {}
-    for name, rs in rows.items():
-        t = np.array([r["mission_time_s"] for r in rs])
-        out[name] = {"mission_time_s": float(t.mean()), "std": float(t.std()),
-                     "vs_baseline_pct": float(100 * (t.mean() / base - 1)),
-                     "cycles": float(np.mean([r["cycles"] for r in rs])),
-                     "reached": sum(r["result"] == "done" for r in rs), "n": len(rs),
-                     "mc_windows_above_rho_m": int(sum(r["safety_violations"] for r in rs))}
+    out = table(rows, "baseline (paper rule)")
     if args.json:
         print(json.dumps({"seeds": args.seeds, "search_wall_s": search_wall, "rows": out}))
         return
     print(f"seeds {args.seeds}, default noise; {len(FRACTIONS) * len(LEVELS)} candidates per decision "
           f"({search_wall:.0f} s of search)")
-    print("| governor | mission time (s) | vs baseline | cycles | reached | MC windows > rho_m |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
-    for name, r in out.items():
-        print(f"| {name} | {r['mission_time_s']:.2f} ± {r['std']:.2f} | {r['vs_baseline_pct']:+.1f} % | "
-              f"{r['cycles']:.1f} | {r['reached']}/{r['n']} | {r['mc_windows_above_rho_m']} |")
+    print_table(out)
 
 
 if __name__ == "__main__":

@@ -58,25 +58,34 @@ def test_any_values_in_any_message_leave_the_fc_running_and_sane(design, name):
     check()
 
 
+def _fuzz_command(design, base, state: str, fields: list[str], link: str = "gcs", prepare=None) -> None:
+    """Any values in 1 to all of ``fields`` of the COMMAND_LONG ``base``, sent on ``link`` after ``_setup(state)``
+    (and ``prepare(ep)``): answered by exactly one COMMAND_ACK, and the FC stays sane."""
+
+    @FAST
+    @given(st.dictionaries(st.sampled_from(fields), ANY_VALUE, min_size=1, max_size=len(fields)))
+    def check(changes):
+        ep = make_endpoint(design)
+        _setup(ep, state)
+        if prepare is not None:
+            prepare(ep)
+        port = getattr(ep, link)
+        port.clear()
+        msg = received(base)
+        for field, value in changes.items():
+            setattr(msg, field, value)
+        handle(ep, port, msg)
+        assert len(port.only("COMMAND_ACK")) == 1
+        assert state_is_sane(ep)
+
+    check()
+
+
 @pytest.mark.parametrize("cmd", sorted(COMMANDS))
 def test_any_params_of_any_command_are_answered_once_and_leave_the_fc_sane(design, cmd):
     state, params, _ = COMMANDS[cmd]
     base = mavlink.MAVLink_command_long_message(1, 1, cmd, 0, *(list(params) + [0.0] * (7 - len(params))))
-
-    @FAST
-    @given(st.dictionaries(st.sampled_from([f"param{i}" for i in range(1, 8)]), ANY_VALUE, min_size=1, max_size=7))
-    def check(changes):
-        ep = make_endpoint(design)
-        _setup(ep, state)
-        ep.gcs.clear()
-        msg = received(base)
-        for field, value in changes.items():
-            setattr(msg, field, value)
-        handle(ep, ep.gcs, msg)
-        assert len(ep.gcs.only("COMMAND_ACK")) == 1
-        assert state_is_sane(ep)
-
-    check()
+    _fuzz_command(design, base, state, [f"param{i}" for i in range(1, 8)])
 
 
 def _companion(design):
@@ -173,18 +182,7 @@ def test_any_params_of_a_checkpoint_under_the_governed_rule_are_answered_once(go
     T_est of SC: NaN, infinities, absurd or wrong-typed values get one ACK, nothing raises, the FC stays sane."""
     base = mavlink.MAVLink_command_long_message(1, 1, CMD_SR_CHECKPOINT, 0, SR_PROTOCOL_TAG, 1, 0, 0, 1.0, 1.0, -1.0)
 
-    @FAST
-    @given(st.dictionaries(st.sampled_from([f"param{i}" for i in range(2, 8)]), ANY_VALUE, min_size=1, max_size=6))
-    def check(changes):
-        ep = make_endpoint(governed_design)
-        _setup(ep, "guided")
-        ep.core.tick = governed_design.ticks.n_est  # SC long enough: the state checks decide
-        ep.companion.clear()
-        msg = received(base)
-        for field, value in changes.items():
-            setattr(msg, field, value)
-        handle(ep, ep.companion, msg)
-        assert len(ep.companion.only("COMMAND_ACK")) == 1
-        assert state_is_sane(ep)
+    def sc_long_enough(ep) -> None:  # the state checks decide, not T_est
+        ep.core.tick = governed_design.ticks.n_est
 
-    check()
+    _fuzz_command(governed_design, base, "guided", [f"param{i}" for i in range(2, 8)], "companion", sc_long_enough)
