@@ -22,8 +22,9 @@ from sr_mav.config import SRMavConfig
 from sr_mav.control.design_file import design_document, write_design
 from sr_mav.control.identify import IdentifyConfig, TelemetrySample, fit_closed_loop, identified_p, step_plan
 from sr_mav.errors import UsageError
-from sr_mav.mavlink.companion_handlers import checked_estimate, paired
+from sr_mav.mavlink.companion_handlers import checked_estimate
 from sr_mav.mavlink.companion_link import CompanionError
+from sr_mav.mavlink.protocol import paired
 from sr_mav.mavlink.validate import Refused
 from sr_mav.sr.governors import make_governor
 from sr_mav.vehicle.frames import paper_to_ned

@@ -28,14 +28,13 @@ from sr_mav.mavlink.companion_handlers import (
     CONNECT_HANDLERS,
     FLIGHT_HANDLERS,
     MESSAGE_HANDLERS,
-    PAIR_TOLERANCE_MS,
     STATE_HANDLERS,
     dispatch,
 )
 from sr_mav.mavlink.companion_link import PROFILES, CompanionError, CompanionLink
 from sr_mav.mavlink.faults import make_faults
 from sr_mav.mavlink.link import MavLink, freeze_startup_objects
-from sr_mav.mavlink.protocol import COMPANION_COMPONENT_ID, COMPANION_SYSTEM_ID
+from sr_mav.mavlink.protocol import COMPANION_COMPONENT_ID, COMPANION_SYSTEM_ID, PAIR_TOLERANCE_MS
 from sr_mav.mavlink.signing import LinkSigning, refused_frames
 from sr_mav.sr.governors import Governor
 from sr_mav.sr.supervisor import Supervisor

@@ -8,14 +8,3 @@ state machine, supervisor, governors, FC core, in-process mission) <- ``mavlink`
 
 __version__ = "0.1.0"
 
-
-def _register_envs() -> None:
-    try:
-        from gymnasium.envs.registration import register, registry
-    except ModuleNotFoundError:  # gymnasium is a dependency; tolerate a partial install
-        return
-    if "SRMav-v0" not in registry:
-        register(id="SRMav-v0", entry_point="sr_mav.rl.env:SRMavEnv")
-
-
-_register_envs()

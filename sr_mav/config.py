@@ -15,6 +15,13 @@ from typing import Any
 
 from sr_mav.errors import ConfigError
 
+#: The protected timer rolls back on its own this many control ticks after T_MC if no rollback command
+#: has come (parameter ``SR_PROT_MARGIN``, read-only; the log's ``run`` metadata records the flight's value).
+#: 0: the FC ends every MC window at exactly T_MC. The rollback command of tick k_cp + n_mc is handled
+#: before that tick's step, so it is still the normal trigger; the timer fires in that same step without it.
+#: Not a config field: a test of the audit sets it on the FC core to make late windows.
+DEFAULT_PROTECTED_MARGIN_TICKS = 0
+
 
 @dataclass(frozen=True)
 class SRConfig:

@@ -163,3 +163,16 @@ def test_no_file_is_too_long():
     long = {str(p.relative_to(ROOT)): n for p in python_files()
             if (n := len(p.read_text().splitlines())) > MAX_LINES and str(p.relative_to(ROOT)) not in DATA_FILES}
     assert not long, f"files over {MAX_LINES} lines: {long}"
+
+
+def test_the_log_report_imports_nothing_heavy():
+    """``sr-mav report`` reads a log in about a second: importing gymnasium, scipy.signal, numba, torch or
+    matplotlib (0.2-1 s each) on its path would be most of it; matplotlib comes only in the figure child."""
+    import subprocess
+    import sys
+
+    heavy = ("gymnasium", "scipy.signal", "numba", "torch", "matplotlib", "stable_baselines3")
+    code = ("import sys, sr_mav.cli.commands, sr_mav.logs.report, sr_mav.logs.report_output, "
+            "sr_mav.logs.companion_report; print(','.join(m for m in %r if m in sys.modules))" % (heavy,))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""

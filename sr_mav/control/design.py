@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
-import scipy.signal
 
 from sr_mav.config import SRMavConfig
 from sr_mav.control.lqr import discretize, kalman_observer_gain, lqr_gain
@@ -351,6 +350,8 @@ def required_t_est_s(design: Design) -> float:
 
 def step_response(design: Design, axis: int = 0, step_m: float = 1.0, horizon_s: float = 30.0) -> dict:
     """Linear closed-loop response of position ``axis`` to a setpoint step: rise, settling, overshoot."""
+    import scipy.signal  # imported here: it costs 0.9 s, and only this figure needs it (sr-mav report does not)
+
     a_cl = design.a_cl
     b_ref = design.b @ design.k[:, [axis]] * step_m
     sys = scipy.signal.StateSpace(a_cl, b_ref, np.eye(N_STATES)[[axis]], np.zeros((1, 1)))

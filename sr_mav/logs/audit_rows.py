@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 
-from sr_mav.sr.fc_core import DEFAULT_PROTECTED_MARGIN_TICKS
+from sr_mav.config import DEFAULT_PROTECTED_MARGIN_TICKS
 from sr_mav.sr.sc_exit import CHECK_TOLERANCE
 
 VIOLATIONS = {

@@ -31,7 +31,7 @@ from sr_mav.errors import UsageError
 from sr_mav.logs.audit_rows import AuditTiming
 from sr_mav.logs.companion_audit import build_audit, build_summary
 from sr_mav.logs.log_reader import LogStream, logged_config
-from sr_mav.mavlink.companion_handlers import PAIR_TOLERANCE_MS, paired
+from sr_mav.mavlink.protocol import PAIR_TOLERANCE_MS, paired
 from sr_mav.vehicle.frames import paper_to_ned
 
 SETPOINT_TOL_M = 1e-5

@@ -64,9 +64,13 @@ def format_companion_audit(audit: dict, max_rows: int = 12) -> str:
     return "\n".join(lines)
 
 
+#: The estimate's distance in plain Unicode (as :data:`sr_mav.logs.plots.PNORM`: no mathtext).
+PNORM_ESTIMATE = "‖x̂ − xₛₚ‖²ₚ"
+
+
 def write_companion_figures(out_dir: Path, summary: dict, audit: dict, state) -> list[str]:
     """The two figures of the flight on the estimate; none without two estimates in the mission window."""
-    from sr_mav.logs.plots import DPI, pyplot
+    from sr_mav.logs.plots import DPI, RHO_M, RHO_S, fixed_layout, new_figure, save
     from sr_mav.vehicle.frames import ned_to_paper
 
     ticks = np.frombuffer(state.ticks, dtype=np.int64)
@@ -82,32 +86,32 @@ def write_companion_figures(out_dir: Path, summary: dict, audit: dict, state) ->
     rows = audit["rows"]
     title = (f"{summary['governor']} on {summary['profile']} ({summary['autopilot_url']}): "
              f"{summary['cycles']} cycles, on the estimate (no ground truth)")
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(10.0, 4.5), dpi=DPI)
-    ax.plot(time_s, pn, color="tab:blue", lw=1.0, label=r"$\|\hat x - x_{sp}\|_P^2$ (estimate)")
+    fig = new_figure(figsize=(10.0, 4.5), dpi=DPI)
+    ax = fig.subplots()
+    ax.plot(time_s, pn, color="tab:blue", lw=1.0, label=f"{PNORM_ESTIMATE} (estimate)")
     steps_t = [(r["tick"] - t0) * dt for r in rows]
     ax.plot(steps_t, [r["b_point"] if r["b_point"] is not None else np.nan for r in rows], "o", color="tab:orange",
             ms=4, label=f"steps: B points (mean {summary['b_point_mean']:.4f})")
     for i, s in enumerate(steps_t):
         ax.axvspan(s, s + t["n_mc"] * dt, color="tab:orange", alpha=0.25, lw=0, label="T_MC after a step" if i == 0
                    else None)
-    ax.axhline(t["rho_m"], color="red", ls="--", lw=1, label=rf"$\rho_m$ = {t['rho_m']:g}")
-    ax.axhline(t["rho_s"], color="red", ls=":", lw=1, label=rf"$\rho_s$ = {t['rho_s']:g}")
+    ax.axhline(t["rho_m"], color="red", ls="--", lw=1, label=f"{RHO_M} = {t['rho_m']:g}")
+    ax.axhline(t["rho_s"], color="red", ls=":", lw=1, label=f"{RHO_S} = {t['rho_s']:g}")
     ax.set_ylim(0, 1.4 * max(float(pn.max()), t["rho_m"]))
     ax.set_xlim(0, time_s[-1])
     ax.set_xlabel("mission time (s)")
-    ax.set_ylabel(r"$\|\hat x - x_{sp}\|_P^2$")
+    ax.set_ylabel(PNORM_ESTIMATE)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7.5, loc="upper right", ncol=3, framealpha=0.9)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fixed_layout(fig, left=0.9, bottom=0.62, top=0.4)
     paths = [out_dir / FIGURES[0], out_dir / FIGURES[1]]
-    fig.savefig(paths[0], dpi=DPI)
-    plt.close(fig)
+    save(fig, paths[0])
 
     pos = ned_to_paper(np.frombuffer(state.xyz, dtype=np.float64).reshape(-1, 3)[sel])
     sp = ned_to_paper(np.frombuffer(state.sp_xyz, dtype=np.float64).reshape(-1, 3)[sel])
-    fig, axes = plt.subplots(3, 1, figsize=(10.0, 7.5), dpi=DPI, sharex=True)
+    fig = new_figure(figsize=(10.0, 7.5), dpi=DPI)
+    axes = fig.subplots(3, 1, sharex=True)
     for axis, (ax, label) in enumerate(zip(axes, ("x north (m)", "y east (m)", "altitude (m)"))):
         ax.plot(time_s, pos[:, axis], color="tab:blue", lw=1.5, label="estimate")
         ax.step(time_s, sp[:, axis], where="post", color="black", lw=0.8, alpha=0.7, label="setpoint (sent)")
@@ -117,7 +121,6 @@ def write_companion_figures(out_dir: Path, summary: dict, audit: dict, state) ->
     axes[-1].set_xlabel("mission time (s)")
     axes[-1].set_xlim(0, time_s[-1])
     fig.suptitle(f"Position over time: {title}", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(paths[1], dpi=DPI)
-    plt.close(fig)
+    fixed_layout(fig, left=0.6, bottom=0.62, top=0.5, hspace=0.1)
+    save(fig, paths[1])
     return [str(p) for p in paths]

@@ -35,16 +35,40 @@ from sr_mav.logs.plot_traces import (
 from sr_mav.vehicle.frames import ned_to_paper
 
 
-def pyplot():
-    """matplotlib's pyplot on the Agg backend, imported at the first figure (a third of a second): the
-    trace helpers (:mod:`sr_mav.logs.plot_traces`) and :data:`FIGURES` need none of it, and ``report --out``
-    imports it in a child while it reads the log (``sr_mav.logs.report_output.FigureWorker``)."""
-    import matplotlib
+def new_figure(**kwargs):
+    """A matplotlib ``Figure`` (Agg when saved), imported at the first figure: the trace helpers
+    (:mod:`sr_mav.logs.plot_traces`) and :data:`FIGURES` need none of matplotlib, and ``report --out``
+    imports it in a child while it reads the log (``sr_mav.logs.report_output.FigureWorker``). No pyplot:
+    its global figure manager is of no use to files, and nothing has to be closed."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    return Figure(**kwargs)
 
-    return plt
+
+def import_matplotlib() -> None:
+    """What the figures need imported (a large part of their cost): done ahead by ``report --out``'s child."""
+    import matplotlib.backends.backend_agg  # noqa: F401 - savefig's canvas
+    import mpl_toolkits.mplot3d  # noqa: F401 - the 3D projection
+
+    new_figure()
+
+
+def save(fig, path: Path) -> None:
+    """The figure as a PNG at :data:`DPI`."""
+    fig.savefig(path, dpi=DPI)
+
+
+def fixed_layout(fig, left: float, bottom: float, top: float, right: float = 0.15, hspace: float = 0.2) -> None:
+    """Margins in inches (as ``tight_layout`` finds them for these figures, plus a little), so a panel
+    count or a figure height keeps the text where it fits; ``tight_layout`` would cost a third of a
+    figure's time (it lays the text out once more)."""
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h, hspace=hspace)
+
+
+#: Labels in plain Unicode, not mathtext: parsing ``$...$`` costs more than drawing the lines.
+PNORM = "‖x − xₛₚ‖²ₚ"
+RHO_M, RHO_S = "ρₘ", "ρₛ"
 
 
 def can_fork_helpers() -> bool:
@@ -131,7 +155,7 @@ def _caption(config: SRMavConfig, seed: int, attack: str | None) -> str:
 
 def plot_trajectory_3d(runs: list[Run], path: Path, config: SRMavConfig, seed: int,
                        attack: str | None = None) -> Path:
-    fig = pyplot().figure(figsize=(10.0, 8.0), dpi=DPI)
+    fig = new_figure(figsize=(10.0, 8.0), dpi=DPI)
     ax = fig.add_subplot(projection="3d")
     for i, (run, (line_c, dot_c)) in enumerate(zip(runs, _styles(runs))):
         pos = ned_to_paper(np.array(run.trace.state)[:, :3])
@@ -151,16 +175,16 @@ def plot_trajectory_3d(runs: list[Run], path: Path, config: SRMavConfig, seed: i
     ax.view_init(elev=20, azim=-60)
     ax.set_title(f"3D trajectory (paper frame): {_caption(config, seed, attack)}", fontsize=11)
     ax.legend(fontsize=8, loc="upper left", framealpha=0.9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    pyplot().close(fig)
+    fixed_layout(fig, left=0.15, bottom=0.15, top=0.35)
+    save(fig, path)
     return path
 
 
 def plot_xyz_time(runs: list[Run], path: Path, config: SRMavConfig, seed: int,
                   attack: str | None = None) -> Path:
     dt = config.control.dt_control_s
-    fig, axes = pyplot().subplots(3, 1, figsize=(10.0, 7.5), dpi=DPI, sharex=True)
+    fig = new_figure(figsize=(10.0, 7.5), dpi=DPI)
+    axes = fig.subplots(3, 1, sharex=True)
     labels = ("x north (m)", "y east (m)", "altitude (m)")
     goal = config.mission.goal
     for i, (run, (line_c, _)) in enumerate(zip(runs, _styles(runs))):
@@ -180,9 +204,8 @@ def plot_xyz_time(runs: list[Run], path: Path, config: SRMavConfig, seed: int,
     axes[-1].set_xlabel("time (s)")
     axes[-1].set_xlim(left=0.0)
     fig.suptitle(f"Position over time: {_caption(config, seed, attack)}", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    pyplot().close(fig)
+    fixed_layout(fig, left=0.6, bottom=0.62, top=0.5, hspace=0.1)
+    save(fig, path)
     return path
 
 
@@ -198,11 +221,11 @@ def _pnorm_axes(ax, run: Run, config: SRMavConfig, line_c: str, dot_c: str, t_ma
     windows = [w for w in mc_windows(run.trace, dt) if t_max is None or w[0] < t_max]
     for i, (start, end) in enumerate(windows):
         ax.axvspan(start, end, color="tab:orange", alpha=0.3, lw=0, label="MC window" if i == 0 else None)
-    ax.plot(t, v, color=line_c, lw=1.0, label=rf"{run.name}: $\|x - x_{{sp}}\|_P^2$ (ground truth)")
+    ax.plot(t, v, color=line_c, lw=1.0, label=f"{run.name}: {PNORM} (ground truth)")
     ax.plot(t_b, b, "o", color=dot_c, ms=3 if t_max is None else 5,
             label=f"B points (mean {run.summary.b_point_mean:.4f})")
-    ax.axhline(sr.rho_m, color="red", ls="--", lw=1, label=rf"$\rho_m$ = {sr.rho_m:g}")
-    ax.axhline(sr.rho_s, color="red", ls=":", lw=1, label=rf"$\rho_s$ = {sr.rho_s:g}")
+    ax.axhline(sr.rho_m, color="red", ls="--", lw=1, label=f"{RHO_M} = {sr.rho_m:g}")
+    ax.axhline(sr.rho_s, color="red", ls=":", lw=1, label=f"{RHO_S} = {sr.rho_s:g}")
     top = max(v.max(initial=0.0), sr.rho_m)
     if top > 3 * sr.rho_m:  # an attack pushed the state far out: log scale keeps rho_s and rho_m visible
         ax.set_yscale("log")
@@ -210,7 +233,7 @@ def _pnorm_axes(ax, run: Run, config: SRMavConfig, line_c: str, dot_c: str, t_ma
     else:
         ax.set_ylim(0, 1.4 * top)
     ax.set_xlim(0, t_max if t_max is not None else t[-1])
-    ax.set_ylabel(r"$\|x - x_{sp}\|_P^2$")
+    ax.set_ylabel(PNORM)
     ax.grid(alpha=0.3)
     if legend:
         ax.legend(fontsize=7.5, loc="upper right", ncol=3, framealpha=0.9)
@@ -244,8 +267,8 @@ def _cycle_points_or_none(run: Run, dt: float) -> CyclePoints | None:
 def plot_pnorm_time(runs: list[Run], path: Path, config: SRMavConfig, seed: int,
                     attack: str | None = None) -> Path:
     dt = config.control.dt_control_s
-    fig, axes = pyplot().subplots(len(runs), 1, figsize=(10.0, 1.0 + 3.0 * len(runs)), dpi=DPI, sharex=True,
-                             squeeze=False)
+    fig = new_figure(figsize=(10.0, 1.0 + 3.0 * len(runs)), dpi=DPI)
+    axes = fig.subplots(len(runs), 1, sharex=True, squeeze=False)
     for i, (run, ax, (line_c, dot_c)) in enumerate(zip(runs, axes[:, 0], _styles(runs))):
         _pnorm_axes(ax, run, config, line_c, dot_c)
         title = _legend_name(run)
@@ -257,10 +280,9 @@ def plot_pnorm_time(runs: list[Run], path: Path, config: SRMavConfig, seed: int,
     for ax in axes[:, 0]:
         ax.set_xlim(0, xmax)
     axes[-1, 0].set_xlabel("time (s)")
-    fig.suptitle(rf"$\|x - x_{{sp}}\|_P^2$ on ground truth: {_caption(config, seed, attack)}", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    pyplot().close(fig)
+    fig.suptitle(f"{PNORM} on ground truth: {_caption(config, seed, attack)}", fontsize=11)
+    fixed_layout(fig, left=0.9, bottom=0.62, top=0.7)
+    save(fig, path)
     return path
 
 
@@ -273,7 +295,8 @@ def plot_pnorm_cycle(run: Run, path: Path, config: SRMavConfig, seed: int, attac
     if pts is not None and pts.next_a_tick is not None:
         t_max = max(window_s, run.trace.t_s[pts.next_a_tick] + 0.5)
     t_max = min(t_max, run.trace.t_s[-1])
-    fig, ax = pyplot().subplots(figsize=(10.0, 5.0), dpi=DPI)
+    fig = new_figure(figsize=(10.0, 5.0), dpi=DPI)
+    ax = fig.subplots()
     line_c, dot_c = _styles([run])[0]
     _pnorm_axes(ax, run, config, line_c, dot_c, t_max=t_max, legend=False)
     if pts is not None:
@@ -295,10 +318,9 @@ def plot_pnorm_cycle(run: Run, path: Path, config: SRMavConfig, seed: int, attac
     else:
         ax.legend(fontsize=8, loc="upper right", bbox_to_anchor=(1.0, 0.9), ncol=3, framealpha=0.9)
     ax.set_xlabel("time (s)")
-    ax.set_title(rf"{run.name}, first {t_max:.1f} s: {_caption(config, seed, attack)}", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    pyplot().close(fig)
+    ax.set_title(f"{run.name}, first {t_max:.1f} s: {_caption(config, seed, attack)}", fontsize=11)
+    fixed_layout(fig, left=0.9, bottom=0.62, top=0.4)
+    save(fig, path)
     return path
 
 

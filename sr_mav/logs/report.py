@@ -17,24 +17,27 @@ This module reads; what the report prints and writes (the audit as text, ``--out
 
 from __future__ import annotations
 
+import gc
 import json
 from array import array
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
-from mcap.records import Channel, Message, Metadata
-from mcap.stream_reader import StreamReader
 
 from sr_mav.errors import UsageError
 from sr_mav.logs.audit import SRAudit
 from sr_mav.logs.audit_rows import AuditTiming
 from sr_mav.logs.log_reader import check_run_metadata, logged_config
-from sr_mav.logs.recorder import LOG_DAMAGE_ERRORS, STATE_FIELDS, check_log_file
+from sr_mav.logs.recorder import STATE_FIELDS, check_log_file
+from sr_mav.logs.split_read import TopicMessages
 from sr_mav.vehicle.frames import paper_to_ned
 
 _COMPANION_TOPICS = ("/mavlink/decoded/NAMED_VALUE_INT", "/mavlink/decoded/NAMED_VALUE_FLOAT",
                      "/mavlink/decoded/STATUSTEXT")
+#: What the report reads of a log (a third of its records): everything else is never decoded.
+REPORT_TOPICS = ("/sr/pnorm", "/fc/estimate", "/sim/truth", "/sr/events", "/mavlink/decoded/PARAM_VALUE",
+                 *_COMPANION_TOPICS)
 _PHASE_CODES = {"SC": 0, "MC": 1, "RB": 2}
 
 
@@ -118,14 +121,13 @@ class _LogPass:
     def __init__(self, audit: bool, traces: bool):
         self.want_audit = audit
         self.out = {"metadata": {}, "events": [], "pnorm_max": 0.0, "last_truth": None, "companion": {},
-                    "truncated": False, "records": 0, "audit": None, "traces": LogTraces() if traces else None}
-        self.channels: dict[int, str] = {}
+                    "truncated": False, "audit": None, "traces": LogTraces() if traces else None}
         self.audit: SRAudit | None = None
         self.timing: AuditTiming | None = None
         self._started = False
         self._estimate: dict | None = None
         self._truth: dict | None = None
-        self._last_truth_raw: bytes | None = None
+        self._last_truth_raw: bytes | dict | None = None
         self._boot_ns = 0
 
     def _start(self) -> None:
@@ -143,15 +145,13 @@ class _LogPass:
         except (KeyError, ValueError):
             self.timing = None  # metadata of another kind of log: the version check below reports it
 
-    def take(self, record: Message) -> None:
+    def take(self, topic: str, log_time: int, data) -> None:
+        """One message: its JSON already decoded, except ``/sim/truth`` without traces (only the last is)."""
         if not self._started:
             self._start()
-        self.out["records"] += 1
-        topic = self.channels.get(record.channel_id, "")
-        data = record.data
         audit, traces = self.audit, self.out["traces"]
         if topic == "/sr/pnorm":
-            d = json.loads(data)
+            d = data
             self.out["pnorm_max"] = max(self.out["pnorm_max"], d["pnorm"])
             if self.timing is None or (audit is None and traces is None):
                 return
@@ -167,18 +167,18 @@ class _LogPass:
                 traces.add(tick, d["pnorm"], d["phase"], sp, truth)
         elif topic == "/fc/estimate":
             if audit is not None:
-                self._estimate = json.loads(data)
+                self._estimate = data
         elif topic == "/sim/truth":
             if traces is not None:
-                self._truth = json.loads(data)
-            self._last_truth_raw = data  # decoded once, at the end
+                self._truth = data
+            self._last_truth_raw = data  # decoded once, at the end, when it comes as text
         elif topic == "/sr/events":
-            e = json.loads(data)
+            e = data
             self.out["events"].append(e)
             if audit is not None:
                 audit.event(e)
         elif topic in _COMPANION_TOPICS:
-            rec = json.loads(data)
+            rec = data
             if rec["_dir"] != "rx" or rec["_link"] != "companion":
                 return
             comp = self.out["companion"]
@@ -187,15 +187,18 @@ class _LogPass:
             elif "text" in rec and rec["text"].startswith("governor: "):
                 comp["governor"] = rec["text"][len("governor: "):].strip()
         elif topic == "/mavlink/decoded/PARAM_VALUE" and audit is not None:
-            rec = json.loads(data)
+            rec = data
             if rec["_dir"] == "tx" and self.timing is not None:
-                tick = (record.log_time - self._boot_ns) // (self.timing.dt_ms * 1_000_000)
+                tick = (log_time - self._boot_ns) // (self.timing.dt_ms * 1_000_000)
                 audit.parameter(int(tick), str(rec.get("param_id", "")), rec["param_value"])
 
     def close(self) -> None:
-        if self._last_truth_raw is not None:
+        last = self._last_truth_raw
+        if isinstance(last, dict):
+            self.out["last_truth"] = last
+        elif last is not None:
             try:
-                self.out["last_truth"] = json.loads(self._last_truth_raw)
+                self.out["last_truth"] = json.loads(last)
             except ValueError:
                 pass
 
@@ -209,17 +212,20 @@ def read_log(path: str | Path, audit: bool = False, traces: bool = False) -> dic
     path = Path(path)
     check_log_file(path)
     state = _LogPass(audit, traces)
-    with open(path, "rb") as fh:
-        try:  # one pass over the records in file order: memory stays flat, a cut-off tail is tolerated
-            for record in StreamReader(fh, validate_crcs=True).records:
-                if isinstance(record, Message):
-                    state.take(record)
-                elif isinstance(record, Channel):
-                    state.channels[record.id] = record.topic
-                elif isinstance(record, Metadata):
-                    state.out["metadata"][record.name] = dict(record.metadata)
-        except LOG_DAMAGE_ERRORS:
-            state.out["truncated"] = True  # a cut-off or damaged tail: everything before it counts
+    # the topics read, in file order, on two cores for a finished log; a cut-off or damaged tail ends
+    # them (everything before it counts)
+    topics = [t for t in REPORT_TOPICS if audit or t not in ("/fc/estimate", "/mavlink/decoded/PARAM_VALUE")]
+    messages = TopicMessages(path, topics, [t for t in topics if traces or t != "/sim/truth"])
+    state.out["metadata"] = messages.metadata
+    collecting = gc.isenabled()
+    gc.disable()  # tens of thousands of decoded rows and no cycles: the collector's passes cost ~7 % of the report
+    try:
+        for topic, log_time, data in messages:
+            state.take(topic, log_time, data)
+    finally:
+        if collecting:
+            gc.enable()
+    state.out["truncated"] = messages.truncated
     state.close()
     check_run_metadata(path, state.out["metadata"])
     return state.out

@@ -156,9 +156,9 @@ class FigureWorker:
     def _child(job_r: int, files_w: int) -> None:
         code = 1
         try:
-            from sr_mav.logs.plots import pyplot
+            from sr_mav.logs.plots import import_matplotlib
 
-            pyplot()  # what this child is for: the import, while the parent reads the log
+            import_matplotlib()  # what this child is for: the import, while the parent reads the log
 
             with os.fdopen(job_r, "rb") as fh:
                 job = fh.read()

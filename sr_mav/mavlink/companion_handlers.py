@@ -30,17 +30,13 @@ from sr_mav.mavlink.companion_link import (
     CompanionError,
     CompanionLink,
 )
-from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK, estimate_from_messages, mavlink
+from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK, estimate_from_messages, mavlink, paired
 
 Handler = Callable[[CompanionLink, object], None]
 
 #: Autopilot time may jump ahead by at most this much between two estimates (ms): a frame further ahead is
 #: implausible (a stranger's, or a replay from another flight) and refused.
 MAX_TIME_JUMP_MS = 5000
-
-#: A real autopilot stamps ATTITUDE and LOCAL_POSITION_NED apart (ArduCopter SITL 10 ms, PX4 SITL up to 12 ms):
-#: outside lockstep an ATTITUDE completes the estimate with a position at most this much older (ms).
-PAIR_TOLERANCE_MS = 25
 
 
 #: A command sent again may be acknowledged once per copy: the next one of its kind waits this long (s) for
@@ -53,12 +49,6 @@ def awaiting_echoes(c: CompanionLink) -> bool:
     now = time.monotonic()
     c.echoes = {cmd: e for cmd, e in c.echoes.items() if e[1] > now}
     return bool(c.echoes)
-
-
-def paired(position_ms: int, attitude_ms: int, tolerance_ms: int) -> bool:
-    """Do a LOCAL_POSITION_NED and an ATTITUDE make one estimate? The position at most ``tolerance_ms`` older
-    (0: the same ``time_boot_ms``, lockstep's one tick). The companion, identify and the log's report agree."""
-    return 0 <= attitude_ms - position_ms <= tolerance_ms
 
 
 #: An estimate component beyond this (m, m/s, rad, rad/s) is no estimate of a quadrotor: refused.

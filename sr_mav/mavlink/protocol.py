@@ -91,6 +91,16 @@ def setpoint_state(position_ned: np.ndarray, yaw_rad: float = 0.0) -> np.ndarray
     return x
 
 
+#: A real autopilot stamps ATTITUDE and LOCAL_POSITION_NED apart (ArduCopter SITL 10 ms, PX4 SITL up to 12 ms):
+#: outside lockstep an ATTITUDE completes the estimate with a position at most this much older (ms).
+PAIR_TOLERANCE_MS = 25
+
+def paired(position_ms: int, attitude_ms: int, tolerance_ms: int) -> bool:
+    """Do a LOCAL_POSITION_NED and an ATTITUDE make one estimate? The position at most ``tolerance_ms`` older
+    (0: the same ``time_boot_ms``, lockstep's one tick). The companion, identify and the log's report agree."""
+    return 0 <= attitude_ms - position_ms <= tolerance_ms
+
+
 def estimate_from_messages(lpos, att) -> np.ndarray:
     """x_hat from a LOCAL_POSITION_NED and an ATTITUDE of the same ``time_boot_ms``."""
     return np.array([lpos.x, lpos.y, lpos.z, lpos.vx, lpos.vy, lpos.vz,

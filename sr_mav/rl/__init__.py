@@ -7,3 +7,15 @@ the same missions in parallel.
 
 May import: ``sr_mav.sr``, ``sr_mav.control``, ``sr_mav.vehicle``, ``sr_mav.config``, ``sr_mav.errors``.
 """
+
+
+def _register_envs() -> None:
+    """``gym.make("SRMav-v0")`` after ``import sr_mav.rl`` (or ``gym.make("sr_mav.rl:SRMav-v0")``), as
+    Gymnasium's own packages register; here and not in ``sr_mav`` so the log tools never import gymnasium."""
+    from gymnasium.envs.registration import register, registry
+
+    if "SRMav-v0" not in registry:
+        register(id="SRMav-v0", entry_point="sr_mav.rl.env:SRMavEnv")
+
+
+_register_envs()

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from sr_mav.config import DEFAULT_PROTECTED_MARGIN_TICKS
 from sr_mav.control.design import Design
 from sr_mav.control.flight_software import FlightSoftware
 from sr_mav.sr.attacks import Attack
@@ -26,11 +27,6 @@ DENIED = mavlink.MAV_RESULT_DENIED
 FAILED = mavlink.MAV_RESULT_FAILED
 TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 
-#: The protected timer rolls back on its own this many control ticks after T_MC if no rollback command
-#: has come (parameter ``SR_PROT_MARGIN``, read-only; the log's ``run`` metadata records the flight's value).
-#: 0: the FC ends every MC window at exactly T_MC. The rollback command of tick k_cp + n_mc is handled
-#: before that tick's step, so it is still the normal trigger; the timer fires in that same step without it.
-DEFAULT_PROTECTED_MARGIN_TICKS = 0
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,124 @@
+"""A finished log read on two cores yields exactly what one StreamReader pass yields, damaged or not."""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from sr_mav.logs import split_read
+from sr_mav.logs.plots import can_fork_helpers
+from sr_mav.logs.recorder import FlightRecorder
+from sr_mav.logs.split_read import TopicMessages
+from sr_mav.mavlink.protocol import mavlink
+
+TOPICS = ("/sim/truth", "/sr/events")
+pytestmark = pytest.mark.skipif(not can_fork_helpers(), reason="the split read needs fork and two CPUs")
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory):
+    """A flight's kinds of records, enough for a dozen zstd chunks."""
+    path = tmp_path_factory.mktemp("split") / "flight.mcap"
+    recorder = FlightRecorder(path, {"run": {"format_version": "1", "seed": "3"}, "config": {"x": "1"}},
+                              clock=lambda: 0)
+    rows = recorder.rows("/sim/truth", "sr_mav.State", {f"v{i}": {"type": "number"} for i in range(12)})
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    rng = np.random.default_rng(0)
+    for i in range(30000):
+        t = i * 10_000_000
+        recorder.row(rows, t, tuple(rng.normal(size=12)))
+        msg = mavlink.MAVLink_attitude_message(i, *rng.normal(size=6))
+        recorder.frame("gcs", "tx", msg.pack(mav), msg, t_ns=t)
+        mav.seq = (mav.seq + 1) % 256
+        if i % 250 == 0:
+            recorder.json("/sr/events", "sr_mav.Event", {"tick": i, "kind": "checkpoint"}, t_ns=t)
+        recorder.work()
+    recorder.close()
+    with open(path, "rb") as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 8
+    return path, chunks
+
+
+def one_pass(path, topics=TOPICS, json_topics=()) -> tuple[list, bool, dict]:
+    """What the single StreamReader pass gives (the reference)."""
+    reader = TopicMessages(path, topics, json_topics)
+    messages = list(reader._stream())
+    return messages, reader.truncated, reader.metadata
+
+
+def split(path, topics=TOPICS, json_topics=()) -> tuple[list, bool, dict, bool]:
+    reader = TopicMessages(path, topics, json_topics)
+    messages = list(reader)
+    return messages, reader.truncated, reader.metadata, reader.split
+
+
+@pytest.mark.parametrize("topics, json_topics", [(TOPICS, ()), (None, ()), (TOPICS, TOPICS)])
+def test_a_finished_log_read_on_two_cores_equals_one_pass(log, topics, json_topics):
+    path, _ = log
+    messages, truncated, metadata, was_split = split(path, topics, json_topics)
+    assert was_split
+    assert (messages, truncated, metadata) == one_pass(path, topics, json_topics)
+    assert not truncated and len(messages) > 30000
+    if topics is not None:
+        assert {t for t, _, _ in messages} == set(TOPICS)
+    else:
+        assert len({t for t, _, _ in messages}) > len(TOPICS)
+    decoded = [type(d) for t, _, d in messages if t in TOPICS]
+    assert set(decoded) == ({dict} if json_topics else {bytes})
+
+
+def test_a_cut_log_has_no_summary_and_is_read_in_one_pass(log, tmp_path):
+    path, _ = log
+    cut = tmp_path / "cut.mcap"
+    data = path.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    messages, truncated, metadata, was_split = split(cut)
+    assert not was_split and truncated and metadata
+    full = one_pass(path)[0]
+    assert 0 < len(messages) < len(full) and messages == full[: len(messages)]
+
+
+@pytest.mark.parametrize("where", [0.2, 0.85])  # in the child's part, in this process's part
+def test_a_damaged_chunk_ends_the_log_where_one_pass_ends_it(log, tmp_path, where):
+    path, chunks = log
+    bad = tmp_path / "bad.mcap"
+    shutil.copy(path, bad)
+    chunk = chunks[int(len(chunks) * where)]
+    with open(bad, "r+b") as fh:  # a byte in the middle of the compressed records
+        fh.seek(chunk.chunk_start_offset + chunk.chunk_length // 2)
+        byte = fh.read(1)
+        fh.seek(-1, os.SEEK_CUR)
+        fh.write(bytes([byte[0] ^ 0xFF]))
+    messages, truncated, _, was_split = split(bad)
+    reference, ref_truncated, _ = one_pass(bad)
+    assert was_split and truncated and ref_truncated
+    assert messages == reference
+    assert 0 < len(messages) < len(one_pass(path)[0])
+
+
+def test_a_damaged_byte_outside_the_chunks_fails_the_data_section_crc(log, tmp_path):
+    path, chunks = log
+    bad = tmp_path / "index.mcap"
+    shutil.copy(path, bad)
+    first = chunks[0]
+    with open(bad, "r+b") as fh:  # the message index records right after the first chunk
+        fh.seek(first.chunk_start_offset + first.chunk_length + 20)
+        byte = fh.read(1)
+        fh.seek(-1, os.SEEK_CUR)
+        fh.write(bytes([byte[0] ^ 0xFF]))
+    messages, truncated, _, was_split = split(bad)
+    assert was_split and truncated  # every chunk is whole, the data section is not
+    assert messages == one_pass(path)[0]
+
+
+def test_a_child_that_dies_leaves_its_part_to_this_process(log, monkeypatch):
+    path, _ = log
+    monkeypatch.setattr(split_read, "_child", lambda *args: os._exit(1))
+    messages, truncated, _, was_split = split(path)
+    assert was_split and not truncated
+    assert messages == one_pass(path)[0]
