@@ -83,37 +83,71 @@ def test_a_cut_log_has_no_summary_and_is_read_in_one_pass(log, tmp_path):
     assert 0 < len(messages) < len(full) and messages == full[: len(messages)]
 
 
+def flip_byte(path, offset: int, mask: int = 0xFF) -> None:
+    with open(path, "r+b") as fh:
+        fh.seek(offset)
+        byte = fh.read(1)
+        fh.seek(offset)
+        fh.write(bytes([byte[0] ^ mask]))
+
+
+def drop_data_section_crc(path) -> None:
+    """Zero DataEnd's CRC, as a writer that does not compute it leaves it (0: not written)."""
+    summary_start = summary_start_of(path)
+    with open(path, "r+b") as fh:
+        fh.seek(summary_start - 13)
+        assert fh.read(1) == b"\x0f"  # DataEnd's opcode
+        fh.seek(summary_start - 4)
+        fh.write(b"\0\0\0\0")
+
+
+def summary_start_of(path) -> int:
+    """The footer's summary_start: the footer record (29 bytes) ends before the closing magic (8)."""
+    with open(path, "rb") as fh:
+        fh.seek(-(8 + 29), os.SEEK_END)
+        return int.from_bytes(fh.read(29)[9:17], "little")
+
+
 @pytest.mark.parametrize("where", [0.2, 0.85])  # in the child's part, in this process's part
-def test_a_damaged_chunk_ends_the_log_where_one_pass_ends_it(log, tmp_path, where):
+@pytest.mark.parametrize("data_crc", [True, False])
+def test_a_damaged_chunk_ends_the_log_where_one_pass_ends_it(log, tmp_path, where, data_crc):
+    """With the data section's CRC the damage is seen first and one pass reads the log; without it (a
+    writer may leave it 0) the split read meets the chunk's own CRC and stops there, as one pass does."""
     path, chunks = log
     bad = tmp_path / "bad.mcap"
     shutil.copy(path, bad)
     chunk = chunks[int(len(chunks) * where)]
-    with open(bad, "r+b") as fh:  # a byte in the middle of the compressed records
-        fh.seek(chunk.chunk_start_offset + chunk.chunk_length // 2)
-        byte = fh.read(1)
-        fh.seek(-1, os.SEEK_CUR)
-        fh.write(bytes([byte[0] ^ 0xFF]))
+    flip_byte(bad, chunk.chunk_start_offset + chunk.chunk_length // 2)  # inside the compressed records
+    if not data_crc:
+        drop_data_section_crc(bad)
     messages, truncated, _, was_split = split(bad)
     reference, ref_truncated, _ = one_pass(bad)
-    assert was_split and truncated and ref_truncated
+    assert was_split is not data_crc
+    assert truncated and ref_truncated
     assert messages == reference
     assert 0 < len(messages) < len(one_pass(path)[0])
 
 
-def test_a_damaged_byte_outside_the_chunks_fails_the_data_section_crc(log, tmp_path):
+def test_a_damaged_message_index_fails_the_data_section_crc(log, tmp_path):
     path, chunks = log
     bad = tmp_path / "index.mcap"
     shutil.copy(path, bad)
     first = chunks[0]
-    with open(bad, "r+b") as fh:  # the message index records right after the first chunk
-        fh.seek(first.chunk_start_offset + first.chunk_length + 20)
-        byte = fh.read(1)
-        fh.seek(-1, os.SEEK_CUR)
-        fh.write(bytes([byte[0] ^ 0xFF]))
+    flip_byte(bad, first.chunk_start_offset + first.chunk_length + 20)  # the message indexes after it
     messages, truncated, _, was_split = split(bad)
-    assert was_split and truncated  # every chunk is whole, the data section is not
+    # every chunk is whole, the data section is not: the indexes are not trusted, one pass reads the log
+    assert not was_split and truncated
     assert messages == one_pass(path)[0]
+
+
+def test_a_damaged_summary_is_not_trusted(log, tmp_path):
+    path, chunks = log
+    bad = tmp_path / "summary.mcap"
+    shutil.copy(path, bad)
+    flip_byte(bad, summary_start_of(path) + 100, 0x01)  # in the summary section: schemas, channels, chunk indexes
+    messages, truncated, _, was_split = split(bad)
+    assert not was_split
+    assert messages == one_pass(bad)[0]
 
 
 def test_a_child_that_dies_leaves_its_part_to_this_process(log, monkeypatch):

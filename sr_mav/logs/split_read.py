@@ -27,9 +27,10 @@ import zlib
 from collections.abc import Collection, Iterator
 from pathlib import Path
 
+from mcap.data_stream import ReadDataStream
 from mcap.reader import FOOTER_SIZE, SeekingReader
-from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata
-from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, MessageIndex, Metadata
+from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk, get_chunk_data_stream
 
 from sr_mav.logs.recorder import LOG_DAMAGE_ERRORS
 
@@ -37,6 +38,7 @@ from sr_mav.logs.recorder import LOG_DAMAGE_ERRORS
 CHILD_SHARE = 0.6
 MIN_CHUNKS = 4  # fewer: not worth a process
 _LEN = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
 _DATA_END_BYTES = 13  # opcode, length, data_section_crc: the record just before the summary section
 
 
@@ -97,15 +99,13 @@ class TopicMessages:
                 summary = reader.get_summary()
                 if summary is None or len(summary.chunk_indexes) < MIN_CHUNKS:
                     return None
-                data_end = _data_end(fh)
-                if data_end is None:
-                    return None
+                if not _crcs_hold(fh):
+                    return None  # a damaged byte somewhere: one pass says how far the log is readable
                 for record in reader.iter_metadata():
                     self.metadata[record.name] = dict(record.metadata)
-                crc_ok = data_end[1] in (0, _crc_of(fh, data_end[0]))
         except (*LOG_DAMAGE_ERRORS, OSError):
             self.metadata.clear()
-            return None  # no summary, or a damaged one: one pass says how far the log is readable
+            return None  # no summary (a cut log), or a damaged one
         self.topics_by_id = {cid: c.topic for cid, c in summary.channels.items()}
         ids = None if self.wanted is None else {cid for cid, t in self.topics_by_id.items() if t in self.wanted}
         decoded = {cid for cid, t in self.topics_by_id.items() if t in self.json_topics}
@@ -114,9 +114,9 @@ class TopicMessages:
         while cut < len(chunks) - 1 and acc < CHILD_SHARE * total:
             acc += chunks[cut].chunk_length
             cut += 1
-        return chunks[:cut], chunks[cut:], (ids, decoded), crc_ok
+        return chunks[:cut], chunks[cut:], (ids, decoded)
 
-    def _split(self, theirs: list, mine: list, ids: tuple, crc_ok: bool) -> Iterator[tuple[str, int, bytes]]:
+    def _split(self, theirs: list, mine: list, ids: tuple) -> Iterator[tuple[str, int, bytes]]:
         r, w = os.pipe()
         try:
             fcntl.fcntl(w, getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)
@@ -165,20 +165,39 @@ class TopicMessages:
                         yield topic(cid, ""), t, data
             except LOG_DAMAGE_ERRORS:
                 damaged = True
-        self.truncated = damaged or not crc_ok
+        self.truncated = damaged
 
 
 def _chunk_messages(fh, index, ids: tuple) -> list[tuple[int, int, bytes | dict]]:
-    """The wanted messages of the chunk at ``index`` (a ChunkIndex), parsed by mcap with its CRC checked;
-    ``ids``: (wanted channel ids or None for all, ids whose data is JSON to decode)."""
+    """The wanted messages of the chunk at ``index`` (a ChunkIndex), in file order, its CRC checked;
+    ``ids``: (wanted channel ids or None for all, ids whose data is JSON to decode).
+
+    The wanted channels' message indexes say where their messages are in the decompressed chunk, and
+    mcap reads just those (a third of a flight's records: mcap's parse of a record costs ~6 µs)."""
     wanted, decoded = ids
     fh.seek(index.chunk_start_offset)
     chunk = next(iter(StreamReader(fh, skip_magic=True, emit_chunks=True).records))
     if not isinstance(chunk, Chunk):
         raise ValueError(f"no chunk at offset {index.chunk_start_offset}")
-    return [(m.channel_id, m.log_time, json.loads(m.data) if m.channel_id in decoded else m.data)
-            for m in breakup_chunk(chunk, validate_crc=True)
-            if isinstance(m, Message) and (wanted is None or m.channel_id in wanted)]
+    if wanted is None or not index.message_index_offsets:  # every record, or no message indexes
+        messages = [m for m in breakup_chunk(chunk, validate_crc=True)
+                    if isinstance(m, Message) and (wanted is None or m.channel_id in wanted)]
+    else:
+        stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+        data = stream.read(size)
+        offsets = []
+        for cid in wanted & index.message_index_offsets.keys():
+            fh.seek(index.message_index_offsets[cid])
+            message_index = next(iter(StreamReader(fh, skip_magic=True).records))
+            if not isinstance(message_index, MessageIndex):
+                raise ValueError(f"no message index at offset {index.message_index_offsets[cid]}")
+            offsets.extend(offset for _, offset in message_index.records)
+        offsets.sort()
+        messages = []
+        for at in offsets:  # a record: opcode (1 byte), length (8), the message
+            length = _U64.unpack_from(data, at + 1)[0]
+            messages.append(Message.read(ReadDataStream(io.BytesIO(data[at + 9:at + 9 + length])), length))
+    return [(m.channel_id, m.log_time, json.loads(m.data) if m.channel_id in decoded else m.data) for m in messages]
 
 
 def _child(path: Path, chunks: list, ids: tuple, w: int) -> None:
@@ -211,26 +230,32 @@ def _receive(pipe) -> list | bool | None:
     return marshal.loads(data) if data else None
 
 
-def _data_end(fh) -> tuple[int, int] | None:
-    """(offset, data_section_crc) of the DataEnd record that ends the data section, or None."""
+def _crcs_hold(fh) -> bool:
+    """The data section's CRC (in DataEnd) and the summary's (in the footer) match the file's bytes, or
+    are 0 (not written): chunk and message indexes can then be trusted to say where records are."""
     fh.seek(-(FOOTER_SIZE + MAGIC_SIZE), io.SEEK_END)
+    footer_at = fh.tell()
     footer = next(iter(StreamReader(fh, skip_magic=True).records))
-    start = footer.summary_start if isinstance(footer, Footer) else 0
-    if start < _DATA_END_BYTES:
-        return None
-    fh.seek(start - _DATA_END_BYTES)
-    record = next(iter(StreamReader(fh, skip_magic=True).records))
-    return (start - _DATA_END_BYTES, record.data_section_crc) if isinstance(record, DataEnd) else None
+    if not isinstance(footer, Footer) or footer.summary_start < _DATA_END_BYTES:
+        return False
+    fh.seek(footer.summary_start - _DATA_END_BYTES)
+    data_end = next(iter(StreamReader(fh, skip_magic=True).records))
+    if not isinstance(data_end, DataEnd):
+        return False
+    data_ok = data_end.data_section_crc in (0, _crc_of(fh, 0, footer.summary_start - _DATA_END_BYTES))
+    # the summary CRC covers the summary section and the footer up to (not including) the CRC itself
+    summary_ok = footer.summary_crc in (0, _crc_of(fh, footer.summary_start, footer_at + FOOTER_SIZE - 4))
+    return data_ok and summary_ok
 
 
-def _crc_of(fh, end: int) -> int:
-    """CRC-32 of the file's first ``end`` bytes (the data section, magic included, as mcap computes it)."""
-    fh.seek(0)
-    crc, left = 0, end
+def _crc_of(fh, start: int, end: int) -> int:
+    """CRC-32 of the file's bytes ``[start, end)``."""
+    fh.seek(start)
+    crc, left = 0, end - start
     while left > 0:
         block = fh.read(min(left, 1 << 20))
         if not block:
-            raise EOFError("the log ends inside its data section")
+            raise EOFError("the log ends early")
         crc = zlib.crc32(block, crc)
         left -= len(block)
     return crc
