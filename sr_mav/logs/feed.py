@@ -174,6 +174,8 @@ class FeedSink:
         self._rows: dict[int, RowChannel] = {}
         self._poses: dict[int, list[int]] = {}
         """Row channel -> [its /viz/pose channel, next sequence] (:meth:`FeedBackend.derive_pose`)."""
+        self._pose_due: tuple | None = None
+        """The pose of the row just written, written by the next :meth:`work_one`."""
 
     def _fill(self) -> bool:
         """Read what the pipe holds into the buffer (after dropping the batches already taken from it)."""
@@ -208,7 +210,14 @@ class FeedSink:
                 return None
 
     def work_one(self) -> bool:
-        """Replay one record if one has arrived; False when there was nothing to do."""
+        """Replay one record if one has arrived; False when there was nothing to do. A row's pose is a
+        piece of its own (the next call's), so a datagram that comes meanwhile waits for half as long."""
+        if self._pose_due is not None:
+            pose, t_ns, values = self._pose_due
+            self._pose_due = None
+            self.file.add_message(pose[0], t_ns, self._pose_json(t_ns, values), t_ns, pose[1])
+            pose[1] += 1
+            return True
         record = self._next()
         if record is None:
             return False
@@ -219,11 +228,10 @@ class FeedSink:
         elif kind == ROW:
             _, channel, t_ns, sequence, values = record
             row = self._rows[channel]
-            f.add_message(row.channel, t_ns, row.encode(values), time.time_ns(), sequence)
+            f.add_message(row.channel, t_ns, row.encode(values), t_ns, sequence)
             pose = self._poses.get(channel)
             if pose is not None:
-                f.add_message(pose[0], t_ns, self._pose_json(t_ns, values), time.time_ns(), pose[1])
-                pose[1] += 1
+                self._pose_due = (pose, t_ns, values)
         elif kind == DECODE:
             _, channel, t_ns, sequence, link, direction, raw = record
             msg = self._decode(raw)
@@ -232,7 +240,7 @@ class FeedSink:
                 decoder = self._decoders.get(key)
                 if decoder is None:
                     decoder = self._decoders[key] = JsonDecoder(self._channels[channel], msg, link, direction)
-                f.add_message(decoder.channel, t_ns, decoder.encode(msg), time.time_ns(), sequence)
+                f.add_message(decoder.channel, t_ns, decoder.encode(msg), t_ns, sequence)
         elif kind == CHANNEL:
             _, remote, topic, encoding, schema, metadata = record
             self._channels[remote] = f.register_channel(topic, encoding, self._schemas[schema], metadata)
@@ -280,6 +288,8 @@ class FeedSink:
     def close(self) -> None:
         """Finish the file if the FC did not (it was killed): the records that arrived are all kept."""
         if self.file is not None and not self.finished:
+            if self._pose_due is not None:
+                self.work_one()  # the last row's pose
             self.file.finish()
             self.finished = True
         try:

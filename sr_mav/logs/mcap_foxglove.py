@@ -22,6 +22,10 @@ from sr_mav.errors import UsageError
 
 CHUNK_BYTES = 512 * 1024
 """As :class:`~sr_mav.logs.mcap_records.McapFile`."""
+ZSTD_LEVEL = 1
+"""zstd's fastest positive level: on a 512-KiB chunk of a flight log 1.26 ms and 125.5 KB, against 1.69 ms
+and 134.9 KB at the default level 3 (python-zstandard, 2026-12-20). A chunk's compression holds up the
+lockstep tick it falls in; readers do not care about the level."""
 
 
 def available() -> bool:
@@ -52,7 +56,8 @@ class FoxgloveMcapFile:
             compression=MCAPCompression.Zstd, profile="", chunk_size=CHUNK_BYTES, use_chunks=True,
             emit_statistics=True, emit_summary_offsets=True, emit_message_indexes=True, emit_chunk_indexes=True,
             repeat_channels=True, repeat_schemas=True, calculate_chunk_crcs=True, calculate_data_section_crc=True,
-            calculate_summary_section_crc=True, compression_threads=0)  # no zstd threads: the loop's cores
+            calculate_summary_section_crc=True, compression_level=ZSTD_LEVEL,
+            compression_threads=0)  # no zstd threads: the loop's cores
         self._schema_type = foxglove.Schema
         self._context = foxglove.Context()
         self._writer = foxglove.open_mcap(self.path, allow_overwrite=True, context=self._context,
