@@ -173,6 +173,6 @@ def test_the_log_report_imports_nothing_heavy():
 
     heavy = ("gymnasium", "scipy.signal", "numba", "torch", "matplotlib", "stable_baselines3")
     code = ("import sys, sr_mav.cli.commands, sr_mav.logs.report, sr_mav.logs.report_output, "
-            "sr_mav.logs.companion_report; print(','.join(m for m in %r if m in sys.modules))" % (heavy,))
+            f"sr_mav.logs.companion_report; print(','.join(m for m in {heavy!r} if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
