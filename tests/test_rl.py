@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import sr_mav  # noqa: F401  (registers SRMav-v0)
+import sr_mav.rl  # noqa: F401  (registers SRMav-v0)
 from sr_mav.errors import UsageError
 from sr_mav.rl.env import GAMMA_SHAPING, SRMavEnv
 from sr_mav.rl.evaluate import evaluate, parse_seeds
