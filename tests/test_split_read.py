@@ -156,3 +156,19 @@ def test_a_child_that_dies_leaves_its_part_to_this_process(log, monkeypatch):
     messages, truncated, _, was_split = split(path)
     assert was_split and not truncated
     assert messages == one_pass(path)[0]
+
+
+def test_a_reader_stopped_early_leaves_no_child_behind(log):
+    """A consumer that stops after a few messages closes the generator: the child, maybe blocked on a full
+    pipe, is ended, not waited for forever (run in a process of its own, with a timeout)."""
+    import subprocess
+    import sys
+
+    path, _ = log
+    code = (f"import os\nfrom sr_mav.logs.split_read import TopicMessages\n"
+            f"reader = TopicMessages({str(path)!r}, None)\nmessages = iter(reader)\n"
+            f"first = [next(messages) for _ in range(10)]\nmessages.close()\nassert reader.split\n"
+            f"try:\n    os.waitpid(-1, os.WNOHANG)\nexcept ChildProcessError:\n    print('no child left')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "no child left"

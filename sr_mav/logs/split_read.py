@@ -59,7 +59,7 @@ class TopicMessages:
         self.truncated = False
         self.split = False  # read on two cores (for tests and benchmarks)
 
-    def __iter__(self) -> Iterator[tuple[str, int, bytes]]:
+    def __iter__(self) -> Iterator[tuple[str, int, bytes | dict]]:
         plan = self._plan()
         if plan is None:
             yield from self._stream()
@@ -69,7 +69,7 @@ class TopicMessages:
 
     # --- one pass ---------------------------------------------------------------------------------
 
-    def _stream(self) -> Iterator[tuple[str, int, bytes]]:
+    def _stream(self) -> Iterator[tuple[str, int, bytes | dict]]:
         with open(self.path, "rb") as fh:
             try:
                 for record in StreamReader(fh, validate_crcs=True).records:
@@ -88,7 +88,8 @@ class TopicMessages:
     # --- two cores --------------------------------------------------------------------------------
 
     def _plan(self):
-        """(child's chunks, own chunks, wanted channel ids, data-section CRC ok) of a finished log, or None."""
+        """(the child's chunks, this process's chunks, (wanted ids, ids to JSON-decode)) of a finished log
+        whose CRCs hold, or None (read it in one pass)."""
         from sr_mav.logs.plots import can_fork_helpers
 
         if not can_fork_helpers():
@@ -116,7 +117,7 @@ class TopicMessages:
             cut += 1
         return chunks[:cut], chunks[cut:], (ids, decoded)
 
-    def _split(self, theirs: list, mine: list, ids: tuple) -> Iterator[tuple[str, int, bytes]]:
+    def _split(self, theirs: list, mine: list, ids: tuple) -> Iterator[tuple[str, int, bytes | dict]]:
         r, w = os.pipe()
         try:
             fcntl.fcntl(w, getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)
@@ -128,7 +129,7 @@ class TopicMessages:
             _child(self.path, theirs, ids, w)
         os.close(w)
         topic = self.topics_by_id.get
-        buffered: list[tuple[int, int, bytes]] = []
+        buffered: list[tuple[int, int, bytes | dict]] = []
         damaged = False  # in my own chunks (the child's part comes first)
         received = 0
         with open(self.path, "rb") as fh, os.fdopen(r, "rb") as pipe:
@@ -155,7 +156,8 @@ class TopicMessages:
             except LOG_DAMAGE_ERRORS:
                 self.truncated = True
                 return
-            finally:
+            finally:  # the pipe first: a child blocked on a full pipe (we stopped early) gets EPIPE and exits
+                pipe.close()
                 os.waitpid(pid, 0)
             for cid, t, data in buffered:
                 yield topic(cid, ""), t, data
