@@ -28,8 +28,9 @@ ALLOWED: dict[str, set[str]] = {
     "mavlink": {"sr", "control", "vehicle"},
     "logs": {"mavlink", "sr", "control", "vehicle"},
     "rl": {"sr", "control", "vehicle"},
+    "campaign": {"logs", "rl", "sr", "control", "vehicle"},
     "process": {"mavlink", "logs", "rl", "sr", "control", "vehicle"},
-    "cli": {"process", "mavlink", "logs", "rl", "sr", "control", "vehicle"},
+    "cli": {"process", "campaign", "mavlink", "logs", "rl", "sr", "control", "vehicle"},
 }
 """What each layer may import besides :data:`BASE` (and itself)."""
 

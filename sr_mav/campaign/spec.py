@@ -1,0 +1,162 @@
+"""A campaign: a grid of in-process missions (governors x attacks x noise x ``[sr]`` timings x seeds).
+
+A spec is a TOML file::
+
+    [campaign]
+    governors = ["baseline", "analytic", "early-exit@governed"]
+    attacks = ["none", "hijack"]
+    noise_sigma = [0.005, 0.01]
+    seeds = "0-99"                 # A-B, N, or a list
+
+    [grid.sr]                      # any [sr] field, one list each: every combination is a cell
+    t_mc_s = [0.2, 0.3]
+
+    [config.mission]               # fixed overrides of the configuration (optional)
+    goal = [2.0, 2.0, 2.0]
+
+Each mission has a stable id (its cell and seed), so a campaign streams its results, resumes after a kill
+and gives the same results whatever runs it. Pure: no processes here (``sr_mav.campaign.run`` runs it).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tomllib
+
+from sr_mav.config import SRMavConfig
+from sr_mav.errors import ConfigError, UsageError
+from sr_mav.rl.evaluate import parse_seeds
+from sr_mav.sr.attacks import ATTACKS
+from sr_mav.sr.governors import make_governor
+from sr_mav.sr.sc_exit import GOVERNED, parse_entry
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One combination of the grid: what every seed of it flies."""
+
+    governor: str  # as written: NAME or NAME@RULE
+    attack: str
+    noise_sigma: float
+    sr: tuple[tuple[str, object], ...] = ()
+
+    @property
+    def key(self) -> str:
+        """A stable text key (the results file's ``cell``)."""
+        return json.dumps({"governor": self.governor, "attack": self.attack, "noise_sigma": self.noise_sigma,
+                           "sr": dict(self.sr)}, sort_keys=True)
+
+
+@dataclass(frozen=True)
+class Mission:
+    cell: Cell
+    seed: int
+
+    @property
+    def id(self) -> str:
+        return f"{self.cell.key}#{self.seed}"
+
+
+@dataclass
+class CampaignSpec:
+    governors: list[str]
+    attacks: list[str] = field(default_factory=lambda: ["none"])
+    noise_sigma: list[float] = field(default_factory=list)  # empty: the configuration's
+    seeds: list[int] = field(default_factory=lambda: [0])
+    sr_grid: dict[str, list] = field(default_factory=dict)
+    config: SRMavConfig = field(default_factory=SRMavConfig)
+
+    @classmethod
+    def load(cls, path: str | Path) -> CampaignSpec:
+        """Read and check a spec; every mistake is one :class:`UsageError` line."""
+        path = Path(path)
+        try:
+            doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise UsageError(f"campaign spec {path} does not exist") from None
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            raise UsageError(f"campaign spec {path} is not readable TOML: {exc}") from None
+        return cls.from_dict(doc, str(path))
+
+    @classmethod
+    def from_dict(cls, doc: dict, where: str = "spec") -> CampaignSpec:
+        unknown = set(doc) - {"campaign", "grid", "config"}
+        if unknown:
+            raise UsageError(f"{where}: unknown table(s) {sorted(unknown)} (use [campaign], [grid.sr], [config.*])")
+        c = dict(doc.get("campaign", {}))
+        known = {"governors", "attacks", "noise_sigma", "seeds"}
+        if set(c) - known:
+            raise UsageError(f"{where}: unknown [campaign] key(s) {sorted(set(c) - known)} (known: {sorted(known)})")
+        try:
+            config = SRMavConfig().replace(**doc.get("config", {}))
+        except ConfigError as exc:
+            raise UsageError(f"{where}: [config]: {exc}") from None
+        grid = doc.get("grid", {})
+        if set(grid) - {"sr"}:
+            raise UsageError(f"{where}: only [grid.sr] is a grid table, got {sorted(grid)}")
+        spec = cls(governors=_list(c.get("governors"), "governors", where, str),
+                   attacks=_list(c.get("attacks", ["none"]), "attacks", where, str),
+                   noise_sigma=_list(c.get("noise_sigma", []), "noise_sigma", where, float, empty_ok=True),
+                   seeds=_seeds(c.get("seeds", 0), where),
+                   sr_grid={k: _list(v, f"grid.sr.{k}", where, None) for k, v in grid.get("sr", {}).items()},
+                   config=config)
+        spec.check(where)
+        return spec
+
+    def check(self, where: str = "spec") -> None:
+        """Fail before anything flies: unknown governors or attacks, a governor that times the SC exit under
+        the paper rule, an [sr] grid value the configuration refuses."""
+        for entry in self.governors:
+            _, name, _ = parse_entry(entry, self.config)
+            make_governor(name)
+        for attack in self.attacks:
+            if attack != "none" and attack not in ATTACKS:
+                raise UsageError(f"{where}: unknown attack {attack!r} (choose from: none, {', '.join(ATTACKS)})")
+        for cell in self.cells():
+            try:
+                config = self.cell_config(cell)
+            except ConfigError as exc:
+                raise UsageError(f"{where}: cell {cell.key}: {exc}") from None
+            _, name, rule = parse_entry(cell.governor, config)
+            if make_governor(name).times_exit and rule != GOVERNED:
+                raise UsageError(f"{where}: governor {name} times the SC exit: it flies under governed only")
+
+    def cells(self) -> list[Cell]:
+        sigmas = self.noise_sigma or [self.config.noise.sigma]
+        keys = sorted(self.sr_grid)
+        combos = list(itertools.product(*(self.sr_grid[k] for k in keys))) if keys else [()]
+        return [Cell(g, a, float(s), tuple(zip(keys, combo)))
+                for g, a, s, combo in itertools.product(self.governors, self.attacks, sigmas, combos)]
+
+    def missions(self) -> list[Mission]:
+        return [Mission(cell, seed) for cell in self.cells() for seed in self.seeds]
+
+    def cell_config(self, cell: Cell) -> SRMavConfig:
+        return self.config.replace(noise={"sigma": cell.noise_sigma}, sr=dict(cell.sr))
+
+
+def _list(value, name: str, where: str, kind, empty_ok: bool = False) -> list:
+    if value is None:
+        raise UsageError(f"{where}: [campaign] {name} is missing")
+    values = value if isinstance(value, list) else [value]
+    if not values and not empty_ok:
+        raise UsageError(f"{where}: {name} is empty: the grid has no missions")
+    if kind is not None:
+        try:
+            values = [kind(v) for v in values]
+        except (TypeError, ValueError):
+            raise UsageError(f"{where}: {name} must hold {kind.__name__} values, got {value!r}") from None
+    return values
+
+
+def _seeds(value, where: str) -> list[int]:
+    if isinstance(value, str):
+        return parse_seeds(value)
+    values = value if isinstance(value, list) else [value]
+    if not values or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in values):
+        raise UsageError(f"{where}: seeds must be 'A-B', N or a non-empty list of integers >= 0, got {value!r}")
+    return list(values)

@@ -1,0 +1,92 @@
+"""Campaigns: a spec's grid, its results streamed, resumed after a kill, the same for any worker count."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from sr_mav.campaign.run import NOT_RESULTS, RESULTS, read_results, run_local
+from sr_mav.campaign.spec import CampaignSpec
+from sr_mav.errors import UsageError
+
+
+def same(a: list[dict], b: list[dict]) -> bool:
+    """Equal results, but for what depends on the machine (wall time)."""
+    def strip(rs):
+        return [{k: v for k, v in r.items() if k not in NOT_RESULTS} for r in rs]
+    return strip(a) == strip(b)
+
+
+SHORT = {"mission": {"start": [1.0, 1.0, 1.0], "goal": [1.3, 1.3, 1.3], "max_time_s": 30.0}}
+
+
+def spec(**campaign) -> CampaignSpec:
+    doc = {"campaign": {"governors": ["baseline", "analytic"], "seeds": "0-2"} | campaign, "config": SHORT}
+    return CampaignSpec.from_dict(doc)
+
+
+def test_the_grid_is_every_combination_with_stable_ids():
+    s = CampaignSpec.from_dict({"campaign": {"governors": ["baseline"], "attacks": ["none", "hijack"],
+                                             "noise_sigma": [0.0, 0.005], "seeds": [3, 4]},
+                                "grid": {"sr": {"t_mc_s": [0.2, 0.3]}}, "config": SHORT})
+    missions = s.missions()
+    assert len(s.cells()) == 8 and len(missions) == 16
+    assert len({m.id for m in missions}) == 16
+    assert [m.id for m in missions] == [m.id for m in s.missions()]
+    assert s.cell_config(s.cells()[-1]).sr.t_mc_s == 0.3
+
+
+@pytest.mark.parametrize("doc, text", [
+    ({"campaign": {"governors": ["nope"]}}, "unknown governor"),
+    ({"campaign": {"governors": []}}, "empty"),
+    ({"campaign": {"governors": ["baseline"], "attacks": ["gremlin"]}}, "unknown attack"),
+    ({"campaign": {"governors": ["baseline"], "seeds": "5-1"}}, "empty range"),
+    ({"campaign": {"governors": ["baseline"]}, "grid": {"sr": {"T_nope": [1]}}}, "T_nope"),
+    ({"campaign": {"governors": ["early-exit@paper"]}}, "governed only"),
+    ({"campaign": {"governors": ["baseline"], "colour": 1}}, "unknown [campaign] key"),
+])
+def test_a_bad_spec_is_one_line(doc, text):
+    with pytest.raises(UsageError, match=text.replace("[", r"\[")):
+        CampaignSpec.from_dict(doc)
+
+
+def test_results_do_not_depend_on_the_worker_count(tmp_path):
+    one = run_local(spec(), tmp_path / "one", workers=1, progress=False)
+    two = run_local(spec(), tmp_path / "two", workers=2, progress=False)
+    assert same(one, two) and len(one) == 6
+    assert all(r["reached_goal"] for r in one)
+    assert len((tmp_path / "two" / RESULTS).read_text().splitlines()) == 6
+
+
+def test_a_killed_campaign_resumes_without_running_a_mission_twice(tmp_path):
+    full = run_local(spec(), tmp_path / "full", workers=1, progress=False)
+    out = tmp_path / "cut"
+    out.mkdir()
+    lines = (tmp_path / "full" / RESULTS).read_text().splitlines(keepends=True)
+    (out / RESULTS).write_text("".join(lines[:3]) + lines[3][:40])  # three done, the fourth cut mid-line
+    with pytest.raises(UsageError, match="--resume"):
+        run_local(spec(), out, progress=False)
+    resumed = run_local(spec(), out, workers=2, resume=True, progress=False)
+    assert same(resumed, full)
+    results, cut = read_results(out / RESULTS)
+    assert cut == 0 and sorted(r["id"] for r in results) == sorted(r["id"] for r in full)
+    assert len({r["id"] for r in results}) == len(results)  # no mission twice
+
+
+def test_a_results_file_of_another_spec_is_refused(tmp_path):
+    run_local(spec(), tmp_path, workers=1, progress=False)
+    with pytest.raises(UsageError, match="another spec"):
+        run_local(spec(seeds="7-8"), tmp_path, resume=True, progress=False)
+
+
+def test_a_spec_file_is_read_and_its_errors_are_one_line(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text('[campaign]\ngovernors = ["baseline"]\nseeds = "0-1"\n[config.mission]\nmax_time_s = 30.0\n')
+    assert len(CampaignSpec.load(path).missions()) == 2
+    path.write_text("[campaign\n")
+    with pytest.raises(UsageError, match="not readable TOML"):
+        CampaignSpec.load(path)
+    with pytest.raises(UsageError, match="does not exist"):
+        CampaignSpec.load(tmp_path / "missing.toml")
+    assert json.loads(spec().cells()[0].key)["governor"] == "baseline"
