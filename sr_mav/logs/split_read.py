@@ -29,9 +29,10 @@ from pathlib import Path
 
 from mcap.data_stream import ReadDataStream
 from mcap.reader import FOOTER_SIZE, SeekingReader
-from mcap.records import Channel, Chunk, DataEnd, Footer, Message, MessageIndex, Metadata
+from mcap.records import Chunk, DataEnd, Footer, Message, MessageIndex
 from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk, get_chunk_data_stream
 
+from sr_mav.logs.log_reader import LogStream
 from sr_mav.logs.recorder import LOG_DAMAGE_ERRORS
 
 #: The child's share of the chunk bytes: this process also turns every record into the report.
@@ -70,20 +71,18 @@ class TopicMessages:
     # --- one pass ---------------------------------------------------------------------------------
 
     def _stream(self) -> Iterator[tuple[str, int, bytes | dict]]:
-        with open(self.path, "rb") as fh:
-            try:
-                for record in StreamReader(fh, validate_crcs=True).records:
-                    if isinstance(record, Message):
-                        topic = self.topics_by_id.get(record.channel_id, "")
-                        if self.wanted is None or topic in self.wanted:
-                            data = record.data
-                            yield topic, record.log_time, json.loads(data) if topic in self.json_topics else data
-                    elif isinstance(record, Channel):
-                        self.topics_by_id[record.id] = record.topic
-                    elif isinstance(record, Metadata):
-                        self.metadata[record.name] = dict(record.metadata)
-            except LOG_DAMAGE_ERRORS:
-                self.truncated = True
+        """:class:`~sr_mav.logs.log_reader.LogStream`'s pass, filtered; text that is no JSON is damage too."""
+        stream = LogStream(self.path)
+        stream.metadata, stream.topics = self.metadata, self.topics_by_id  # filled as it reads
+        try:
+            for topic, record in stream.messages():
+                if self.wanted is None or topic in self.wanted:
+                    data = record.data
+                    yield topic, record.log_time, json.loads(data) if topic in self.json_topics else data
+        except LOG_DAMAGE_ERRORS:
+            self.truncated = True
+            return
+        self.truncated = stream.truncated
 
     # --- two cores --------------------------------------------------------------------------------
 
