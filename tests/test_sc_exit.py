@@ -16,7 +16,7 @@ from sr_mav.errors import UsageError
 from sr_mav.sr.fc_core import ACCEPTED, DENIED, FlightControllerCore
 from sr_mav.sr.governors import EarlyExitGovernor, governor_input, next_setpoint
 from sr_mav.sr.mission import run_mission
-from sr_mav.sr.sc_exit import SCExitRule
+from sr_mav.sr.sc_exit import SCExitRule, admitted_steps
 from sr_mav.sr.supervisor import Supervisor
 from sr_mav.sr.wire import GUIDED
 
@@ -56,7 +56,7 @@ def test_the_governed_rule_admits_a_step_of_at_least_the_minimum_inside_e_step_l
         inp = governor_input(lagging(d, lag), sp, d.goal_state, d.p, sr)
         assert rule.exit_ready(inp, level=1.0) is ready, lag
         if ready:
-            lo, hi = rule.step_range(inp)
+            lo, hi = admitted_steps(inp)
             assert lo == pytest.approx(rule.min_step, rel=1e-3)
             assert hi == pytest.approx(math.sqrt(rule.step_level) - lag)
             for asked in (0.0, 0.5 * (lo + hi), 1.0):

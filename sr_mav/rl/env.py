@@ -14,8 +14,8 @@
 Under ``[sr] sc_exit = "governed"`` (docs/rl.md, the early-exit governor) the agent also times the next SC
 exit: the observation adds the path left (``||x_goal - x_sp||_P`` over the whole path's), the action adds a
 second component mapped onto the exit level ``c rho_s`` (:func:`~sr_mav.sr.governors.exit_level_from_action`),
-the step is the first action's fraction of the range the rule admits (:meth:`~sr_mav.sr.sc_exit.SCExitRule.
-step_range`: -1 the shortest, +1 the largest), and the reward is the time:
+the step is the first action's fraction of the range the rule admits (:func:`~sr_mav.sr.sc_exit.admitted_steps`:
+-1 the shortest, +1 the largest), and the reward is the time:
 ``-cycle seconds - VIOLATION_WEIGHT * max(B / rho_m - 1, 0)`` (B the cycle's B point on ground truth: the MC
 start the governor answers for, not an attacker's excursion after it) plus a potential-based credit for the path
 covered (``seconds_per_path``), so the return is minus the mission time (up to the constant potential of the
@@ -35,7 +35,7 @@ from sr_mav.control.sets import max_step_p, pnorm
 from sr_mav.sr.attacks import make_attack
 from sr_mav.sr.governors import Shield, alpha_from_action, exit_level_from_action, step_from_action
 from sr_mav.sr.mission import MissionLoop
-from sr_mav.sr.sc_exit import SCExitRule
+from sr_mav.sr.sc_exit import SCExitRule, admitted_steps
 from sr_mav.sr.wire import wire_round
 
 #: Observation bound: a state still inside the termination level 10 is within sqrt(10 / rho_m) ~ 32.
@@ -130,7 +130,7 @@ class SRMavEnv(gym.Env):
         action = np.asarray(action, dtype=np.float64).reshape(-1)
         before = loop.pending.remaining_p if self.governed else 0.0  # ||x_goal - x_sp||_P before the step
         if self.governed:  # the step as a fraction of the range the rule admits (the rule is the shield)
-            requested = alpha = step_from_action(action[0], *loop.sup.rule.step_range(loop.pending))
+            requested = alpha = step_from_action(action[0], *admitted_steps(loop.pending))
             level = exit_level_from_action(action[1], self.rho_s)
         else:
             requested = alpha_from_action(action[0], self.alpha_max)

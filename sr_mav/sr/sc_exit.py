@@ -120,16 +120,12 @@ class SCExitRule:
             return self.sr.rho_s
         return level
 
-    def step_range(self, inp: GovernorInput) -> tuple[float, float]:
-        """``governed``: the steps the rule admits (:func:`admitted_steps`)."""
-        return admitted_steps(inp)
-
     def bound(self, alpha: float, inp: GovernorInput) -> float:
-        """``governed``: the governor's step clipped to :meth:`step_range`; ``paper``: unchanged (the paper's
+        """``governed``: the governor's step clipped to :func:`admitted_steps`; ``paper``: unchanged (the paper's
         governors bound themselves)."""
         if not self.governed:
             return alpha
-        lo, hi = self.step_range(inp)
+        lo, hi = admitted_steps(inp)
         return min(max(alpha, lo), hi)
 
     def checkpoint_problem(self, sc_ticks: int, estimate: np.ndarray, setpoint: np.ndarray,
