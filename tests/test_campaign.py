@@ -90,3 +90,61 @@ def test_a_spec_file_is_read_and_its_errors_are_one_line(tmp_path):
     with pytest.raises(UsageError, match="does not exist"):
         CampaignSpec.load(tmp_path / "missing.toml")
     assert json.loads(spec().cells()[0].key)["governor"] == "baseline"
+
+
+def test_clopper_pearson_gives_the_exact_interval():
+    from sr_mav.campaign.report import clopper_pearson
+
+    assert clopper_pearson(0, 20) == (0.0, pytest.approx(1 - 0.025 ** (1 / 20)))  # 0 of 20 seen: <= 16.8 %
+    lo, hi = clopper_pearson(20, 20)
+    assert hi == 1.0 and lo == pytest.approx(0.025 ** (1 / 20))
+    lo, hi = clopper_pearson(5, 10)
+    assert lo == pytest.approx(1 - hi) and 0.18 < lo < 0.19
+
+
+def test_the_report_has_a_row_per_cell_and_the_attack_cost(tmp_path):
+    from sr_mav.campaign.report import cell_rows, format_rows
+
+    s = spec(governors=["baseline"], attacks=["none", "hijack"], seeds="0-1")
+    rows = cell_rows(s, run_local(s, tmp_path, workers=2, progress=False))
+    assert [r["cell"]["attack"] for r in rows] == ["none", "hijack"]
+    assert all(r["missions"] == 2 for r in rows)
+    none, hijack = rows
+    assert none["attack_time_cost_s"] is None
+    assert hijack["attack_time_cost_s"] == pytest.approx(hijack["mission_time_mean_s"] - none["mission_time_mean_s"])
+    assert none["violation_rate_ci"][0] == 0.0 or none["missions_with_violation"] > 0
+    assert "hijack" in format_rows(rows)
+
+
+def test_the_command_runs_resumes_and_refuses_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    def sr_mav(*args):
+        return subprocess.run([sys.executable, "-m", "sr_mav.cli", "campaign", *args], capture_output=True,
+                              text=True, timeout=240)
+
+    path = tmp_path / "c.toml"
+    path.write_text('[campaign]\ngovernors = ["baseline"]\nseeds = "0-1"\n'
+                    "[config.mission]\nstart = [1.0, 1.0, 1.0]\ngoal = [1.3, 1.3, 1.3]\nmax_time_s = 30.0\n")
+    out = sr_mav(str(path), "--out", str(tmp_path / "o"), "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["missions"] == 2 and report["cells"][0]["reached"] == 2
+    assert json.loads((tmp_path / "o" / "report.json").read_text()) == report
+    again = sr_mav(str(path), "--out", str(tmp_path / "o"))
+    assert again.returncode == 2 and "--resume" in again.stderr and len(again.stderr.strip().splitlines()) == 1
+    resumed = sr_mav(str(path), "--out", str(tmp_path / "o"), "--resume", "--json")
+    assert resumed.returncode == 0 and json.loads(resumed.stdout)["missions"] == 2
+    assert len((tmp_path / "o" / RESULTS).read_text().splitlines()) == 2
+    path.write_text('[campaign]\ngovernors = ["warp"]\n')
+    bad = sr_mav(str(path), "--out", str(tmp_path / "p"))
+    assert bad.returncode == 2 and "unknown governor 'warp'" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_the_example_spec_is_a_valid_campaign():
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "docs" / "examples" / "campaign.toml"
+    s = CampaignSpec.load(example)
+    assert len(s.cells()) == 8 and len(s.missions()) == 80

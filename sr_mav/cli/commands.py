@@ -245,6 +245,25 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    from sr_mav.campaign.report import cell_rows, format_rows
+    from sr_mav.campaign.run import RESULTS, run_local
+    from sr_mav.campaign.spec import CampaignSpec
+
+    spec = CampaignSpec.load(args.spec)
+    out = Path(args.out) if args.out else Path("campaigns") / Path(args.spec).stem
+    results = run_local(spec, out, args.workers, args.resume, progress=not args.json)
+    report = {"spec": str(args.spec), "results": str(out / RESULTS), "missions": len(results),
+              "cells": cell_rows(spec, results)}
+    (out / "report.json").write_text(json.dumps(report, indent=1), encoding="utf-8")  # derived: rewritten
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(format_rows(report["cells"]))
+        print(f"{len(results)} missions: {report['results']}; per cell: {out / 'report.json'}")
+    return 0
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     from sr_mav.logs.companion_report import log_role
     from sr_mav.logs.report import report_from_log

@@ -10,6 +10,7 @@ import argparse
 import math
 
 from sr_mav.cli.commands import (
+    _cmd_campaign,
     _cmd_companion,
     _cmd_design,
     _cmd_eval,
@@ -286,6 +287,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures (PNG) here")
     p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("campaign", help="a grid of missions, streamed to a results file, resumable",
+                       description="Fly every mission of a campaign spec (TOML: governors x attacks x noise x [sr] "
+                                   "timings x seeds, docs/campaign.md) on all cores, append each result to "
+                                   "DIR/results.jsonl as it finishes, and report per cell: mission time, missions "
+                                   "with a window above rho_m (95 %% Clopper-Pearson interval), E(1) exits, B points "
+                                   "and what an attack costs. The same spec gives the same results on any number "
+                                   "of workers; --resume finishes a killed campaign without flying a mission twice.")
+    p.add_argument("spec", help="the campaign spec (TOML)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="results folder (default campaigns/<spec file name>); results.jsonl there is never "
+                        "overwritten")
+    p.add_argument("--resume", action="store_true", help="finish the campaign whose results.jsonl is in --out")
+    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    p.set_defaults(func=_cmd_campaign)
 
     p = sub.add_parser("report", parents=[common], help="summary, SR audit and figures from a flight log",
                        description="Recompute the mission summary (the keys of sr-mav fly) from an MCAP flight log "
