@@ -211,14 +211,15 @@ def load_config(path: str | Path | None = None) -> SRMavConfig:
         if path.suffix.lower() == ".json":
             data = json.loads(text)
         else:
-            data = _load_toml(text)
+            data = load_toml(text)
     except ValueError as exc:  # json.JSONDecodeError and tomllib.TOMLDecodeError are ValueErrors
         raise ConfigError(f"config {path} is not valid {'JSON' if path.suffix.lower() == '.json' else 'TOML'}: "
                           f"{exc}") from None
     return _merge(config, data, "config")
 
 
-def _load_toml(text: str) -> dict[str, Any]:
+def load_toml(text: str) -> dict[str, Any]:
+    """TOML text as a dict (tomllib; tomli on Python 3.10): configuration files and campaign specs."""
     try:
         import tomllib
     except ModuleNotFoundError:  # Python 3.10

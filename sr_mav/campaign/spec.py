@@ -25,9 +25,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import tomllib
-
-from sr_mav.config import SRMavConfig
+from sr_mav.config import SRMavConfig, load_toml
 from sr_mav.errors import ConfigError, UsageError
 from sr_mav.rl.evaluate import parse_seeds
 from sr_mav.sr.attacks import ATTACKS
@@ -75,10 +73,10 @@ class CampaignSpec:
         """Read and check a spec; every mistake is one :class:`UsageError` line."""
         path = Path(path)
         try:
-            doc = tomllib.loads(path.read_text(encoding="utf-8"))
+            doc = load_toml(path.read_text(encoding="utf-8"))
         except FileNotFoundError:
             raise UsageError(f"campaign spec {path} does not exist") from None
-        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        except (OSError, ValueError) as exc:  # UnicodeDecodeError and TOMLDecodeError are ValueErrors
             raise UsageError(f"campaign spec {path} is not readable TOML: {exc}") from None
         return cls.from_dict(doc, str(path))
 
