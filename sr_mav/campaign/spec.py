@@ -30,7 +30,7 @@ from sr_mav.errors import ConfigError, UsageError
 from sr_mav.rl.evaluate import parse_seeds
 from sr_mav.sr.attacks import ATTACKS
 from sr_mav.sr.governors import make_governor
-from sr_mav.sr.sc_exit import GOVERNED, parse_entry
+from sr_mav.sr.sc_exit import check_entry_rule, parse_entry
 
 
 @dataclass(frozen=True)
@@ -120,8 +120,10 @@ class CampaignSpec:
             except ConfigError as exc:
                 raise UsageError(f"{where}: cell {cell.key}: {exc}") from None
             _, name, rule = parse_entry(cell.governor, config)
-            if make_governor(name).times_exit and rule != GOVERNED:
-                raise UsageError(f"{where}: governor {name} times the SC exit: it flies under governed only")
+            try:
+                check_entry_rule(make_governor(name), rule)
+            except UsageError as exc:
+                raise UsageError(f"{where}: {exc}") from None
 
     def cells(self) -> list[Cell]:
         sigmas = self.noise_sigma or [self.config.noise.sigma]

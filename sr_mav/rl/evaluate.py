@@ -13,7 +13,7 @@ from sr_mav.control.design import build_design, min_mission_time_s
 from sr_mav.errors import UsageError
 from sr_mav.sr.governors import make_governor
 from sr_mav.sr.mission import run_mission
-from sr_mav.sr.sc_exit import GOVERNED, parse_entry
+from sr_mav.sr.sc_exit import check_entry_rule, parse_entry
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -65,9 +65,7 @@ def evaluate(governors: list[str], seeds: list[int], config: SRMavConfig | None 
     policies = {"rl": policy, "rl-early-exit": early_exit_policy}
     entries = [parse_entry(g, config) for g in governors]
     for _, name, rule in entries:  # fail fast, before any worker starts
-        governor = make_governor(name, policies.get(name))
-        if governor.times_exit and rule != GOVERNED:
-            raise UsageError(f"governor {name} times the SC exit: it flies under governed only")
+        check_entry_rule(make_governor(name, policies.get(name)), rule)
     tasks = [(label, name, policies.get(name), s, config.replace(sr={"sc_exit": rule}), attack)
              for label, name, rule in entries for s in seeds]
     workers = workers or min(os.cpu_count() or 1, len(tasks))

@@ -34,6 +34,13 @@ def check_governor_rule(governor, sr: SRConfig) -> None:
                          "(--sc-exit governed)")
 
 
+def check_entry_rule(governor, rule: str) -> None:
+    """An entry ``NAME@RULE`` of ``sr-mav eval`` or a campaign: a governor that times the SC exit flies under
+    ``governed`` only (a one-line :class:`UsageError`; :func:`check_governor_rule` says it for ``--sc-exit``)."""
+    if governor.times_exit and rule != GOVERNED:
+        raise UsageError(f"governor {governor.name} times the SC exit: it flies under governed only")
+
+
 def parse_entry(text: str, config: SRMavConfig) -> tuple[str, str, str]:
     """``NAME`` or ``NAME@RULE`` -> (label, governor, sc_exit rule). Without a rule a governor that times the SC
     exit flies under ``governed`` and the others under the configuration's rule."""
