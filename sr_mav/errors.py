@@ -11,3 +11,7 @@ class ConfigError(SRMavError):
 
 class UsageError(SRMavError):
     """A bad command-line value (unknown governor, negative seed, ...)."""
+
+
+class BackendError(SRMavError):
+    """The engine that runs many jobs cannot: Ray missing, a cluster unreachable, a worker lost."""

@@ -6,7 +6,8 @@ import json
 
 import pytest
 
-from sr_mav.campaign.run import NOT_RESULTS, RESULTS, read_results, run_local
+from sr_mav.backends import Backend
+from sr_mav.campaign.run import NOT_RESULTS, RESULTS, read_results, run_campaign
 from sr_mav.campaign.spec import CampaignSpec
 from sr_mav.errors import UsageError
 
@@ -52,22 +53,22 @@ def test_a_bad_spec_is_one_line(doc, text):
 
 
 def test_results_do_not_depend_on_the_worker_count(tmp_path):
-    one = run_local(spec(), tmp_path / "one", workers=1, progress=False)
-    two = run_local(spec(), tmp_path / "two", workers=2, progress=False)
+    one = run_campaign(spec(), tmp_path / "one", Backend(workers=1), progress=False)
+    two = run_campaign(spec(), tmp_path / "two", Backend(workers=2), progress=False)
     assert same(one, two) and len(one) == 6
     assert all(r["reached_goal"] for r in one)
     assert len((tmp_path / "two" / RESULTS).read_text().splitlines()) == 6
 
 
 def test_a_killed_campaign_resumes_without_running_a_mission_twice(tmp_path):
-    full = run_local(spec(), tmp_path / "full", workers=1, progress=False)
+    full = run_campaign(spec(), tmp_path / "full", Backend(workers=1), progress=False)
     out = tmp_path / "cut"
     out.mkdir()
     lines = (tmp_path / "full" / RESULTS).read_text().splitlines(keepends=True)
     (out / RESULTS).write_text("".join(lines[:3]) + lines[3][:40])  # three done, the fourth cut mid-line
     with pytest.raises(UsageError, match="--resume"):
-        run_local(spec(), out, progress=False)
-    resumed = run_local(spec(), out, workers=2, resume=True, progress=False)
+        run_campaign(spec(), out, progress=False)
+    resumed = run_campaign(spec(), out, Backend(workers=2), resume=True, progress=False)
     assert same(resumed, full)
     results, cut = read_results(out / RESULTS)
     assert cut == 0 and sorted(r["id"] for r in results) == sorted(r["id"] for r in full)
@@ -75,9 +76,9 @@ def test_a_killed_campaign_resumes_without_running_a_mission_twice(tmp_path):
 
 
 def test_a_results_file_of_another_spec_is_refused(tmp_path):
-    run_local(spec(), tmp_path, workers=1, progress=False)
+    run_campaign(spec(), tmp_path, Backend(workers=1), progress=False)
     with pytest.raises(UsageError, match="another spec"):
-        run_local(spec(seeds="7-8"), tmp_path, resume=True, progress=False)
+        run_campaign(spec(seeds="7-8"), tmp_path, resume=True, progress=False)
 
 
 def test_a_spec_file_is_read_and_its_errors_are_one_line(tmp_path):
@@ -106,7 +107,7 @@ def test_the_report_has_a_row_per_cell_and_the_attack_cost(tmp_path):
     from sr_mav.campaign.report import cell_rows, format_rows
 
     s = spec(governors=["baseline"], attacks=["none", "hijack"], seeds="0-1")
-    rows = cell_rows(s, run_local(s, tmp_path, workers=2, progress=False))
+    rows = cell_rows(s, run_campaign(s, tmp_path, Backend(workers=2), progress=False))
     assert [r["cell"]["attack"] for r in rows] == ["none", "hijack"]
     assert all(r["missions"] == 2 for r in rows)
     none, hijack = rows

@@ -23,14 +23,15 @@ ALLOWED: dict[str, set[str]] = {
     "errors": set(),
     "config": {"errors"},
     "vehicle": set(),
+    "backends": set(),
     "control": {"vehicle"},
     "sr": {"control", "vehicle"},
     "mavlink": {"sr", "control", "vehicle"},
     "logs": {"mavlink", "sr", "control", "vehicle"},
-    "rl": {"sr", "control", "vehicle"},
-    "campaign": {"logs", "rl", "sr", "control", "vehicle"},
+    "rl": {"backends", "sr", "control", "vehicle"},
+    "campaign": {"backends", "logs", "rl", "sr", "control", "vehicle"},
     "process": {"mavlink", "logs", "rl", "sr", "control", "vehicle"},
-    "cli": {"process", "campaign", "mavlink", "logs", "rl", "sr", "control", "vehicle"},
+    "cli": {"process", "campaign", "backends", "mavlink", "logs", "rl", "sr", "control", "vehicle"},
 }
 """What each layer may import besides :data:`BASE` (and itself)."""
 

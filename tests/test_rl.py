@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import sr_mav.rl  # noqa: F401  (registers SRMav-v0)
+from sr_mav.backends import Backend
 from sr_mav.errors import UsageError
 from sr_mav.rl.env import GAMMA_SHAPING, SRMavEnv
 from sr_mav.rl.evaluate import evaluate, parse_seeds
@@ -133,7 +134,7 @@ def test_seed_ranges():
 
 
 def test_eval_aggregates_per_governor(tiny_model):
-    result = evaluate(["baseline", "rl"], [0, 1], policy=str(tiny_model[1]), workers=2, progress=False)
+    result = evaluate(["baseline", "rl"], [0, 1], policy=str(tiny_model[1]), backend=Backend(workers=2), progress=False)
     assert set(result["governors"]) == {"baseline", "rl"} and len(result["runs"]) == 4
     for g in result["governors"].values():
         assert {"missions", "reached", "mission_time_mean_s", "mission_time_std_s", "cycles_mean", "b_point_mean",
@@ -240,15 +241,15 @@ def test_the_shipped_early_exit_policy_flies_the_governed_rule_safely():
 
 
 def test_eval_flies_both_rules_side_by_side():
-    result = evaluate(["baseline", "baseline@governed", "early-exit"], [0], workers=1, progress=False)
+    result = evaluate(["baseline", "baseline@governed", "early-exit"], [0], backend=Backend(workers=1), progress=False)
     g = result["governors"]
     assert [g[k]["sc_exit"] for k in ("baseline", "baseline@governed", "early-exit")] == ["paper", "governed",
                                                                                           "governed"]
     assert g["early-exit"]["mission_time_mean_s"] < 0.9 * g["baseline"]["mission_time_mean_s"]
     with pytest.raises(UsageError, match="governed only"):
-        evaluate(["early-exit@paper"], [0], workers=1, progress=False)
+        evaluate(["early-exit@paper"], [0], backend=Backend(workers=1), progress=False)
     with pytest.raises(UsageError, match="paper or governed"):
-        evaluate(["baseline@fast"], [0], workers=1, progress=False)
+        evaluate(["baseline@fast"], [0], backend=Backend(workers=1), progress=False)
 
 
 def test_a_list_of_attacks_is_drawn_per_episode_from_the_seeded_generator():

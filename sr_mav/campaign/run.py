@@ -1,20 +1,21 @@
-"""Running a campaign: its missions on a process pool, each result a JSON line as it finishes.
+"""Running a campaign: its missions on a backend (a process pool, or Ray), each result a JSON line as it
+finishes.
 
 ``results.jsonl`` in the output folder holds one object per finished mission (its ``id``, ``cell``, ``seed``
 and the mission summary). It is appended and flushed line by line, so a killed campaign keeps every mission
 that finished; ``resume`` reads it, skips those ids and runs the rest. A cut last line (the kill came while
 it was written) is dropped and its mission run again. The same spec gives the same results whatever the
-number of workers: a mission depends only on its cell and seed.
+backend and the number of workers: a mission depends only on its cell and seed.
 """
 
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import nullcontext
 from pathlib import Path
 
+from sr_mav.backends import Backend
 from sr_mav.campaign.spec import CampaignSpec, Mission
 from sr_mav.errors import UsageError
 from sr_mav.sr.governors import make_governor
@@ -38,10 +39,6 @@ def fly_one(spec: CampaignSpec, mission: Mission) -> dict:
     return {"id": mission.id, "cell": cell.key, "seed": mission.seed, **result, "wall_s": wall_s}
 
 
-def _fly_task(task: tuple) -> dict:
-    return fly_one(*task)
-
-
 def read_results(path: Path) -> tuple[list[dict], int]:
     """(the whole lines of a results file, bytes of a cut last line to drop)."""
     if not path.exists():
@@ -59,18 +56,16 @@ def read_results(path: Path) -> tuple[list[dict], int]:
     return results, len(data) - good
 
 
-def run_local(spec: CampaignSpec, out_dir: str | Path, workers: int | None = None, resume: bool = False,
-              progress: bool = True) -> list[dict]:
-    """Every mission of ``spec`` not yet in ``out_dir/results.jsonl``; returns all results, in spec order."""
+def run_campaign(spec: CampaignSpec, out_dir: str | Path, backend: Backend | None = None, resume: bool = False,
+                 progress: bool = True) -> list[dict]:
+    """Every mission of ``spec`` not yet in ``out_dir/results.jsonl``, on ``backend`` (default: a process
+    pool on all cores); returns all results, in spec order. Nothing is written before the backend is up."""
+    backend = backend or Backend()
     out = Path(out_dir)
     path = out / RESULTS
     if path.exists() and not resume:
         raise UsageError(f"{path} exists: --resume to finish that campaign, or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
     done, cut = read_results(path)
-    if cut:
-        with open(path, "r+b") as fh:
-            fh.truncate(path.stat().st_size - cut)
     missions = spec.missions()
     ids = {m.id for m in missions}
     stray = [r["id"] for r in done if r.get("id") not in ids]
@@ -78,24 +73,19 @@ def run_local(spec: CampaignSpec, out_dir: str | Path, workers: int | None = Non
         raise UsageError(f"{path} holds missions of another spec (e.g. {stray[0]!r}); use another --out")
     finished = {r["id"] for r in done}
     todo = [m for m in missions if m.id not in finished]
-    with open(path, "a", encoding="utf-8") as fh:
-        for result in _progress(_run(spec, todo, workers), len(todo), len(done), progress):
-            fh.write(json.dumps(result) + "\n")
-            fh.flush()
-            done.append(result)
+    with backend.open() if todo else nullcontext() as runner:
+        out.mkdir(parents=True, exist_ok=True)
+        if cut:
+            with open(path, "r+b") as fh:
+                fh.truncate(path.stat().st_size - cut)
+        results = (result for _, result in runner.run(fly_one, spec, todo)) if todo else iter(())
+        with open(path, "a", encoding="utf-8") as fh:
+            for result in _progress(results, len(todo), len(done), progress):
+                fh.write(json.dumps(result) + "\n")
+                fh.flush()
+                done.append(result)
     order = {m.id: i for i, m in enumerate(missions)}
     return sorted(done, key=lambda r: order[r["id"]])
-
-
-def _run(spec: CampaignSpec, todo: list[Mission], workers: int | None) -> Iterator[dict]:
-    workers = workers or min(os.cpu_count() or 1, max(1, len(todo)))
-    if workers <= 1:
-        yield from (fly_one(spec, m) for m in todo)
-        return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(_fly_task, (spec, m)) for m in todo]
-        for future in as_completed(futures):
-            yield future.result()
 
 
 def _progress(results: Iterator[dict], total: int, already: int, enabled: bool) -> Iterator[dict]:

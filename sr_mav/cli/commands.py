@@ -223,12 +223,18 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _backend(args: argparse.Namespace):
+    from sr_mav.backends import Backend
+
+    return Backend(args.backend, args.workers, args.address)
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from sr_mav.rl.evaluate import evaluate, format_eval, parse_seeds
 
     seeds = parse_seeds(args.seeds)
     governors = [g.strip() for g in args.governors.split(",") if g.strip()]
-    result = evaluate(governors, seeds, _load(args), args.attack, args.policy, args.workers, progress=not args.json,
+    result = evaluate(governors, seeds, _load(args), args.attack, args.policy, _backend(args), progress=not args.json,
                       early_exit_policy=args.early_exit_policy)
     if args.plots:
         from sr_mav.logs.plot_eval import EVAL_FIGURE, plot_eval_times
@@ -247,12 +253,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
     from sr_mav.campaign.report import cell_rows, format_rows
-    from sr_mav.campaign.run import RESULTS, run_local
+    from sr_mav.campaign.run import RESULTS, run_campaign
     from sr_mav.campaign.spec import CampaignSpec
 
     spec = CampaignSpec.load(args.spec)
     out = Path(args.out) if args.out else Path("campaigns") / Path(args.spec).stem
-    results = run_local(spec, out, args.workers, args.resume, progress=not args.json)
+    results = run_campaign(spec, out, _backend(args), args.resume, progress=not args.json)
     report = {"spec": str(args.spec), "results": str(out / RESULTS), "missions": len(results),
               "cells": cell_rows(spec, results)}
     (out / "report.json").write_text(json.dumps(report, indent=1), encoding="utf-8")  # derived: rewritten

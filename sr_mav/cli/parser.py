@@ -7,8 +7,8 @@ runs; each sub-command's ``func`` is its ``_cmd_*`` function in :mod:`sr_mav.cli
 from __future__ import annotations
 
 import argparse
-import math
 
+from sr_mav.cli.arg_types import count_arg, delay_arg, loss_arg, noise_arg, point_arg, positive_arg, seed_arg
 from sr_mav.cli.commands import (
     _cmd_campaign,
     _cmd_companion,
@@ -32,66 +32,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str):  # type: ignore[override]
         raise UsageError(f"{message} (see '{self.prog} --help')")
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {value}")
-    return value
-
-
-def _noise(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"noise must be a number of metres, got {text!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"noise must be a finite sigma >= 0 (metres), got {text}")
-    return value
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
-    return value
-
-
-def _point(text: str) -> tuple[float, float, float]:
-    """``X,Y,Z``: three finite numbers (metres, mission coordinates: x, y, altitude up)."""
-    parts = text.split(",")
-    try:
-        values = tuple(float(part) for part in parts)
-    except ValueError:
-        values = ()
-    if len(values) != 3 or not all(math.isfinite(value) for value in values):
-        raise argparse.ArgumentTypeError(f"expected X,Y,Z (three numbers in metres), got {text!r}")
-    return values
-
-
-def _loss(text: str) -> float:
-    from sr_mav.mavlink.faults import parse_loss
-
-    try:
-        return parse_loss(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def _delay(text: str) -> tuple[float, float]:
-    from sr_mav.mavlink.faults import parse_delay
-
-    try:
-        return parse_delay(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _add_key_options(p: argparse.ArgumentParser) -> None:
@@ -127,22 +67,31 @@ def build_parser() -> argparse.ArgumentParser:
     governed.add_argument("--policy", default=None, metavar="NPZ",
                           help="with --governor rl or rl-early-exit: an exported policy (default: the shipped one)")
     seeded = _Parser(add_help=False)
-    seeded.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (default: 0)")
+    seeded.add_argument("--seed", type=seed_arg, default=0, help="seed of the sensor noise (default: 0)")
     faulted = _Parser(add_help=False)  # fault injection on the FC-companion link (sr_mav/mavlink/faults.py)
-    faulted.add_argument("--link-loss", type=_loss, default=0.0, metavar="P",
+    faulted.add_argument("--link-loss", type=loss_arg, default=0.0, metavar="P",
                          help="drop each datagram sent on the FC-companion link with probability P in [0, 1), "
                               "each direction on its own (default 0)")
-    faulted.add_argument("--link-delay", type=_delay, default=None, metavar="MS[:JITTER]",
+    faulted.add_argument("--link-delay", type=delay_arg, default=None, metavar="MS[:JITTER]",
                          help="delay each datagram sent on that link by MS plus a uniform 0-JITTER milliseconds")
-    faulted.add_argument("--link-seed", type=_seed, default=None, metavar="N",
+    faulted.add_argument("--link-seed", type=seed_arg, default=None, metavar="N",
                          help="seed of the loss and jitter draws (default: --seed, or 0)")
     ruled = _Parser(add_help=False)  # both processes of a flight must agree on it (fly passes it on)
     ruled.add_argument("--sc-exit", choices=("paper", "governed"), default=None,
                        help="when SC may end: paper (||x_hat - x_sp||_P^2 <= rho_s after T_est) or governed (after "
                             "T_est, when the governor's step keeps the estimate in E((1 - margin) rho_m)); "
                             "overrides [sr] sc_exit (default: paper; docs/sr.md)")
+    parallel = _Parser(add_help=False)  # where many missions or trainings run (sr_mav/backends)
+    parallel.add_argument("--backend", choices=("local", "ray"), default="local",
+                          help="local: a process pool on this machine; ray: Ray tasks on a local Ray instance, or "
+                               "on the cluster at --address (needs pip install 'sr-mav[ray]'; default local)")
+    parallel.add_argument("--address", default=None, metavar="ADDR",
+                          help="with --backend ray: the cluster (HOST:PORT of 'ray start --head', or auto for the "
+                               "one on this machine; default: a Ray instance started for this run)")
+    parallel.add_argument("--workers", type=count_arg, default=None, metavar="N",
+                          help="missions at a time (default: every core, or every CPU of the Ray cluster)")
     flown = _Parser(add_help=False)
-    flown.add_argument("--noise", type=_noise, default=None, metavar="SIGMA",
+    flown.add_argument("--noise", type=noise_arg, default=None, metavar="SIGMA",
                        help="position measurement std in metres (attitude and gyro scale with it; default 0.005)")
     flown.add_argument("--attack", default=None, metavar="NAME",
                        help="attack during every MC window: none, hijack, freeze, spoof (default: none)")
@@ -175,9 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
                    help="realtime (wall clock, --speedup) or lockstep (a tick advances only once the companion "
                         "has answered the previous one; default realtime)")
-    p.add_argument("--speedup", type=_positive, default=1.0, metavar="N", help="real time N times faster")
-    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S simulated seconds")
-    p.add_argument("--lockstep-timeout", type=_positive, default=1.0, metavar="S",
+    p.add_argument("--speedup", type=positive_arg, default=1.0, metavar="N", help="real time N times faster")
+    p.add_argument("--duration", type=positive_arg, default=None, metavar="S", help="stop after S simulated seconds")
+    p.add_argument("--lockstep-timeout", type=positive_arg, default=1.0, metavar="S",
                    help="lockstep: after S wall seconds without the companion, run on in real time (default 1)")
     p.add_argument("--no-sr", action="store_true",
                    help="behave like a stock autopilot: answer UNSUPPORTED to the SR checkpoint/rollback commands")
@@ -195,14 +144,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the autopilot, a pymavlink URL (default udpin:127.0.0.1:14540)")
     autopilot.add_argument("--profile", choices=("ardupilot", "px4"), default="ardupilot",
                    help="ardupilot: GUIDED mode; px4: stream setpoints, then OFFBOARD (default ardupilot)")
-    autopilot.add_argument("--connect-timeout", type=_positive, default=30.0, metavar="S",
+    autopilot.add_argument("--connect-timeout", type=positive_arg, default=30.0, metavar="S",
                    help="give up if no autopilot heartbeat comes within S seconds (default 30)")
-    autopilot.add_argument("--ready-timeout", type=_positive, default=120.0, metavar="S",
+    autopilot.add_argument("--ready-timeout", type=positive_arg, default=120.0, metavar="S",
                    help="give up if the autopilot is not ready to arm (position estimate, pre-arm checks) within S "
                         "seconds of its own clock (default 120; ArduCopter's EKF needs about 40)")
     autopilot.add_argument("--land", action="store_true",
                    help="at the goal, land and wait for the autopilot to disarm (default: hold at the goal)")
-    autopilot.add_argument("--origin", type=_point, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
+    autopilot.add_argument("--origin", type=point_arg, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
                    help="where the mission's (0,0,0) is in the autopilot's local frame, in mission coordinates "
                         "(x north, y east, altitude up, m; default 0,0,0: the autopilot's local origin, its home)")
     autopilot.add_argument("--verbose", action="store_true", help="print the autopilot's status texts")
@@ -239,11 +188,11 @@ def build_parser() -> argparse.ArgumentParser:
                                    "a design file for `sr-mav companion --design FILE`. See docs/identify.md.")
     p.add_argument("--out", required=True, metavar="FILE", help="the design file to write (never overwritten)")
     p.add_argument("--force", action="store_true", help="overwrite --out")
-    p.add_argument("--at", type=_point, default=None, metavar="X,Y,Z",
+    p.add_argument("--at", type=point_arg, default=None, metavar="X,Y,Z",
                    help="the hover point the steps are flown around, mission coordinates (default: the mission's "
                         "midpoint, (3,3,3))")
-    p.add_argument("--step", type=_positive, default=1.0, metavar="M", help="position step amplitude (default 1 m)")
-    p.add_argument("--hold", type=_positive, default=10.0, metavar="S",
+    p.add_argument("--step", type=positive_arg, default=1.0, metavar="M", help="position step amplitude (default 1 m)")
+    p.add_argument("--hold", type=positive_arg, default=10.0, metavar="S",
                    help="how long each step is held, autopilot seconds (default 10; 17 holds)")
     _add_key_options(p)
     p.set_defaults(func=_cmd_identify)
@@ -271,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--export", default=None, metavar="NPZ", help="copy the best (else final) policy here")
     p.set_defaults(func=_cmd_train)
 
-    p = sub.add_parser("eval", parents=[common, flown, ruled], help="Monte-Carlo comparison of governors",
+    p = sub.add_parser("eval", parents=[common, flown, ruled, parallel], help="Monte-Carlo comparison of governors",
                        description="Fly every governor on the same seeds (in parallel on all cores) and compare "
                                    "mission time, cycles, B points and safety; --plots writes the paper's figures.")
     p.add_argument("--governors", default="conservative,baseline,analytic,rl,early-exit,rl-early-exit",
@@ -284,11 +233,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", default=None, metavar="NPZ", help="policy for the rl governor (default: shipped)")
     p.add_argument("--early-exit-policy", default=None, metavar="NPZ",
                    help="policy for the rl-early-exit governor (default: shipped)")
-    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures (PNG) here")
     p.set_defaults(func=_cmd_eval)
 
-    p = sub.add_parser("campaign", help="a grid of missions, streamed to a results file, resumable",
+    p = sub.add_parser("campaign", parents=[parallel], help="a grid of missions, streamed to a results file, resumable",
                        description="Fly every mission of a campaign spec (TOML: governors x attacks x noise x [sr] "
                                    "timings x seeds, docs/campaign.md) on all cores, append each result to "
                                    "DIR/results.jsonl as it finishes, and report per cell: mission time, missions "
@@ -300,7 +248,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="results folder (default campaigns/<spec file name>); results.jsonl there is never "
                         "overwritten")
     p.add_argument("--resume", action="store_true", help="finish the campaign whose results.jsonl is in --out")
-    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     p.set_defaults(func=_cmd_campaign)
 
@@ -364,11 +311,11 @@ def build_parser() -> argparse.ArgumentParser:
                                    "UDP (free ports), fly the mission, print the summary and exit cleanly.")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="lockstep",
                    help="lockstep (deterministic, as fast as the link allows; default) or realtime")
-    p.add_argument("--speedup", type=_positive, default=1.0, metavar="N", help="realtime: N times faster")
+    p.add_argument("--speedup", type=positive_arg, default=1.0, metavar="N", help="realtime: N times faster")
     p.add_argument("--gcs", default=None, metavar="URL",
                    help="also stream to a ground station, e.g. udpout:127.0.0.1:14550 (default: none)")
     p.add_argument("--port", type=int, default=None, help="UDP port of the companion link (default: a free one)")
-    p.add_argument("--timeout", type=_positive, default=None, metavar="S",
+    p.add_argument("--timeout", type=positive_arg, default=None, metavar="S",
                    help="give up when the FC's simulated time has not advanced for S wall seconds (default 60): "
                         "a loaded machine is slow, not failed")
     p.add_argument("--log", default=None, metavar="PATH",

@@ -1,13 +1,13 @@
-"""``sr-mav eval``: Monte-Carlo comparison of governors on the same missions, in parallel on all cores."""
+"""``sr-mav eval``: Monte-Carlo comparison of governors on the same missions, in parallel on all cores (or on
+Ray: ``sr_mav.backends``)."""
 
 from __future__ import annotations
 
-import os
 import re
-from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from sr_mav.backends import Backend, in_order
 from sr_mav.config import SRMavConfig
 from sr_mav.control.design import build_design, min_mission_time_s
 from sr_mav.errors import UsageError
@@ -28,7 +28,7 @@ def parse_seeds(text: str) -> list[int]:
     return list(range(first, last + 1))
 
 
-def _one(task: tuple) -> dict:
+def _one(_, task: tuple) -> dict:
     label, governor, policy, seed, config, attack = task
     summary, _ = run_mission(make_governor(governor, policy), seed, config, attack=attack)
     return summary.to_dict() | {"label": label, "sc_exit": config.sr.sc_exit}
@@ -52,9 +52,10 @@ def aggregate(runs: list[dict]) -> dict:
 
 
 def evaluate(governors: list[str], seeds: list[int], config: SRMavConfig | None = None, attack: str | None = None,
-             policy: str | None = None, workers: int | None = None, progress: bool = True,
+             policy: str | None = None, backend: Backend | None = None, progress: bool = True,
              early_exit_policy: str | None = None) -> dict:
-    """Every entry of ``governors`` (``NAME`` or ``NAME@RULE``, :func:`parse_entry`) on the same seeds.
+    """Every entry of ``governors`` (``NAME`` or ``NAME@RULE``, :func:`parse_entry`) on the same seeds, on
+    ``backend`` (default: a process pool on all cores); the runs come back in task order whatever runs them.
 
     :param policy: the ``rl`` governor's policy (default: shipped)
     :param early_exit_policy: the ``rl-early-exit`` governor's policy (default: shipped)
@@ -68,13 +69,7 @@ def evaluate(governors: list[str], seeds: list[int], config: SRMavConfig | None 
         check_entry_rule(make_governor(name, policies.get(name)), rule)
     tasks = [(label, name, policies.get(name), s, config.replace(sr={"sc_exit": rule}), attack)
              for label, name, rule in entries for s in seeds]
-    workers = workers or min(os.cpu_count() or 1, len(tasks))
-    if workers > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            iterator = pool.map(_one, tasks, chunksize=max(1, len(tasks) // (4 * workers)))
-            runs = list(_progress(iterator, len(tasks), progress))
-    else:
-        runs = list(_progress(map(_one, tasks), len(tasks), progress))
+    runs = in_order(_progress((backend or Backend()).run(_one, None, tasks), len(tasks), progress), len(tasks))
     result = {
         "governors": {label: aggregate([r for r in runs if r["label"] == label]) | {"sc_exit": rule}
                       for label, _, rule in entries},
