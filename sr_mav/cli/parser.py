@@ -204,15 +204,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("path", help="the key file to create")
     p.set_defaults(func=_cmd_keygen)
 
-    p = sub.add_parser("train", parents=[common, seeded, flown, ruled],
+    p = sub.add_parser("train", parents=[common, seeded, flown, ruled, parallel],
                        help="train the SAC governor (stable-baselines3)",
                        description="Train Soft Actor-Critic on SRMav-v0 (one decision per SR cycle) with 2 x 256 "
                                    "networks, as the paper. Logs (CSV, TensorBoard if installed), evaluations, "
                                    "checkpoints with replay buffer, policy.npz and report.json go to --out. "
                                    "--sc-exit governed trains the rl-early-exit policy; --attack may be a comma "
-                                   "list (none,hijack,...), one drawn per episode.")
+                                   "list (none,hijack,...), one drawn per episode. --sweep SPEC.toml trains several "
+                                   "runs (seeds x hyperparameters, docs/campaign.md) on --backend and picks the best "
+                                   "policy on missions it never trained on.")
     p.add_argument("--decisions", type=int, default=20_000, help="training decisions (SR cycles; default 20000)")
-    p.add_argument("--out", default="runs/sac", metavar="DIR", help="output folder (default runs/sac)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="output folder (default runs/sac; with --sweep runs/<spec file name>)")
+    p.add_argument("--sweep", default=None, metavar="SPEC",
+                   help="a sweep spec (TOML): every run's folder under --out, sweep.json, best_policy.npz")
     p.add_argument("--eval-every", type=int, default=2_000, metavar="N", help="evaluate every N decisions")
     p.add_argument("--time-weight", type=float, default=0.0, metavar="W",
                    help="extra reward -W * cycle seconds (0 = the paper's reward)")

@@ -9,6 +9,7 @@ goes to one folder: CSV (and TensorBoard if installed) logs, checkpoints with th
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -40,6 +41,34 @@ class TrainOptions:
     attack: str | None = None
     resume: str | None = None
     progress: bool = True
+
+    def check(self, where: str = "train") -> None:
+        """One :class:`UsageError` line for a value SAC or the env cannot take (a sweep spec's or the CLI's)."""
+        counts = {"decisions": 1, "buffer_size": 1, "batch_size": 1, "learning_starts": 0, "eval_every": 1,
+                  "eval_episodes": 1, "checkpoint_every": 1, "seed": 0}
+        for name, least in counts.items():
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < least:
+                raise UsageError(f"{where}: {name} must be a whole number >= {least}, got {value!r}")
+        numbers = {"learning_rate": (0.0, False), "gamma": (0.0, False), "time_weight": (0.0, True)}
+        for name, (low, closed) in numbers.items():
+            value = getattr(self, name)
+            if (not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value)
+                    or value < low or (value == low and not closed)):
+                raise UsageError(f"{where}: {name} must be a finite number {'>=' if closed else '>'} {low:g}, "
+                                 f"got {value!r}")
+        if self.gamma > 1.0:
+            raise UsageError(f"{where}: gamma must be at most 1, got {self.gamma!r}")
+        if self.noise is not None and (not isinstance(self.noise, (int, float)) or isinstance(self.noise, bool)
+                                       or not math.isfinite(self.noise) or self.noise < 0):
+            raise UsageError(f"{where}: noise must be a finite sigma >= 0 (metres), got {self.noise!r}")
+        if self.attack is not None:
+            from sr_mav.sr.attacks import ATTACKS
+
+            names = [n.strip() for n in str(self.attack).split(",")] if isinstance(self.attack, str) else [None]
+            bad = [n for n in names if n != "none" and n not in ATTACKS]
+            if bad:
+                raise UsageError(f"{where}: unknown attack {bad[0]!r} (choose from: none, {', '.join(ATTACKS)})")
 
 
 def _evaluate(model, env_kwargs: dict, episodes: int, seed0: int = 10_000) -> dict:
@@ -74,8 +103,7 @@ def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
     from sr_mav.rl.env import SRMavEnv
     from sr_mav.rl.policy import export_actor
 
-    if options.decisions <= 0:
-        raise UsageError("--decisions must be positive")
+    options.check()
     out = Path(options.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "checkpoints").mkdir(exist_ok=True)
