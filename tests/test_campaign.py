@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -133,10 +134,13 @@ def test_the_command_runs_resumes_and_refuses_in_one_line(tmp_path):
     report = json.loads(out.stdout)
     assert report["missions"] == 2 and report["cells"][0]["reached"] == 2
     assert json.loads((tmp_path / "o" / "report.json").read_text()) == report
+    assert [Path(p).name for p in report["plots"]] == ["mission_times.png", "max_pnorm_mc.png"]  # no T_MC grid
+    assert all(Path(p).read_bytes().startswith(b"\x89PNG") for p in report["plots"])
     again = sr_mav(str(path), "--out", str(tmp_path / "o"))
     assert again.returncode == 2 and "--resume" in again.stderr and len(again.stderr.strip().splitlines()) == 1
-    resumed = sr_mav(str(path), "--out", str(tmp_path / "o"), "--resume", "--json")
+    resumed = sr_mav(str(path), "--out", str(tmp_path / "o"), "--resume", "--json", "--no-plots")
     assert resumed.returncode == 0 and json.loads(resumed.stdout)["missions"] == 2
+    assert "plots" not in json.loads(resumed.stdout)
     assert len((tmp_path / "o" / RESULTS).read_text().splitlines()) == 2
     path.write_text('[campaign]\ngovernors = ["warp"]\n')
     bad = sr_mav(str(path), "--out", str(tmp_path / "p"))

@@ -1,7 +1,13 @@
-"""The default backend: a process pool on this machine (in this process with one worker)."""
+"""The default backend: a process pool on this machine (in this process with one worker).
+
+The workers come from a fork server, not a fork of this process: a fork copies whatever locks this
+process's threads hold at that moment (tqdm's monitor, a torch or Ray thread), and a worker that needs one
+waits for ever. The server imports the job's module once, so each worker starts warm.
+"""
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -39,7 +45,10 @@ class PoolRunner:
             for index, item in enumerate(items):
                 yield index, fn(shared, item)
             return
-        with ProcessPoolExecutor(max_workers=workers, initializer=_start_worker, initargs=(fn, shared)) as pool:
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload([fn.__module__])
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_start_worker,
+                                 initargs=(fn, shared)) as pool:
             futures = [pool.submit(_call, i, item) for i, item in enumerate(items)]
             try:
                 for future in as_completed(futures):

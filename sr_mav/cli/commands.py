@@ -281,12 +281,18 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     results = run_campaign(spec, out, _backend(args), args.resume, progress=not args.json)
     report = {"spec": str(args.spec), "results": str(out / RESULTS), "missions": len(results),
               "cells": cell_rows(spec, results)}
+    if not args.no_plots:
+        from sr_mav.campaign.plots import plot_campaign
+
+        report["plots"] = plot_campaign(spec, results, report["cells"], out)
     (out / "report.json").write_text(json.dumps(report, indent=1), encoding="utf-8")  # derived: rewritten
     if args.json:
         print(json.dumps(report))
     else:
         print(format_rows(report["cells"]))
         print(f"{len(results)} missions: {report['results']}; per cell: {out / 'report.json'}")
+        if report.get("plots"):
+            print("figures: " + ", ".join(report["plots"]))
     return 0
 
 

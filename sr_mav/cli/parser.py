@@ -89,7 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
                           help="with --backend ray: the cluster (HOST:PORT of 'ray start --head', or auto for the "
                                "one on this machine; default: a Ray instance started for this run)")
     parallel.add_argument("--workers", type=count_arg, default=None, metavar="N",
-                          help="missions at a time (default: every core, or every CPU of the Ray cluster)")
+                          help="jobs at a time: missions, or a sweep's trainings (default: every core, or every CPU "
+                               "of the Ray cluster)")
     flown = _Parser(add_help=False)
     flown.add_argument("--noise", type=noise_arg, default=None, metavar="SIGMA",
                        help="position measurement std in metres (attitude and gyro scale with it; default 0.005)")
@@ -243,16 +244,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("campaign", parents=[parallel], help="a grid of missions, streamed to a results file, resumable",
                        description="Fly every mission of a campaign spec (TOML: governors x attacks x noise x [sr] "
-                                   "timings x seeds, docs/campaign.md) on all cores, append each result to "
-                                   "DIR/results.jsonl as it finishes, and report per cell: mission time, missions "
-                                   "with a window above rho_m (95 %% Clopper-Pearson interval), E(1) exits, B points "
-                                   "and what an attack costs. The same spec gives the same results on any number "
-                                   "of workers; --resume finishes a killed campaign without flying a mission twice.")
+                                   "timings x seeds, docs/campaign.md) on all cores or on Ray, append each result "
+                                   "to DIR/results.jsonl as it finishes, and report per cell: mission time, missions "
+                                   "with a window above rho_m (95 % Clopper-Pearson interval), E(1) exits, B points "
+                                   "and what an attack costs, with figures. The same spec gives the same results on "
+                                   "either backend and any number of workers; --resume finishes a killed campaign "
+                                   "without flying a mission twice.")
     p.add_argument("spec", help="the campaign spec (TOML)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="results folder (default campaigns/<spec file name>); results.jsonl there is never "
                         "overwritten")
     p.add_argument("--resume", action="store_true", help="finish the campaign whose results.jsonl is in --out")
+    p.add_argument("--no-plots", action="store_true",
+                   help="skip the figures (DIR/mission_times.png, max_pnorm_mc.png, violation_rate_t_mc.png)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     p.set_defaults(func=_cmd_campaign)
 
