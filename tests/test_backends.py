@@ -126,3 +126,17 @@ def test_ray_missing_unreachable_or_absent_is_one_line_and_writes_nothing(tmp_pa
                    "needs --backend ray")
     one_line_error(sr_mav("campaign", str(spec), "--out", str(out), "--workers", "0"), "whole number >= 1")
     assert not out.exists()
+
+
+def blas_threads(_, item):
+    import os
+
+    return os.environ.get("OPENBLAS_NUM_THREADS")
+
+
+def test_pool_workers_do_linear_algebra_on_one_thread_and_this_process_is_untouched(monkeypatch):
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    assert in_order(Backend(workers=2).run(blas_threads, None, [0, 1, 2]), 3) == ["1", "1", "1"]
+    import os
+
+    assert "OPENBLAS_NUM_THREADS" not in os.environ

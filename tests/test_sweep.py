@@ -106,3 +106,11 @@ def test_the_sweep_command_refuses_in_one_line(tmp_path):
         done = sr_mav(*args, "--out", str(tmp_path / "o"))
         assert done.returncode == 2 and text in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_the_example_sweep_is_valid():
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "docs" / "examples" / "sweep.toml"
+    s = SweepSpec.load(example, TrainOptions(), SRMavConfig())
+    assert len(s.runs) == 4 and s.options.decisions == 1000 and len(s.select_seeds) == 10

@@ -2,7 +2,8 @@
 
 The workers come from a fork server, not a fork of this process: a fork copies whatever locks this
 process's threads hold at that moment (tqdm's monitor, a torch or Ray thread), and a worker that needs one
-waits for ever. The server imports the job's module once, so each worker starts warm.
+waits for ever. The server imports the job's module once, so each worker starts warm, and before it
+:mod:`sr_mav.backends.one_thread`, so each worker does its linear algebra on one thread.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ class PoolRunner:
                 yield index, fn(shared, item)
             return
         context = multiprocessing.get_context("forkserver")
-        context.set_forkserver_preload([fn.__module__])
+        context.set_forkserver_preload(["sr_mav.backends.one_thread", fn.__module__])
         with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_start_worker,
                                  initargs=(fn, shared)) as pool:
             futures = [pool.submit(_call, i, item) for i, item in enumerate(items)]
