@@ -47,10 +47,19 @@ def test_the_grid_is_every_combination_with_stable_ids():
     ({"campaign": {"governors": ["baseline"]}, "grid": {"sr": {"T_nope": [1]}}}, "T_nope"),
     ({"campaign": {"governors": ["early-exit@paper"]}}, "governed only"),
     ({"campaign": {"governors": ["baseline"], "colour": 1}}, "unknown [campaign] key"),
+    ({"campaign": {"governors": ["baseline"], "airframes": ["kite"]}}, "unknown airframe 'kite'"),
 ])
 def test_a_bad_spec_is_one_line(doc, text):
     with pytest.raises(UsageError, match=text.replace("[", r"\[")):
         CampaignSpec.from_dict(doc)
+
+
+def test_airframes_are_a_grid_axis():
+    s = spec(airframes=["jmavsim", "iris"], seeds="0")
+    cells = s.cells()
+    assert [c.airframe for c in cells] == ["jmavsim", "jmavsim", "iris", "iris"]
+    assert s.cell_config(cells[-1]).airframe == "iris" and len({c.key for c in cells}) == 4
+    assert spec().cells()[0].airframe == "jmavsim"  # the configuration's
 
 
 def test_results_do_not_depend_on_the_worker_count(tmp_path):

@@ -31,7 +31,7 @@ if TYPE_CHECKING:  # the annotations only: matplotlib comes with the first figur
 MISSION_TIMES, VIOLATION_RATE, MAX_PNORM = "mission_times.png", "violation_rate_t_mc.png", "max_pnorm_mc.png"
 T_MC = "t_mc_s"
 _CHAR_IN = 0.064  # about one character's width at 9 pt, in inches: the label margins follow the labels
-_FIELDS = (("governor", ""), ("attack", ""), ("noise_sigma", "σ "))
+_FIELDS = (("airframe", ""), ("governor", ""), ("attack", ""), ("noise_sigma", "σ "))
 
 
 def _parts(cell: dict, skip: tuple[str, ...] = ()) -> dict[str, str]:

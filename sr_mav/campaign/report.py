@@ -67,8 +67,8 @@ def _attack_effect(rows: list[dict]) -> None:
 
 
 def format_rows(rows: list[dict]) -> str:
-    head = (f"{'governor':<22} {'attack':<7} {'noise':>6} {'sr':<18} {'n':>5} {'reached':>7} {'time (s)':>9} "
-            f"{'viol.':>5} {'rate 95% CI':>15} {'left E1':>7} {'B mean':>8} {'attack +s':>9}")
+    head = (f"{'airframe':<9} {'governor':<22} {'attack':<7} {'noise':>6} {'sr':<18} {'n':>5} {'reached':>7} "
+            f"{'time (s)':>9} {'viol.':>5} {'rate 95% CI':>15} {'left E1':>7} {'B mean':>8} {'attack +s':>9}")
     lines = [head]
     for r in rows:
         c = r["cell"]
@@ -77,7 +77,7 @@ def format_rows(rows: list[dict]) -> str:
         lo, hi = r["violation_rate_ci"]
         extra = "-" if r["attack_time_cost_s"] is None else f"{r['attack_time_cost_s']:+9.2f}"
         b = "-" if r["b_point_mean"] is None else f"{r['b_point_mean']:8.5f}"
-        lines.append(f"{c['governor']:<22} {c['attack']:<7} {c['noise_sigma']:6g} {sr:<18} {r['missions']:5d} "
-                     f"{r['reached']:7d} {t:>9} {r['missions_with_violation']:5d} {f'[{lo:.3f}, {hi:.3f}]':>15} "
-                     f"{r['left_safe_set']:7d} {b:>8} {extra:>9}")
+        lines.append(f"{c['airframe']:<9} {c['governor']:<22} {c['attack']:<7} {c['noise_sigma']:6g} {sr:<18} "
+                     f"{r['missions']:5d} {r['reached']:7d} {t:>9} {r['missions_with_violation']:5d} "
+                     f"{f'[{lo:.3f}, {hi:.3f}]':>15} {r['left_safe_set']:7d} {b:>8} {extra:>9}")
     return "\n".join(lines)

@@ -6,6 +6,7 @@ A spec is a TOML file::
     governors = ["baseline", "analytic", "early-exit@governed"]
     attacks = ["none", "hijack"]
     noise_sigma = [0.005, 0.01]
+    airframes = ["jmavsim", "iris"]  # bundled names or .json paths (default: the configuration's)
     seeds = "0-99"                 # A-B, N, or a list
 
     [grid.sr]                      # any [sr] field, one list each: every combination is a cell
@@ -31,6 +32,7 @@ from sr_mav.rl.evaluate import parse_seeds
 from sr_mav.sr.attacks import ATTACKS
 from sr_mav.sr.governors import make_governor
 from sr_mav.sr.sc_exit import check_entry_rule, parse_entry
+from sr_mav.vehicle.airframe import load_airframe
 
 
 @dataclass(frozen=True)
@@ -41,12 +43,13 @@ class Cell:
     attack: str
     noise_sigma: float
     sr: tuple[tuple[str, object], ...] = ()
+    airframe: str = "jmavsim"
 
     @property
     def key(self) -> str:
         """A stable text key (the results file's ``cell``)."""
         return json.dumps({"governor": self.governor, "attack": self.attack, "noise_sigma": self.noise_sigma,
-                           "sr": dict(self.sr)}, sort_keys=True)
+                           "sr": dict(self.sr), "airframe": self.airframe}, sort_keys=True)
 
 
 @dataclass(frozen=True)
@@ -64,6 +67,7 @@ class CampaignSpec:
     governors: list[str]
     attacks: list[str] = field(default_factory=lambda: ["none"])
     noise_sigma: list[float] = field(default_factory=list)  # empty: the configuration's
+    airframes: list[str] = field(default_factory=list)  # empty: the configuration's
     seeds: list[int] = field(default_factory=lambda: [0])
     sr_grid: dict[str, list] = field(default_factory=dict)
     config: SRMavConfig = field(default_factory=SRMavConfig)
@@ -86,7 +90,7 @@ class CampaignSpec:
         if unknown:
             raise UsageError(f"{where}: unknown table(s) {sorted(unknown)} (use [campaign], [grid.sr], [config.*])")
         c = dict(doc.get("campaign", {}))
-        known = {"governors", "attacks", "noise_sigma", "seeds"}
+        known = {"governors", "attacks", "noise_sigma", "airframes", "seeds"}
         if set(c) - known:
             raise UsageError(f"{where}: unknown [campaign] key(s) {sorted(set(c) - known)} (known: {sorted(known)})")
         try:
@@ -99,6 +103,7 @@ class CampaignSpec:
         spec = cls(governors=_list(c.get("governors"), "governors", where, str),
                    attacks=_list(c.get("attacks", ["none"]), "attacks", where, str),
                    noise_sigma=_list(c.get("noise_sigma", []), "noise_sigma", where, float, empty_ok=True),
+                   airframes=_list(c.get("airframes", []), "airframes", where, str, empty_ok=True),
                    seeds=_seeds(c.get("seeds", 0), where),
                    sr_grid={k: _list(v, f"grid.sr.{k}", where, None) for k, v in grid.get("sr", {}).items()},
                    config=config)
@@ -114,6 +119,11 @@ class CampaignSpec:
         for attack in self.attacks:
             if attack != "none" and attack not in ATTACKS:
                 raise UsageError(f"{where}: unknown attack {attack!r} (choose from: none, {', '.join(ATTACKS)})")
+        for airframe in self.airframes:
+            try:
+                load_airframe(airframe)
+            except ConfigError as exc:
+                raise UsageError(f"{where}: {exc}") from None
         for cell in self.cells():
             try:
                 config = self.cell_config(cell)
@@ -127,16 +137,17 @@ class CampaignSpec:
 
     def cells(self) -> list[Cell]:
         sigmas = self.noise_sigma or [self.config.noise.sigma]
+        airframes = self.airframes or [self.config.airframe]
         keys = sorted(self.sr_grid)
         combos = list(itertools.product(*(self.sr_grid[k] for k in keys))) if keys else [()]
-        return [Cell(g, a, float(s), tuple(zip(keys, combo)))
-                for g, a, s, combo in itertools.product(self.governors, self.attacks, sigmas, combos)]
+        return [Cell(g, a, float(s), tuple(zip(keys, combo)), frame)
+                for frame, g, a, s, combo in itertools.product(airframes, self.governors, self.attacks, sigmas, combos)]
 
     def missions(self) -> list[Mission]:
         return [Mission(cell, seed) for cell in self.cells() for seed in self.seeds]
 
     def cell_config(self, cell: Cell) -> SRMavConfig:
-        return self.config.replace(noise={"sigma": cell.noise_sigma}, sr=dict(cell.sr))
+        return self.config.replace(airframe=cell.airframe, noise={"sigma": cell.noise_sigma}, sr=dict(cell.sr))
 
 
 def _list(value, name: str, where: str, kind, empty_ok: bool = False) -> list:
