@@ -132,6 +132,7 @@ class CompanionProcess(AutopilotPhases):
         """The SR loop: one supervisor update per autopilot tick, commands then the setpoint stream."""
         autopilot = self.autopilot
         last_rx = time.monotonic()
+        self.fly_perf_s = [time.perf_counter(), None]  # the SR loop's wall span (perf_counter: one clock for all)
         while not self._stop and not autopilot.time_limit_reached and not self.supervisor.done:
             msgs = self._receive(0.05, spin_s=self.spin_s)
             now = time.monotonic()
@@ -143,6 +144,7 @@ class CompanionProcess(AutopilotPhases):
             dispatch(autopilot, msgs, FLIGHT_HANDLERS)
             autopilot.check_timeouts()
             self._keepalive(now)
+        self.fly_perf_s[1] = time.perf_counter()
 
     def run(self) -> dict:
         signal.signal(signal.SIGTERM, lambda *_: self.stop())
@@ -160,6 +162,7 @@ class CompanionProcess(AutopilotPhases):
             if self.recorder is not None:
                 self.recorder.close()
         summary = self.autopilot.summary()
+        summary["fly_perf_s"] = getattr(self, "fly_perf_s", None)
         faults = self.link.faults
         summary["link_faults"] = faults.counters() if faults is not None else {"sent": 0, "dropped": 0, "delayed": 0}
         if self.link.signed:

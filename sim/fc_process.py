@@ -151,6 +151,7 @@ class FlightControllerProcess:
                + ", ".join(f"{link.name} {link.url}" for link in ep.links))
         dt_wall = self.design.ticks.dt_control_s / self.speedup
         freeze_startup_objects()
+        self.first_tick_perf_s = time.perf_counter()  # start-up ends here: imports, design, links are done
         publish(ep, log_tick=False)  # the boot state goes out; the log starts with the first tick
         self._next_wall = time.monotonic() + dt_wall
         instability_reported = False
@@ -245,6 +246,7 @@ class FlightControllerProcess:
         return {
             **fc_summary(self.core),
             "fc_ticks": self.core.tick,
+            "first_tick_perf_s": getattr(self, "first_tick_perf_s", None),
             "fc_events": [[e.tick, e.kind, e.detail] for e in self.core.events],
             "counters": {**ep.counters, "bad_frames": sum(link.bad_frames for link in ep.links),
                          # records written at once, on the tick's path, because the idle time did not suffice

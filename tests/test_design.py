@@ -121,3 +121,19 @@ def test_iris_airframe_designs_too():
     d = build_design(SRMavConfig(airframe="iris"))
     assert d.airframe.mass_kg == 1.5
     assert np.linalg.eigvals(d.a_cl).real.max() < 0
+
+
+def test_zero_order_hold_is_scipy_signals_to_the_bit():
+    import numpy as np
+    import scipy.signal
+
+    from sr_mav.config import SRMavConfig
+    from sr_mav.control.design import build_design
+    from sr_mav.control.lqr import discretize
+
+    design = build_design(SRMavConfig())
+    rng = np.random.default_rng(0)
+    for a, b, dt in [(design.a, design.b, 0.01), (rng.normal(size=(5, 5)), rng.normal(size=(5, 2)), 0.037)]:
+        ad, bd = discretize(a, b, dt)
+        ref_a, ref_b, *_ = scipy.signal.cont2discrete((a, b, np.eye(a.shape[0]), np.zeros_like(b)), dt, method="zoh")
+        assert np.array_equal(ad, ref_a) and np.array_equal(bd, ref_b)

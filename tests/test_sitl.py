@@ -32,6 +32,10 @@ def test_lockstep_fly_reproduces_the_in_process_mission(governor, noise):
     assert abs(fly["mission_time_s"] - mission["mission_time_s"]) <= 0.01 + 1e-9
     assert fly["max_pnorm_mc"] == pytest.approx(mission["max_pnorm_mc"], rel=1e-3)
     assert fly["companion"]["ack_failures"] == 0 and fly["fc"]["counters"]["bad_frames"] == 0
+    timing = fly["timing"]  # start-up and the SR loop: parts of the launcher's wall time, measured apart
+    assert 0 < timing["fc_first_tick_s"] < timing["startup_s"] < fly["wall_s"]
+    assert 0 < timing["flight_loop_s"] < fly["wall_s"] - timing["startup_s"]
+    assert timing["flight_loop_realtime_factor"] == pytest.approx(fly["mission_time_s"] / timing["flight_loop_s"])
 
 
 @pytest.mark.parametrize("governor", ["rl-early-exit"])

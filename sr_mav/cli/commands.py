@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from sr_mav.cli.summary_table import format_summary
 from sr_mav.errors import UsageError
 
 if TYPE_CHECKING:
@@ -160,43 +161,6 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     result.update(extra)
     _print_summary(result, args.json)
     return 0 if summary.reached_goal else 1
-
-
-def format_summary(s: dict) -> str:
-    """The mission summary as a two-column table."""
-    rows = [
-        ("governor", s["governor"]),
-        ("seed", s["seed"]),
-        ("noise sigma", f"{s['noise_sigma']:g} m"),
-        ("attack", s.get("attack", "none")),
-        ("reached goal", "yes" if s["reached_goal"] else "NO"),
-        ("mission time", f"{s['mission_time_s']:.2f} s"),
-        ("bound (any safe governor)", f"{s['min_mission_time_s']:.2f} s" if "min_mission_time_s" in s else "-"),
-        ("SR cycles", s["cycles"]),
-        ("mean alpha", f"{s['alpha_mean']:.4f}"),
-        ("B points mean / max", f"{s['b_point_mean']:.5f} / {s['b_point_max']:.5f}"),
-        ("max ||x-x_sp||_P^2 in MC", f"{s['max_pnorm_mc']:.5f}"),
-        ("max ||x-x_sp||_P^2", f"{s['max_pnorm']:.5f}"),
-        ("MC windows above rho_m", s["safety_violations"]),
-        ("left E(1)", "YES" if s["left_safe_set"] else "no"),
-        ("terminated", "YES" if s["terminated"] else "no"),
-        ("final position error", f"{s['final_error_m']:.4f} m"),
-        ("wall time", f"{s['wall_s']:.2f} s"),
-    ]
-    if s.get("protected_timer_rollbacks"):
-        rows.insert(-1, ("protected-timer rollbacks", s["protected_timer_rollbacks"]))
-    if s.get("max_pnorm_by_phase"):
-        rows.insert(-3, ("max ||x-x_sp||_P^2 SC/MC/RB", " / ".join(f"{s['max_pnorm_by_phase'][k]:.4f}"
-                                                                    for k in ("SC", "MC", "RB"))))
-    if "clock" in s:
-        rows.append(("clock", s["clock"]))
-        lat = s["companion"]["reaction_latency_ms"]
-        rows.append(("companion reaction p50/p99", f"{lat['p50']:.3f} / {lat['p99']:.3f} ms"))
-        if s["clock"] == "realtime":
-            late = s["fc"]["tick_lateness_ms"]
-            rows.append(("FC tick lateness p50/p99", f"{late['p50']:.3f} / {late['p99']:.3f} ms"))
-    width = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
 
 def _cmd_train(args: argparse.Namespace) -> int:

@@ -69,6 +69,20 @@ def _child_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "sr_mav.cli", *args]
 
 
+def _timing(wall0: float, fc: dict, sup: dict, summary: MissionSummary) -> dict:
+    """Where a flight's wall time goes (perf_counter is one clock for every process of the machine): start-up
+    (spawn to the FC's first tick; to the companion's SR loop, connect and arming included) and the SR loop
+    itself, whose real-time factor is the SITL's speed."""
+    first, span = fc.get("first_tick_perf_s"), sup.get("fly_perf_s")
+    out = {"fc_first_tick_s": first - wall0 if first else None, "startup_s": None, "flight_loop_s": None,
+           "flight_loop_realtime_factor": None}
+    if span and span[0] and span[1]:
+        loop = span[1] - span[0]
+        out |= {"startup_s": span[0] - wall0, "flight_loop_s": loop,
+                "flight_loop_realtime_factor": summary.mission_time_s / loop if loop > 0 else None}
+    return out
+
+
 def _last_line(text: str) -> str:
     lines = [line for line in text.strip().splitlines() if line.strip()]
     return lines[-1] if lines else "(no output)"
@@ -177,7 +191,7 @@ class Flight:
                 os.close(fd)
             self._cleanup()
         summary = summarize(sup, fc, self.o.seed, time.perf_counter() - wall0, log=fc.get("log"))
-        self.extra = {"clock": self.o.clock, "signing": self.signing,
+        self.extra = {"clock": self.o.clock, "signing": self.signing, "timing": _timing(wall0, fc, sup, summary),
                       "fc": {k: fc[k] for k in ("counters", "tick_lateness_ms", "fc_ticks")},
                       "companion": {k: sup[k] for k in ("acks", "ack_failures", "ack_retries", "reaction_latency_ms",
                                                         "timesync_rtt_ms", "bad_frames", "answer_repeats",

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg
-import scipy.signal
 
 from sr_mav.errors import ConfigError
 
@@ -19,9 +18,16 @@ def lqr_gain(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.n
 
 
 def discretize(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-order-hold discretization ``(Ad, Bd)`` of ``x_dot = A x + B u`` at period ``dt_s``."""
-    ad, bd, *_ = scipy.signal.cont2discrete((a, b, np.eye(a.shape[0]), np.zeros_like(b)), dt_s, method="zoh")
-    return ad, bd
+    """Zero-order-hold discretization ``(Ad, Bd)`` of ``x_dot = A x + B u`` at period ``dt_s``.
+
+    ``expm(dt [[A, B], [0, 0]]) = [[Ad, Bd], [0, I]]``: the matrix exponential ``scipy.signal.cont2discrete``
+    (method ``zoh``) takes, the same call on the same matrix, so the same bits (tests/test_design.py). Called
+    directly because importing ``scipy.signal`` costs every FC and companion 0.6-0.9 s of start-up."""
+    n, m = a.shape[0], b.shape[1]
+    block = np.zeros((n + m, n + m))
+    block[:n, :n], block[:n, n:] = a, b
+    ms = scipy.linalg.expm(dt_s * block)
+    return ms[:n, :n], ms[:n, n:]
 
 
 def kalman_observer_gain(ad: np.ndarray, c: np.ndarray, process_cov: np.ndarray, meas_cov: np.ndarray) -> np.ndarray:
