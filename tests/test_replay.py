@@ -172,10 +172,11 @@ def test_ctrl_c_inside_a_send_still_counts_the_frame_sent():
             os.kill(os.getpid(), signal.SIGINT)  # delivered before send returns
 
     player = Player(send, speed=0.0)
+    before = signal.getsignal(signal.SIGINT)  # (SIG_IGN when pytest was started in the background)
     with pytest.raises(KeyboardInterrupt):
         player.play(frames)
     assert player.frames == len(sent) == 4 and not player.quit
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert signal.getsignal(signal.SIGINT) is before  # restored
 
 
 def test_what_if_with_the_flights_own_governor_reproduces_every_decision(flight):
