@@ -34,7 +34,12 @@ from sr_mav.mavlink.companion_handlers import (
 from sr_mav.mavlink.companion_link import PROFILES, CompanionError, CompanionLink
 from sr_mav.mavlink.faults import make_faults
 from sr_mav.mavlink.link import MavLink, freeze_startup_objects
-from sr_mav.mavlink.protocol import COMPANION_COMPONENT_ID, COMPANION_SYSTEM_ID, PAIR_TOLERANCE_MS
+from sr_mav.mavlink.protocol import (
+    COMPANION_COMPONENT_ID,
+    COMPANION_SYSTEM_ID,
+    LOCKSTEP_GRANT_MAX_TICKS,
+    PAIR_TOLERANCE_MS,
+)
 from sr_mav.mavlink.signing import LinkSigning, refused_frames
 from sr_mav.sr.governors import Governor
 from sr_mav.sr.supervisor import Supervisor
@@ -87,7 +92,8 @@ class CompanionProcess(AutopilotPhases):
                                        int(round(config.mission.max_time_s / dt_s)), self.log, o.verbose,
                                        self.recorder, hold_unacked=o.clock != "lockstep",
                                        origin_ned=paper_to_ned(o.origin),
-                                       pair_tolerance_ms=0 if o.clock == "lockstep" else PAIR_TOLERANCE_MS)
+                                       pair_tolerance_ms=0 if o.clock == "lockstep" else PAIR_TOLERANCE_MS,
+                                       grant_ticks=_grant_ticks() if o.clock == "lockstep" else 0)
 
     def _idle_work(self) -> bool:
         """One piece of log writing while nothing has arrived; False when there is none."""
@@ -171,6 +177,17 @@ class CompanionProcess(AutopilotPhases):
 
     def stop(self) -> None:
         self._stop = True
+
+
+def _grant_ticks() -> int:
+    """Lockstep grants of up to 50 ticks; ``SR_MAV_LOCKSTEP_GRANT_TICKS=0`` answers every tick, the handshake
+    of a third-party companion (bench/bench_lockstep_grants.py measures both in one run)."""
+    text = os.environ.get("SR_MAV_LOCKSTEP_GRANT_TICKS", "")
+    if not text:
+        return LOCKSTEP_GRANT_MAX_TICKS
+    if not text.isdigit() or int(text) > LOCKSTEP_GRANT_MAX_TICKS:
+        raise CompanionError(f"SR_MAV_LOCKSTEP_GRANT_TICKS must be 0-{LOCKSTEP_GRANT_MAX_TICKS}, got {text!r}")
+    return int(text)
 
 
 def _write_summary(summary: dict, path: str | None) -> None:

@@ -389,3 +389,27 @@ def test_events_go_out_as_sr_event_codes_and_loud_ones_as_statustext(ep):
     assert statustexts == ["armed", "mode: GUIDED"]
     named = [(m.name, m.value) for m in ep.gcs.only("NAMED_VALUE_INT")]
     assert named == [("SR_EVENT", 1), ("SR_MODE", 2)]  # the checkpoint, then the mode it put the FC in
+
+
+def test_a_companion_setpoint_stamped_ahead_grants_the_ticks_through_its_stamp(ep):
+    """Lockstep grants (docs/protocol.md): a stamp up to 50 ticks ahead acks every tick through it; a past,
+    farther or between-ticks stamp acks nothing, and the GCS link never acks."""
+    def target(link, time_boot_ms):
+        handle(ep, link, received(mavlink.MAVLink_set_position_target_local_ned_message(
+            time_boot_ms, FC_SYSTEM_ID, 1, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_ONLY, 1.0, 1.0, -1.0,
+            0, 0, 0, 0, 0, 0, 0, 0)))
+
+    arm_in_guided(ep)
+    core, dt = ep.core, ep.core.dt_ms
+    for _ in range(5):
+        core.step()
+    now = core.time_boot_ms
+    for stamp in (now + 51 * dt, now + dt // 2, now - dt, 2**32 - 1):
+        target(ep.companion, stamp)
+        assert ep.ack_tick == -1, stamp
+    target(ep.gcs, now + 10 * dt)
+    assert ep.ack_tick == -1
+    target(ep.companion, now + 50 * dt)
+    assert ep.ack_tick == core.tick + 50
+    target(ep.companion, now)  # an older answer never takes a grant back
+    assert ep.ack_tick == core.tick + 50

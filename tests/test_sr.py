@@ -92,3 +92,51 @@ def test_image_store_keeps_a_private_copy():
     store.save(image)
     image.estimate[:] = 7.0
     assert np.array_equal(store.load().estimate, np.ones(12))
+
+
+def test_the_ticks_a_lockstep_grant_covers_never_read_the_estimate(monkeypatch):
+    """``Supervisor.quiet_through``: replaying a mission's updates, every tick of each grant gives no command
+    and the same state with a nonsense estimate as with the real one (docs/protocol.md, grants)."""
+    import copy
+
+    import numpy as np
+
+    from sr_mav.sr.mission import run_mission
+    from sr_mav.sr.supervisor import Supervisor
+
+    calls: list[tuple[int, np.ndarray]] = []
+    original = Supervisor.update
+
+    def recording(self, tick, estimate):
+        calls.append((tick, estimate.copy()))
+        return original(self, tick, estimate)
+
+    monkeypatch.setattr(Supervisor, "update", recording)
+    summary, _ = run_mission("baseline", seed=0, attack="hijack")
+    monkeypatch.setattr(Supervisor, "update", original)
+    from sr_mav.config import SRMavConfig
+    from sr_mav.control.design import build_design
+    from sr_mav.sr.governors import make_governor
+
+    sup = Supervisor(build_design(SRMavConfig()), make_governor("baseline"))
+    nonsense = np.full(12, 1e3)
+    granted = checked = 0
+    i = 0
+    while i < len(calls):
+        tick, estimate = calls[i]
+        sup.update(tick, estimate)
+        through = sup.quiet_through(tick, 50)
+        assert tick <= through <= tick + 50
+        i += 1
+        if through > tick:  # (the in-process loop skips some SC ticks' updates: take the calls by tick)
+            blind = copy.deepcopy(sup)
+            while i < len(calls) and calls[i][0] <= through:
+                t, e = calls[i]
+                assert blind.update(t, nonsense) == [] and sup.update(t, e) == []
+                checked, i = checked + 1, i + 1
+            assert (blind.machine.mode, blind.machine.mode_start_tick, blind.machine.cycle) == (
+                sup.machine.mode, sup.machine.mode_start_tick, sup.machine.cycle)
+            assert np.array_equal(blind.setpoint, sup.setpoint)
+            granted += 1
+    assert sup.machine.cycle == summary.cycles and granted > 2 * summary.cycles
+    assert checked > len(calls) / 3  # most ticks of a mission fall in a grant

@@ -133,6 +133,10 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     return run_identify(_load(args), _companion_options(args), args.out, args.force, args.at, ident, args.json)
 
 
+REALTIME_BEHIND = 0.95
+"""``fly --clock realtime`` warns when its SR loop achieved less than this share of ``--speedup``."""
+
+
 def _cmd_fly(args: argparse.Namespace) -> int:
     from sr_mav.cli.launch import FlyOptions, fly
     from sr_mav.control.design import build_design, min_mission_time_s
@@ -159,6 +163,14 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     result = summary.to_dict()
     result["min_mission_time_s"] = min_mission_time_s(build_design(config))
     result.update(extra)
+    factor = (result.get("timing") or {}).get("flight_loop_realtime_factor")
+    if args.clock == "realtime" and factor and factor < REALTIME_BEHIND * args.speedup:
+        import sys
+
+        late = result["fc"]["tick_lateness_ms"]
+        print(f"sr-mav: warning: real time asked {args.speedup:g}x and achieved {factor:.1f}x: the schedule fell "
+              f"behind (FC tick lateness p99 {late['p99']:.1f} ms); lockstep runs as fast as the machine can",
+              file=sys.stderr)
     _print_summary(result, args.json)
     return 0 if summary.reached_goal else 1
 

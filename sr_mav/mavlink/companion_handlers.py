@@ -254,17 +254,38 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
     c.last_t_ms = t_ms
     c.fc_tick = t_ms // c.dt_ms
     sup = c.supervisor
+    if c.grant_ticks:
+        _catch_up(c, c.fc_tick)
     if c.in_doubt is None or sup.decision_input(c.fc_tick, estimate) is None:
         cycles = len(sup.alphas)
         for cmd in sup.update(c.fc_tick, estimate):  # (no step while the last checkpoint's fate is unknown)
             c.send_sr(cmd)
         if not sup.sr_commands and len(sup.alphas) > cycles:
             c.record_step()  # governor-only: the step has no command, the log still gets it
-    c.send_setpoint(t_ms)
-    c.latency_ms.append((time.monotonic() - c.received_at) * 1000)
+    c.last_estimate = estimate
+    if not c.grant_ticks:
+        c.send_setpoint(t_ms)
+        c.latency_ms.append((time.monotonic() - c.received_at) * 1000)
+    elif c.fc_tick > c.granted_through:  # (a tick of our last grant: the FC is not waiting for an answer)
+        limit = max(0, min(c.grant_ticks, sup.start_tick + c.max_ticks - 1 - c.fc_tick))
+        c.granted_through = sup.quiet_through(c.fc_tick, limit) if c.in_doubt is None else c.fc_tick
+        c.answer_ms = c.granted_through * c.dt_ms
+        c.send_setpoint(c.answer_ms)
+        c.latency_ms.append((time.monotonic() - c.received_at) * 1000)
     if sup.start_tick is not None and c.fc_tick - sup.start_tick >= c.max_ticks:
         c.log("mission time limit reached")
         c.time_limit_reached = True
+
+
+def _catch_up(c: CompanionLink, tick: int) -> None:
+    """Ticks of a grant whose telemetry was lost: the supervisor gets them with the last estimate, which they
+    do not read (:meth:`~sr_mav.sr.supervisor.Supervisor.quiet_through`), so its timeline stays the FC's."""
+    sup = c.supervisor
+    if sup.last_tick is None or c.last_estimate is None:
+        return
+    for missed in range(sup.last_tick + 1, min(tick, c.granted_through + 1)):
+        for cmd in sup.update(missed, c.last_estimate):
+            c.send_sr(cmd)  # (none by construction: a grant covers quiet ticks only)
 
 
 def on_autopilot_clock(c: CompanionLink, msg) -> None:

@@ -133,7 +133,7 @@ class CompanionLink:
 
     def __init__(self, link, supervisor: Supervisor, dt_ms: int, max_ticks: int, log: Callable[[str], None],
                  verbose: bool = False, recorder=None, hold_unacked: bool = False,
-                 origin_ned: np.ndarray | None = None, pair_tolerance_ms: int = 0):
+                 origin_ned: np.ndarray | None = None, pair_tolerance_ms: int = 0, grant_ticks: int = 0):
         self.link = link
         self.supervisor = supervisor
         self.dt_ms = dt_ms
@@ -151,10 +151,8 @@ class CompanionLink:
         self.ack_retries = 0
         self.latency_ms: list[float] = []
         self.rtt_ms: list[float] = []
-        self.lpos = None
-        """The last LOCAL_POSITION_NED, waiting for the ATTITUDE of its ``time_boot_ms``."""
-        self.last_t_ms = -1
-        """``time_boot_ms`` of the last estimate the supervisor got."""
+        self.lpos = None  # the last LOCAL_POSITION_NED, waiting for the ATTITUDE of its ``time_boot_ms``
+        self.last_t_ms = -1  # ``time_boot_ms`` of the last estimate the supervisor got
         self.fc_tick = 0
         self.received_at = 0.0
         """When the messages being handled arrived (``time.monotonic``): where the reaction latency starts."""
@@ -162,8 +160,10 @@ class CompanionLink:
         self.refusals: dict[str, int] = {}
         """Messages refused by :mod:`.validate`, by reason class."""
         self.foreign_source = 0  # ACKs, estimates and answers from another sender than the autopilot, ignored
-        self.timesync_sent: int | None = None
-        """``ts1`` of our last TIMESYNC request until its answer."""
+        self.timesync_sent: int | None = None  # ``ts1`` of our last TIMESYNC request until its answer
+        self.grant_ticks = grant_ticks  # lockstep grants of up to this many ticks (0: answer each; protocol.md)
+        self.granted_through = self.answer_ms = -1  # what our last answer acked, and its stamp (for a repeat)
+        self.last_estimate: np.ndarray | None = None
         self.hold_unacked = hold_unacked
         """Real time: the setpoint stream never moves past a checkpoint the autopilot has not acknowledged (in
         lockstep the FC steps only after the datagram that carried the checkpoint, so it always has it)."""
@@ -302,7 +302,7 @@ class CompanionLink:
                 self.link.queue(mavlink.MAVLink_command_long_message(*self.target, p.command, p.confirmation,
                                                                      *p.params))
                 self._checkpoint_queued |= p.command == CMD_SR_CHECKPOINT
-        self.send_setpoint(t_ms)
+        self.send_setpoint(self.answer_ms if self.grant_ticks and self.answer_ms >= t_ms else t_ms)
 
     def heartbeat(self) -> None:
         self.link.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,

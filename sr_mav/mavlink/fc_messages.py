@@ -28,6 +28,7 @@ from sr_mav.mavlink.protocol import (
     CMD_SR_CHECKPOINT,
     CMD_SR_ROLLBACK,
     FC_SYSTEM_ID,
+    LOCKSTEP_GRANT_MAX_TICKS,
     check_position_target,
     mavlink,
     setpoint_state,
@@ -127,8 +128,20 @@ def _on_set_position_target_local_ned(ep: FlightControllerEndpoint, link: MavLin
             ep.statustext(f"setpoint refused: {problem}", mavlink.MAV_SEVERITY_WARNING)
     else:
         core.position_target(setpoint)
-    if link is ep.companion and msg.time_boot_ms == core.time_boot_ms:
-        ep.ack_tick = core.tick
+    if link is ep.companion:
+        _acknowledge(ep, msg)
+
+
+def _acknowledge(ep: FlightControllerEndpoint, msg) -> None:
+    """Lockstep: a companion setpoint stamped with the current tick's ``time_boot_ms`` acknowledges it; one
+    stamped up to :data:`LOCKSTEP_GRANT_MAX_TICKS` ticks later acknowledges every tick through that one (a
+    grant: the FC steps through them without waiting). Other stamps acknowledge nothing."""
+    core = ep.core
+    stamp, now = msg.time_boot_ms, core.time_boot_ms
+    if not isinstance(stamp, int) or not now <= stamp <= now + LOCKSTEP_GRANT_MAX_TICKS * core.dt_ms:
+        return
+    if (stamp - now) % core.dt_ms == 0:
+        ep.ack_tick = max(ep.ack_tick, core.tick + (stamp - now) // core.dt_ms)
 
 
 def _checked_setpoint(core, msg) -> tuple[str | None, np.ndarray | None]:

@@ -57,6 +57,9 @@ SUPPORTED_FRAMES = {mavlink.MAV_FRAME_LOCAL_NED: "LOCAL_NED", mavlink.MAV_FRAME_
 
 #: Setpoints farther than this from home (m) are refused as out of range.
 MAX_SETPOINT_RANGE_M = 1000.0
+LOCKSTEP_GRANT_MAX_TICKS = 50
+"""Lockstep: the companion's setpoint stamped up to this many ticks past the current one acknowledges every
+tick through it (a grant; docs/protocol.md). Half the FC's 1-s companion failsafe, so a grant never trips it."""
 
 
 def check_position_target(coordinate_frame: int, type_mask: int, position: np.ndarray, yaw: float) -> str | None:

@@ -59,6 +59,17 @@ class SRStateMachine:
         """Would SC end at ``tick`` (with a CP, or the finish at the goal)? A query, no state change."""
         return self.mode is SRMode.SC and tick - self.mode_start_tick >= self.ticks.n_est and sc_condition
 
+    def next_decision_tick(self) -> int | None:
+        """The first tick at which :meth:`update` may act or read the SC condition; every tick before it is
+        a function of the tick alone (None: every tick may, or the mission is done)."""
+        if self.mode is SRMode.SC:
+            return self.mode_start_tick + self.ticks.n_est
+        if self.mode is SRMode.MC:
+            return self.mode_start_tick + self.ticks.n_mc
+        if self.mode is SRMode.RB:
+            return self.mode_start_tick + self.ticks.n_rb
+        return None
+
     def update(self, tick: int, sc_condition: bool, setpoint_at_goal: bool) -> SRAction | None:
         """Advance to ``tick``; return the action to carry out at its start, if any."""
         elapsed = tick - self.mode_start_tick

@@ -124,6 +124,17 @@ class Supervisor:
             return [SRCommand("rollback", self.machine.cycle, tick)]
         return []
 
+    def quiet_through(self, tick: int, limit: int) -> int:
+        """After :meth:`update` at ``tick``: the last tick, at most ``tick + limit``, up to which every update is
+        a function of the tick alone (no command, no new setpoint, the estimate unread). ``tick`` itself when
+        the next tick may already decide."""
+        if self.start_tick is None:
+            return tick
+        decision = self.machine.next_decision_tick()  # in the machine's ticks, relative to start_tick
+        if decision is None:
+            return tick
+        return max(tick, min(tick + limit, self.start_tick + decision - 1))
+
     def align(self, cycle: int, age: int) -> None:
         """The FC took ``cycle``'s checkpoint ``age`` ticks after it was decided (a late arrival over a lossy
         link): its MC window, rollback and T_est all run that much later, so the timeline moves with it
