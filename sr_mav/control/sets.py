@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from sr_mav.control.solve_cache import disk_memo
 from sr_mav.errors import ConfigError
 
 
@@ -58,6 +59,7 @@ def support(p: np.ndarray, rho: float, row: np.ndarray) -> float:
     return float(np.sqrt(rho * row @ np.linalg.solve(p, row)))
 
 
+@disk_memo
 def invariant_ellipsoid(
     a_cl: np.ndarray,
     box: np.ndarray,
