@@ -38,6 +38,20 @@ def test_lockstep_fly_reproduces_the_in_process_mission(governor, noise):
     assert timing["flight_loop_realtime_factor"] == pytest.approx(fly["mission_time_s"] / timing["flight_loop_s"])
 
 
+def test_the_one_tick_handshake_of_a_third_party_companion_still_reproduces_the_mission(monkeypatch):
+    """``SR_MAV_LOCKSTEP_GRANT_TICKS=0``: the companion stamps every answer with its own tick, as any third-party
+    companion does; no grant, every tick one round trip, the same flight as with grants and in process."""
+    monkeypatch.setenv("SR_MAV_LOCKSTEP_GRANT_TICKS", "0")
+    one_tick = summary_of("fly", "--governor", "analytic", "--seed", "3", "--attack", "hijack")
+    monkeypatch.delenv("SR_MAV_LOCKSTEP_GRANT_TICKS")
+    mission = summary_of("mission", "--governor", "analytic", "--seed", "3", "--attack", "hijack")
+    assert (one_tick["mission_time_s"], one_tick["cycles"]) == (mission["mission_time_s"], mission["cycles"])
+    assert one_tick["max_pnorm_mc"] == pytest.approx(mission["max_pnorm_mc"], rel=1e-3)
+    monkeypatch.setenv("SR_MAV_LOCKSTEP_GRANT_TICKS", "51")
+    bad = run_sr_mav("fly", "--seed", "3")
+    assert bad.returncode == 2 and "SR_MAV_LOCKSTEP_GRANT_TICKS must be 0-50" in bad.stderr, bad.stderr[-500:]
+
+
 @pytest.mark.parametrize("governor", ["rl-early-exit"])
 def test_lockstep_fly_reproduces_the_in_process_mission_under_the_governed_rule(governor):
     """The governor times the SC exit: the companion and the FC's checkpoint check apply the one rule over UDP
