@@ -333,7 +333,8 @@ def test_the_companion_records_its_own_view_with_log(tmp_path):
                 command = json.loads(message.data)
                 assert command["kind"] in ("checkpoint", "rollback") and command["cycle"] >= 1
     assert meta["run"]["role"] == "companion" and meta["run"]["format_version"] == "1"
-    assert counts["/mavlink/fc/rx"] > 1000 and counts["/mavlink/fc/tx"] > 1000  # 12 s at 100 Hz each way
+    # 12 s: the FC's telemetry at 100 Hz, the companion's answers once per lockstep grant or decision tick
+    assert counts["/mavlink/fc/rx"] > 1000 and 100 < counts["/mavlink/fc/tx"] < counts["/mavlink/fc/rx"]
     decoded = sum(n for topic, n in counts.items() if topic.startswith("/mavlink/decoded/"))
     assert decoded == counts["/mavlink/fc/rx"] + counts["/mavlink/fc/tx"]  # every frame decoded, once
     assert counts["/companion/sr_commands"] >= 8  # about 4 cycles in 12 s, a checkpoint and a rollback each

@@ -60,8 +60,9 @@ def what_if(path: str | Path, governor_name: str, policy: str | None = None, tol
     """Re-run ``governor_name`` open loop at every recorded decision and compare setpoints.
 
     A decision is the companion's first checkpoint COMMAND_LONG of a cycle (its setpoint in param5-7,
-    yaw in param4); the SET_POSITION_TARGET_LOCAL_NED that follows it in the same datagram carries the
-    ``time_boot_ms`` of the estimate it was decided on. The governor sees what the companion saw: the
+    yaw in param4, the tick of the estimate it was decided on in param3; for a checkpoint without it, the
+    SET_POSITION_TARGET_LOCAL_NED that follows in the same datagram, stamped with that tick before lockstep
+    grants). The governor sees what the companion saw: the
     ``/fc/estimate`` of that tick as LOCAL_POSITION_NED and ATTITUDE carried it (float32), the setpoint
     of the previous decision (the start for the first) and the goal of the log's configuration.
     """
@@ -93,6 +94,7 @@ def what_if(path: str | Path, governor_name: str, policy: str | None = None, tol
             t0 = int(run.get("boot_epoch_ns", msg.log_time))
             previous = design.start_state
             rule = SCExitRule.from_design(design)
+            dt_ms = int(round(design.ticks.dt_control_s * 1000))
         if topic == "/fc/estimate":
             recent[(msg.log_time - t0) // 1_000_000] = msg.data
             if len(recent) > 2000:
@@ -111,16 +113,21 @@ def what_if(path: str | Path, governor_name: str, policy: str | None = None, tol
             m = _decode(msg.data)
             if m is None:
                 continue
+            decided = None
             if kind == _MSG_COMMAND_LONG and m.command == CMD_SR_CHECKPOINT and abs(m.param1 - SR_PROTOCOL_TAG) < 0.5:
                 cycle = int(m.param2)
                 if cycle not in seen_cycles:  # retries repeat a decision, they are not new ones
                     seen_cycles.add(cycle)
                     yaw = m.param4 if math.isfinite(m.param4) else 0.0
                     pending = (cycle, setpoint_state(np.array([m.param5, m.param6, m.param7]), yaw))
+                    if math.isfinite(m.param3) and m.param3 >= 0 and design is not None:
+                        decided = int(round(m.param3)) * dt_ms  # the tick it was decided on (param3)
             elif kind == _MSG_SET_POSITION_TARGET and pending is not None:
+                decided = int(m.time_boot_ms)  # logs whose checkpoint lacks the tick: the answer's stamp
+            if decided is not None and pending is not None:
                 cycle, recorded = pending
                 pending = None
-                t_ms = int(m.time_boot_ms)
+                t_ms = decided
                 t_s = t_ms / 1000
                 in_window = t_s >= start_s and (end_s is None or t_s <= end_s)
                 data = recent.get(t_ms)
