@@ -42,13 +42,18 @@ def _versions() -> str:
     return ",".join(out)
 
 
-def _key(fn: Callable, args: tuple) -> str:
-    h = hashlib.sha256()
+@functools.cache
+def _code_tag(fn: Callable) -> bytes:
+    """The function's source and the solver versions: read once per process (about 10 ms), not per call."""
     try:
-        h.update(inspect.getsource(fn).encode())
+        code = inspect.getsource(fn).encode()
     except (OSError, TypeError):  # no source on disk (a frozen install): its bytecode then
-        h.update(fn.__code__.co_code)
-    h.update(_versions().encode())
+        code = fn.__code__.co_code
+    return code + _versions().encode()
+
+
+def _key(fn: Callable, args: tuple) -> str:
+    h = hashlib.sha256(_code_tag(fn))
     for arg in args:
         if arg is None:
             h.update(b"none")
