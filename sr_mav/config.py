@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sr_mav.errors import ConfigError
+from sr_mav.errors import ConfigError, UsageError
 
 #: The protected timer rolls back on its own this many control ticks after T_MC if no rollback command
 #: has come (parameter ``SR_PROT_MARGIN``, read-only; the log's ``run`` metadata records the flight's value).
@@ -216,6 +216,18 @@ def load_config(path: str | Path | None = None) -> SRMavConfig:
         raise ConfigError(f"config {path} is not valid {'JSON' if path.suffix.lower() == '.json' else 'TOML'}: "
                           f"{exc}") from None
     return _merge(config, data, "config")
+
+
+def load_spec(path: str | Path, what: str) -> dict[str, Any]:
+    """A spec file's TOML (``what``: "campaign spec", "sweep spec"); a missing or unreadable file is one
+    :class:`UsageError` line."""
+    path = Path(path)
+    try:
+        return load_toml(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UsageError(f"{what} {path} does not exist") from None
+    except (OSError, ValueError) as exc:  # UnicodeDecodeError and TOMLDecodeError are ValueErrors
+        raise UsageError(f"{what} {path} is not readable TOML: {exc}") from None
 
 
 def load_toml(text: str) -> dict[str, Any]:

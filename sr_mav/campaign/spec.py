@@ -26,9 +26,9 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sr_mav.config import SRMavConfig, load_toml
+from sr_mav.config import SRMavConfig, load_spec
 from sr_mav.errors import ConfigError, UsageError
-from sr_mav.rl.evaluate import parse_seeds
+from sr_mav.rl.evaluate import seed_list
 from sr_mav.sr.attacks import ATTACKS
 from sr_mav.sr.governors import make_governor
 from sr_mav.sr.sc_exit import check_entry_rule, parse_entry
@@ -75,14 +75,7 @@ class CampaignSpec:
     @classmethod
     def load(cls, path: str | Path) -> CampaignSpec:
         """Read and check a spec; every mistake is one :class:`UsageError` line."""
-        path = Path(path)
-        try:
-            doc = load_toml(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise UsageError(f"campaign spec {path} does not exist") from None
-        except (OSError, ValueError) as exc:  # UnicodeDecodeError and TOMLDecodeError are ValueErrors
-            raise UsageError(f"campaign spec {path} is not readable TOML: {exc}") from None
-        return cls.from_dict(doc, str(path))
+        return cls.from_dict(load_spec(path, "campaign spec"), str(path))
 
     @classmethod
     def from_dict(cls, doc: dict, where: str = "spec") -> CampaignSpec:
@@ -104,7 +97,7 @@ class CampaignSpec:
                    attacks=_list(c.get("attacks", ["none"]), "attacks", where, str),
                    noise_sigma=_list(c.get("noise_sigma", []), "noise_sigma", where, float, empty_ok=True),
                    airframes=_list(c.get("airframes", []), "airframes", where, str, empty_ok=True),
-                   seeds=_seeds(c.get("seeds", 0), where),
+                   seeds=seed_list(c.get("seeds", 0), f"{where}: seeds"),
                    sr_grid={k: _list(v, f"grid.sr.{k}", where, None) for k, v in grid.get("sr", {}).items()},
                    config=config)
         spec.check(where)
@@ -162,12 +155,3 @@ def _list(value, name: str, where: str, kind, empty_ok: bool = False) -> list:
         except (TypeError, ValueError):
             raise UsageError(f"{where}: {name} must hold {kind.__name__} values, got {value!r}") from None
     return values
-
-
-def _seeds(value, where: str) -> list[int]:
-    if isinstance(value, str):
-        return parse_seeds(value)
-    values = value if isinstance(value, list) else [value]
-    if not values or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in values):
-        raise UsageError(f"{where}: seeds must be 'A-B', N or a non-empty list of integers >= 0, got {value!r}")
-    return list(values)

@@ -7,14 +7,18 @@ import argparse
 import math
 
 
-def seed_arg(text: str) -> int:
+def _whole_number(text: str, least: int, message: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {value}")
+        raise argparse.ArgumentTypeError(f"{message}, got {text!r}") from None
+    if value < least:
+        raise argparse.ArgumentTypeError(f"{message}, got {value}")
     return value
+
+
+def seed_arg(text: str) -> int:
+    return _whole_number(text, 0, "seed must be a non-negative integer")
 
 
 def noise_arg(text: str) -> float:
@@ -38,13 +42,7 @@ def positive_arg(text: str) -> float:
 
 
 def count_arg(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {value}")
-    return value
+    return _whole_number(text, 1, "expected a whole number >= 1")
 
 
 def point_arg(text: str) -> tuple[float, float, float]:

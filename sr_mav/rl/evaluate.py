@@ -28,6 +28,19 @@ def parse_seeds(text: str) -> list[int]:
     return list(range(first, last + 1))
 
 
+def seed_list(value, where: str) -> list[int]:
+    """A spec's seeds (campaign, sweep): ``A-B`` or ``N`` as text, an integer, or a non-empty list of them."""
+    if isinstance(value, str):
+        try:
+            return parse_seeds(value)
+        except UsageError as exc:
+            raise UsageError(f"{where}: {exc}") from None
+    values = value if isinstance(value, list) else [value]
+    if not values or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in values):
+        raise UsageError(f"{where} must be 'A-B', N or a non-empty list of integers >= 0, got {value!r}")
+    return list(values)
+
+
 def _one(_, task: tuple) -> dict:
     label, governor, policy, seed, config, attack = task
     summary, _ = run_mission(make_governor(governor, policy), seed, config, attack=attack)

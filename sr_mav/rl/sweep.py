@@ -36,9 +36,9 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 from sr_mav.backends import Backend
-from sr_mav.config import SRMavConfig, load_toml
+from sr_mav.config import SRMavConfig, load_spec
 from sr_mav.errors import ConfigError, UsageError
-from sr_mav.rl.evaluate import aggregate, evaluate, parse_seeds
+from sr_mav.rl.evaluate import aggregate, evaluate, seed_list
 from sr_mav.rl.train import TrainOptions, train
 
 NOT_SWEPT = ("out_dir", "resume", "progress", "seed")
@@ -64,14 +64,7 @@ class SweepSpec:
     def load(cls, path: str | Path, base: TrainOptions, config: SRMavConfig) -> SweepSpec:
         """Read and check a spec (each mistake one :class:`UsageError` line); ``base`` and ``config`` are the
         command line's, which the spec's [options] and [config.*] override."""
-        path = Path(path)
-        try:
-            doc = load_toml(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise UsageError(f"sweep spec {path} does not exist") from None
-        except (OSError, ValueError) as exc:
-            raise UsageError(f"sweep spec {path} is not readable TOML: {exc}") from None
-        return cls.from_dict(doc, base, config, str(path))
+        return cls.from_dict(load_spec(path, "sweep spec"), base, config, str(path))
 
     @classmethod
     def from_dict(cls, doc: dict, base: TrainOptions, config: SRMavConfig, where: str = "sweep") -> SweepSpec:
@@ -96,8 +89,8 @@ class SweepSpec:
             if not isinstance(values, list) or not values:
                 raise UsageError(f"{where}: [grid] {key} must be a non-empty list, got {values!r}")
         base = replace(base, **options, progress=False)
-        seeds = _seeds(sweep.get("seeds", base.seed), f"{where}: [sweep] seeds")
-        select = _seeds(sweep.get("select_seeds", "100-109"), f"{where}: [sweep] select_seeds")
+        seeds = seed_list(sweep.get("seeds", base.seed), f"{where}: [sweep] seeds")
+        select = seed_list(sweep.get("select_seeds", "100-109"), f"{where}: [sweep] select_seeds")
         keys = sorted(grid)
         combos = list(itertools.product(*(grid[k] for k in keys))) if keys else [()]
         runs = [SweepRun(f"run-{i:02d}", seed, tuple(zip(keys, combo)))
@@ -109,18 +102,6 @@ class SweepSpec:
 
     def options_of(self, run: SweepRun, out_dir: str | Path) -> TrainOptions:
         return replace(self.options, **dict(run.overrides), seed=run.seed, out_dir=str(out_dir))
-
-
-def _seeds(value, where: str) -> list[int]:
-    if isinstance(value, str):
-        try:
-            return parse_seeds(value)
-        except UsageError as exc:
-            raise UsageError(f"{where}: {exc}") from None
-    values = value if isinstance(value, list) else [value]
-    if not values or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in values):
-        raise UsageError(f"{where} must be 'A-B', N or a non-empty list of integers >= 0, got {value!r}")
-    return list(values)
 
 
 def selection_governor(config: SRMavConfig) -> str:
