@@ -394,9 +394,9 @@ def test_events_go_out_as_sr_event_codes_and_loud_ones_as_statustext(ep):
 def test_a_companion_setpoint_stamped_ahead_grants_the_ticks_through_its_stamp(ep):
     """Lockstep grants (docs/protocol.md): a stamp up to 50 ticks ahead acks every tick through it; a past,
     farther or between-ticks stamp acks nothing, and the GCS link never acks."""
-    def target(link, time_boot_ms):
+    def target(link, time_boot_ms, system=FC_SYSTEM_ID, x=1.0):
         handle(ep, link, received(mavlink.MAVLink_set_position_target_local_ned_message(
-            time_boot_ms, FC_SYSTEM_ID, 1, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_ONLY, 1.0, 1.0, -1.0,
+            time_boot_ms, system, 1, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_ONLY, x, 1.0, -1.0,
             0, 0, 0, 0, 0, 0, 0, 0)))
 
     arm_in_guided(ep)
@@ -408,7 +408,10 @@ def test_a_companion_setpoint_stamped_ahead_grants_the_ticks_through_its_stamp(e
         target(ep.companion, stamp)
         assert ep.ack_tick == -1, stamp
     target(ep.gcs, now + 10 * dt)
+    target(ep.companion, now + 10 * dt, system=7)  # for another vehicle: not ours to follow or to ack
     assert ep.ack_tick == -1
+    target(ep.companion, now + 10 * dt, x=float("nan"))  # a refused setpoint still acks, as the one-tick stamp
+    assert ep.ack_tick == core.tick + 10 and ep.core.legit_setpoint[0] == 1.0
     target(ep.companion, now + 50 * dt)
     assert ep.ack_tick == core.tick + 50
     target(ep.companion, now)  # an older answer never takes a grant back
