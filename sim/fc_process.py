@@ -27,6 +27,7 @@ from sr_mav.mavlink.fc_messages import handle
 from sr_mav.mavlink.fc_params import make_params
 from sr_mav.mavlink.fc_telemetry import publish, publish_events, publish_heartbeat, telemetry
 from sr_mav.mavlink.link import MavLink, freeze_startup_objects
+from sr_mav.mavlink.lockstep_grant import ends_here
 from sr_mav.mavlink.protocol import mavlink
 from sr_mav.mavlink.signing import LinkSigning
 from sr_mav.sr.attacks import make_attack
@@ -174,6 +175,8 @@ class FlightControllerProcess:
                     self._next_wall += dt_wall
                 core.step()
                 publish(ep)
+                if ep.grant_level is not None:
+                    ends_here(ep)  # a grant with a level waits at the first tick near the setpoint
                 self.progress.tick(core.tick)
                 if core.monitor.terminated and not instability_reported:
                     # the paper's instability rule ends an SR mission, not the autopilot: a GCS may well

@@ -97,7 +97,7 @@ def through_mc(ep) -> None:
 def test_the_tables_cover_what_the_fc_answers():
     assert set(MESSAGE_HANDLERS) == {"COMMAND_LONG", "COMMAND_INT", "SET_MODE", "SET_POSITION_TARGET_LOCAL_NED",
                                      "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET", "MISSION_REQUEST_LIST",
-                                     "FILE_TRANSFER_PROTOCOL", "TIMESYNC"}
+                                     "FILE_TRANSFER_PROTOCOL", "TIMESYNC", "NAMED_VALUE_FLOAT"}
     assert {CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_DO_SET_MODE,
             mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, mavlink.MAV_CMD_GET_HOME_POSITION} == set(COMMAND_HANDLERS)

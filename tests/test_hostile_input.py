@@ -128,6 +128,7 @@ MESSAGES = {
     "MISSION_REQUEST_LIST": ("fresh", mavlink.MAVLink_mission_request_list_message(1, 1, 0), set()),
     "FILE_TRANSFER_PROTOCOL": ("fresh", mavlink.MAVLink_file_transfer_protocol_message(0, 1, 1, [0] * 251), set()),
     "TIMESYNC": ("fresh", mavlink.MAVLink_timesync_message(0, 12345), set()),
+    "NAMED_VALUE_FLOAT": None,  # the companion's lockstep level: tests/test_lockstep_grant.py
 }
 
 

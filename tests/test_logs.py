@@ -85,7 +85,8 @@ def test_every_decoded_record_is_its_raw_frame_as_pymavlink_decodes_it(flight_lo
                 assert isinstance(record[field], _JSON_TYPES[types[field]["type"]]), (channel.topic, field)
             checked[msg.get_type(), direction] += 1
     assert checked["ATTITUDE", "tx"] > 1000 and checked["LOCAL_POSITION_NED", "tx"] > 1000
-    assert checked["SET_POSITION_TARGET_LOCAL_NED", "rx"] > 1000 and checked["NAMED_VALUE_FLOAT", "rx"] > 10
+    # the companion's answers: about 460 a flight (lockstep grants, docs/protocol.md)
+    assert checked["SET_POSITION_TARGET_LOCAL_NED", "rx"] > 300 and checked["NAMED_VALUE_FLOAT", "rx"] > 10
 
 
 def test_a_sent_frames_json_is_what_decoding_it_gives_for_any_value():
@@ -334,7 +335,7 @@ def test_the_companion_records_its_own_view_with_log(tmp_path):
                 assert command["kind"] in ("checkpoint", "rollback") and command["cycle"] >= 1
     assert meta["run"]["role"] == "companion" and meta["run"]["format_version"] == "1"
     # 12 s: the FC's telemetry at 100 Hz, the companion's answers once per lockstep grant or decision tick
-    assert counts["/mavlink/fc/rx"] > 1000 and 100 < counts["/mavlink/fc/tx"] < counts["/mavlink/fc/rx"]
+    assert counts["/mavlink/fc/rx"] > 1000 and 40 < counts["/mavlink/fc/tx"] < counts["/mavlink/fc/rx"] / 10
     decoded = sum(n for topic, n in counts.items() if topic.startswith("/mavlink/decoded/"))
     assert decoded == counts["/mavlink/fc/rx"] + counts["/mavlink/fc/tx"]  # every frame decoded, once
     assert counts["/companion/sr_commands"] >= 8  # about 4 cycles in 12 s, a checkpoint and a rollback each

@@ -108,7 +108,8 @@ def test_lockstep_under_5_percent_loss_equals_the_in_process_mission():
     mission = _json("mission", "--governor", "baseline", "--seed", "0")
     assert fly["reached_goal"] and fly["fc"]["counters"]["lockstep_fallbacks"] == 0
     assert fly["fc"]["counters"]["link_faults"]["dropped"] > 100
-    assert fly["companion"]["link_faults"]["dropped"] > 100
+    # the companion answers about 500 times a flight (grants, docs/protocol.md): 5 % of its datagrams
+    assert fly["companion"]["link_faults"]["dropped"] > 10 and fly["companion"]["answer_repeats"] > 0
     assert fly["cycles"] == mission["cycles"]
     assert fly["mission_time_s"] == pytest.approx(mission["mission_time_s"], abs=0.01 + 1e-9)
     assert fly["max_pnorm_mc"] == pytest.approx(mission["max_pnorm_mc"], rel=1e-3)

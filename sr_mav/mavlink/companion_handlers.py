@@ -30,6 +30,7 @@ from sr_mav.mavlink.companion_link import (
     CompanionError,
     CompanionLink,
 )
+from sr_mav.mavlink.lockstep_grant import NEAR_MARGIN, level_message
 from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK, estimate_from_messages, mavlink, paired
 
 Handler = Callable[[CompanionLink, object], None]
@@ -243,7 +244,7 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
     not answered: the FC re-sends it, or the failsafe holds the last clean setpoint)."""
     t_ms = att.time_boot_ms
     if t_ms == c.last_t_ms:
-        c.answer_again(t_ms)  # a repeat: our answer may have been lost, answer again
+        answer_again(c, t_ms)  # a repeat: our answer may have been lost, answer again
         return
     if t_ms < c.last_t_ms:
         return  # stale telemetry
@@ -256,25 +257,47 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
     sup = c.supervisor
     if c.grant_ticks:
         _catch_up(c, c.fc_tick)
+    fc_waits = c.fc_tick > c.granted_through or (
+        c.answer_level is not None and sup.near_exit(estimate, c.answer_level * (1 + 2 * NEAR_MARGIN)))
     if c.in_doubt is None or sup.decision_input(c.fc_tick, estimate) is None:
         cycles = len(sup.alphas)
         for cmd in sup.update(c.fc_tick, estimate):  # (no step while the last checkpoint's fate is unknown)
             c.send_sr(cmd)
+            fc_waits = True
         if not sup.sr_commands and len(sup.alphas) > cycles:
             c.record_step()  # governor-only: the step has no command, the log still gets it
     c.last_estimate = estimate
     if not c.grant_ticks:
         c.send_setpoint(t_ms)
         c.latency_ms.append((time.monotonic() - c.received_at) * 1000)
-    elif c.fc_tick > c.granted_through:  # (a tick of our last grant: the FC is not waiting for an answer)
+    elif fc_waits:  # (else a tick of our last grant: the FC is not waiting for an answer)
         limit = max(0, min(c.grant_ticks, sup.start_tick + c.max_ticks - 1 - c.fc_tick))
-        c.granted_through = sup.quiet_through(c.fc_tick, limit) if c.in_doubt is None else c.fc_tick
+        c.granted_through, c.answer_level = sup.grant(c.fc_tick, limit) if c.in_doubt is None else (c.fc_tick, None)
         c.answer_ms = c.granted_through * c.dt_ms
-        c.send_setpoint(c.answer_ms)
+        _send_answer(c)
         c.latency_ms.append((time.monotonic() - c.received_at) * 1000)
     if sup.start_tick is not None and c.fc_tick - sup.start_tick >= c.max_ticks:
         c.log("mission time limit reached")
         c.time_limit_reached = True
+
+
+def _send_answer(c: CompanionLink, t_ms: int | None = None) -> None:
+    """Our setpoint stamped with the last tick we grant; a grant that ends near the setpoint has its level in
+    front of it, in the same datagram (docs/protocol.md, item 5). ``t_ms``: a one-tick answer instead."""
+    if t_ms is None and c.answer_level is not None:
+        c.link.queue(level_message(c.last_t_ms, c.answer_level * (1 + NEAR_MARGIN), c.supervisor.design.p))
+    c.send_setpoint(c.answer_ms if t_ms is None else t_ms)
+
+
+def answer_again(c: CompanionLink, t_ms: int) -> None:
+    """The autopilot re-sent the tick we answered: the SR commands of that tick still unacknowledged, then
+    the answer, as the first time (the FC takes a command it has already carried out as a retry)."""
+    c.answer_repeats += 1
+    for p in c.pending.values():
+        if p.command in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK) and p.sent_tick == c.fc_tick:
+            c.link.queue(mavlink.MAVLink_command_long_message(*c.target, p.command, p.confirmation, *p.params))
+            c.checkpoint_queued |= p.command == CMD_SR_CHECKPOINT
+    _send_answer(c, None if c.grant_ticks and c.answer_ms >= t_ms else t_ms)
 
 
 def _catch_up(c: CompanionLink, tick: int) -> None:

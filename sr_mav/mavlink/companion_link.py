@@ -163,13 +163,14 @@ class CompanionLink:
         self.timesync_sent: int | None = None  # ``ts1`` of our last TIMESYNC request until its answer
         self.grant_ticks = grant_ticks  # lockstep grants of up to this many ticks (0: answer each; protocol.md)
         self.granted_through = self.answer_ms = -1  # what our last answer acked, and its stamp (for a repeat)
+        self.answer_level: float | None = None  # the SC exit hint our last grant ends near (lockstep_grant)
         self.last_estimate: np.ndarray | None = None
         self.hold_unacked = hold_unacked
         """Real time: the setpoint stream never moves past a checkpoint the autopilot has not acknowledged (in
         lockstep the FC steps only after the datagram that carried the checkpoint, so it always has it)."""
         self.held_setpoint = supervisor.setpoint
         """The setpoint last streamed without a checkpoint waiting for its ACK."""
-        self._checkpoint_queued = False
+        self.checkpoint_queued = False
         self.lost_cycles = 0
         """Cycles whose checkpoint the autopilot never took (lost on the way, or refused as too late)."""
         self.checkpoint_acks_lost = 0
@@ -274,8 +275,8 @@ class CompanionLink:
         """The setpoint stream; in lockstep its ``time_boot_ms`` tells the FC which tick we consumed.
         Queued SR commands go out in the same datagram, before it."""
         sp = self.supervisor.setpoint
-        if self._checkpoint_queued:
-            self._checkpoint_queued = False
+        if self.checkpoint_queued:
+            self.checkpoint_queued = False
             if self.hold_unacked:  # the checkpoint carries the setpoint: the stream waits for its ACK, so a
                 self.link.flush()  # refused checkpoint moves nothing (before the first one, the FC would
                 return             # follow a plain setpoint)
@@ -292,17 +293,6 @@ class CompanionLink:
         self.link.send(mavlink.MAVLink_set_position_target_local_ned_message(
             t_ms, *self.target, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_YAW, position[0] + o[0],
             position[1] + o[1], position[2] + o[2], 0, 0, 0, 0, 0, 0, yaw, 0))
-
-    def answer_again(self, t_ms: int) -> None:
-        """The autopilot re-sent the tick we answered: the SR commands of that tick still unacknowledged, then
-        the setpoint, as the first answer (the FC takes a command it has already carried out as a retry)."""
-        self.answer_repeats += 1
-        for p in self.pending.values():
-            if p.command in (CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK) and p.sent_tick == self.fc_tick:
-                self.link.queue(mavlink.MAVLink_command_long_message(*self.target, p.command, p.confirmation,
-                                                                     *p.params))
-                self._checkpoint_queued |= p.command == CMD_SR_CHECKPOINT
-        self.send_setpoint(self.answer_ms if self.grant_ticks and self.answer_ms >= t_ms else t_ms)
 
     def heartbeat(self) -> None:
         self.link.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
@@ -337,7 +327,7 @@ class CompanionLink:
                          [SR_PROTOCOL_TAG, cmd.cycle, cmd.tick, sp[8], sp[0], sp[1], sp[2]], queue=True)
             # the cycle's alpha, on the wire so the autopilot's log holds every decision
             self.link.queue(mavlink.MAVLink_named_value_float_message(self.last_t_ms, CP_ALPHA_NAME, cmd.alpha))
-            self._checkpoint_queued = True
+            self.checkpoint_queued = True
         else:
             if self.refused_cycle == cmd.cycle:
                 return  # the autopilot refused this cycle's checkpoint: no MC window to end

@@ -65,7 +65,7 @@ class FlightControllerEndpoint:
         """Telemetry periods per link: SET_MESSAGE_INTERVAL changes the requesting link's, as ArduPilot does."""
         self.counters = {"bad_frames": 0, "foreign_target": 0, "refused_setpoints": 0, "unsupported_commands": 0,
                          "lockstep_fallbacks": 0, "policy_refused": 0, "stale_cycle_ids": 0,
-                         "late_checkpoints": 0}
+                         "late_checkpoints": 0, "foreign_levels": 0}
         self.refusals: dict[str, int] = {}
         """Fields refused by :mod:`.validate`, by reason class (so at most ``len(validate.REASONS)`` keys)."""
         self.text_cap = RateCap()
@@ -77,6 +77,11 @@ class FlightControllerEndpoint:
         self.ack_tick = -1
         """The last tick the companion answered with its setpoint (stamped with that tick's time): lockstep waits
         on it."""
+        self.pending_level: tuple[int, float | None] | None = None
+        """(stamp, level) of the companion's last lockstep level, for the setpoint that follows (None: a level
+        for another design); :mod:`.lockstep_grant`."""
+        self.grant_level: float | None = None
+        """The running grant ends at the first tick within this ``||x_hat - x_sp||_P^2`` (None: at its stamp)."""
         self.flight_log = None
         """Set by :meth:`record_to`: gets ``record_tick()`` after each tick's estimate and ``event(ev)``."""
         self.events_seen = 0

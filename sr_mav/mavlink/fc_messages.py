@@ -19,6 +19,7 @@ from collections.abc import Callable
 import numpy as np
 
 from sr_mav.mavlink import link_policy as policy
+from sr_mav.mavlink import lockstep_grant
 from sr_mav.mavlink import validate as v
 from sr_mav.mavlink.fc_commands import run_command
 from sr_mav.mavlink.fc_endpoint import FlightControllerEndpoint
@@ -28,7 +29,6 @@ from sr_mav.mavlink.protocol import (
     CMD_SR_CHECKPOINT,
     CMD_SR_ROLLBACK,
     FC_SYSTEM_ID,
-    LOCKSTEP_GRANT_MAX_TICKS,
     check_position_target,
     mavlink,
     setpoint_state,
@@ -129,19 +129,7 @@ def _on_set_position_target_local_ned(ep: FlightControllerEndpoint, link: MavLin
     else:
         core.position_target(setpoint)
     if link is ep.companion:
-        _acknowledge(ep, msg)
-
-
-def _acknowledge(ep: FlightControllerEndpoint, msg) -> None:
-    """Lockstep: a companion setpoint stamped with the current tick's ``time_boot_ms`` acknowledges it; one
-    stamped up to :data:`LOCKSTEP_GRANT_MAX_TICKS` ticks later acknowledges every tick through that one (a
-    grant: the FC steps through them without waiting). Other stamps acknowledge nothing."""
-    core = ep.core
-    stamp, now = msg.time_boot_ms, core.time_boot_ms
-    if not isinstance(stamp, int) or not now <= stamp <= now + LOCKSTEP_GRANT_MAX_TICKS * core.dt_ms:
-        return
-    if (stamp - now) % core.dt_ms == 0:
-        ep.ack_tick = max(ep.ack_tick, core.tick + (stamp - now) // core.dt_ms)
+        lockstep_grant.acknowledge(ep, msg)
 
 
 def _checked_setpoint(core, msg) -> tuple[str | None, np.ndarray | None]:
@@ -228,6 +216,12 @@ def _on_file_transfer_protocol(ep: FlightControllerEndpoint, link: MavLink, msg)
                                                              list(reply.ljust(251, b"\x00"))))
 
 
+def _on_named_value_float(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
+    """The companion's lockstep level (:func:`.lockstep_grant.on_level`); any other named value is the log's."""
+    if link is ep.companion:
+        lockstep_grant.on_level(ep, msg)
+
+
 def _on_timesync(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
     """A request (tc1 0) is answered with our clock; answers to requests are not ours to take."""
     if v.integer(msg.tc1, "tc1", v.INT64) == 0:
@@ -246,5 +240,6 @@ MESSAGE_HANDLERS: dict[str, MessageHandler] = {
     "MISSION_REQUEST_LIST": _on_mission_request_list,
     "FILE_TRANSFER_PROTOCOL": _on_file_transfer_protocol,
     "TIMESYNC": _on_timesync,
+    "NAMED_VALUE_FLOAT": _on_named_value_float,
 }
 """Handler by message type (``msg.get_type()``)."""

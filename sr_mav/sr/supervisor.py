@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sr_mav.control.design import Design
+from sr_mav.control.sets import pnorm2
 from sr_mav.sr.governors import Governor, GovernorInput, governor_input, next_setpoint
 from sr_mav.sr.sc_exit import SCExitRule, check_governor_rule
 from sr_mav.sr.state_machine import SRAction, SRMode, SRStateMachine
@@ -134,6 +135,20 @@ class Supervisor:
         if decision is None:
             return tick
         return max(tick, min(tick + limit, self.start_tick + decision - 1))
+
+    def grant(self, tick: int, limit: int) -> tuple[int, float | None]:
+        """After :meth:`update` at ``tick``: the last tick to grant, and the ``||x_hat - x_sp||_P^2`` at or below
+        which the grant must end early (None: it runs to its end). SC after T_est reads the SC condition on
+        every tick, but cannot end while the estimate stays above :meth:`exit_hint`: its ticks are granted
+        up to ``limit`` ahead with that level (docs/protocol.md, Clocks, item 5)."""
+        through = self.quiet_through(tick, limit)
+        if through > tick or limit <= 0 or self.start_tick is None or self.mode is not SRMode.SC:
+            return through, None
+        return tick + limit, self.exit_hint()
+
+    def near_exit(self, estimate: np.ndarray, level: float) -> bool:
+        """In SC: is the estimate within ``level`` of the setpoint (where a grant with that level ends)?"""
+        return self.mode is SRMode.SC and pnorm2(estimate - self.setpoint, self._p) <= level
 
     def align(self, cycle: int, age: int) -> None:
         """The FC took ``cycle``'s checkpoint ``age`` ticks after it was decided (a late arrival over a lossy

@@ -1,0 +1,180 @@
+"""Lockstep grants that end near the setpoint (docs/protocol.md, Clocks, item 5): the FC's rule, hostile
+levels, and the supervisor's half (which grants carry a level, and when the companion answers inside one)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hostile import HOSTILE, make_endpoint, received, wire_packable, with_field
+
+from sr_mav.control.sets import pnorm2
+from sr_mav.mavlink import validate
+from sr_mav.mavlink.fc_messages import handle
+from sr_mav.mavlink.lockstep_grant import ends_here, level_message, level_name
+from sr_mav.mavlink.protocol import FC_SYSTEM_ID, TYPE_MASK_POSITION_ONLY, mavlink
+from sr_mav.sr.governors import make_governor
+from sr_mav.sr.state_machine import SRMode
+from sr_mav.sr.supervisor import Supervisor
+from sr_mav.sr.wire import GUIDED, wire_round
+
+FAR_X = 4.0
+"""A setpoint 3 m from the start (1, 1, -1): the estimate closes on it over a few hundred ticks."""
+
+
+def _command(ep, cmd, *params):
+    p = list(params) + [0.0] * (7 - len(params))
+    handle(ep, ep.gcs, received(mavlink.MAVLink_command_long_message(FC_SYSTEM_ID, 1, cmd, 0, *p)))
+
+
+def _flying(design):
+    """An armed FC in GUIDED, following a setpoint 3 m away (from the companion link)."""
+    ep = make_endpoint(design)
+    _command(ep, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    _command(ep, mavlink.MAV_CMD_DO_SET_MODE, 1, GUIDED)
+    _answer(ep, ep.core.time_boot_ms)
+    assert ep.core.legit_setpoint[0] == FAR_X and ep.ack_tick == ep.core.tick
+    return ep
+
+
+def _answer(ep, stamp_ms, level=None, answered_ms=None, name=None):
+    """The companion's datagram: its level (if any), then its setpoint stamped ``stamp_ms``."""
+    if level is not None:
+        answered = ep.core.time_boot_ms if answered_ms is None else answered_ms
+        msg = level_message(answered, level, ep.design.p) if name is None else \
+            mavlink.MAVLink_named_value_float_message(answered, name, level)
+        handle(ep, ep.companion, received(msg))
+    handle(ep, ep.companion, received(mavlink.MAVLink_set_position_target_local_ned_message(
+        stamp_ms, FC_SYSTEM_ID, 1, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_ONLY, FAR_X, 1.0, -1.0,
+        0, 0, 0, 0, 0, 0, 0, 0)))
+
+
+def _pnorm2(ep) -> float:
+    core = ep.core
+    return pnorm2(wire_round(core.estimate) - core.legit_setpoint, ep.design.p)
+
+
+def _fly_grant(ep) -> list[float]:
+    """Step through the running grant as the FC's loop does; the pnorm of every tick published."""
+    seen = []
+    while ep.ack_tick >= ep.core.tick:
+        ep.core.step()
+        seen.append(_pnorm2(ep))
+        if ends_here(ep):
+            break
+    return seen
+
+
+def test_a_grant_with_a_level_runs_while_far_and_stops_at_the_first_tick_within_it(design):
+    dry = _flying(design)  # the same seeded flight, to learn the pnorm 30 ticks from now
+    _answer(dry, dry.core.time_boot_ms + 50 * dry.core.dt_ms)
+    far = _fly_grant(dry)
+    assert len(far) == 51 and far[0] > far[30]  # closing on the setpoint
+    level = float(np.float32(far[30]))  # as the wire carries it
+
+    ep = _flying(design)
+    start = ep.core.tick
+    _answer(ep, ep.core.time_boot_ms + 50 * ep.core.dt_ms, level)
+    assert ep.ack_tick == start + 50 and ep.grant_level == level
+    seen = _fly_grant(ep)
+    first = next(i for i, p in enumerate(far) if p <= level)
+    assert seen == far[:first + 1]  # every tick before it ran without an answer, this one waits
+    assert ep.core.tick == start + first + 1 and ep.ack_tick == ep.core.tick - 1 and ep.grant_level is None
+
+
+def test_a_level_of_zero_runs_to_the_stamp_and_a_grant_without_one_has_no_level(design):
+    ep = _flying(design)
+    start = ep.core.tick
+    _answer(ep, ep.core.time_boot_ms + 20 * ep.core.dt_ms, 0.0)
+    assert len(_fly_grant(ep)) == 21 and ep.core.tick == start + 21  # waits at the tick after the stamp
+    _answer(ep, ep.core.time_boot_ms + 5 * ep.core.dt_ms, 1e9)
+    _answer(ep, ep.core.time_boot_ms + 10 * ep.core.dt_ms)  # the next grant has none: the level is gone
+    assert ep.grant_level is None and len(_fly_grant(ep)) == 11
+
+
+def test_a_stale_answer_releases_a_tick_waiting_near_the_setpoint_only_if_its_level_says_far(design):
+    """An answer made before the tick the FC waits at (the companion answered inside its grant, from its
+    wider margin) must not release a tick the companion will decide on itself."""
+    ep = _flying(design)
+    for _ in range(30):
+        ep.core.step()
+    here = _pnorm2(ep)
+    ep.ack_tick = ep.core.tick - 1  # waiting at this tick, near the setpoint under the level below
+    earlier = ep.core.time_boot_ms - ep.core.dt_ms
+    _answer(ep, ep.core.time_boot_ms + 40 * ep.core.dt_ms, here * 1.01, answered_ms=earlier)
+    assert ep.ack_tick == ep.core.tick - 1  # still waiting
+    _answer(ep, ep.core.time_boot_ms + 40 * ep.core.dt_ms, here * 0.99, answered_ms=earlier)
+    assert ep.ack_tick == ep.core.tick + 40  # the tick is not near under that level: nothing to decide
+    ep.ack_tick = ep.core.tick - 1
+    _answer(ep, ep.core.time_boot_ms + 40 * ep.core.dt_ms, here * 1.01)  # made on this very tick
+    assert ep.ack_tick == ep.core.tick + 40 and ep.grant_level == pytest.approx(here * 1.01)
+
+
+def test_a_level_for_another_design_grants_nothing_past_the_tick_and_is_counted(design):
+    ep = _flying(design)
+    other = b"LS" + b"0" * 8 if level_name(ep.design.p) != b"LS" + b"0" * 8 else b"LS" + b"1" * 8
+    _answer(ep, ep.core.time_boot_ms + 30 * ep.core.dt_ms, 1.0, name=other)
+    assert ep.ack_tick == ep.core.tick and ep.grant_level is None and ep.counters["foreign_levels"] == 1
+
+
+def test_a_level_from_the_ground_station_or_for_a_future_tick_does_nothing(design):
+    ep = _flying(design)
+    handle(ep, ep.gcs, received(level_message(ep.core.time_boot_ms, 1.0, ep.design.p)))
+    assert ep.pending_level is None
+    handle(ep, ep.companion, received(level_message(ep.core.time_boot_ms + 10, 1.0, ep.design.p)))
+    assert ep.pending_level is None and ep.refusals == {validate.OUT_OF_RANGE: 1}
+    handle(ep, ep.companion, received(mavlink.MAVLink_named_value_float_message(0, b"CP_ALPHA", 0.5)))
+    assert ep.pending_level is None and not ep.refusals.get(validate.NON_FINITE)  # the log's, not ours
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_a_hostile_level_field_raises_nothing_and_never_leaves_a_bad_level(design):
+    base = level_message(0, 0.5, make_endpoint(design).design.p)
+    for field in ("time_boot_ms", "name", "value"):
+        for value in HOSTILE:
+            ep = _flying(design)
+            msg = received(base)
+            if field == "value" and wire_packable(value):
+                msg.value = value
+                msg = received(msg)
+            else:
+                msg = with_field(base, field, value)
+            handle(ep, ep.companion, msg)
+            _answer(ep, ep.core.time_boot_ms + 10 * ep.core.dt_ms)
+            assert ep.core.tick <= ep.ack_tick <= ep.core.tick + 10, (field, value)
+            level = ep.grant_level
+            assert level is None or (isinstance(level, float) and 0.0 <= level < float("inf")), (field, value)
+            assert set(ep.refusals) <= set(validate.REASONS)
+
+
+# --- the supervisor's half ---------------------------------------------------------------------------
+def _supervisor_in_sc_after_t_est(design):
+    sup = Supervisor(design, make_governor("baseline"))
+    n_est = design.ticks.n_est
+    far = design.start_state.copy()
+    far[0] += 3.0  # never near: SC cannot end
+    for tick in range(n_est + 1):
+        sup.update(tick, far)
+    return sup, far
+
+
+def test_sc_after_t_est_is_granted_to_the_limit_with_the_exit_hint_as_its_level(design):
+    sup, far = _supervisor_in_sc_after_t_est(design)
+    tick = sup.last_tick
+    assert sup.mode is SRMode.SC and sup.quiet_through(tick, 50) == tick  # every tick may end SC ...
+    assert sup.grant(tick, 50) == (tick + 50, sup.exit_hint())  # ... but not while the estimate is far
+    assert not sup.near_exit(far, sup.exit_hint())
+    assert sup.near_exit(sup.setpoint, 0.0)
+    assert sup.grant(tick, 0) == (tick, None)
+
+
+def test_sc_before_t_est_mc_and_rb_grants_have_no_level(design):
+    sup = Supervisor(design, make_governor("baseline"))
+    sup.update(0, design.start_state)
+    through, level = sup.grant(0, 50)
+    assert level is None and through == min(50, design.ticks.n_est - 1)
+    tick = design.ticks.n_est
+    sup.update(tick, design.start_state)  # at the setpoint: the checkpoint
+    assert sup.mode is SRMode.MC
+    through, level = sup.grant(tick, 50)
+    assert level is None and through == tick + design.ticks.n_mc - 1
+    assert not sup.near_exit(sup.setpoint, np.inf)  # outside SC nothing ends a grant
