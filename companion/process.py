@@ -38,6 +38,7 @@ from sr_mav.mavlink.protocol import (
     COMPANION_COMPONENT_ID,
     COMPANION_SYSTEM_ID,
     LOCKSTEP_GRANT_MAX_TICKS,
+    LOCKSTEP_SPIN_S,
     PAIR_TOLERANCE_MS,
 )
 from sr_mav.mavlink.signing import LinkSigning, refused_frames
@@ -67,8 +68,10 @@ class CompanionProcess(AutopilotPhases):
         self.next_job = f"flying {governor.name}"
         self.connect_timeout_s = o.connect_timeout_s
         self.link_timeout_s = o.link_timeout_s
-        # in lockstep the autopilot waits for us every tick: poll the socket briefly instead of sleeping
-        self.spin_s = 0.002 if o.clock == "lockstep" else 0.0
+        # in lockstep the autopilot waits for our answers: poll the socket instead of sleeping, for as long as
+        # a quiet grant of 50 ticks lasts at 25 x real time (a wake-up from select costs milliseconds on
+        # small virtual machines)
+        self.spin_s = LOCKSTEP_SPIN_S if o.clock == "lockstep" else 0.0
         self._stop = False
         self._last_timesync = 0.0
         self._last_stream_ms = -1
@@ -93,7 +96,8 @@ class CompanionProcess(AutopilotPhases):
                                        self.recorder, hold_unacked=o.clock != "lockstep",
                                        origin_ned=paper_to_ned(o.origin),
                                        pair_tolerance_ms=0 if o.clock == "lockstep" else PAIR_TOLERANCE_MS,
-                                       grant_ticks=_grant_ticks() if o.clock == "lockstep" else 0)
+                                       grant_ticks=_grant_ticks() if o.clock == "lockstep" else 0,
+                                       quiet_grants=self.recorder is None)  # our own log keeps every tick
 
     def _idle_work(self) -> bool:
         """One piece of log writing while nothing has arrived; False when there is none."""

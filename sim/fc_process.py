@@ -27,8 +27,8 @@ from sr_mav.mavlink.fc_messages import handle
 from sr_mav.mavlink.fc_params import make_params
 from sr_mav.mavlink.fc_telemetry import publish, publish_events, publish_heartbeat, telemetry
 from sr_mav.mavlink.link import MavLink, freeze_startup_objects
-from sr_mav.mavlink.lockstep_grant import ends_here
-from sr_mav.mavlink.protocol import mavlink
+from sr_mav.mavlink.lockstep_grant import publish_tick
+from sr_mav.mavlink.protocol import LOCKSTEP_SPIN_S, mavlink
 from sr_mav.mavlink.signing import LinkSigning
 from sr_mav.sr.attacks import make_attack
 from sr_mav.sr.fc_core import FlightControllerCore
@@ -174,9 +174,7 @@ class FlightControllerProcess:
                     self.lateness_ms.append((time.monotonic() - self._next_wall) * 1000)
                     self._next_wall += dt_wall
                 core.step()
-                publish(ep)
-                if ep.grant_level is not None:
-                    ends_here(ep)  # a grant with a level waits at the first tick near the setpoint
+                publish_tick(ep, self.clock == "lockstep")
                 self.progress.tick(core.tick)
                 if core.monitor.terminated and not instability_reported:
                     # the paper's instability rule ends an SR mission, not the autopilot: a GCS may well
@@ -212,7 +210,8 @@ class FlightControllerProcess:
         while ep.ack_tick < core.tick:
             if companion is not None and self._lockstep_engaged:
                 idle = self.recorder.work_one if self.recorder is not None else None
-                for msg in companion.receive_spin(0.002, idle):
+                spin = min(LOCKSTEP_SPIN_S, max(last_publish + gap - time.monotonic(), 0.0))  # (up to the heal)
+                for msg in companion.receive_spin(spin, idle):
                     handle(ep, companion, msg)
                 if ep.ack_tick >= core.tick:
                     break

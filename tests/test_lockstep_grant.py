@@ -6,11 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from hostile import HOSTILE, make_endpoint, received, wire_packable, with_field
+from test_companion_handlers import MemoryLink
+from test_companion_handlers import received as from_autopilot
 
 from sr_mav.control.sets import pnorm2
 from sr_mav.mavlink import validate
+from sr_mav.mavlink.companion_handlers import FLIGHT_HANDLERS, dispatch
+from sr_mav.mavlink.companion_link import CompanionLink
 from sr_mav.mavlink.fc_messages import handle
-from sr_mav.mavlink.lockstep_grant import ends_here, level_message, level_name
+from sr_mav.mavlink.lockstep_grant import level_message, level_name, publish_tick
 from sr_mav.mavlink.protocol import FC_SYSTEM_ID, TYPE_MASK_POSITION_ONLY, mavlink
 from sr_mav.sr.governors import make_governor
 from sr_mav.sr.state_machine import SRMode
@@ -36,11 +40,11 @@ def _flying(design):
     return ep
 
 
-def _answer(ep, stamp_ms, level=None, answered_ms=None, name=None):
+def _answer(ep, stamp_ms, level=None, answered_ms=None, name=None, quiet=False):
     """The companion's datagram: its level (if any), then its setpoint stamped ``stamp_ms``."""
     if level is not None:
         answered = ep.core.time_boot_ms if answered_ms is None else answered_ms
-        msg = level_message(answered, level, ep.design.p) if name is None else \
+        msg = level_message(answered, level, ep.design.p, quiet) if name is None else \
             mavlink.MAVLink_named_value_float_message(answered, name, level)
         handle(ep, ep.companion, received(msg))
     handle(ep, ep.companion, received(mavlink.MAVLink_set_position_target_local_ned_message(
@@ -54,13 +58,12 @@ def _pnorm2(ep) -> float:
 
 
 def _fly_grant(ep) -> list[float]:
-    """Step through the running grant as the FC's loop does; the pnorm of every tick published."""
+    """Step through the running grant as the FC's loop does; the pnorm of every tick stepped to."""
     seen = []
     while ep.ack_tick >= ep.core.tick:
         ep.core.step()
         seen.append(_pnorm2(ep))
-        if ends_here(ep):
-            break
+        publish_tick(ep, lockstep=True)
     return seen
 
 
@@ -89,6 +92,35 @@ def test_a_level_of_zero_runs_to_the_stamp_and_a_grant_without_one_has_no_level(
     _answer(ep, ep.core.time_boot_ms + 5 * ep.core.dt_ms, 1e9)
     _answer(ep, ep.core.time_boot_ms + 10 * ep.core.dt_ms)  # the next grant has none: the level is gone
     assert ep.grant_level is None and len(_fly_grant(ep)) == 11
+
+
+def test_a_quiet_grant_shows_the_companion_only_the_tick_it_waits_at_and_the_gcs_every_tick(design):
+    ep = _flying(design)
+    start = ep.core.tick
+    ep.gcs.clear(), ep.companion.clear()
+    _answer(ep, ep.core.time_boot_ms + 20 * ep.core.dt_ms, 0.0, quiet=True)
+    assert ep.quiet_grant and ep.grant_level is None
+    _fly_grant(ep)
+    dt = ep.core.dt_ms
+    gcs = [(m.get_type(), m.time_boot_ms) for m in ep.gcs.sent if m.get_type() in ("LOCAL_POSITION_NED", "ATTITUDE")]
+    assert gcs == [(kind, (start + k) * dt) for k in range(1, 22) for kind in ("LOCAL_POSITION_NED", "ATTITUDE")]
+    companion = [(m.get_type(), m.time_boot_ms) for m in ep.companion.sent
+                 if m.get_type() in ("LOCAL_POSITION_NED", "ATTITUDE")]
+    assert companion == [("LOCAL_POSITION_NED", (start + 21) * dt), ("ATTITUDE", (start + 21) * dt)]
+    assert ep.companion.only("HEARTBEAT") or ep.companion.only("NAMED_VALUE_INT")  # the rest still flows
+    _answer(ep, ep.core.time_boot_ms + 5 * dt)  # a grant without a level message is loud again
+    ep.companion.clear()
+    _fly_grant(ep)
+    assert len(ep.companion.only("LOCAL_POSITION_NED")) == 6 and not ep.quiet_grant
+
+
+def test_a_quiet_grant_with_a_level_shows_the_tick_it_stops_at(design):
+    ep = _flying(design)
+    _answer(ep, ep.core.time_boot_ms + 50 * ep.core.dt_ms, 1e9, quiet=True)  # near at once
+    ep.companion.clear()
+    _fly_grant(ep)
+    assert [m.time_boot_ms for m in ep.companion.only("LOCAL_POSITION_NED")] == [ep.core.time_boot_ms]
+    assert ep.ack_tick == ep.core.tick - 1
 
 
 def test_a_stale_answer_releases_a_tick_waiting_near_the_setpoint_only_if_its_level_says_far(design):
@@ -178,3 +210,51 @@ def test_sc_before_t_est_mc_and_rb_grants_have_no_level(design):
     through, level = sup.grant(tick, 50)
     assert level is None and through == tick + design.ticks.n_mc - 1
     assert not sup.near_exit(sup.setpoint, np.inf)  # outside SC nothing ends a grant
+
+
+# --- the companion's half ----------------------------------------------------------------------------
+def _companion(design, quiet: bool):
+    c = CompanionLink(MemoryLink(), Supervisor(design, make_governor("baseline")), 10, max_ticks=100_000,
+                      log=lambda _: None, grant_ticks=50, quiet_grants=quiet)
+    c.autopilot_found = True
+    return c
+
+
+def _tick(c, tick: int, x: np.ndarray) -> list:
+    """The autopilot's estimate of ``tick``; what the companion sent back."""
+    c.link.datagrams.clear()
+    t_ms = tick * 10
+    dispatch(c, [from_autopilot(mavlink.MAVLink_local_position_ned_message(t_ms, *x[:6].tolist())),
+                 from_autopilot(mavlink.MAVLink_attitude_message(t_ms, *x[6:12].tolist()))], FLIGHT_HANDLERS)
+    return c.link.sent()
+
+
+def test_the_companion_answers_every_tick_a_quiet_grant_shows_it_with_the_grant_level_in_front(design):
+    c = _companion(design, quiet=True)
+    far = design.start_state.copy()
+    far[0] += 3.0  # SC never ends
+    n_est, hint = design.ticks.n_est, c.supervisor.exit_hint()
+    tick, through = 0, -1
+    while through < n_est - 1:  # SC before T_est: quiet grants without a level, the FC waits after each
+        level, answer = _tick(c, tick, far)
+        assert (level.name, level.value, level.time_boot_ms) == (level_name(design.p, True).decode(), 0.0, tick * 10)
+        through = answer.time_boot_ms // 10
+        assert c.supervisor.last_tick == tick and through == min(tick + 50, n_est - 1)
+        tick = through + 1
+    level, answer = _tick(c, tick, far)  # T_est: the level grants begin
+    assert level.value == pytest.approx(hint * 1.01) and answer.time_boot_ms == (tick + 50) * 10
+    level, answer = _tick(c, tick + 7, far)  # where the FC stopped (its estimate near; ours here far)
+    assert c.supervisor.last_tick == tick + 7 and answer.time_boot_ms == (tick + 57) * 10
+
+
+def test_a_loud_companion_answers_inside_its_grant_only_near_the_exit(design):
+    c = _companion(design, quiet=False)
+    far = design.start_state.copy()
+    far[0] += 3.0
+    for tick in range(design.ticks.n_est):
+        _tick(c, tick, far)
+    sent = _tick(c, design.ticks.n_est, far)
+    assert sent and sent[0].name == level_name(design.p).decode()  # a level grant, loud
+    assert _tick(c, design.ticks.n_est + 1, far) == []  # far: the FC runs on, no answer
+    assert _tick(c, design.ticks.n_est + 2, design.start_state)  # at the setpoint: the checkpoint and an answer
+    assert c.supervisor.mode is SRMode.MC

@@ -256,8 +256,8 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
     c.fc_tick = t_ms // c.dt_ms
     sup = c.supervisor
     if c.grant_ticks:
-        _catch_up(c, c.fc_tick)
-    fc_waits = c.fc_tick > c.granted_through or (
+        sup.skip_to(min(c.fc_tick - 1, c.granted_through))  # the ticks of our grants we did not see
+    fc_waits = c.quiet_grants or c.fc_tick > c.granted_through or (  # (a quiet grant shows only the ticks it waits at)
         c.answer_level is not None and sup.near_exit(estimate, c.answer_level * (1 + 2 * NEAR_MARGIN)))
     if c.in_doubt is None or sup.decision_input(c.fc_tick, estimate) is None:
         cycles = len(sup.alphas)
@@ -266,7 +266,6 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
             fc_waits = True
         if not sup.sr_commands and len(sup.alphas) > cycles:
             c.record_step()  # governor-only: the step has no command, the log still gets it
-    c.last_estimate = estimate
     if not c.grant_ticks:
         c.send_setpoint(t_ms)
         c.latency_ms.append((time.monotonic() - c.received_at) * 1000)
@@ -282,10 +281,11 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
 
 
 def _send_answer(c: CompanionLink, t_ms: int | None = None) -> None:
-    """Our setpoint stamped with the last tick we grant; a grant that ends near the setpoint has its level in
-    front of it, in the same datagram (docs/protocol.md, item 5). ``t_ms``: a one-tick answer instead."""
-    if t_ms is None and c.answer_level is not None:
-        c.link.queue(level_message(c.last_t_ms, c.answer_level * (1 + NEAR_MARGIN), c.supervisor.design.p))
+    """Our setpoint stamped with the last tick we grant; a grant that ends near the setpoint, or is quiet, has
+    its level in front of it, in the same datagram (docs/protocol.md, item 5). ``t_ms``: a one-tick answer."""
+    if t_ms is None and (c.answer_level is not None or c.quiet_grants):
+        level = 0.0 if c.answer_level is None else c.answer_level * (1 + NEAR_MARGIN)
+        c.link.queue(level_message(c.last_t_ms, level, c.supervisor.design.p, c.quiet_grants))
     c.send_setpoint(c.answer_ms if t_ms is None else t_ms)
 
 
@@ -298,17 +298,6 @@ def answer_again(c: CompanionLink, t_ms: int) -> None:
             c.link.queue(mavlink.MAVLink_command_long_message(*c.target, p.command, p.confirmation, *p.params))
             c.checkpoint_queued |= p.command == CMD_SR_CHECKPOINT
     _send_answer(c, None if c.grant_ticks and c.answer_ms >= t_ms else t_ms)
-
-
-def _catch_up(c: CompanionLink, tick: int) -> None:
-    """Ticks of a grant whose telemetry was lost: the supervisor gets them with the last estimate, which they
-    do not read (:meth:`~sr_mav.sr.supervisor.Supervisor.quiet_through`), so its timeline stays the FC's."""
-    sup = c.supervisor
-    if sup.last_tick is None or c.last_estimate is None:
-        return
-    for missed in range(sup.last_tick + 1, min(tick, c.granted_through + 1)):
-        for cmd in sup.update(missed, c.last_estimate):
-            c.send_sr(cmd)  # (none by construction: a grant covers quiet ticks only)
 
 
 def on_autopilot_clock(c: CompanionLink, msg) -> None:

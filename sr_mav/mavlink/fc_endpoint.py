@@ -77,11 +77,13 @@ class FlightControllerEndpoint:
         self.ack_tick = -1
         """The last tick the companion answered with its setpoint (stamped with that tick's time): lockstep waits
         on it."""
-        self.pending_level: tuple[int, float | None] | None = None
-        """(stamp, level) of the companion's last lockstep level, for the setpoint that follows (None: a level
-        for another design); :mod:`.lockstep_grant`."""
+        self.pending_level: tuple[int, float | None, bool] | None = None
+        """(tick decided on, level, quiet) of the companion's last lockstep level, for the setpoint that follows
+        (level None: one for another design); :mod:`.lockstep_grant`."""
         self.grant_level: float | None = None
         """The running grant ends at the first tick within this ``||x_hat - x_sp||_P^2`` (None: at its stamp)."""
+        self.quiet_grant = False
+        """The running grant sends the companion no estimate at the ticks it runs through."""
         self.flight_log = None
         """Set by :meth:`record_to`: gets ``record_tick()`` after each tick's estimate and ``event(ev)``."""
         self.events_seen = 0

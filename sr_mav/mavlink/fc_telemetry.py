@@ -186,15 +186,18 @@ def requested_message(ep: FlightControllerEndpoint, msg_id: int):
     return None
 
 
-def publish(ep: FlightControllerEndpoint, log_tick: bool = True) -> None:
+def publish(ep: FlightControllerEndpoint, log_tick: bool = True, quiet: bool = False) -> None:
     """Telemetry due at the current tick: the estimate first, in a datagram of its own so the companion
     can start on it at once, then (``log_tick``, with a flight log) the tick's log rows, off the lockstep
-    critical path, then everything else (heartbeat, streams, events)."""
+    critical path, then everything else (heartbeat, streams, events). ``quiet``: a tick of a quiet lockstep
+    grant, whose estimate the companion does not get (docs/protocol.md, Clocks, item 5)."""
     tick = ep.core.tick
     links, periods = ep.links, ep.periods
     built: dict[str, object] = {}
     for name in ("LOCAL_POSITION_NED", "ATTITUDE"):
         for link in links:
+            if quiet and link is ep.companion:
+                continue
             period = periods[link.name][name]
             if period > 0 and tick % period == 0:
                 if name not in built:

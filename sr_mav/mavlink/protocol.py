@@ -60,6 +60,10 @@ MAX_SETPOINT_RANGE_M = 1000.0
 LOCKSTEP_GRANT_MAX_TICKS = 50
 """Lockstep: the companion's setpoint stamped up to this many ticks past the current one acknowledges every
 tick through it (a grant; docs/protocol.md). Half the FC's 1-s companion failsafe, so a grant never trips it."""
+LOCKSTEP_SPIN_S = 0.02
+"""Lockstep: how long a waiting FC or companion polls its socket before it sleeps in ``select``. A wake-up
+from ``select`` costs milliseconds on small virtual machines; a quiet grant of 50 ticks lasts 20 ms at
+25 x real time."""
 
 
 def check_position_target(coordinate_frame: int, type_mask: int, position: np.ndarray, yaw: float) -> str | None:

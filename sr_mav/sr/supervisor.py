@@ -146,6 +146,14 @@ class Supervisor:
             return through, None
         return tick + limit, self.exit_hint()
 
+    def skip_to(self, tick: int) -> None:
+        """The FC ran every tick after our last update up to ``tick`` under our grants without our seeing them
+        (a quiet grant, or lost telemetry). Each was quiet (:meth:`quiet_through`) or, in SC after T_est, had
+        its estimate farther than the grant's level, which :meth:`exit_hint` bounds: no update would have
+        acted on any of them, so the timeline just moves on."""
+        if self.last_tick is not None and tick > self.last_tick:
+            self.last_tick = tick
+
     def near_exit(self, estimate: np.ndarray, level: float) -> bool:
         """In SC: is the estimate within ``level`` of the setpoint (where a grant with that level ends)?"""
         return self.mode is SRMode.SC and pnorm2(estimate - self.setpoint, self._p) <= level
