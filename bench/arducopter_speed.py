@@ -230,6 +230,12 @@ def run_once(speedup: int, repeat: int, timeout_s: float, params: dict[str, floa
     return row
 
 
+def stream_params(script: Path) -> dict[str, float]:
+    """The stream rates the SITL folder's ``streams.parm`` sets (name value per line)."""
+    return {name: float(value) for name, value in
+            (line.split()[:2] for line in (script.parent / "streams.parm").read_text().splitlines() if line.strip())}
+
+
 def _fmt(v) -> str:
     return "" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)
 
@@ -253,8 +259,7 @@ def main(argv: list[str] | None = None) -> int:
     if script is None:
         print("no ArduCopter SITL (../shared/ardupilot/run-arducopter)", file=sys.stderr)
         return 2
-    params = {name: float(value) for name, value in
-              (line.split()[:2] for line in (script.parent / "streams.parm").read_text().splitlines() if line.strip())}
+    params = stream_params(script)
     rows = []
     for speedup in (int(s) for s in args.speedup.split(",")):
         for repeat in range(1, args.repeats + 1):

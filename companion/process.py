@@ -97,7 +97,7 @@ class CompanionProcess(AutopilotPhases):
                                        origin_ned=paper_to_ned(o.origin),
                                        pair_tolerance_ms=0 if o.clock == "lockstep" else PAIR_TOLERANCE_MS,
                                        grant_ticks=_grant_ticks() if o.clock == "lockstep" else 0,
-                                       quiet_grants=self.recorder is None)  # our own log keeps every tick
+                                       grant_mode=_grant_mode(own_log=self.recorder is not None))
 
     def _idle_work(self) -> bool:
         """One piece of log writing while nothing has arrived; False when there is none."""
@@ -192,6 +192,20 @@ def _grant_ticks() -> int:
     if not text.isdigit() or int(text) > LOCKSTEP_GRANT_MAX_TICKS:
         raise CompanionError(f"SR_MAV_LOCKSTEP_GRANT_TICKS must be 0-{LOCKSTEP_GRANT_MAX_TICKS}, got {text!r}")
     return int(text)
+
+
+GRANT_MODES = ("quiet", "level", "plain")
+"""``SR_MAV_LOCKSTEP_GRANTS``: quiet level grants (the default), loud level grants, or plain grants that end
+only at their stamp (docs/protocol.md, Clocks, items 4-5; bench/bench_lockstep_grants.py flies each)."""
+
+
+def _grant_mode(own_log: bool) -> str:
+    """Our own flight log keeps every tick's estimate: its grants are never quiet (nor an FC's that records one,
+    docs/protocol.md)."""
+    mode = os.environ.get("SR_MAV_LOCKSTEP_GRANTS", "") or GRANT_MODES[0]
+    if mode not in GRANT_MODES:
+        raise CompanionError(f"SR_MAV_LOCKSTEP_GRANTS must be one of {', '.join(GRANT_MODES)}, got {mode!r}")
+    return "level" if own_log and mode == "quiet" else mode
 
 
 def _write_summary(summary: dict, path: str | None) -> None:

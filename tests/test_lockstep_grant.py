@@ -3,6 +3,8 @@ levels, and the supervisor's half (which grants carry a level, and when the comp
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hostile import HOSTILE, make_endpoint, received, wire_packable, with_field
@@ -114,6 +116,26 @@ def test_a_quiet_grant_shows_the_companion_only_the_tick_it_waits_at_and_the_gcs
     assert len(ep.companion.only("LOCAL_POSITION_NED")) == 6 and not ep.quiet_grant
 
 
+class _FlightLog:
+    """Stands in for the FC's flight log: only whether there is one matters here."""
+
+    def record_tick(self) -> None:
+        pass
+
+    def event(self, ev) -> None:
+        pass
+
+
+def test_an_fc_that_records_a_log_keeps_a_quiet_grant_loud(design):
+    """Its log keeps every tick's frames, which sr-mav replay sends a ground station."""
+    ep = _flying(design)
+    ep.flight_log = _FlightLog()
+    _answer(ep, ep.core.time_boot_ms + 20 * ep.core.dt_ms, 0.0, quiet=True)
+    ep.companion.clear()
+    _fly_grant(ep)
+    assert not ep.quiet_grant and len(ep.companion.only("LOCAL_POSITION_NED")) == 21
+
+
 def test_a_quiet_grant_with_a_level_shows_the_tick_it_stops_at(design):
     ep = _flying(design)
     _answer(ep, ep.core.time_boot_ms + 50 * ep.core.dt_ms, 1e9, quiet=True)  # near at once
@@ -215,7 +237,7 @@ def test_sc_before_t_est_mc_and_rb_grants_have_no_level(design):
 # --- the companion's half ----------------------------------------------------------------------------
 def _companion(design, quiet: bool):
     c = CompanionLink(MemoryLink(), Supervisor(design, make_governor("baseline")), 10, max_ticks=100_000,
-                      log=lambda _: None, grant_ticks=50, quiet_grants=quiet)
+                      log=lambda _: None, grant_ticks=50, grant_mode="quiet" if quiet else "level")
     c.autopilot_found = True
     return c
 
@@ -243,8 +265,11 @@ def test_the_companion_answers_every_tick_a_quiet_grant_shows_it_with_the_grant_
         tick = through + 1
     level, answer = _tick(c, tick, far)  # T_est: the level grants begin
     assert level.value == pytest.approx(hint * 1.01) and answer.time_boot_ms == (tick + 50) * 10
-    level, answer = _tick(c, tick + 7, far)  # where the FC stopped (its estimate near; ours here far)
+    near = c.supervisor.setpoint.copy()
+    near[0] += math.sqrt(hint * 1.01 / design.p[0, 0])  # within the FC's level, above the exit hint
+    level, answer = _tick(c, tick + 7, near)  # where the FC stopped: answered, the ticks before moved over
     assert c.supervisor.last_tick == tick + 7 and answer.time_boot_ms == (tick + 57) * 10
+    assert c.supervisor.mode is SRMode.SC
 
 
 def test_a_loud_companion_answers_inside_its_grant_only_near_the_exit(design):

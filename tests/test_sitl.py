@@ -52,6 +52,24 @@ def test_the_one_tick_handshake_of_a_third_party_companion_still_reproduces_the_
     assert bad.returncode == 2 and "SR_MAV_LOCKSTEP_GRANT_TICKS must be 0-50" in bad.stderr, bad.stderr[-500:]
 
 
+@pytest.mark.parametrize("mode, governor, extra", [("level", "analytic", ["--attack", "hijack"]),
+                                                   ("plain", "baseline", ["--attack", "spoof"]),
+                                                   ("level", "rl-early-exit", ["--sc-exit", "governed"])])
+def test_loud_level_grants_and_plain_grants_reproduce_the_mission_too(monkeypatch, mode, governor, extra):
+    """``SR_MAV_LOCKSTEP_GRANTS``: loud level grants (what a companion keeping its own log uses: it sees every
+    tick and answers within the margin) and plain grants (docs/protocol.md, items 4-5) fly the same flight."""
+    monkeypatch.setenv("SR_MAV_LOCKSTEP_GRANTS", mode)
+    fly = summary_of("fly", "--governor", governor, "--seed", "3", *extra)
+    monkeypatch.delenv("SR_MAV_LOCKSTEP_GRANTS")
+    mission = summary_of("mission", "--governor", governor, "--seed", "3", *extra)
+    assert (fly["mission_time_s"], fly["cycles"]) == (mission["mission_time_s"], mission["cycles"])
+    assert fly["max_pnorm_mc"] == pytest.approx(mission["max_pnorm_mc"], rel=1e-3)
+    assert fly["fc"]["counters"]["foreign_levels"] == 0
+    monkeypatch.setenv("SR_MAV_LOCKSTEP_GRANTS", "fast")
+    bad = run_sr_mav("fly", "--seed", "3")
+    assert bad.returncode == 2 and "SR_MAV_LOCKSTEP_GRANTS must be one of quiet, level, plain" in bad.stderr
+
+
 @pytest.mark.parametrize("governor", ["rl-early-exit"])
 def test_lockstep_fly_reproduces_the_in_process_mission_under_the_governed_rule(governor):
     """The governor times the SC exit: the companion and the FC's checkpoint check apply the one rule over UDP

@@ -257,7 +257,8 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
     sup = c.supervisor
     if c.grant_ticks:
         sup.skip_to(min(c.fc_tick - 1, c.granted_through))  # the ticks of our grants we did not see
-    fc_waits = c.quiet_grants or c.fc_tick > c.granted_through or (  # (a quiet grant shows only the ticks it waits at)
+    # past our grant, or near enough that the FC may have stopped (a quiet grant shows us only those ticks)
+    fc_waits = c.fc_tick > c.granted_through or (
         c.answer_level is not None and sup.near_exit(estimate, c.answer_level * (1 + 2 * NEAR_MARGIN)))
     if c.in_doubt is None or sup.decision_input(c.fc_tick, estimate) is None:
         cycles = len(sup.alphas)
@@ -271,7 +272,12 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
         c.latency_ms.append((time.monotonic() - c.received_at) * 1000)
     elif fc_waits:  # (else a tick of our last grant: the FC is not waiting for an answer)
         limit = max(0, min(c.grant_ticks, sup.start_tick + c.max_ticks - 1 - c.fc_tick))
-        c.granted_through, c.answer_level = sup.grant(c.fc_tick, limit) if c.in_doubt is None else (c.fc_tick, None)
+        if c.in_doubt is not None:
+            c.granted_through, c.answer_level = c.fc_tick, None
+        elif c.grant_levels:
+            c.granted_through, c.answer_level = sup.grant(c.fc_tick, limit)
+        else:  # plain grants (docs/protocol.md, item 4)
+            c.granted_through, c.answer_level = sup.quiet_through(c.fc_tick, limit), None
         c.answer_ms = c.granted_through * c.dt_ms
         _send_answer(c)
         c.latency_ms.append((time.monotonic() - c.received_at) * 1000)

@@ -134,7 +134,7 @@ class CompanionLink:
     def __init__(self, link, supervisor: Supervisor, dt_ms: int, max_ticks: int, log: Callable[[str], None],
                  verbose: bool = False, recorder=None, hold_unacked: bool = False,
                  origin_ned: np.ndarray | None = None, pair_tolerance_ms: int = 0, grant_ticks: int = 0,
-                 quiet_grants: bool = False):
+                 grant_mode: str = "quiet"):
         self.link = link
         self.supervisor = supervisor
         self.dt_ms = dt_ms
@@ -165,7 +165,8 @@ class CompanionLink:
         self.grant_ticks = grant_ticks  # lockstep grants of up to this many ticks (0: answer each; protocol.md)
         self.granted_through = self.answer_ms = -1  # what our last answer acked, and its stamp (for a repeat)
         self.answer_level: float | None = None  # the SC exit hint our last grant ends near (lockstep_grant)
-        self.quiet_grants = quiet_grants and grant_ticks > 0  # our grants send us only the ticks the FC waits at
+        self.grant_levels = grant_mode in ("level", "quiet")  # SC after T_est granted until near the exit
+        self.quiet_grants = grant_mode == "quiet" and grant_ticks > 0  # we get only the ticks the FC waits at
         self.hold_unacked = hold_unacked
         """Real time: the setpoint stream never moves past a checkpoint the autopilot has not acknowledged (in
         lockstep the FC steps only after the datagram that carried the checkpoint, so it always has it)."""
