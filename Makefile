@@ -11,6 +11,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "torch==2.13.0"
 	$(PY) -m pip install -q -e ".[dev]"
+	# the editable install's own sources, byte-compiled once: every process of a flight then starts without
+	# compiling them (also where PYTHONDONTWRITEBYTECODE is set; a stale file is ignored by Python)
+	$(PY) -m compileall -q sr_mav sim companion
 	touch $(STAMP)
 
 run: $(STAMP)

@@ -11,7 +11,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from sr_mav.config import SRMavConfig
 from sr_mav.control.lqr import discretize, kalman_observer_gain, lqr_gain
@@ -263,6 +262,8 @@ def attack_input_vertices(design: Design, authority: float | None = None) -> np.
 def _reach_components(design: Design, horizon_s: float,
                       vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Times, ``||Phi(t)||_P`` and ``int_0^t max_w ||Phi(s) B w||_P ds`` on the ``dt_plant`` grid."""
+    import scipy.linalg  # (not on the FC's and companion's start-up path)
+
     dt = design.config.control.dt_plant_s
     n = int(round(horizon_s / dt))
     root = np.real(scipy.linalg.sqrtm(design.p))
@@ -319,6 +320,8 @@ def certified_attack_authority(design: Design) -> float:
 
 def observer_error_norms(design: Design, horizon_s: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
     """``||(Ad - L C)^k||_P`` on the control tick grid: how the observer shrinks an error, in P-norm."""
+    import scipy.linalg  # (not on the FC's and companion's start-up path)
+
     dt = design.config.control.dt_control_s
     n = int(round(horizon_s / dt))
     root = np.real(scipy.linalg.sqrtm(design.p))

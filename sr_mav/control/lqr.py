@@ -1,17 +1,42 @@
-"""Textbook control operations, named as a control engineer would guess: LQR, c2d, observer gain."""
+"""Textbook control operations, named as a control engineer would guess: LQR, c2d, observer gain.
+
+The scipy solvers' results are memoized on disk with the SDPs' (:mod:`.solve_cache`): with a warm cache a
+process builds its design without importing scipy (0.2-0.4 s of every FC's and companion's start-up).
+"""
 
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
+from sr_mav.control.solve_cache import disk_memo
 from sr_mav.errors import ConfigError
+
+
+@disk_memo
+def _care(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    import scipy.linalg
+
+    return scipy.linalg.solve_continuous_are(a, b, q, r)
+
+
+@disk_memo
+def _dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    import scipy.linalg
+
+    return scipy.linalg.solve_discrete_are(a, b, q, r)
+
+
+@disk_memo
+def _expm(m: np.ndarray) -> np.ndarray:
+    import scipy.linalg
+
+    return scipy.linalg.expm(m)
 
 
 def lqr_gain(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Continuous-time LQR: ``K = R^-1 B' X`` with X the stabilizing solution of ``A'X + XA - XBR^-1B'X + Q = 0``."""
     try:
-        x = scipy.linalg.solve_continuous_are(a, b, q, r)
+        x = _care(a, b, q, r)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise ConfigError(f"LQR design failed (is the model stabilizable and Q >= 0, R > 0?): {exc}") from None
     return np.linalg.solve(r, b.T @ x)
@@ -26,7 +51,7 @@ def discretize(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, n
     n, m = a.shape[0], b.shape[1]
     block = np.zeros((n + m, n + m))
     block[:n, :n], block[:n, n:] = a, b
-    ms = scipy.linalg.expm(dt_s * block)
+    ms = _expm(dt_s * block)
     return ms[:n, :n], ms[:n, n:]
 
 
@@ -36,7 +61,7 @@ def kalman_observer_gain(ad: np.ndarray, c: np.ndarray, process_cov: np.ndarray,
     ``L = Ad S C' (C S C' + V)^-1`` with S from the discrete Riccati equation; ``Ad - L C`` is Schur stable.
     """
     try:
-        s = scipy.linalg.solve_discrete_are(ad.T, c.T, process_cov, meas_cov)
+        s = _dare(ad.T, c.T, process_cov, meas_cov)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise ConfigError(f"observer design failed (is (A, C) detectable?): {exc}") from None
     return ad @ s @ c.T @ np.linalg.inv(c @ s @ c.T + meas_cov)

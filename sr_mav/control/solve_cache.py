@@ -1,8 +1,10 @@
-"""A disk memo for the design's semidefinite programs: every process of a flight (launcher, FC, companion)
-and every later run with the same inputs reads P instead of importing cvxpy and solving (about 1.5 s each).
+"""A disk memo for the design's solvers: every process of a flight (launcher, FC, companion) and every later
+run with the same inputs reads P (and the Riccati and matrix-exponential results) instead of importing cvxpy
+and scipy and solving (about 1.5 s for the SDPs, 0.2-0.4 s for scipy's import).
 
-The key is a SHA-256 of the inputs' bytes, shapes and dtypes, the function's own source and the cvxpy and
-Clarabel versions: any change to what the program sees, to the program, or to the solver is a new entry.
+The key is a SHA-256 of the inputs' bytes, shapes and dtypes, the function's own source and the cvxpy,
+Clarabel, scipy and numpy versions: any change to what the solver sees, to the call, or to the solver is a
+new entry.
 What is stored is what the solver returned (the same bits a fresh solve gives on this machine, tested).
 ``SR_MAV_CACHE_DIR`` moves the folder (default ``$XDG_CACHE_HOME/sr-mav``, else ``~/.cache/sr-mav``);
 ``SR_MAV_CACHE_DIR=off`` solves every time. An unreadable or damaged entry is solved again and rewritten.
@@ -34,7 +36,7 @@ def cache_dir() -> Path | None:
 
 def _versions() -> str:
     out = []
-    for dist in ("cvxpy", "clarabel", "numpy"):
+    for dist in ("cvxpy", "clarabel", "scipy", "numpy"):
         try:
             out.append(f"{dist}={metadata.version(dist)}")
         except metadata.PackageNotFoundError:
