@@ -161,14 +161,18 @@ class FlightControllerProcess:
                 if self.clock == "lockstep" and not self._wait_for_ack():
                     continue
                 if self.clock == "realtime":
+                    polled = False
                     while not self._stop:
                         remaining = self._next_wall - time.monotonic()
                         if remaining <= 0:
+                            if not polled:
+                                self.poll(0.0)  # behind schedule: each tick still hears its links
                             break
                         if self.recorder is not None and self.recorder.pending and remaining > 0.002:
                             self.recorder.work(64)  # the log is written in the time a tick leaves over
                             continue
                         self.poll(remaining)
+                        polled = True
                     if self._stop:
                         break
                     self.lateness_ms.append((time.monotonic() - self._next_wall) * 1000)

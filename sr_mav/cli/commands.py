@@ -137,6 +137,27 @@ REALTIME_BEHIND = 0.95
 """``fly --clock realtime`` warns when its SR loop achieved less than this share of ``--speedup``."""
 
 
+def realtime_warnings(result: dict, speedup: float) -> list[str]:
+    """What a real-time flight could not keep: its speed-up, or the SR schedule (a checkpoint refused as
+    decided too long ago, a rollback the FC's protected timer had to take); empty when it kept both."""
+    out = []
+    factor = (result.get("timing") or {}).get("flight_loop_realtime_factor")
+    late = result["fc"]["tick_lateness_ms"]
+    if factor and factor < REALTIME_BEHIND * speedup:
+        out.append(f"real time asked {speedup:g}x and achieved {factor:.1f}x: the schedule fell behind (FC tick "
+                   f"lateness p99 {late['p99']:.1f} ms)")
+    refused, protected = result["fc"]["counters"]["late_checkpoints"], result.get("protected_timer_rollbacks", 0)
+    if refused or protected:
+        out.append(f"the SR schedule slipped at {speedup:g}x: {refused} checkpoint(s) refused as decided too long "
+                   f"ago, {protected} rollback(s) left to the FC's protected timer; FC tick lateness p99 "
+                   f"{late['p99']:.1f} ms. The flight is not what real time gives (a slow or lossy link does "
+                   "this too)")
+    if out:
+        out.append("a lower --speedup keeps real time; --clock lockstep gives the exact flight as fast as the "
+                   "machine can")
+    return out
+
+
 def _cmd_fly(args: argparse.Namespace) -> int:
     from sr_mav.cli.launch import FlyOptions, fly
     from sr_mav.control.design import build_design, min_mission_time_s
@@ -163,14 +184,11 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     result = summary.to_dict()
     result["min_mission_time_s"] = min_mission_time_s(build_design(config))
     result.update(extra)
-    factor = (result.get("timing") or {}).get("flight_loop_realtime_factor")
-    if args.clock == "realtime" and factor and factor < REALTIME_BEHIND * args.speedup:
+    if args.clock == "realtime":
         import sys
 
-        late = result["fc"]["tick_lateness_ms"]
-        print(f"sr-mav: warning: real time asked {args.speedup:g}x and achieved {factor:.1f}x: the schedule fell "
-              f"behind (FC tick lateness p99 {late['p99']:.1f} ms); lockstep runs as fast as the machine can",
-              file=sys.stderr)
+        for line in realtime_warnings(result, args.speedup):
+            print(f"sr-mav: warning: {line}", file=sys.stderr)
     _print_summary(result, args.json)
     return 0 if summary.reached_goal else 1
 

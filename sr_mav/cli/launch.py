@@ -175,7 +175,7 @@ class Flight:
                 os.close(feed[0])
                 os.close(feed[1])
                 feed = None
-            self._wait_companion(wall0, comp_out if record else None)
+            self._wait_companion(wall0, comp_out, early=record)
             self._stop("fc")
             fc_rc = self.procs["fc"].wait(timeout=15)
             if fc_rc != 0:
@@ -195,19 +195,21 @@ class Flight:
                       "fc": {k: fc[k] for k in ("counters", "tick_lateness_ms", "fc_ticks")},
                       "companion": {k: sup[k] for k in ("acks", "ack_failures", "ack_retries", "reaction_latency_ms",
                                                         "timesync_rtt_ms", "bad_frames", "answer_repeats",
-                                                        "lost_cycles", "checkpoint_acks_lost", "link_faults")}}
+                                                        "clock_resyncs", "lost_cycles", "checkpoint_acks_lost",
+                                                        "link_faults")}}
         return summary
 
-    def _wait_companion(self, wall0: float, summary: Path | None = None) -> None:
-        """Until the mission is over: the companion has exited, or (while it writes the log) its summary is out."""
+    def _wait_companion(self, wall0: float, summary: Path, early: bool = False) -> None:
+        """Until the mission is over: the companion has exited (1 with its summary: the goal was not reached,
+        a result like any other), or (``early``: while it writes the log) its summary is out."""
         comp, fc = self.procs["companion"], self.procs["fc"]
         while True:
             rc = comp.poll()
             if rc is not None:
-                if rc != 0:
+                if rc != 0 and not (rc == 1 and summary.exists()):
                     raise FlightError(f"companion failed (exit {rc}): {_last_line(self.logs['companion'].read_text())}")
                 return
-            if summary is not None and summary.exists():
+            if early and summary.exists():
                 return
             if fc.poll() is not None:
                 raise FlightError(f"flight controller exited early (exit {fc.returncode}): "
