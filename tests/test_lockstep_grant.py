@@ -3,6 +3,7 @@ levels, and the supervisor's half (which grants carry a level, and when the comp
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -283,3 +284,45 @@ def test_a_loud_companion_answers_inside_its_grant_only_near_the_exit(design):
     assert _tick(c, design.ticks.n_est + 1, far) == []  # far: the FC runs on, no answer
     assert _tick(c, design.ticks.n_est + 2, design.start_state)  # at the setpoint: the checkpoint and an answer
     assert c.supervisor.mode is SRMode.MC
+
+
+# --- end to end --------------------------------------------------------------------------------------
+def test_a_ground_station_watching_a_lockstep_flight_gets_every_ticks_estimate_in_order():
+    """Quiet grants spare the companion's link, not the GCS link: a plain UDP client of ``fly --gcs`` receives
+    LOCAL_POSITION_NED for every tick of the flight, in order (over real UDP, decoded by pymavlink after)."""
+    import socket
+    import threading
+
+    from sitl import free_port, run_sr_mav
+
+    port = free_port()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", socket.SO_RCVBUF), 64 << 20)
+    sock.bind(("127.0.0.1", port))
+    sock.settimeout(0.2)
+    datagrams: list[bytes] = []
+    done = threading.Event()
+
+    def read() -> None:
+        while not done.is_set():
+            try:
+                datagrams.append(sock.recv(65536))
+            except TimeoutError:
+                continue
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        out = run_sr_mav("fly", "--seed", "1", "--log", "none", "--gcs", f"udpout:127.0.0.1:{port}", "--json")
+    finally:
+        done.set()
+        reader.join()
+        sock.close()
+    assert out.returncode == 0, out.stderr[-2000:]
+    parser = mavlink.MAVLink(None)
+    times = [m.time_boot_ms for d in datagrams for m in parser.parse_buffer(d) or []
+             if m.get_type() == "LOCAL_POSITION_NED"]
+    assert times == sorted(times)  # in order (a re-sent tick while the FC waits repeats it)
+    ticks = sorted({t // 10 for t in times})
+    flown = json.loads(out.stdout)["mission_time_s"] / 0.01
+    assert len(ticks) == ticks[-1] - ticks[0] + 1 > flown  # every tick, none missing
