@@ -117,26 +117,6 @@ def test_a_quiet_grant_shows_the_companion_only_the_tick_it_waits_at_and_the_gcs
     assert len(ep.companion.only("LOCAL_POSITION_NED")) == 6 and not ep.quiet_grant
 
 
-class _FlightLog:
-    """Stands in for the FC's flight log: only whether there is one matters here."""
-
-    def record_tick(self) -> None:
-        pass
-
-    def event(self, ev) -> None:
-        pass
-
-
-def test_an_fc_that_records_a_log_keeps_a_quiet_grant_loud(design):
-    """Its log keeps every tick's frames, which sr-mav replay sends a ground station."""
-    ep = _flying(design)
-    ep.flight_log = _FlightLog()
-    _answer(ep, ep.core.time_boot_ms + 20 * ep.core.dt_ms, 0.0, quiet=True)
-    ep.companion.clear()
-    _fly_grant(ep)
-    assert not ep.quiet_grant and len(ep.companion.only("LOCAL_POSITION_NED")) == 21
-
-
 def test_a_quiet_grant_with_a_level_shows_the_tick_it_stops_at(design):
     ep = _flying(design)
     _answer(ep, ep.core.time_boot_ms + 50 * ep.core.dt_ms, 1e9, quiet=True)  # near at once

@@ -41,7 +41,8 @@ def test_log_reads_back_with_crc_validation_and_every_raw_record_is_one_frame(fl
                 assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
                 json.loads(message.data)
                 decoded += 1
-    assert raw > 10_000 and decoded == raw
+    # the companion link carries the estimate at the ticks the FC waits at (quiet grants, docs/protocol.md)
+    assert raw > 3_000 and decoded == raw
 
 
 _JSON_TYPES = {"number": (int, float, type(None)), "integer": (int,), "string": (str,), "array": (list,)}
@@ -84,7 +85,7 @@ def test_every_decoded_record_is_its_raw_frame_as_pymavlink_decodes_it(flight_lo
                 assert record[field] == _wire_value(getattr(msg, field)), (channel.topic, field)
                 assert isinstance(record[field], _JSON_TYPES[types[field]["type"]]), (channel.topic, field)
             checked[msg.get_type(), direction] += 1
-    assert checked["ATTITUDE", "tx"] > 1000 and checked["LOCAL_POSITION_NED", "tx"] > 1000  # (never quiet: logged)
+    assert checked["ATTITUDE", "tx"] > 300 and checked["LOCAL_POSITION_NED", "tx"] > 300  # (quiet grants)
     # the companion's answers: about 460 a flight (lockstep grants, docs/protocol.md)
     assert checked["SET_POSITION_TARGET_LOCAL_NED", "rx"] > 300 and checked["NAMED_VALUE_FLOAT", "rx"] > 10
 

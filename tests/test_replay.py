@@ -116,10 +116,11 @@ def test_replay_sends_every_recorded_tx_frame_byte_for_byte(flight, receiver):
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     got, want = receiver.settle(), recorded(path)
-    assert len(want) > 10_000 and result["frames_sent"] == len(want)
+    # (the companion link of a lockstep flight carries the estimate at the ticks the FC waited at: quiet grants)
+    assert len(want) > 3_000 and result["frames_sent"] == len(want)
     assert got == want  # one datagram per frame, in file order, the flight's own bytes (seq, sysid, CRC)
     assert result["link"] == "companion" and not result["truncated"] and result["first_s"] == 0.0
-    assert "replaying" in out.stderr and "companion link" in out.stderr
+    assert "replaying" in out.stderr and "companion link" in out.stderr and "quiet grants" in out.stderr
 
 
 def test_replay_window_sends_exactly_the_frames_inside_it(flight, receiver):
@@ -129,7 +130,7 @@ def test_replay_window_sends_exactly_the_frames_inside_it(flight, receiver):
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     want = recorded(path, start_s=20, end_s=25.5)
-    assert receiver.settle() == want and result["frames_sent"] == len(want) > 500
+    assert receiver.settle() == want and result["frames_sent"] == len(want) > 100
     assert 20 <= result["first_s"] < 20.1 and 25.4 < result["last_s"] <= 25.5 and out.stderr == ""
 
 

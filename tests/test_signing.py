@@ -110,7 +110,7 @@ def test_fly_signs_both_links_by_default_and_keeps_lockstep_parity(tmp_path):
     assert counters["unsigned_refused"] == counters["bad_signature"] == counters["bad_frames"] == 0
     assert fly["companion"]["bad_frames"] == 0 and fly["companion"]["ack_failures"] == 0
     frames = _raw_frames(log)
-    assert len(frames) > 10_000
+    assert len(frames) > 3_000  # (the companion link carries the estimate at the ticks the FC waits at)
     assert all(signed for _, _, signed in frames), "an unsigned frame in a signed flight"
     assert {direction for _, direction, _ in frames} == {"tx", "rx"}
 

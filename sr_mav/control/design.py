@@ -15,6 +15,7 @@ import numpy as np
 from sr_mav.config import SRMavConfig
 from sr_mav.control.lqr import discretize, kalman_observer_gain, lqr_gain
 from sr_mav.control.sets import invariant_ellipsoid, max_step_p, pnorm
+from sr_mav.control.solve_cache import disk_memo
 from sr_mav.errors import ConfigError
 from sr_mav.vehicle.airframe import Airframe, load_airframe
 from sr_mav.vehicle.dynamics import N_STATES, hover_input, linearize_hover
@@ -351,16 +352,21 @@ def required_t_est_s(design: Design) -> float:
     return float(t[above[-1] + 1])
 
 
+@disk_memo
+def _step_output(a: np.ndarray, b: np.ndarray, c: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``scipy.signal.step`` of ``(A, B, C, 0)`` on the grid ``t``, memoized on disk: scipy.signal costs 0.9-1.3 s
+    to import, and every flight log's design report has this figure."""
+    import scipy.signal
+
+    _, y = scipy.signal.step(scipy.signal.StateSpace(a, b, c, np.zeros((1, 1))), T=t)
+    return np.asarray(y).ravel()
+
+
 def step_response(design: Design, axis: int = 0, step_m: float = 1.0, horizon_s: float = 30.0) -> dict:
     """Linear closed-loop response of position ``axis`` to a setpoint step: rise, settling, overshoot."""
-    import scipy.signal  # imported here: it costs 0.9 s, and only this figure needs it (sr-mav report does not)
-
-    a_cl = design.a_cl
     b_ref = design.b @ design.k[:, [axis]] * step_m
-    sys = scipy.signal.StateSpace(a_cl, b_ref, np.eye(N_STATES)[[axis]], np.zeros((1, 1)))
     t = np.linspace(0.0, horizon_s, 3001)
-    t, y = scipy.signal.step(sys, T=t)
-    y = np.asarray(y).ravel() / step_m
+    y = _step_output(design.a_cl, b_ref, np.eye(N_STATES)[[axis]], t) / step_m
     rise = float(t[np.argmax(y >= 0.9)] - t[np.argmax(y >= 0.1)])
     outside = np.nonzero(np.abs(y - 1.0) > 0.02)[0]
     settle = float(t[outside[-1] + 1]) if outside.size and outside[-1] + 1 < len(t) else float("nan")

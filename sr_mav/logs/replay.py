@@ -346,6 +346,10 @@ def replay(path: str | Path, to: str = DEFAULT_TO, speed: float = 1.0, start_s: 
             hint = "; keys: space pause/resume, s step, q quit" if keys.interactive else ""
             print(f"replaying {path} ({link_name} link{f', {_mmss(total_s)}' if total_s else ''}) to {to} at "
                   f"{progress.speed}{hint}", file=err, flush=True)
+            if link_name == "companion" and info.metadata.get("run", {}).get("clock") == "lockstep":
+                print("note: in lockstep the companion link carried the estimate only at the ticks the FC waited "
+                      "at (quiet grants, docs/protocol.md); every tick's state is in the log's /fc/ topics, and "
+                      "`sr-mav fly --gcs URL` records every tick's telemetry on the GCS link", file=err, flush=True)
         player.play(frames())
     except KeyboardInterrupt:
         interrupted = True

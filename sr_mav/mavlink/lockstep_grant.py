@@ -71,7 +71,7 @@ def acknowledge(ep, msg) -> None:
 def on_level(ep, msg) -> None:
     """NAMED_VALUE_FLOAT ``LS``/``LQ`` + fingerprint on the companion link: the level (0: none) of the grant in
     the setpoint that follows (in the same datagram), ``time_boot_ms`` the tick the companion decided it on;
-    ``LQ`` also makes it quiet, unless the FC records a flight log. Another fingerprint is counted and grants
+    ``LQ`` also makes it quiet. Another fingerprint is counted and grants
     nothing past the tick; a level that is not a finite number >= 0, or a tick in the FC's future, is refused
     (:class:`~.validate.Refused`)."""
     name = v.text(msg.name, "name").encode()
@@ -88,8 +88,7 @@ def on_level(ep, msg) -> None:
                    " one tick at a time")
         ep.pending_level = (answered, None, False)
         return
-    # an FC that records a flight log keeps every tick's frames in it (sr-mav replay sends them): never quiet
-    ep.pending_level = (answered, level, name.startswith(QUIET_PREFIX) and ep.flight_log is None)
+    ep.pending_level = (answered, level, name.startswith(QUIET_PREFIX))
 
 
 def _near(ep, level: float) -> bool:
