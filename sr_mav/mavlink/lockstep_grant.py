@@ -1,9 +1,10 @@
 """Which lockstep ticks a companion setpoint acknowledges (docs/protocol.md, Clocks, items 3-5).
 
 The FC's half: :func:`acknowledge` (a setpoint's stamp: this tick, or a grant through a later one),
-:func:`on_level` (a grant that ends near the setpoint) and :func:`ends_here` (asked after each granted tick's
-telemetry). The companion's half: :func:`level_message` and :func:`design_fingerprint`. Both sides judge
-"near" on the same numbers: the estimate as the wire carries it and the setpoint the FC follows.
+:func:`on_level` (a grant that ends near the setpoint, or is quiet) and :func:`publish_tick` (each stepped
+tick: :func:`ends_here`, then its telemetry). The companion's half: :func:`level_message` and
+:func:`design_fingerprint`. Both sides judge "near" on the same numbers: the estimate as the wire carries it
+and the setpoint the FC follows.
 """
 
 from __future__ import annotations
@@ -71,9 +72,8 @@ def acknowledge(ep, msg) -> None:
 def on_level(ep, msg) -> None:
     """NAMED_VALUE_FLOAT ``LS``/``LQ`` + fingerprint on the companion link: the level (0: none) of the grant in
     the setpoint that follows (in the same datagram), ``time_boot_ms`` the tick the companion decided it on;
-    ``LQ`` also makes it quiet. Another fingerprint is counted and grants
-    nothing past the tick; a level that is not a finite number >= 0, or a tick in the FC's future, is refused
-    (:class:`~.validate.Refused`)."""
+    ``LQ`` also makes it quiet. Another fingerprint is counted and grants nothing past the tick; a level that
+    is not a finite number >= 0, or a tick in the FC's future, is refused (:class:`~.validate.Refused`)."""
     name = v.text(msg.name, "name").encode()
     if not name.startswith((LEVEL_PREFIX, QUIET_PREFIX)):
         return  # another named value: for the log only
@@ -106,8 +106,9 @@ def publish_tick(ep, lockstep: bool) -> None:
 
 
 def ends_here(ep) -> bool:
-    """After the current tick's telemetry: does a grant with a level stop here (the estimate the wire carried,
-    against the setpoint the FC follows, within the level)? Then the tick waits for its answer."""
+    """After a granted tick's step, before its telemetry: does a grant with a level stop here (its estimate as
+    the wire carries it, against the setpoint the FC follows, within the level)? Then the tick waits for its
+    answer."""
     core = ep.core
     if ep.grant_level is None or ep.ack_tick < core.tick or not _near(ep, ep.grant_level):
         return False
