@@ -118,7 +118,7 @@ def test_lockstep_under_5_percent_loss_equals_the_in_process_mission():
 
 def test_realtime_under_30_percent_loss_stays_safe_and_never_moves_past_a_lost_checkpoint():
     log = Path(WORKDIR) / f"lossy-{time.time_ns()}.mcap"
-    fly = _json("fly", "--clock", "realtime", "--speedup", "3", "--link-loss", "0.3", "--log", str(log))
+    fly = _json("fly", "--clock", "realtime", "--speedup", "10", "--link-loss", "0.3", "--log", str(log))
     assert fly["reached_goal"] and fly["safety_violations"] == 0
     assert fly["companion"]["ack_retries"] > 0 and fly["fc"]["counters"]["link_faults"]["dropped"] > 100
     report = _json("report", str(log))

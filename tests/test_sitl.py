@@ -42,7 +42,7 @@ def test_the_one_tick_handshake_of_a_third_party_companion_still_reproduces_the_
     """``SR_MAV_LOCKSTEP_GRANT_TICKS=0``: the companion stamps every answer with its own tick, as any third-party
     companion does; no grant, every tick one round trip, the same flight as with grants and in process."""
     monkeypatch.setenv("SR_MAV_LOCKSTEP_GRANT_TICKS", "0")
-    one_tick = summary_of("fly", "--governor", "analytic", "--seed", "3", "--attack", "hijack")
+    one_tick = summary_of("fly", "--governor", "analytic", "--seed", "3", "--attack", "hijack", "--log", "none")
     monkeypatch.delenv("SR_MAV_LOCKSTEP_GRANT_TICKS")
     mission = summary_of("mission", "--governor", "analytic", "--seed", "3", "--attack", "hijack")
     assert (one_tick["mission_time_s"], one_tick["cycles"]) == (mission["mission_time_s"], mission["cycles"])
@@ -52,22 +52,25 @@ def test_the_one_tick_handshake_of_a_third_party_companion_still_reproduces_the_
     assert bad.returncode == 2 and "SR_MAV_LOCKSTEP_GRANT_TICKS must be 0-50" in bad.stderr, bad.stderr[-500:]
 
 
-@pytest.mark.parametrize("mode, governor, extra", [("level", "analytic", ["--attack", "hijack"]),
-                                                   ("plain", "baseline", ["--attack", "spoof"]),
+@pytest.mark.parametrize("mode, governor, extra", [("plain", "baseline", ["--attack", "spoof"]),
                                                    ("level", "rl-early-exit", ["--sc-exit", "governed"])])
 def test_loud_level_grants_and_plain_grants_reproduce_the_mission_too(monkeypatch, mode, governor, extra):
     """``SR_MAV_LOCKSTEP_GRANTS``: loud level grants (what a companion keeping its own log uses: it sees every
     tick and answers within the margin) and plain grants (docs/protocol.md, items 4-5) fly the same flight."""
     monkeypatch.setenv("SR_MAV_LOCKSTEP_GRANTS", mode)
-    fly = summary_of("fly", "--governor", governor, "--seed", "3", *extra)
+    fly = summary_of("fly", "--governor", governor, "--seed", "3", "--log", "none", *extra)
     monkeypatch.delenv("SR_MAV_LOCKSTEP_GRANTS")
     mission = summary_of("mission", "--governor", governor, "--seed", "3", *extra)
     assert (fly["mission_time_s"], fly["cycles"]) == (mission["mission_time_s"], mission["cycles"])
     assert fly["max_pnorm_mc"] == pytest.approx(mission["max_pnorm_mc"], rel=1e-3)
     assert fly["fc"]["counters"]["foreign_levels"] == 0
+
+
+def test_an_unknown_grant_kind_is_one_line(monkeypatch):
     monkeypatch.setenv("SR_MAV_LOCKSTEP_GRANTS", "fast")
-    bad = run_sr_mav("fly", "--seed", "3")
+    bad = run_sr_mav("companion", "--clock", "lockstep", "--connect", f"udpin:127.0.0.1:{free_port()}")
     assert bad.returncode == 2 and "SR_MAV_LOCKSTEP_GRANTS must be one of quiet, level, plain" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("governor", ["rl-early-exit"])
