@@ -200,8 +200,7 @@ only at their stamp (docs/protocol.md, Clocks, items 4-5; bench/bench_lockstep_g
 
 
 def _grant_mode(own_log: bool) -> str:
-    """Our own flight log keeps every tick's estimate: its grants are never quiet (nor an FC's that records one,
-    docs/protocol.md)."""
+    """Our own flight log keeps every tick's estimate, which its report reads: its grants are never quiet."""
     mode = os.environ.get("SR_MAV_LOCKSTEP_GRANTS", "") or GRANT_MODES[0]
     if mode not in GRANT_MODES:
         raise CompanionError(f"SR_MAV_LOCKSTEP_GRANTS must be one of {', '.join(GRANT_MODES)}, got {mode!r}")

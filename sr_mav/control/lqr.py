@@ -1,7 +1,8 @@
 """Textbook control operations, named as a control engineer would guess: LQR, c2d, observer gain.
 
 The scipy solvers' results are memoized on disk with the SDPs' (:mod:`.solve_cache`): with a warm cache a
-process builds its design without importing scipy (0.2-0.4 s of every FC's and companion's start-up).
+process builds its design without importing scipy.linalg (0.1-0.3 s of the companion's and the launcher's
+start-up; the FC's numba imports it anyway, when its plant kernel loads).
 """
 
 from __future__ import annotations
