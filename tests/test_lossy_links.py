@@ -107,13 +107,15 @@ def test_lockstep_under_5_percent_loss_equals_the_in_process_mission():
     fly = _json("fly", "--seed", "0", "--link-loss", "0.05", "--log", "none")
     mission = _json("mission", "--governor", "baseline", "--seed", "0")
     assert fly["reached_goal"] and fly["fc"]["counters"]["lockstep_fallbacks"] == 0
-    assert fly["fc"]["counters"]["link_faults"]["dropped"] > 100
-    # the companion answers about 500 times a flight (grants, docs/protocol.md): 5 % of its datagrams
+    # with quiet grants the FC sends its companion about 2,000 datagrams a flight and the companion answers
+    # about 500 times (docs/protocol.md): 5 % of each
+    faults = fly["fc"]["counters"]["link_faults"]
+    assert faults["sent"] > 1000 and faults["dropped"] > 0.02 * faults["sent"]
     assert fly["companion"]["link_faults"]["dropped"] > 10 and fly["companion"]["answer_repeats"] > 0
     assert fly["cycles"] == mission["cycles"]
     assert fly["mission_time_s"] == pytest.approx(mission["mission_time_s"], abs=0.01 + 1e-9)
     assert fly["max_pnorm_mc"] == pytest.approx(mission["max_pnorm_mc"], rel=1e-3)
-    print(f"lockstep, 5 % loss: real-time factor {fly['mission_time_s'] / fly['wall_s']:.1f}")
+    print(f"lockstep, 5 % loss: real-time factor {fly['mission_time_s'] / fly['wall_s']:.1f}, FC datagrams {faults}")
 
 
 def test_realtime_under_30_percent_loss_stays_safe_and_never_moves_past_a_lost_checkpoint():
