@@ -111,7 +111,8 @@ def test_lockstep_under_5_percent_loss_equals_the_in_process_mission():
     # about 500 times (docs/protocol.md): 5 % of each
     faults = fly["fc"]["counters"]["link_faults"]
     assert faults["sent"] > 1000 and faults["dropped"] > 0.02 * faults["sent"]
-    assert fly["companion"]["link_faults"]["dropped"] > 10 and fly["companion"]["answer_repeats"] > 0
+    answers = fly["companion"]["link_faults"]
+    assert answers["sent"] > 300 and answers["dropped"] > 0.02 * answers["sent"] and fly["companion"]["answer_repeats"]
     assert fly["cycles"] == mission["cycles"]
     assert fly["mission_time_s"] == pytest.approx(mission["mission_time_s"], abs=0.01 + 1e-9)
     assert fly["max_pnorm_mc"] == pytest.approx(mission["max_pnorm_mc"], rel=1e-3)
