@@ -26,7 +26,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_sitl import code_state, machine_info  # noqa: E402
+from bench_sitl import code_state, machine_info, run_cli  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 FLY = ("fly", "--clock", "lockstep", "--governor", "baseline", "--seed", "0", "--json")
@@ -34,12 +34,9 @@ KEYS = ("fc_first_tick_s", "startup_s", "flight_loop_s", "flight_loop_realtime_f
 
 
 def run(tree: Path, *args: str) -> dict:
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    done = subprocess.run([sys.executable, "-m", "sr_mav.cli", *args], capture_output=True, text=True,
-                          timeout=600, cwd=tempfile.gettempdir(), env=env)
-    if done.returncode != 0:
-        raise RuntimeError(f"{tree}: {' '.join(args)}: {done.stderr.strip().splitlines()[-1:]}")
-    return json.loads(done.stdout)
+    """``sr-mav ARGS`` of ``tree``'s code, run outside both trees."""
+    out, _ = run_cli(*args, timeout_s=600, env={"PYTHONPATH": str(tree)}, cwd=tempfile.gettempdir())
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

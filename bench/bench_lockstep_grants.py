@@ -20,24 +20,14 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
-import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_sitl import code_state, machine_info  # noqa: E402
+from bench_sitl import code_state, machine_info, run_cli  # noqa: E402
 
 FLY = ("fly", "--clock", "lockstep", "--governor", "baseline", "--seed", "0", "--log", "none", "--json")
 MODES = {"quiet grants": {}, "level grants": {"SR_MAV_LOCKSTEP_GRANTS": "level"},
          "plain grants": {"SR_MAV_LOCKSTEP_GRANTS": "plain"}, "one tick": {"SR_MAV_LOCKSTEP_GRANT_TICKS": "0"}}
-
-
-def run(args: tuple[str, ...], env: dict) -> dict:
-    done = subprocess.run([sys.executable, "-m", "sr_mav.cli", *args], capture_output=True, text=True, timeout=600,
-                          env={**os.environ, **env})
-    if done.returncode != 0:
-        raise RuntimeError(f"{' '.join(args)}: {done.stderr.strip().splitlines()[-1:]}")
-    return json.loads(done.stdout)
 
 
 def _arducopter():
@@ -60,17 +50,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true")
     a = parser.parse_args(argv)
     copter = _arducopter() if a.arducopter else None
-    mission = run(("mission", "--governor", "baseline", "--seed", "0", "--json"), {})
+    mission, _ = run_cli("mission", "--governor", "baseline", "--seed", "0", "--json")
     key = (mission["mission_time_s"], mission["cycles"], mission["max_pnorm_mc"])
     runs: dict[str, list[dict]] = {m: [] for m in MODES}
     for i in range(a.repeats):
         for mode, env in MODES.items():
-            t0 = time.perf_counter()
-            out = run(FLY, env)
+            out, command_s = run_cli(*FLY, timeout_s=600, env=env)
             t = out["timing"]
             runs[mode].append({"loop_s": t["flight_loop_s"], "factor": t["flight_loop_realtime_factor"],
                                "startup_s": t["startup_s"], "fc_first_tick_s": t["fc_first_tick_s"],
-                               "wall_s": out["wall_s"], "command_s": time.perf_counter() - t0,
+                               "wall_s": out["wall_s"], "command_s": command_s,
                                "resends": out["fc"]["counters"]["lockstep_resends"],
                                "repeats": out["companion"]["answer_repeats"],
                                "parity": (out["mission_time_s"], out["cycles"], out["max_pnorm_mc"]) == key})

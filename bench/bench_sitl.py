@@ -87,11 +87,14 @@ def machine_info() -> dict:
             "numpy": _version("numpy"), "pymavlink": _version("pymavlink"), "sr_mav": _version("sr-mav")}
 
 
-def run_cli(*args: str, timeout_s: float = 900.0, ok_codes: tuple[int, ...] = (0,)) -> tuple[dict | None, float]:
-    """Run ``python -m sr_mav.cli ARGS``; returns (parsed JSON stdout or None, whole-command wall seconds)."""
+def run_cli(*args: str, timeout_s: float = 900.0, ok_codes: tuple[int, ...] = (0,), env: dict | None = None,
+            cwd: str | None = None) -> tuple[dict | None, float]:
+    """Run ``python -m sr_mav.cli ARGS`` (``env``: variables added to ours); returns (parsed JSON stdout or
+    None, whole-command wall seconds)."""
     cmd = [sys.executable, "-m", "sr_mav.cli", *args]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, cwd=cwd,
+                          env={**os.environ, **env} if env else None)
     wall = time.perf_counter() - t0
     if proc.returncode not in ok_codes:
         tail = (proc.stderr.strip().splitlines() or ["(no stderr)"])[-1]
