@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from sr_mav.logs.audit import SRAudit
-from sr_mav.mavlink.companion_handlers import FLIGHT_HANDLERS, MAX_TIME_JUMP_MS, dispatch
+from sr_mav.mavlink.clock_guard import MAX_TIME_JUMP_MS
+from sr_mav.mavlink.companion_handlers import FLIGHT_HANDLERS, dispatch
 from sr_mav.mavlink.fc_messages import handle
 from sr_mav.mavlink.link_policy import OVERRIDE, POLICY, REFUSE, decide
 from sr_mav.mavlink.protocol import (

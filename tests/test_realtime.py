@@ -12,7 +12,8 @@ from test_companion_handlers import received as from_autopilot
 
 from sr_mav.cli.commands import realtime_warnings
 from sr_mav.mavlink import validate
-from sr_mav.mavlink.companion_handlers import FLIGHT_HANDLERS, MAX_TIME_JUMP_MS, RESYNC_ESTIMATES, dispatch
+from sr_mav.mavlink.clock_guard import MAX_TIME_JUMP_MS, RESYNC_IN_A_ROW
+from sr_mav.mavlink.companion_handlers import FLIGHT_HANDLERS, MESSAGE_HANDLERS, dispatch
 from sr_mav.mavlink.companion_link import CompanionLink
 from sr_mav.mavlink.protocol import mavlink
 from sr_mav.sr.governors import make_governor
@@ -62,10 +63,31 @@ def test_a_companion_behind_the_autopilots_clock_follows_it_after_estimates_in_a
     _estimate(c, 1000 + 3 * MAX_TIME_JUMP_MS)  # another, not carrying on from it: a new run starts
     assert c.last_t_ms == 1000 and c.refusals == {validate.OUT_OF_RANGE: 2}
     start = 1000 + 3 * MAX_TIME_JUMP_MS
-    for i in range(1, RESYNC_ESTIMATES - 1):
+    for i in range(1, RESYNC_IN_A_ROW - 1):
         _estimate(c, start + 10 * i)
         assert c.last_t_ms == 1000, i  # still refused
-    _estimate(c, start + 10 * (RESYNC_ESTIMATES - 1))  # the tenth in a row
-    assert c.last_t_ms == start + 10 * (RESYNC_ESTIMATES - 1) and c.clock_resyncs == 1
+    _estimate(c, start + 10 * (RESYNC_IN_A_ROW - 1))  # the tenth in a row
+    assert c.last_t_ms == start + 10 * (RESYNC_IN_A_ROW - 1) and c.estimate_clock.resyncs == 1
     assert c.supervisor.last_tick == c.last_t_ms // 10 and "following it" in lines[-1]
     assert c.summary()["clock_resyncs"] == 1
+
+
+def test_the_autopilots_clock_of_every_message_follows_the_same_rule(design):
+    """``autopilot_ms`` (the pre-mission waits, PX4's setpoint stream) was stuck for ever after a 5-s jump."""
+    c = CompanionLink(MemoryLink(), Supervisor(design, make_governor("baseline")), 10, max_ticks=100_000,
+                      log=lambda _: None)
+    c.autopilot_found = True
+
+    def tick(t_ms: int) -> None:  # LOCAL_POSITION_NED and ATTITUDE of one tick: one time, twice
+        dispatch(c, [from_autopilot(mavlink.MAVLink_local_position_ned_message(t_ms, 1, 1, -1, 0, 0, 0)),
+                     from_autopilot(mavlink.MAVLink_attitude_message(t_ms, 0, 0, 0, 0, 0, 0))], MESSAGE_HANDLERS)
+
+    tick(1000)
+    start = 1000 + 2 * MAX_TIME_JUMP_MS
+    for i in range(RESYNC_IN_A_ROW - 1):
+        tick(start + 10 * i)
+        assert c.autopilot_ms == 1000, i
+    tick(start + 10 * (RESYNC_IN_A_ROW - 1))
+    assert c.autopilot_ms == start + 10 * (RESYNC_IN_A_ROW - 1) and c.autopilot_clock.resyncs == 1
+    tick(c.autopilot_ms + 10)
+    assert c.autopilot_ms == start + 10 * RESYNC_IN_A_ROW

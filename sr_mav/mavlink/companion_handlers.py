@@ -23,6 +23,7 @@ from collections.abc import Callable
 import numpy as np
 
 from sr_mav.mavlink import validate as v
+from sr_mav.mavlink.clock_guard import MAX_TIME_JUMP_MS
 from sr_mav.mavlink.companion_link import (
     COMMAND_NAMES,
     REQUIRED_COMMANDS,
@@ -35,12 +36,6 @@ from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK, estimate
 
 Handler = Callable[[CompanionLink, object], None]
 
-#: Autopilot time may jump ahead by at most this much between two estimates (ms): a frame further ahead is
-#: implausible (a stranger's, or a replay from another flight) and refused ...
-MAX_TIME_JUMP_MS = 5000
-#: ... unless this many estimates in a row carry on from it: then our clock, not theirs, fell behind (a
-#: companion that cannot keep real time at a high speed-up, a link down for seconds) and we follow it.
-RESYNC_ESTIMATES = 10
 
 
 #: A command sent again may be acknowledged once per copy: the next one of its kind waits this long (s) for
@@ -200,9 +195,10 @@ def on_position(c: CompanionLink, msg) -> None:
 
 
 def _advance_clock(c: CompanionLink, t_ms: int) -> None:
-    """The autopilot's clock moves forward only, and by at most :data:`MAX_TIME_JUMP_MS` at a time."""
-    if c.autopilot_ms < 0 or 0 <= t_ms - c.autopilot_ms <= MAX_TIME_JUMP_MS:
-        c.autopilot_ms = max(c.autopilot_ms, t_ms)
+    """The autopilot's clock moves forward only, and by at most :data:`MAX_TIME_JUMP_MS` at a time
+    (:class:`~.clock_guard.ClockGuard`)."""
+    if t_ms >= c.autopilot_ms and c.autopilot_clock.admits(c.autopilot_ms, t_ms):
+        c.autopilot_ms = t_ms
 
 
 def on_heartbeat(c: CompanionLink, msg) -> None:
@@ -251,7 +247,7 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
         return
     if t_ms < c.last_t_ms:
         return  # stale telemetry
-    if c.last_t_ms >= 0 and t_ms - c.last_t_ms > MAX_TIME_JUMP_MS and not _resync(c, t_ms):
+    if not c.estimate_clock.admits(c.last_t_ms, t_ms):
         raise v.Refused(v.OUT_OF_RANGE, "time_boot_ms", t_ms)  # counted by dispatch, the tick not answered
     estimate = checked_estimate(lpos, att)
     estimate[:3] -= c.origin_ned  # mission coordinates (``--origin``)
@@ -287,23 +283,6 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
     if sup.start_tick is not None and c.fc_tick - sup.start_tick >= c.max_ticks:
         c.log("mission time limit reached")
         c.time_limit_reached = True
-
-
-def _resync(c: CompanionLink, t_ms: int) -> bool:
-    """An estimate too far ahead of our last one: True once :data:`RESYNC_ESTIMATES` of them in a row carry on
-    from each other (each ahead of the previous by at most :data:`MAX_TIME_JUMP_MS`); we then take that clock."""
-    first, last, n = c.time_jump or (t_ms, t_ms, 0)
-    if not 0 < t_ms - last <= MAX_TIME_JUMP_MS and n:
-        first, n = t_ms, 0  # not a continuation: this one starts a new run
-    c.time_jump = (first, t_ms, n + 1)
-    if n + 1 < RESYNC_ESTIMATES:
-        return False
-    c.time_jump = None
-    c.clock_resyncs += 1
-    c.log(f"the autopilot's clock ran {(first - c.last_t_ms) / 1000:.1f} s ahead of our last estimate and "
-          f"{RESYNC_ESTIMATES} estimates in a row carry on from it: following it (we fell behind, or the link "
-          "was down)")
-    return True
 
 
 def _send_answer(c: CompanionLink, t_ms: int | None = None) -> None:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sr_mav.errors import SRMavError
+from sr_mav.mavlink.clock_guard import ClockGuard
 from sr_mav.mavlink.protocol import (
     CMD_SR_CHECKPOINT,
     CMD_SR_ROLLBACK,
@@ -154,8 +155,8 @@ class CompanionLink:
         self.rtt_ms: list[float] = []
         self.lpos = None  # the last LOCAL_POSITION_NED, waiting for the ATTITUDE of its ``time_boot_ms``
         self.last_t_ms = -1  # ``time_boot_ms`` of the last estimate the supervisor got
-        self.time_jump: tuple[int, int, int] | None = None  # estimates refused as too far ahead: first, last, count
-        self.clock_resyncs = 0
+        self.estimate_clock = ClockGuard("estimates", log)  # guards last_t_ms, autopilot_clock autopilot_ms
+        self.autopilot_clock = ClockGuard("all messages", log)
         self.fc_tick = 0
         self.received_at = 0.0
         """When the messages being handled arrived (``time.monotonic``): where the reaction latency starts."""
@@ -382,7 +383,7 @@ class CompanionLink:
             **self.supervisor.summary(),
             "acks": self.acks, "ack_failures": self.ack_failures, "ack_retries": self.ack_retries,
             "answer_repeats": self.answer_repeats, "lost_cycles": self.lost_cycles,
-            "clock_resyncs": self.clock_resyncs,
+            "clock_resyncs": self.estimate_clock.resyncs,
             "checkpoint_acks_lost": self.checkpoint_acks_lost,
             "bad_frames": self.link.bad_frames,
             "reaction_latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
