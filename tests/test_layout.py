@@ -30,8 +30,9 @@ ALLOWED: dict[str, set[str]] = {
     "logs": {"mavlink", "sr", "control", "vehicle"},
     "rl": {"backends", "sr", "control", "vehicle"},
     "campaign": {"backends", "logs", "rl", "sr", "control", "vehicle"},
+    "autopilots": {"mavlink", "sr", "control", "vehicle"},
     "process": {"mavlink", "logs", "rl", "sr", "control", "vehicle"},
-    "cli": {"process", "campaign", "backends", "mavlink", "logs", "rl", "sr", "control", "vehicle"},
+    "cli": {"process", "campaign", "backends", "autopilots", "mavlink", "logs", "rl", "sr", "control", "vehicle"},
 }
 """What each layer may import besides :data:`BASE` (and itself)."""
 

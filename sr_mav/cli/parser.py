@@ -10,6 +10,7 @@ import argparse
 
 from sr_mav.cli.arg_types import count_arg, delay_arg, loss_arg, noise_arg, point_arg, positive_arg, seed_arg
 from sr_mav.cli.commands import (
+    _cmd_ardupilot_applet,
     _cmd_campaign,
     _cmd_companion,
     _cmd_design,
@@ -204,6 +205,25 @@ def build_parser() -> argparse.ArgumentParser:
                                    "MAVProxy takes the same line with 'signing key LINE' (module signing).")
     p.add_argument("path", help="the key file to create")
     p.set_defaults(func=_cmd_keygen)
+
+    p = sub.add_parser("ardupilot-applet", parents=[common],
+                       help="write the onboard SR applet for ArduCopter (Lua) and the parameters that run it",
+                       description="Write DIR/scripts/sr_fc.lua, the ArduPilot Lua applet that gives a stock "
+                                   "ArduCopter the flight-controller half of SR (checkpoint, rollback, the "
+                                   "protected timer, the companion failsafe), and DIR/sr_fc.parm (scripting on, "
+                                   "its heap, the SR timing of --config). SITL: cd DIR && EXTRA_DEFAULTS=sr_fc.parm "
+                                   "run-arducopter PORT -w. A real board: the script in APM/scripts/ on its SD card, "
+                                   "the parameters from a ground station (docs/autopilots.md).")
+    p.add_argument("directory", metavar="DIR", help="where to write scripts/sr_fc.lua and sr_fc.parm")
+    p.add_argument("--attack", default="none", choices=("none", "hijack", "freeze", "spoof"),
+                   help="for experiments only: the attack the applet injects during every MC window "
+                        "(SRFC_ATTACK; default none)")
+    p.add_argument("--hijack-pwm", type=positive_arg, default=100.0, metavar="US",
+                   help="hijack authority: microseconds added to motor 1 and taken from motor 2 (SRFC_ATK_PWM; "
+                        "default 100)")
+    p.add_argument("--spoof-m", type=positive_arg, default=5.0, metavar="M",
+                   help="spoof offset across the step, metres (SRFC_SPOOF_M; default 5)")
+    p.set_defaults(func=_cmd_ardupilot_applet)
 
     p = sub.add_parser("train", parents=[common, seeded, flown, ruled, parallel],
                        help="train the SAC governor (stable-baselines3)",

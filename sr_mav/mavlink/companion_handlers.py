@@ -32,7 +32,15 @@ from sr_mav.mavlink.companion_link import (
     CompanionLink,
 )
 from sr_mav.mavlink.lockstep_grant import NEAR_MARGIN, level_message
-from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK, estimate_from_messages, mavlink, paired
+from sr_mav.mavlink.protocol import (
+    APPLET_VERSION_NAME,
+    CMD_SR_CHECKPOINT,
+    CMD_SR_ROLLBACK,
+    estimate_from_messages,
+    mavlink,
+    paired,
+    version_text,
+)
 
 Handler = Callable[[CompanionLink, object], None]
 
@@ -158,6 +166,20 @@ def on_statustext(c: CompanionLink, msg) -> None:
         c.last_refusal_text = text
     if c.verbose:
         c.log(f"autopilot: {text}")
+
+
+def on_named_value_int(c: CompanionLink, msg) -> None:
+    """``SR_APPLET`` from the autopilot: it runs sr-mav's onboard SR applet (ArduCopter's ``sr_fc.lua``), which
+    takes the checkpoints and rollbacks and owns the MC window; the version is said once and summarised."""
+    if not c.autopilot_found or (msg.get_srcSystem(), msg.get_srcComponent()) != c.target:
+        return
+    if v.text(msg.name, "name", 10) != APPLET_VERSION_NAME:
+        return
+    code = v.integer(msg.value, "value", (0, 999_999))
+    if c.applet_version is None:
+        c.log(f"the autopilot runs the sr_fc applet {version_text(code)}: full SR, its checkpoints, rollbacks "
+              "and MC windows onboard")
+    c.applet_version = code
 
 
 def on_autopilot_heartbeat(c: CompanionLink, msg) -> None:
@@ -332,6 +354,7 @@ MESSAGE_HANDLERS: dict[str, Handler] = {
     "COMMAND_ACK": on_command_ack,
     "TIMESYNC": on_timesync,
     "STATUSTEXT": on_statustext,
+    "NAMED_VALUE_INT": on_named_value_int,
     **STATE_HANDLERS,
 }
 CONNECT_HANDLERS: dict[str, Handler] = {"HEARTBEAT": on_heartbeat}

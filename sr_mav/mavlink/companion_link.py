@@ -25,7 +25,9 @@ from sr_mav.mavlink.protocol import (
     SR_PROTOCOL_VERSION,
     TYPE_MASK_POSITION_YAW,
     mavlink,
+    version_text,
 )
+from sr_mav.sr.state_machine import SRMode
 from sr_mav.sr.supervisor import SRCommand, Supervisor
 from sr_mav.sr.wire import GUIDED
 
@@ -209,6 +211,8 @@ class CompanionLink:
         self.retry_refused: set[int] = set()
         """Commands whose refusal is kept in :attr:`refused_commands` for the process to try again (not the end)."""
         self.refused_commands: dict[int, str] = {}
+        self.applet_version: int | None = None
+        """``SR_APPLET`` of an autopilot that runs sr-mav's onboard SR applet (None: none heard)."""
 
     # --- commands -----------------------------------------------------------------------------
     def command(self, command: int, params: list[float], queue: bool = False) -> None:
@@ -280,6 +284,9 @@ class CompanionLink:
         """The setpoint stream; in lockstep its ``time_boot_ms`` tells the FC which tick we consumed.
         Queued SR commands go out in the same datagram, before it."""
         sp = self.supervisor.setpoint
+        if self.applet_version is not None and self.supervisor.mode is SRMode.MC and not self.checkpoint_queued:
+            self.link.flush()  # the applet holds the checkpointed target through MC (and an attack its own): a
+            return             # stream would overwrite an injected spoof, which a compromised FC would not obey
         if self.checkpoint_queued:
             self.checkpoint_queued = False
             if self.hold_unacked:  # the checkpoint carries the setpoint: the stream waits for its ACK, so a
@@ -393,4 +400,5 @@ class CompanionLink:
             "refused": dict(sorted(self.refusals.items())),
             "foreign_source": self.foreign_source,
             "foreign_address": getattr(self.link, "foreign_datagrams", 0),
+            "sr_applet": None if self.applet_version is None else version_text(self.applet_version),
         }

@@ -41,6 +41,16 @@ SR_MODE_CODES = {"SC": 0, "MC": 2, "RB": 3}
 SR_EVENT_NAME = b"SR_EVENT"
 CP_ALPHA_NAME = b"CP_ALPHA"
 """NAMED_VALUE_FLOAT the companion sends with each checkpoint: that cycle's governor alpha."""
+APPLET_VERSION_NAME = "SR_APPLET"
+"""NAMED_VALUE_INT an autopilot running sr-mav's onboard SR applet sends once a second: its version as
+``major * 10000 + minor * 100 + patch`` (ArduCopter's ``sr_fc.lua``, docs/autopilots.md)."""
+
+
+def version_text(code: int) -> str:
+    """``SR_APPLET``'s value as ``major.minor.patch``."""
+    return f"{code // 10000}.{code // 100 % 100}.{code % 100}"
+
+
 SR_EVENT_CODES = {"checkpoint": 1, "rollback": 2, "restored": 3, "protected_timer": 4, "failsafe": 5,
                   "attack_start": 6, "attack_end": 7}
 
