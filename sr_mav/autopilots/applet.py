@@ -1,11 +1,13 @@
 """``sr-mav ardupilot-applet DIR``: the onboard SR applet for ArduCopter, and the parameters that run it.
 
-``DIR/scripts/sr_fc.lua`` is the applet (package data, ``sr_mav/autopilots/ardupilot/sr_fc.lua``);
-``DIR/sr_fc.parm`` turns scripting on with enough heap and sets the applet's ``SRFC_*`` parameters from the
-configuration, so the timing the autopilot enforces is the one the companion's supervisor counts. ArduCopter
-SITL boots with both from that folder (``EXTRA_DEFAULTS=DIR/sr_fc.parm run-arducopter PORT -w``); a real
-board takes the script in ``APM/scripts/`` on its SD card and the parameters from a ground station
-(docs/autopilots.md).
+``DIR/scripts/sr_fc.lua`` is the applet (package data, ``sr_mav/autopilots/ardupilot/sr_fc.lua``) with the
+defaults of its ``SRFC_*`` parameters set from the configuration, so the timing the autopilot enforces is the
+one the companion's supervisor counts. ``DIR/sr_fc.parm`` turns scripting on with enough heap, and lists the
+same ``SRFC_*`` values: ArduCopter applies a defaults file only to parameters that exist at boot, and the
+applet creates its own later, so the script's defaults are what a fresh autopilot runs, and the file is for a
+ground station's ``param load`` on a board whose saved values differ. ArduCopter SITL boots with both from
+that folder (``EXTRA_DEFAULTS=DIR/sr_fc.parm run-arducopter PORT -w``); a real board takes the script in
+``APM/scripts/`` on its SD card and the parameters from a ground station (docs/autopilots.md).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ PARM_NAME = "sr_fc.parm"
 SCRIPT_HEAP_BYTES = 120_000
 """``SCR_HEAP_SIZE``: the applet with its receive queue runs in this (ArduCopter's default, 43-100 kB by
 board, is too small on some)."""
+PARAM_PREFIX = "SRFC_"
 ATTACK_CODES = {"none": 0, "hijack": 1, "freeze": 2, "spoof": 3}
 """``SRFC_ATTACK``: the attacks the applet can inject during MC windows (experiments only)."""
 
@@ -50,11 +53,13 @@ def version_code(version: str) -> int:
 @dataclass(frozen=True)
 class AppletSettings:
     """The attack an experiment injects through the applet (``SRFC_ATTACK``, ``SRFC_ATK_PWM``,
-    ``SRFC_SPOOF_M``); none by default."""
+    ``SRFC_SPOOF_M``, ``SRFC_ATK_LEN``); none by default."""
 
     attack: str = "none"
     hijack_pwm_us: float = 100.0
     spoof_offset_m: float = 5.0
+    attack_length_s: float = 0.0
+    """0: exactly the MC window; longer: the attack outlives the rollback (the comparison without SR)."""
 
 
 def applet_parameters(config: SRMavConfig, settings: AppletSettings = AppletSettings()) -> dict[str, float]:
@@ -67,8 +72,21 @@ def applet_parameters(config: SRMavConfig, settings: AppletSettings = AppletSett
         "SRFC_ENABLE": 1, "SRFC_T_MC": sr.t_mc_s, "SRFC_T_RB": sr.t_rb_s, "SRFC_CP_AGE": sr.cp_max_age_s,
         "SRFC_TICK_MS": round(config.control.dt_control_s * 1000),
         "SRFC_ATTACK": ATTACK_CODES[settings.attack], "SRFC_ATK_PWM": settings.hijack_pwm_us,
-        "SRFC_SPOOF_M": settings.spoof_offset_m,
+        "SRFC_SPOOF_M": settings.spoof_offset_m, "SRFC_ATK_LEN": settings.attack_length_s,
     }
+
+
+def configured_source(params: dict[str, float], source: str | None = None) -> str:
+    """The applet's text with the defaults of its ``SRFC_*`` parameters replaced by ``params``' values."""
+    text = applet_source() if source is None else source
+    for name, value in params.items():
+        if not name.startswith(PARAM_PREFIX):
+            continue
+        text, count = re.subn(rf'^(  \{{"{name[len(PARAM_PREFIX):]}", )[^}}]+(\}},)', rf"\g<1>{value!r}\g<2>", text,
+                              count=1, flags=re.M)
+        if count != 1:
+            raise RuntimeError(f"sr_fc.lua has no default for {name}")
+    return text
 
 
 def write_applet(directory: str | Path, config: SRMavConfig, settings: AppletSettings = AppletSettings()
@@ -79,9 +97,10 @@ def write_applet(directory: str | Path, config: SRMavConfig, settings: AppletSet
     try:
         (root / "scripts").mkdir(parents=True, exist_ok=True)
         script = root / "scripts" / APPLET_NAME
-        script.write_text(applet_source(), encoding="utf-8")
+        script.write_text(configured_source(params), encoding="utf-8")
         parm = root / PARM_NAME
-        lines = [f"# sr-mav {APPLET_NAME} {applet_version()}: scripting on, and the SR timing of the configuration"]
+        lines = [f"# sr-mav {APPLET_NAME} {applet_version()}: scripting on at boot; the SRFC_* values are also the "
+                 "script's defaults (for 'param load' on a board with other saved values)"]
         lines += [f"{name} {value:g}" for name, value in params.items()]
         parm.write_text("\n".join(lines) + "\n", encoding="utf-8")
     except OSError as exc:

@@ -90,7 +90,7 @@ def _cmd_ardupilot_applet(args: argparse.Namespace) -> int:
     from sr_mav.autopilots.applet import AppletSettings, applet_parameters, applet_version, write_applet
     from sr_mav.config import load_config
 
-    settings = AppletSettings(args.attack, args.hijack_pwm, args.spoof_m)
+    settings = AppletSettings(args.attack, args.hijack_pwm, args.spoof_m, args.attack_length or 0.0)
     script, parm = write_applet(args.directory, load_config(args.config), settings)
     if args.json:
         print(json.dumps({"script": str(script), "parameters": str(parm), "version": applet_version(),

@@ -223,6 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "default 100)")
     p.add_argument("--spoof-m", type=positive_arg, default=5.0, metavar="M",
                    help="spoof offset across the step, metres (SRFC_SPOOF_M; default 5)")
+    p.add_argument("--attack-length", type=positive_arg, default=None, metavar="S",
+                   help="how long each attack lasts, seconds (SRFC_ATK_LEN; default: exactly the MC window; "
+                        "longer outlives the rollback: the same attack without SR)")
     p.set_defaults(func=_cmd_ardupilot_applet)
 
     p = sub.add_parser("train", parents=[common, seeded, flown, ruled, parallel],

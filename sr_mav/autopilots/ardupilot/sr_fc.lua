@@ -53,6 +53,8 @@ local PARAMS = {
   {"ATTACK", 0},      -- 0 none, 1 hijack, 2 freeze, 3 spoof (experiments only)
   {"ATK_PWM", 100},   -- us: hijack authority, added to motor 1 and taken from motor 2
   {"SPOOF_M", 5.0},   -- m: spoof offset, horizontal and across the step
+  {"ATK_LEN", 0},     -- s: how long an attack lasts; 0: exactly the MC window (longer: it outlives the
+                      -- rollback, the experiment without SR)
 }
 local ATTACK_NAMES = {"hijack", "freeze", "spoof"}
 
@@ -96,6 +98,7 @@ local S = {
   last_companion_ms = nil,
   failsafe = false,
   attack = nil,           -- the attack of this MC window, while it runs
+  attack_end_ms = 0,      -- when it ends (the window's end unless SRFC_ATK_LEN is longer)
   spoof_target = nil,
   errors = 0,
   last_error_ms = -100000,
@@ -185,12 +188,23 @@ local function hold_outputs(chans, pwms, ms)
 end
 
 -- --- attacks (experiments): each for exactly the MC window ----------------------------------
+local function end_attack(t_ms)
+  if S.attack ~= nil then
+    S.attack = nil
+    S.spoof_target = nil
+    event("attack_end", t_ms)
+  end
+end
+
 local function begin_attack(previous)
+  end_attack(S.cp_ms) -- one that outlived its window ends with the next checkpoint
   local kind = math.floor(setting("ATTACK", 0, 3, 0))
   if kind == 0 then
     return
   end
-  local window_ms = S.cp_ms + S.mc_ms - now_ms() -- the override ends by itself at the window's end
+  local length_ms = math.floor(setting("ATK_LEN", 0, 60, 0) * 1000 + 0.5)
+  S.attack_end_ms = S.cp_ms + (length_ms > 0 and length_ms or S.mc_ms)
+  local window_ms = S.attack_end_ms - now_ms() -- the override ends by itself then, in main-loop time
   if window_ms < 1 then
     return
   end
@@ -221,28 +235,26 @@ local function begin_attack(previous)
   event("attack_start", S.cp_ms)
 end
 
-local function end_attack(t_ms)
-  if S.attack ~= nil then
-    S.attack = nil
-    S.spoof_target = nil
-    event("attack_end", t_ms)
-  end
-end
-
 -- --- the SR cycle ---------------------------------------------------------------------------
--- RB: the trusted target back, the outputs held for T_RB (the attack's override has ended at T_MC by itself)
+-- RB: the trusted target back, the outputs held for T_RB (the attack's override has ended at T_MC by itself;
+-- one that outlives the window, SRFC_ATK_LEN, goes on)
 local function begin_rollback(kind)
   S.last_rb = S.last_cp
   S.rollback_due = nil
+  local outlives = S.attack ~= nil and S.attack_end_ms > S.cp_ms + S.mc_ms
   local img = S.image
-  fly_to(img[1], img[2], img[3], img[4])
+  if not (outlives and S.spoof_target ~= nil) then
+    fly_to(img[1], img[2], img[3], img[4])
+  end
   local chans, pwms = motor_channels()
   local hold_ms = math.floor(setting("T_RB", 0, 1, 0.01) * 1000 + 0.5)
-  if chans ~= nil and hold_ms > 0 then
+  if chans ~= nil and hold_ms > 0 and not outlives then
     hold_outputs(chans, pwms, hold_ms)
   end
   S.rb_ms = now_ms() -- the image is back: the MC window ends here
-  end_attack(S.rb_ms)
+  if not outlives then
+    end_attack(S.rb_ms)
+  end
   set_mode("RB", S.rb_ms)
   event(kind, S.rb_ms)
   if kind == "protected_timer" then
@@ -438,7 +450,13 @@ local function timers(now)
   elseif S.mode == "RB" and now - S.rb_ms >= math.floor(setting("T_RB", 0, 1, 0.01) * 1000 + 0.5) then
     end_rollback(now)
   end
-  if S.spoof_target ~= nil and S.mode == "MC" then
+  if S.attack ~= nil and now >= S.attack_end_ms then
+    if S.spoof_target ~= nil then
+      local img = S.image
+      fly_to(img[1], img[2], img[3], img[4])
+    end
+    end_attack(now) -- an attack that outlived its window (SRFC_ATK_LEN)
+  elseif S.spoof_target ~= nil then
     fly_to(table.unpack(S.spoof_target))
   end
   if not arming:is_armed() then
@@ -464,6 +482,9 @@ end
 -- the delay (ms) to the next run: the next SR deadline, at most 10 ms away
 local function next_delay(now)
   local delay = 10
+  if S.attack ~= nil then
+    delay = math.min(delay, S.attack_end_ms - now)
+  end
   if S.mode == "MC" then
     delay = math.min(delay, S.cp_ms + S.mc_ms - now)
   elseif S.mode == "RB" then
