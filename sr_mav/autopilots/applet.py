@@ -56,7 +56,7 @@ class AppletSettings:
     ``SRFC_SPOOF_M``, ``SRFC_ATK_LEN``); none by default."""
 
     attack: str = "none"
-    hijack_pwm_us: float = 100.0
+    hijack_pwm_us: float = 50.0
     spoof_offset_m: float = 5.0
     attack_length_s: float = 0.0
     """0: exactly the MC window; longer: the attack outlives the rollback (the comparison without SR)."""

@@ -90,7 +90,8 @@ def _cmd_ardupilot_applet(args: argparse.Namespace) -> int:
     from sr_mav.autopilots.applet import AppletSettings, applet_parameters, applet_version, write_applet
     from sr_mav.config import load_config
 
-    settings = AppletSettings(args.attack, args.hijack_pwm, args.spoof_m, args.attack_length or 0.0)
+    given = {"hijack_pwm_us": args.hijack_pwm, "spoof_offset_m": args.spoof_m, "attack_length_s": args.attack_length}
+    settings = AppletSettings(args.attack, **{name: value for name, value in given.items() if value is not None})
     script, parm = write_applet(args.directory, load_config(args.config), settings)
     if args.json:
         print(json.dumps({"script": str(script), "parameters": str(parm), "version": applet_version(),

@@ -218,10 +218,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--attack", default="none", choices=("none", "hijack", "freeze", "spoof"),
                    help="for experiments only: the attack the applet injects during every MC window "
                         "(SRFC_ATTACK; default none)")
-    p.add_argument("--hijack-pwm", type=positive_arg, default=100.0, metavar="US",
-                   help="hijack authority: microseconds added to motor 1 and taken from motor 2 (SRFC_ATK_PWM; "
-                        "default 100)")
-    p.add_argument("--spoof-m", type=positive_arg, default=5.0, metavar="M",
+    p.add_argument("--hijack-pwm", type=positive_arg, default=None, metavar="US",
+                   help="hijack authority: microseconds added to motor 1's output (SRFC_ATK_PWM; "
+                        "default 50)")
+    p.add_argument("--spoof-m", type=positive_arg, default=None, metavar="M",
                    help="spoof offset across the step, metres (SRFC_SPOOF_M; default 5)")
     p.add_argument("--attack-length", type=positive_arg, default=None, metavar="S",
                    help="how long each attack lasts, seconds (SRFC_ATK_LEN; default: exactly the MC window; "

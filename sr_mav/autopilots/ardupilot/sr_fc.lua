@@ -51,7 +51,7 @@ local PARAMS = {
   {"CMP_SYS", 1},     -- the companion's MAVLink system id
   {"CMP_COMP", 191},  -- its component id (MAV_COMP_ID_ONBOARD_COMPUTER)
   {"ATTACK", 0},      -- 0 none, 1 hijack, 2 freeze, 3 spoof (experiments only)
-  {"ATK_PWM", 100},   -- us: hijack authority, added to motor 1 and taken from motor 2
+  {"ATK_PWM", 50},    -- us: hijack authority, added to motor 1's output for the window
   {"SPOOF_M", 5.0},   -- m: spoof offset, horizontal and across the step
   {"ATK_LEN", 0},     -- s: how long an attack lasts; 0: exactly the MC window (longer: it outlives the
                       -- rollback, the experiment without SR)
@@ -214,12 +214,12 @@ local function begin_attack(previous)
       say(SEV_WARNING, "sr_fc: attack skipped: no motor outputs")
       return
     end
-    if kind == 1 then -- hijack: a roll torque, thrust and yaw torque unchanged (motors 1 and 2 spin alike)
+    if kind == 1 then -- hijack: motor 1 taken over, held at its output + authority; the others still fly
       local authority = setting("ATK_PWM", 0, 1000, 100)
-      pwms[1] = math.min(2000, pwms[1] + authority)
-      pwms[2] = math.max(1000, pwms[2] - authority)
+      SRV_Channels:set_output_pwm_chan_timeout(chans[1], math.floor(math.min(2000, pwms[1] + authority)), window_ms)
+    else -- freeze: every output held where it was
+      hold_outputs(chans, pwms, window_ms)
     end
-    hold_outputs(chans, pwms, window_ms)
   else -- spoof: a target off the path, across the step, re-asserted until the rollback
     local img = S.image
     local dn, de = img[1] - previous[1], img[2] - previous[2]
