@@ -188,11 +188,14 @@ local function hold_outputs(chans, pwms, ms)
 end
 
 -- --- attacks (experiments): each for exactly the MC window ----------------------------------
+-- the attack's end: a motor override has expired by itself at attack_end_ms (main-loop time); a spoofed target
+-- lasts until the applet puts the trusted one back, at `t_ms`
 local function end_attack(t_ms)
   if S.attack ~= nil then
+    local ended_ms = S.spoof_target == nil and math.min(t_ms, S.attack_end_ms) or t_ms
     S.attack = nil
     S.spoof_target = nil
-    event("attack_end", t_ms)
+    event("attack_end", ended_ms)
   end
 end
 
