@@ -40,6 +40,7 @@ from sr_mav.mavlink.protocol import (
     LOCKSTEP_GRANT_MAX_TICKS,
     LOCKSTEP_SPIN_S,
     PAIR_TOLERANCE_MS,
+    version_text,
 )
 from sr_mav.mavlink.signing import LinkSigning, refused_frames
 from sr_mav.sr.governors import Governor
@@ -165,7 +166,7 @@ class CompanionProcess(AutopilotPhases):
             self.fly()
             self.autopilot.report_mission()
             if self.supervisor.done:
-                self.log(f"goal reached after {self.supervisor.machine.cycle} cycles")
+                self.log(f"goal reached after {self.supervisor.machine.cycle} cycles ({self._sr_mode()})")
             self.finish()
         finally:
             self.link.close()
@@ -181,6 +182,14 @@ class CompanionProcess(AutopilotPhases):
 
     def stop(self) -> None:
         self._stop = True
+
+    def _sr_mode(self) -> str:
+        """Which SR flew: full (the autopilot took checkpoints and rollbacks; which applet, if one said so) or
+        governor-only (the autopilot answered them UNSUPPORTED)."""
+        if not self.supervisor.sr_commands:
+            return "governor-only SR"
+        version = self.autopilot.applet_version
+        return "full SR" if version is None else f"full SR, onboard by the sr_fc applet {version_text(version)}"
 
 
 def _grant_ticks() -> int:
