@@ -100,6 +100,7 @@ def fly(workdir: Path, governor: str, settings: AppletSettings, speedup: int, co
     row = {"governor": governor, "attack": settings.attack, "attack_length_s": settings.attack_length_s,
            "wall_s": round(wall, 1), "reached": summary.get("reached_goal"),
            "mission_time_s": summary.get("mission_time_s"), "cycles": summary.get("cycles"),
+           "lost_cycles": summary.get("lost_cycles"),
            "sr_applet": summary.get("sr_applet"), "windows": windows(sr_events(log)) if log.exists() else None}
     rep = report(log) if log.exists() else {}
     for key in ("b_point_mean", "max_pnorm_mc", "max_pnorm", "safety_violations", "left_safe_set",
@@ -208,10 +209,14 @@ def main() -> int:
     parser.add_argument("--t-mc", default="0.1,0.2,0.3,0.4", help="tmc: the T_MC values (s)")
     parser.add_argument("--speedup", type=int, default=10)
     parser.add_argument("--json", metavar="OUT", help="write every row to this file")
+    parser.add_argument("--keep", metavar="DIR", help="keep every run's folder (its companion log) under DIR")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory(prefix="bench_applet_") as tmp:
-        parts = {"missions": run_missions, "attacks": run_attacks, "tmc": run_tmc, "kill": run_kill}
-        rows = parts[args.part](args, Path(tmp))
+    parts = {"missions": run_missions, "attacks": run_attacks, "tmc": run_tmc, "kill": run_kill}
+    if args.keep:
+        rows = parts[args.part](args, Path(args.keep))
+    else:
+        with tempfile.TemporaryDirectory(prefix="bench_applet_") as tmp:
+            rows = parts[args.part](args, Path(tmp))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0
