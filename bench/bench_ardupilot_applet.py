@@ -110,13 +110,17 @@ def fly(workdir: Path, governor: str, settings: AppletSettings, speedup: int, co
     return row
 
 
+def identified_design(base: Path) -> Path:
+    """``sr-mav identify`` on a fresh ArduCopter (the step plan of bench_real_autopilots.py), its design file."""
+    from bench_real_autopilots import identify
+
+    return identify("ardupilot", base, None, 1.0)[0]
+
+
 def run_missions(args, base: Path) -> list[dict]:
     designs: list[tuple[str, Path | None]] = [("reference", None)]
     if args.identified:
-        from bench_real_autopilots import identify
-
-        design, _ = identify("ardupilot", base, None, 1.0)
-        designs.append(("identified", design))
+        designs.append(("identified", identified_design(base)))
     rows = []
     for tag, design in designs:
         for governor in args.governors.split(","):
@@ -146,14 +150,15 @@ def run_attacks(args, base: Path) -> list[dict]:
 def run_tmc(args, base: Path) -> list[dict]:
     """The worst of ``--boots`` hijacks per T_MC (the applet and the companion both at that T_MC): the
     measured way to pick a T_MC for ArduCopter's loop and the applet's attack authority (docs/sr.md)."""
+    design = identified_design(base) if args.identified else None
     rows = []
     for t_mc in (float(v) for v in args.t_mc.split(",")):
         config = base / f"tmc-{t_mc:g}.toml"
         config.write_text(SHORT_MISSION + f"[sr]\nt_mc_s = {t_mc}\n")
         for boot in range(args.boots):
             row = fly(base / f"tmc-{t_mc:g}-{boot}", "baseline", AppletSettings(attack=args.attacks.split(",")[0]),
-                      args.speedup, config)
-            row.update(boot=boot, t_mc_s=t_mc)
+                      args.speedup, config, design)
+            row.update(boot=boot, t_mc_s=t_mc, design="identified" if design else "reference")
             print(json.dumps(row), flush=True)
             rows.append(row)
     return rows
@@ -202,7 +207,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("part", choices=("missions", "attacks", "tmc", "kill"))
     parser.add_argument("--governors", default="baseline,analytic,rl")
-    parser.add_argument("--identified", action="store_true", help="missions: also with an identified design")
+    parser.add_argument("--identified", action="store_true",
+                        help="missions: also with an identified design; tmc: with it instead of the reference")
     parser.add_argument("--attacks", default="hijack,freeze,spoof")
     parser.add_argument("--boots", type=int, default=10)
     parser.add_argument("--longer", type=float, default=5.0, help="attacks: the long attack, in T_MC")
