@@ -2,7 +2,8 @@
 
 Used by the tests that fly the companion against them (``tests/test_real_autopilots.py``) and by the
 benches (``bench/bench_real_autopilots.py``, ``bench/conformance_arducopter.py``). Each context manager starts
-one autopilot in its own process group and, on exit, stops it (ArduCopter: TERM; PX4: SIGINT, as its
+one autopilot in its own process group (ArduCopter with sr-mav's SR applet in one line:
+``arducopter(workdir, applet=AppletSettings())``) and, on exit, stops it (ArduCopter: TERM; PX4: SIGINT, as its
 README asks), KILLs what is left after 10 s, and checks that no process of the group is left and that its
 ports can be bound again (:class:`StrayProcess` otherwise).
 
@@ -22,6 +23,9 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+
+from sr_mav.autopilots.applet import AppletSettings, applet_parameters, write_applet
+from sr_mav.config import SRMavConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -131,14 +135,23 @@ def _free_instance(ports_of, lock_of=None) -> int:
 
 
 @contextmanager
-def arducopter(workdir: Path, speedup: int = 10, params: dict[str, float] | None = None, gcs_link: bool = False):
+def arducopter(workdir: Path, speedup: int = 10, params: dict[str, float] | None = None, gcs_link: bool = False,
+               applet: AppletSettings | None = None, config: SRMavConfig | None = None):
     """ArduCopter SITL (``-w``: default parameters, plus ``params``) sending to a free port on 127.0.0.1.
 
-    ``gcs_link``: also open serial1 as a second link to another free port (:attr:`RunningAutopilot.gcs_url`)."""
+    ``gcs_link``: also open serial1 as a second link to another free port (:attr:`RunningAutopilot.gcs_url`).
+    ``applet``: boot with sr-mav's onboard SR applet (``AppletSettings()``: no attack): ``write_applet`` puts
+    ``workdir/scripts/sr_fc.lua`` where SITL looks for scripts (its current folder) and its parameters
+    (scripting on, ``SRFC_*`` from ``config``, default :class:`SRMavConfig`) go first into the defaults, so
+    ``params`` can still override any of them."""
     script = find_ardupilot()
     if script is None:
         raise FileNotFoundError(SKIP_ARDUPILOT)
     workdir.mkdir(parents=True, exist_ok=True)
+    if applet is not None:
+        config = SRMavConfig() if config is None else config
+        write_applet(workdir, config, applet)
+        params = {**applet_parameters(config, applet), **(params or {})}
     port = free_udp_port()
     instance = _free_instance(lambda i: (5501 + 10 * i,))
     env = dict(os.environ, SPEEDUP=str(speedup), INSTANCE=str(instance))

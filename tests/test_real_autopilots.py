@@ -78,6 +78,7 @@ def test_the_companion_flies_a_short_mission_on_arducopter_and_lands(tmp_path, s
         wall_s = time.monotonic() - t0
     assert rc == 0, err[-3000:]
     assert summary["reached_goal"] and summary["sr_commands"] is False  # governor-only: ArduCopter has no SR
+    assert summary["sr_applet"] is None  # no sr_fc applet booted (tests/test_ardupilot_applet.py flies with it)
     assert summary["cycles"] >= 5 and 0 < summary["mission_time_s"] < 120
     assert "ODOMETRY off (MAV_RESULT_DENIED)" in err  # one line, and the estimate from LOCAL_POSITION_NED
     assert "governor-only" in err and "landed and disarmed" in err
