@@ -8,8 +8,8 @@ On ArduCopter SITL (speed-up 10, skipped where ``../shared/ardupilot`` is absent
 boot (every MC window closed once, by the applet's clock, then restored); each attack (hijack, freeze, spoof)
 for exactly its window; the companion killed in an MC window (the protected timer, then the companion
 failsafe); hostile SR commands (each refused with the rule's ACK, no checkpoint taken, the applet still up).
-One strict xfail: a COMMAND_INT checkpoint whose int32 x or y squares past 2^31 passes the applet's 1000-m check
-(its Lua integers are 32-bit and wrap); it flips to XPASS, a failure, once sr_fc.lua is fixed.
+A COMMAND_INT checkpoint whose int32 x or y squares past 2^31 is refused for its range (the applet's Lua
+integers are 32-bit: it squares them as floats).
 """
 
 from __future__ import annotations
@@ -545,7 +545,7 @@ def test_hostile_sr_commands_are_refused_by_the_rules_and_the_applet_keeps_runni
                 expect(f"checkpoint_int tick {tick}", gcs.checkpoint_int(nxt, tick=tick), DENIED)
             for z in (nan, inf, -inf, 1e38):
                 expect(f"checkpoint_int z {z}", gcs.checkpoint_int(nxt, z=z), DENIED)
-            for x, y in ((1001, 0), (-5, -1001)):  # (x, y whose squares overflow int32: the xfail below)
+            for x, y in ((1001, 0), (-5, -1001)):  # (x, y whose squares overflow int32: the test below)
                 expect(f"checkpoint_int x {x} y {y}", gcs.checkpoint_int(nxt, x=x, y=y), DENIED)
             expect("rollback_int tag NaN", gcs.rollback(state["last"], tag=nan, as_int=True), UNSUPPORTED)
             for cycle in (nan, inf):
@@ -593,9 +593,6 @@ def test_hostile_sr_commands_are_refused_by_the_rules_and_the_applet_keeps_runni
 
 
 @needs_ardupilot
-@pytest.mark.xfail(strict=True, reason="sr_fc.lua bug: the 1000-m check squares COMMAND_INT's int32 x, y in Lua's "
-                   "32-bit integers, which wrap (65536^2 = 2^32 -> 0): such a checkpoint is taken (measured in "
-                   "flight: x = 65536 accepted, the vehicle flew north and the rollback and failsafe kept the target)")
 def test_a_command_int_checkpoint_beyond_1000_m_in_int32_is_refused_for_its_range(tmp_path):
     """Disarmed, so nothing flies: a checkpoint beyond 1000 m is refused for its range before the armed
     check; one the range check let through is refused only as "not armed in GUIDED"."""

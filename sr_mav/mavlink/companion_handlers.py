@@ -302,7 +302,7 @@ def on_estimate(c: CompanionLink, lpos, att) -> None:
         c.answer_ms = c.granted_through * c.dt_ms
         _send_answer(c)
         c.latency_ms.append((time.monotonic() - c.received_at) * 1000)
-    if sup.start_tick is not None and c.fc_tick - sup.start_tick >= c.max_ticks:
+    if sup.start_tick is not None and c.fc_tick - sup.start_tick >= c.max_ticks and not c.time_limit_reached:
         c.log("mission time limit reached")
         c.time_limit_reached = True
 

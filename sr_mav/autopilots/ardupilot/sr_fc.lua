@@ -298,7 +298,7 @@ local function checkpoint(p, now)
     say(SEV_WARNING, "refused: cmd 31010 param4 " .. tostring(yaw) .. ": beyond one turn")
     return DENIED
   end
-  local n, e, d = p[5], p[6], p[7]
+  local n, e, d = p[5] + 0.0, p[6] + 0.0, p[7] + 0.0 -- floats: COMMAND_INT's int32 x, y would wrap when squared
   if not (finite(n) and finite(e) and finite(d)) then
     say(SEV_WARNING, "checkpoint refused: position not finite")
     return DENIED
