@@ -150,7 +150,7 @@ def run_attacks(args, base: Path) -> list[dict]:
 def run_tmc(args, base: Path) -> list[dict]:
     """The worst of ``--boots`` hijacks per T_MC (the applet and the companion both at that T_MC): the
     measured way to pick a T_MC for ArduCopter's loop and the applet's attack authority (docs/sr.md)."""
-    design = identified_design(base) if args.identified else None
+    design = args.design or (identified_design(base) if args.identified else None)
     rows = []
     for t_mc in (float(v) for v in args.t_mc.split(",")):
         config = base / f"tmc-{t_mc:g}.toml"
@@ -158,7 +158,7 @@ def run_tmc(args, base: Path) -> list[dict]:
         for boot in range(args.boots):
             row = fly(base / f"tmc-{t_mc:g}-{boot}", "baseline", AppletSettings(attack=args.attacks.split(",")[0]),
                       args.speedup, config, design)
-            row.update(boot=boot, t_mc_s=t_mc, design="identified" if design else "reference")
+            row.update(boot=boot, t_mc_s=t_mc, design=str(design) if design else "reference")
             print(json.dumps(row), flush=True)
             rows.append(row)
     return rows
@@ -209,6 +209,7 @@ def main() -> int:
     parser.add_argument("--governors", default="baseline,analytic,rl")
     parser.add_argument("--identified", action="store_true",
                         help="missions: also with an identified design; tmc: with it instead of the reference")
+    parser.add_argument("--design", type=Path, default=None, help="tmc: this design file (sr-mav identify's)")
     parser.add_argument("--attacks", default="hijack,freeze,spoof")
     parser.add_argument("--boots", type=int, default=10)
     parser.add_argument("--longer", type=float, default=5.0, help="attacks: the long attack, in T_MC")
