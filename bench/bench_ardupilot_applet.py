@@ -119,8 +119,8 @@ def identified_design(base: Path) -> Path:
 
 def run_missions(args, base: Path) -> list[dict]:
     designs: list[tuple[str, Path | None]] = [("reference", None)]
-    if args.identified:
-        designs.append(("identified", identified_design(base)))
+    if args.design or args.identified:
+        designs.append(("identified", args.design or identified_design(base)))
     rows = []
     for tag, design in designs:
         for governor in args.governors.split(","):
@@ -209,7 +209,8 @@ def main() -> int:
     parser.add_argument("--governors", default="baseline,analytic,rl")
     parser.add_argument("--identified", action="store_true",
                         help="missions: also with an identified design; tmc: with it instead of the reference")
-    parser.add_argument("--design", type=Path, default=None, help="tmc: this design file (sr-mav identify's)")
+    parser.add_argument("--design", type=Path, default=None,
+                        help="missions, tmc: this design file (sr-mav identify's) as the identified design")
     parser.add_argument("--attacks", default="hijack,freeze,spoof")
     parser.add_argument("--boots", type=int, default=10)
     parser.add_argument("--longer", type=float, default=5.0, help="attacks: the long attack, in T_MC")
