@@ -221,6 +221,7 @@ def main() -> int:
     args = parser.parse_args()
     parts = {"missions": run_missions, "attacks": run_attacks, "tmc": run_tmc, "kill": run_kill}
     if args.keep:
+        Path(args.keep).mkdir(parents=True, exist_ok=True)
         rows = parts[args.part](args, Path(args.keep))
     else:
         with tempfile.TemporaryDirectory(prefix="bench_applet_") as tmp:
