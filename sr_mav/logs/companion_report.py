@@ -1,4 +1,4 @@
-"""``sr-mav report`` on the companion's own log (``role: companion``): a governor-only SR audit on its estimate.
+"""``sr-mav report`` on the companion's own log (``role: companion``): the SR audit of what the supervisor saw.
 
 A real autopilot gives no ground truth and runs no SR image, so what the companion's log can show is what the
 supervisor saw and did: the estimate it was sent (ATTITUDE paired with the latest LOCAL_POSITION_NED at most
@@ -13,14 +13,20 @@ step, RB at the first ``T_RB`` after that), so each step's SC duration and T_est
 supervisor decided on. A log written before governor-only steps were recorded (only the first checkpoint
 on ``/companion/sr_commands``) has its steps read from the setpoint changes on the wire.
 
+An autopilot that runs the SR half itself (ArduCopter with the ``sr_fc.lua`` applet, ``sr-mav sim``) tells its
+checkpoints and rollbacks (rx NAMED_VALUE_INT ``SR_EVENT``): then the MC windows audited are its own
+(:class:`~sr_mav.logs.companion_audit.AutopilotWindows`), with a simulator's truth (:class:`SimStateTruth`).
+
 One streaming pass (:class:`~sr_mav.logs.log_reader.LogStream`: file order, a cut-off tail is the end); kept
 are one row per step and a per-estimate trace (tick, pnorm, position, setpoint: 8 numbers, about 1 MB for a
-150-s mission at 100 Hz) that the mission window, the final error and ``--out``'s figures need.
+150-s mission at 100 Hz) that the mission window, the final error and ``--out``'s figures need (and the
+windows' own traces of time and pnorm).
 """
 
 from __future__ import annotations
 
 import json
+import math
 from array import array
 from collections import OrderedDict
 from pathlib import Path
@@ -29,9 +35,9 @@ import numpy as np
 
 from sr_mav.errors import UsageError
 from sr_mav.logs.audit_rows import AuditTiming
-from sr_mav.logs.companion_audit import build_audit, build_summary
+from sr_mav.logs.companion_audit import PLAUSIBLE, AutopilotWindows, build_audit, degrees_e7, finite_fields, time_ms
 from sr_mav.logs.log_reader import LogStream, logged_config
-from sr_mav.mavlink.protocol import PAIR_TOLERANCE_MS, paired
+from sr_mav.mavlink.protocol import APPLET_VERSION_NAME, PAIR_TOLERANCE_MS, SR_EVENT_NAME, paired
 from sr_mav.vehicle.frames import paper_to_ned
 
 SETPOINT_TOL_M = 1e-5
@@ -39,7 +45,14 @@ SETPOINT_TOL_M = 1e-5
 _RECENT = 64  # estimates kept by tick, for a step recorded a little after its estimate
 _TOPICS = ("/companion/sr_commands", "/mavlink/decoded/ATTITUDE", "/mavlink/decoded/LOCAL_POSITION_NED",
            "/mavlink/decoded/SET_POSITION_TARGET_LOCAL_NED", "/mavlink/decoded/NAMED_VALUE_INT",
-           "/mavlink/decoded/NAMED_VALUE_FLOAT", "/mavlink/decoded/STATUSTEXT")
+           "/mavlink/decoded/NAMED_VALUE_FLOAT", "/mavlink/decoded/STATUSTEXT", "/mavlink/decoded/SIM_STATE",
+           "/mavlink/decoded/GPS_GLOBAL_ORIGIN", "/mavlink/decoded/HOME_POSITION")
+_EVENT_NAME = SR_EVENT_NAME.decode()
+LOCATION_SCALING_FACTOR_M = 0.011131884502145034
+"""Metres per 1e-7 degree of latitude: ArduPilot's ``LOCATION_SCALING_FACTOR`` (``AP_Common/Location.h``), with
+which it turns degE7 differences into metres (``Location::get_distance_NE``)."""
+_ORIGIN_RANK = {"GPS_GLOBAL_ORIGIN": 3, "HOME_POSITION": 2, "first SIM_STATE vs LOCAL_POSITION_NED": 1}
+_TRUTH_FIELDS = ("vn", "ve", "vd", "roll", "pitch", "yaw", "xgyro", "ygyro", "zgyro")
 
 
 def log_role(path: str | Path) -> str:
@@ -49,6 +62,61 @@ def log_role(path: str | Path) -> str:
     for _ in stream.messages():  # the run metadata is checked before the first message (or at the end)
         break
     return stream.metadata["run"].get("role", "fc")
+
+
+class SimStateTruth:
+    """SIM_STATE (108, common dialect), a simulator's ground truth, as the 12-state x of ``docs/model.md`` in
+    mission coordinates, so that ``||x - x_sp||_P^2`` compares with the estimate's.
+
+    Used: attitude, body rates (``xgyro``..), NED velocity (``vn ve vd``), ``lat_int``/``lon_int`` (degE7, 1.1
+    cm; the float ``lat``/``lon`` are float32) and ``alt`` (m AMSL). No time field: a sample is stamped with the
+    ``time_boot_ms`` of the last rx ATTITUDE or LOCAL_POSITION_NED before it (ArduCopter sends it in the same
+    stream pass, the sim in the same tick). Position: ArduPilot's flat earth (:data:`LOCATION_SCALING_FACTOR_M`,
+    east times the cosine of the mean latitude, as ``Location::get_distance_NE``) from the origin of the local
+    frame: GPS_GLOBAL_ORIGIN (the EKF origin, which LOCAL_POSITION_NED is relative to: exact, and ArduCopter
+    sends it unasked), else HOME_POSITION with its own local ``x y z`` (``sr-mav sim``'s home is its origin),
+    else the first SIM_STATE against the LOCAL_POSITION_NED before it (approximate: that estimate's error
+    shifts every position); a better one replaces a worse from then on. ``origin_ned`` is taken off, as from
+    the estimate. (SIMSTATE, 164, ardupilotmega only, is not decoded here and has no altitude or velocity.)
+    """
+
+    def __init__(self, mission_origin_ned: np.ndarray):
+        self.mission_origin = mission_origin_ned
+        self.source: str | None = None  # where the origin came from (a key of _ORIGIN_RANK)
+        self._ref: tuple[int, int, float, np.ndarray] | None = None  # lat, lon (degE7), alt (m), local NED there
+        self.refused = 0
+
+    def reference(self, topic: str, rec: dict) -> None:
+        """A GPS_GLOBAL_ORIGIN or HOME_POSITION (``latitude``/``longitude`` degE7, ``altitude`` mm)."""
+        name = topic.rsplit("/", 1)[-1]
+        geo = degrees_e7(rec, "latitude", "longitude")
+        alt = finite_fields(rec, ("altitude",), 1e3 * PLAUSIBLE)  # mm
+        local = [0.0, 0.0, 0.0] if name == "GPS_GLOBAL_ORIGIN" else finite_fields(rec, ("x", "y", "z"))
+        if geo is None or alt is None or local is None:
+            return
+        self._offer(name, geo, alt[0] / 1000.0, np.array(local))
+
+    def _offer(self, source: str, geo: tuple[int, int], alt_m: float, local: np.ndarray) -> None:
+        if self.source is None or _ORIGIN_RANK[source] > _ORIGIN_RANK[self.source]:
+            self.source, self._ref = source, (geo[0], geo[1], alt_m, local)
+
+    def state(self, rec: dict, lpos: dict | None) -> np.ndarray | None:
+        """x (12, mission coordinates) of one SIM_STATE; None for a malformed one or before any origin."""
+        geo, alt = degrees_e7(rec, "lat_int", "lon_int"), finite_fields(rec, ("alt",))
+        rest = finite_fields(rec, _TRUTH_FIELDS)
+        if geo is None or alt is None or rest is None:
+            self.refused += 1
+            return None
+        local = None if self.source is not None or lpos is None else finite_fields(lpos, ("x", "y", "z"))
+        if local is not None:
+            self._offer("first SIM_STATE vs LOCAL_POSITION_NED", geo, alt[0], np.array(local))
+        if self._ref is None:
+            return None
+        lat0, lon0, alt0, local0 = self._ref
+        dn, de, dd = (float(v) for v in local0 - self.mission_origin)
+        scale = math.cos(math.radians((geo[0] + lat0) / 2 * 1e-7))
+        return np.array([(geo[0] - lat0) * LOCATION_SCALING_FACTOR_M + dn,
+                         (geo[1] - lon0) * LOCATION_SCALING_FACTOR_M * scale + de, alt0 - alt[0] + dd, *rest])
 
 
 class CompanionPass:
@@ -77,6 +145,9 @@ class CompanionPass:
         self.report: dict = {}
         self.ticks, self.pnorms = array("q"), array("d")
         self.xyz, self.sp_xyz = array("d"), array("d")
+        self.autopilot = AutopilotWindows(self.p, self.sp)
+        self.truth = SimStateTruth(self.origin)
+        self.rx_ms: int | None = None  # time_boot_ms of the last rx ATTITUDE / LOCAL_POSITION_NED: SIM_STATE's stamp
 
     def pnorm(self, x: np.ndarray, sp: np.ndarray) -> float:
         e = x - sp
@@ -91,18 +162,44 @@ class CompanionPass:
         if topic.endswith("/LOCAL_POSITION_NED"):
             if rx:
                 self.lpos = rec
+                self.rx_ms = time_ms(rec.get("time_boot_ms"), self.rx_ms)
         elif topic.endswith("/ATTITUDE"):
             t = rec.get("time_boot_ms", -1)
+            if rx:
+                self.rx_ms = time_ms(t, self.rx_ms)
             if rx and self.lpos is not None and paired(self.lpos["time_boot_ms"], t, PAIR_TOLERANCE_MS):
                 self._on_estimate(t, rec)
         elif topic.endswith("/SET_POSITION_TARGET_LOCAL_NED"):
             if not rx:
                 self._on_setpoint(rec)
-        elif not rx:  # the companion's end-of-mission report
+        elif rx:
+            self._on_autopilot(topic, rec)
+        else:  # the companion's end-of-mission report
             if "name" in rec and str(rec["name"]).startswith("SR_"):
                 self.report[rec["name"]] = rec["value"]
             elif str(rec.get("text", "")).startswith("governor: "):
                 self.report["governor"] = rec["text"][len("governor: "):].strip()
+
+    def _on_autopilot(self, topic: str, rec: dict) -> None:
+        """What the autopilot says of its SR (SR_EVENT, SR_APPLET) and a simulator's truth and origin."""
+        if topic.endswith("/SIM_STATE"):
+            x = self.truth.state(rec, self.lpos)
+            if x is not None and self.rx_ms is not None:
+                self.autopilot.truth(self.rx_ms, x)
+        elif topic.endswith(("/GPS_GLOBAL_ORIGIN", "/HOME_POSITION")):
+            self.truth.reference(topic, rec)
+        elif topic.endswith("/NAMED_VALUE_INT"):
+            name = rec.get("name")
+            if name == _EVENT_NAME:
+                self.autopilot.event(rec, self._claim_step())
+            elif name == APPLET_VERSION_NAME:
+                self.autopilot.applet(rec.get("value"))
+
+    def _claim_step(self) -> dict | None:
+        """The latest step, if no SR_EVENT has claimed it: the checkpoint one arriving now answers (recorded when
+        sent, a checkpoint is always before its event in the file)."""
+        step = self.steps[-1] if self.steps else None
+        return None if step is None or step.get("claimed") or step["kind"] != "checkpoint" else step
 
     def _on_estimate(self, t_ms: int, att: dict) -> None:
         if t_ms <= self.last_t_ms:
@@ -114,8 +211,12 @@ class CompanionPass:
                           att["yaw"], att["rollspeed"], att["pitchspeed"], att["yawspeed"]], dtype=np.float64)
         except (KeyError, TypeError):
             return  # a non-finite field (null): the companion refused it too
+        if not np.abs(x).max() <= PLAUSIBLE:
+            return  # a crafted one (NaN, or a number whose square overflows)
         x[:3] -= self.origin
         tick = t_ms // self.timing.dt_ms
+        if (t := time_ms(t_ms)) is not None:
+            self.autopilot.estimate(t, x)
         self.recent[tick] = x
         if len(self.recent) > _RECENT:
             self.recent.popitem(last=False)
@@ -196,6 +297,66 @@ class CompanionPass:
         return build_summary(self, audit, path, truncated), audit
 
 
+def build_summary(state, audit: dict, path: Path, truncated: bool) -> dict:
+    """The mission summary: the FC report's keys where they make sense (``source: companion``)."""
+    rep, t, rows = state.report, state.timing, audit["rows"]
+    b_points = [r["b_point"] for r in rows if r["b_point"] is not None]
+    windows = [r["mc_max"] for r in rows if r["mc_max"] is not None]
+    max_pnorm = max([audit["max_pnorm"], *windows])
+    has_report = {"SR_START", "SR_END", "SR_DONE"} <= set(rep)
+    alphas = [r["alpha"] for r in rows if r["alpha"] is not None]
+    goal = paper_to_ned(state.config["mission"]["goal"]) if "mission" in state.config else None
+    final = audit["final_position_ned"]
+    rho_terminate = state.config.get("sr", {}).get("rho_terminate", 10.0)
+    summary = {
+        "governor": rep.get("governor", state.run.get("governor")),
+        "source": "companion",
+        "ground_truth": False,
+        "sr_commands": audit["sr_commands"],
+        "reached_goal": bool(rep.get("SR_DONE", 0)),
+        "mission_time_s": round((rep["SR_END"] - rep["SR_START"]) * t.dt_ms / 1000, 9) if has_report else None,
+        "cycles": int(rep["SR_CYCLES"]) if "SR_CYCLES" in rep else len(rows),
+        "max_pnorm_mc": max(windows, default=0.0),
+        "max_pnorm": max_pnorm,
+        "b_point_mean": float(np.mean(b_points)) if b_points else 0.0,
+        "b_point_max": max(b_points, default=0.0),
+        "safety_violations": audit["mc_above_rho_m"],
+        "left_safe_set": max_pnorm > 1.0,
+        "terminated": max_pnorm > rho_terminate,
+        "alpha_mean": rep["SR_ALPHA"] if "SR_ALPHA" in rep else (float(np.mean(alphas)) if alphas else None),
+        "shield_interventions": rep.get("SR_SHIELD"),
+        "final_error_m": (float(np.linalg.norm(np.array(final) - goal))
+                          if final is not None and goal is not None else None),
+        "profile": state.run.get("profile"),
+        "autopilot_url": state.run.get("autopilot_url"),
+        "log": str(path),
+        "truncated": truncated,
+        "companion_report": has_report,
+    }
+    if audit.get("sr_events"):
+        _autopilot_summary(summary, audit, state, goal, rho_terminate)
+    return summary
+
+
+def _autopilot_summary(s: dict, audit: dict, state, goal, rho_terminate: float) -> None:
+    """The FC report's keys with their meanings there where the log has truth (``max_pnorm_mc``,
+    ``max_pnorm``, ``safety_violations``, ``final_error_m`` on truth), the estimate's beside them."""
+    windows = state.autopilot.windows
+    on_estimate = [w["mc_max"] for w in windows if w["mc_max"] is not None] or [0.0]
+    s.update(max_pnorm_mc_estimate=max(on_estimate), max_pnorm_estimate=max([s["max_pnorm"], *on_estimate]),
+             max_pnorm_mc=max(on_estimate), safety_violations=audit["mc_above_rho_m"],
+             ground_truth=audit["ground_truth"], protected_timer_rollbacks=audit["protected_timer_firings"],
+             sr_applet=audit["sr_applet"])
+    s["max_pnorm"] = s["max_pnorm_estimate"]
+    if audit["ground_truth"]:
+        on_truth = [w["mc_max_truth"] for w in windows if w["mc_max_truth"] is not None]
+        final = np.array(audit["final_position_ned_truth"])
+        s.update(max_pnorm_mc=max(on_truth, default=0.0), max_pnorm=max([audit["max_pnorm_truth"], *on_truth]),
+                 safety_violations=audit["mc_above_rho_m_truth"],
+                 final_error_m=None if goal is None else float(np.linalg.norm(final - goal)))
+    s.update(left_safe_set=s["max_pnorm"] > 1.0, terminated=s["max_pnorm"] > rho_terminate)
+
+
 def companion_report(path: str | Path) -> tuple[dict, dict, CompanionPass]:
     """Summary, audit and the pass itself (its traces, for ``--out``'s figures) from one pass over the log."""
     path = Path(path)
@@ -208,8 +369,8 @@ def companion_report(path: str | Path) -> tuple[dict, dict, CompanionPass]:
             state = CompanionPass(stream.metadata)
         try:
             state.take(topic, record.data)
-        except ValueError:
-            continue  # a record damaged inside (its chunk's CRC held): skipped
+        except (ValueError, KeyError, TypeError, AttributeError):
+            continue  # a record damaged inside (its chunk's CRC held) or crafted (fields missing): skipped
     if state is None:  # no record of interest (the log was cut early): the metadata still says what it can
         state = CompanionPass(stream.metadata)
     summary, audit = state.result(path, stream.truncated)

@@ -18,11 +18,15 @@ FIGURES = ("pnorm_estimate.png", "xyz_estimate.png")
 OUTPUT_NAMES = (*FIGURES, AUDIT_CSV, SUMMARY_JSON)
 """The files ``report --out`` writes for a companion log."""
 NO_TRUTH = "governor-only audit on the companion's estimate: no ground truth (the autopilot's estimate is trusted)"
+FULL_SR = "full SR with the autopilot's sr_fc applet: MC windows from its SR_EVENTs"
+FULL_SR_NO_APPLET = "full SR on the autopilot (SR_EVENTs, no sr_fc applet heard): MC windows from its SR_EVENTs"
 
 
 def format_companion_audit(audit: dict, max_rows: int = 12) -> str:
     """The audit as text: what it is checked on, one row per step (the first ``max_rows`` and every step with a
-    finding), the totals, and a one-line verdict."""
+    finding), the totals, and a one-line verdict. With the autopilot's SR_EVENTs: :func:`format_autopilot_audit`."""
+    if audit.get("sr_events"):
+        return format_autopilot_audit(audit, max_rows)
     t = audit["timing"]
     lines = [NO_TRUTH,
              (f"{audit['cycles']} steps; checked against T_est {t['n_est']}, T_MC {t['n_mc']}, T_RB {t['n_rb']} "
@@ -64,12 +68,119 @@ def format_companion_audit(audit: dict, max_rows: int = 12) -> str:
     return "\n".join(lines)
 
 
+_ENDED_BY = {"command": "rollback", "protected_timer": "protected_timer"}
+"""Who ended an MC window, as the text names it (``rollback_by``: the FC audit's values)."""
+
+
+def _autopilot_header(audit: dict) -> str:
+    head = FULL_SR if audit["sr_applet"] else FULL_SR_NO_APPLET
+    if audit["ground_truth"]:
+        return head + f"; truth from SIM_STATE (EKF origin: {audit['truth_origin']})"
+    if audit["truth"]:
+        return head + "; SIM_STATE logged, none in the mission window: every maximum on the estimate"
+    return head + "; no ground truth (no SIM_STATE in the log): every maximum on the estimate"
+
+
+def format_autopilot_audit(audit: dict, max_rows: int = 12) -> str:
+    """The audit of a flight with SR onboard: the supervisor's SC decisions per step, each with the autopilot's
+    MC window (its length, who ended it, its maxima on the estimate and on truth), the totals, a verdict."""
+    t = audit["timing"]
+    applet = f" (applet {audit['sr_applet']})" if audit["sr_applet"] else ""
+    lines = [_autopilot_header(audit),
+             (f"{audit['cycles']} steps, {audit['mc_windows']} MC windows{applet}; checked against T_est {t['n_est']}, "
+              f"T_MC {t['n_mc']}, T_RB {t['n_rb']} ticks of {t['dt_control_s'] * 1000:g} ms, rho_s {t['rho_s']:g}, "
+              f"rho_m {t['rho_m']:g}; mission from tick {audit['mission_start_tick']} to {audit['mission_end_tick']} "
+              f"({audit['mission_start_from']})"),
+             (f"{'cycle':>5} {'t_s':>7} {'SC s':>5} {'T_est':>5} {'SC test':>8} {'cond':>4} {'B':>8} {'MC ms':>5} "
+              f"{'ended by':>15} {'MC max':>8} {'MC truth':>8} {'cyc truth':>9} {'step m':>6}  findings")]
+    skipped = 0
+    for i, r in enumerate(audit["rows"]):
+        if i >= max_rows and not r["findings"]:
+            skipped += 1
+            continue
+        lines.append(_autopilot_row(r))
+    if skipped:
+        lines.append(f"  ... {skipped} more steps without findings (all in --json and audit.csv)")
+    lines += _autopilot_totals(audit)
+    lines.append(_autopilot_verdict(audit))
+    return "\n".join(lines)
+
+
+def _autopilot_row(r: dict) -> str:
+    return (f"{r['cycle']:>5} {_num(r['t_s'], '.2f'):>7} {_num(r['sc_s'], '.2f'):>5} {_flag(r['t_est_ok']):>5} "
+            f"{_num(r['sc_test_pnorm']):>8} {_flag(r['sc_condition_ok']):>4} {_num(r['b_point']):>8} "
+            f"{_num(r['mc_ms'], 'd'):>5} {_ENDED_BY.get(r['rollback_by'], '-'):>15} {_num(r['mc_max']):>8} "
+            f"{_num(r['mc_max_truth']):>8} {_num(r['cycle_max_truth']):>9} {_num(r['step_m'], '.3f'):>6}  "
+            f"{','.join(r['findings']) or '-'}")
+
+
+def _autopilot_totals(audit: dict) -> list[str]:
+    t, a = audit["timing"], audit
+    lengths = "-" if a["mc_ms_min"] is None else f"{a['mc_ms_min']}/{a['mc_ms_median']:g}/{a['mc_ms_max']} ms"
+    closed = ("every checkpoint followed by a rollback" if a["all_rolled_back"] else
+              f"{a['open_windows']} OPEN (a checkpoint without its rollback)")
+    above = f"{a['mc_above_rho_m_truth']} on truth, " if a["ground_truth"] else ""
+    outside = (f"on truth {a['outside_e1_truth_s']:g} s ({a['truth_samples']} samples, every "
+               f"{a['truth_period_ms']:g} ms), " if a["ground_truth"] else "")
+    after = (f"; on truth, above rho_s just before the checkpoint (point A): {a['sc_above_rho_s_truth']}, above "
+             f"rho_m after the window: {a['cycles_above_rho_m_truth']} (notices: the supervisor sees the estimate)"
+             if a["ground_truth"] else "")
+    return [
+        f"SC test failed: {a['sc_test_failed']} (T_est {a['t_est_failed']}, condition {a['sc_condition_failed']}); "
+        f"no estimate at the step: {a['no_estimate']}; checkpoints the autopilot did not take: {a['not_taken']}",
+        f"MC windows on the autopilot's clock: {a['mc_windows']} ({a['rollbacks_by_command']} ended by the rollback "
+        f"command, {a['protected_timer_firings']} by the protected timer; {closed}); length min/median/max "
+        f"{lengths} (T_MC {t['n_mc'] * t['dt_control_s'] * 1000:g} ms; {a['mc_longer_than_t_mc']} longer)",
+        f"MC windows above rho_m: {above}{a['mc_above_rho_m']} on the estimate; time outside E(1): {outside}on the "
+        f"estimate {a['outside_e1_s']:g} s ({a['estimates']} estimates){after}",
+        f"SR events: {a['events']} ({a['unknown_events']} with an unknown code, {a['malformed_events']} malformed, "
+        f"{a['out_of_order_events']} out of order; rollbacks without a checkpoint "
+        f"{a['rollback_without_checkpoint']}, failsafes {a['failsafe']}); windows no step claims: "
+        f"{a['unmatched_windows']}",
+    ]
+
+
+def _autopilot_verdict(audit: dict) -> str:
+    a = audit
+    on = "on truth and the estimate" if a["ground_truth"] else "on the estimate"
+    findings = any(a[k] for k in ("sc_test_failed", "no_estimate", "not_taken", "mc_above_rho_m",
+                                  "mc_above_rho_m_truth", "outside_e1_ticks", "outside_e1_truth_samples",
+                                  "open_windows", "unknown_events", "malformed_events",
+                                  "rollback_without_checkpoint", "failsafe"))
+    verdict = (f"FINDINGS {on} (see above)" if findings else
+               f"CLEAN {on}: every step after T_est with the SC condition held, every MC window of the autopilot "
+               f"within rho_m and closed by a rollback")
+    if a["truncated"]:
+        verdict += "; the log is TRUNCATED"
+    return verdict
+
+
 #: The estimate's distance in plain Unicode (as :data:`sr_mav.logs.plots.PNORM`: no mathtext).
 PNORM_ESTIMATE = "‖x̂ − xₛₚ‖²ₚ"
 
 
+def _mc_spans(audit: dict, t0_tick: int, dt: float, end_s: float) -> list[tuple[float, float]]:
+    """The MC windows in mission seconds: the autopilot's own (an open one to the end), else T_MC after a step."""
+    if audit.get("sr_events"):
+        return [(r["cp_ms"] / 1000 - t0_tick * dt, end_s if r["rb_ms"] is None else r["rb_ms"] / 1000 - t0_tick * dt)
+                for r in audit["rows"] if r["cp_ms"] is not None]
+    n_mc = audit["timing"]["n_mc"]
+    return [((r["tick"] - t0_tick) * dt, (r["tick"] - t0_tick + n_mc) * dt) for r in audit["rows"]]
+
+
+def _truth_trace(audit: dict, state, t0_tick: int, dt: float, end_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Truth's pnorm in the mission window (mission seconds), if the audit has truth."""
+    if not audit.get("ground_truth"):
+        return None
+    t_ms, pn, _ = state.autopilot.truth_trace
+    t_s = t_ms / 1000 - t0_tick * dt
+    sel = (t_s >= 0) & (t_s <= end_s)
+    return t_s[sel], pn[sel]
+
+
 def write_companion_figures(out_dir: Path, summary: dict, audit: dict, state) -> list[str]:
-    """The two figures of the flight on the estimate; none without two estimates in the mission window."""
+    """The two figures of the flight on the estimate (and truth's pnorm where the audit has it); none without
+    two estimates in the mission window."""
     from sr_mav.logs.plots import DPI, RHO_M, RHO_S, fixed_layout, new_figure, save
     from sr_mav.vehicle.frames import ned_to_paper
 
@@ -84,20 +195,25 @@ def write_companion_figures(out_dir: Path, summary: dict, audit: dict, state) ->
     time_s = (ticks[sel] - t0) * dt
     pn = np.frombuffer(state.pnorms, dtype=np.float64)[sel]
     rows = audit["rows"]
+    truth = _truth_trace(audit, state, t0, dt, float(time_s[-1]))
+    on = "on the estimate and truth (SIM_STATE)" if truth is not None else "on the estimate (no ground truth)"
     title = (f"{summary['governor']} on {summary['profile']} ({summary['autopilot_url']}): "
-             f"{summary['cycles']} cycles, on the estimate (no ground truth)")
+             f"{summary['cycles']} cycles, {on}")
     fig = new_figure(figsize=(10.0, 4.5), dpi=DPI)
     ax = fig.subplots()
     ax.plot(time_s, pn, color="tab:blue", lw=1.0, label=f"{PNORM_ESTIMATE} (estimate)")
+    if truth is not None:
+        ax.plot(*truth, color="black", lw=0.8, label="‖x − xₛₚ‖²ₚ (truth, SIM_STATE)")
     steps_t = [(r["tick"] - t0) * dt for r in rows]
     ax.plot(steps_t, [r["b_point"] if r["b_point"] is not None else np.nan for r in rows], "o", color="tab:orange",
             ms=4, label=f"steps: B points (mean {summary['b_point_mean']:.4f})")
-    for i, s in enumerate(steps_t):
-        ax.axvspan(s, s + t["n_mc"] * dt, color="tab:orange", alpha=0.25, lw=0, label="T_MC after a step" if i == 0
-                   else None)
+    span_label = "the autopilot's MC windows" if audit.get("sr_events") else "T_MC after a step"
+    for i, (lo, hi) in enumerate(_mc_spans(audit, t0, dt, float(time_s[-1]))):
+        ax.axvspan(lo, hi, color="tab:orange", alpha=0.25, lw=0, label=span_label if i == 0 else None)
     ax.axhline(t["rho_m"], color="red", ls="--", lw=1, label=f"{RHO_M} = {t['rho_m']:g}")
     ax.axhline(t["rho_s"], color="red", ls=":", lw=1, label=f"{RHO_S} = {t['rho_s']:g}")
-    ax.set_ylim(0, 1.4 * max(float(pn.max()), t["rho_m"]))
+    top = max(float(pn.max()), float(truth[1].max()) if truth is not None and len(truth[1]) else 0.0, t["rho_m"])
+    ax.set_ylim(0, 1.4 * top)
     ax.set_xlim(0, time_s[-1])
     ax.set_xlabel("mission time (s)")
     ax.set_ylabel(PNORM_ESTIMATE)
