@@ -21,8 +21,9 @@ from companion.options import (
     SETTLE_RADIUS_M,
     SETTLE_SPEED_M_S,
 )
+from sr_mav.mavlink.autopilot_profiles import STREAMS
 from sr_mav.mavlink.companion_handlers import awaiting_echoes
-from sr_mav.mavlink.companion_link import STREAMS, CommandRefused, CompanionError
+from sr_mav.mavlink.companion_link import CommandRefused, CompanionError
 from sr_mav.mavlink.protocol import mavlink
 
 

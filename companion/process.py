@@ -24,6 +24,7 @@ from sr_mav.config import SRMavConfig
 from sr_mav.control.design import build_design
 from sr_mav.control.design_file import load_design
 from sr_mav.errors import SRMavError
+from sr_mav.mavlink.autopilot_profiles import PROFILES
 from sr_mav.mavlink.companion_handlers import (
     CONNECT_HANDLERS,
     FLIGHT_HANDLERS,
@@ -31,7 +32,7 @@ from sr_mav.mavlink.companion_handlers import (
     STATE_HANDLERS,
     dispatch,
 )
-from sr_mav.mavlink.companion_link import PROFILES, CompanionError, CompanionLink
+from sr_mav.mavlink.companion_link import CompanionError, CompanionLink
 from sr_mav.mavlink.faults import make_faults
 from sr_mav.mavlink.link import MavLink, freeze_startup_objects
 from sr_mav.mavlink.protocol import (

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from sr_mav.mavlink.autopilot_profiles import PROFILES
 from sr_mav.mavlink.companion_handlers import (
     CONNECT_HANDLERS,
     FLIGHT_HANDLERS,
@@ -22,7 +23,7 @@ from sr_mav.mavlink.companion_handlers import (
     on_sys_status,
     on_timesync,
 )
-from sr_mav.mavlink.companion_link import PROFILES, CompanionError, CompanionLink
+from sr_mav.mavlink.companion_link import CompanionError, CompanionLink
 from sr_mav.mavlink.protocol import (
     CMD_SR_CHECKPOINT,
     CMD_SR_ROLLBACK,
@@ -399,10 +400,31 @@ def test_the_first_autopilot_heartbeat_picks_the_target(companion, lines):
     assert lines == ["autopilot system 7 component 1 on memory"]
 
 
+def test_the_autopilots_sr_applet_is_heard_once_and_only_from_it(companion, lines):
+    """SR_APPLET names the onboard applet's version (docs/autopilots.md): from our autopilot only, said once,
+    in the summary; another name, another sender or a value out of range changes nothing."""
+    companion.autopilot_found, companion.target = True, (1, 1)
+
+    def named(name: bytes, value, source=(1, 1)):
+        msg = mavlink.MAVLink_named_value_int_message(10, name, 0)
+        msg.value = value
+        msg._header = mavlink.MAVLink_header(msg.get_msgId(), srcSystem=source[0], srcComponent=source[1])
+        return msg
+
+    dispatch(companion, [named(b"SR_APPLET", 10203, (1, 191)), named(b"SR_EVENT", 1), named(b"SR_APPLET", -1),
+                         named(b"SR_APPLET", float("nan")), named(b"SR_APPLET", 10**7)], MESSAGE_HANDLERS)
+    assert companion.applet_version is None and companion.summary()["sr_applet"] is None
+    assert sum(companion.refusals.values()) == 3
+    dispatch(companion, [named(b"SR_APPLET", 10203)] * 3, MESSAGE_HANDLERS)
+    assert companion.summary()["sr_applet"] == "1.2.3"
+    assert [line for line in lines if "sr_fc applet" in line] == [
+        "the autopilot runs the sr_fc applet 1.2.3: full SR, its checkpoints, rollbacks and MC windows onboard"]
+
+
 def test_each_phase_handles_its_own_messages():
     # ATTITUDE: the clock; HEARTBEAT, SYS_STATUS, LOCAL_POSITION_NED: the autopilot's state before the mission
     assert set(MESSAGE_HANDLERS) == {"COMMAND_ACK", "TIMESYNC", "STATUSTEXT", "ATTITUDE", "HEARTBEAT", "SYS_STATUS",
-                                     "LOCAL_POSITION_NED"}
+                                     "LOCAL_POSITION_NED", "NAMED_VALUE_INT"}
     assert set(CONNECT_HANDLERS) == {"HEARTBEAT"}
     assert set(FLIGHT_HANDLERS) == {"LOCAL_POSITION_NED", "ATTITUDE"}
 

@@ -17,8 +17,9 @@ from test_companion_handlers import received as from_autopilot
 from test_hostile_input import COMMANDS, MESSAGES, _setup
 
 from sr_mav.mavlink import validate
+from sr_mav.mavlink.autopilot_profiles import PROFILES
 from sr_mav.mavlink.companion_handlers import FLIGHT_HANDLERS, MESSAGE_HANDLERS, dispatch
-from sr_mav.mavlink.companion_link import PROFILES, CompanionError, CompanionLink
+from sr_mav.mavlink.companion_link import CompanionError, CompanionLink
 from sr_mav.mavlink.fc_messages import handle
 from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, SR_PROTOCOL_TAG, mavlink
 from sr_mav.sr.governors import make_governor
@@ -106,6 +107,7 @@ COMPANION_MESSAGES = {
     "HEARTBEAT": mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                                    mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 4, 4, 3),
     "SYS_STATUS": mavlink.MAVLink_sys_status_message(0, 0, 0x10000000, 0, 0, -1, -1, 0, 0, 0, 0, 0, 0),
+    "NAMED_VALUE_INT": mavlink.MAVLink_named_value_int_message(10, b"SR_APPLET", 10000),
 }
 
 

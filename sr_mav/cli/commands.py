@@ -86,24 +86,6 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_ardupilot_applet(args: argparse.Namespace) -> int:
-    from sr_mav.autopilots.applet import AppletSettings, applet_parameters, applet_version, write_applet
-    from sr_mav.config import load_config
-
-    given = {"hijack_pwm_us": args.hijack_pwm, "spoof_offset_m": args.spoof_m, "attack_length_s": args.attack_length}
-    settings = AppletSettings(args.attack, **{name: value for name, value in given.items() if value is not None})
-    script, parm = write_applet(args.directory, load_config(args.config), settings)
-    if args.json:
-        print(json.dumps({"script": str(script), "parameters": str(parm), "version": applet_version(),
-                          "values": applet_parameters(load_config(args.config), settings)}))
-        return 0
-    print(f"wrote {script} (sr_fc {applet_version()}) and {parm}\n"
-          f"ArduCopter SITL: cd {args.directory} && EXTRA_DEFAULTS={parm.name} run-arducopter PORT -w\n"
-          f"a real board: {script.name} into APM/scripts/ on its SD card, {parm.name}'s values from a ground "
-          "station, then reboot (docs/autopilots.md)")
-    return 0
-
-
 def _link_seed(args: argparse.Namespace) -> int:
     """``--link-seed``, else the flight's ``--seed`` (the companion has none: 0)."""
     return args.link_seed if args.link_seed is not None else getattr(args, "seed", 0)

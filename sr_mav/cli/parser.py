@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import argparse
 
+from sr_mav.cli.applet_command import cmd_ardupilot_applet
 from sr_mav.cli.arg_types import count_arg, delay_arg, loss_arg, noise_arg, point_arg, positive_arg, seed_arg
 from sr_mav.cli.commands import (
-    _cmd_ardupilot_applet,
     _cmd_campaign,
     _cmd_companion,
     _cmd_design,
@@ -226,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--attack-length", type=positive_arg, default=None, metavar="S",
                    help="how long each attack lasts, seconds (SRFC_ATK_LEN; default: exactly the MC window; "
                         "longer outlives the rollback: the same attack without SR)")
-    p.set_defaults(func=_cmd_ardupilot_applet)
+    p.set_defaults(func=cmd_ardupilot_applet)
 
     p = sub.add_parser("train", parents=[common, seeded, flown, ruled, parallel],
                        help="train the SAC governor (stable-baselines3)",
