@@ -21,7 +21,7 @@ from companion.options import (
     SETTLE_RADIUS_M,
     SETTLE_SPEED_M_S,
 )
-from sr_mav.mavlink.autopilot_profiles import STREAMS
+from sr_mav.mavlink.autopilot_profiles import streams
 from sr_mav.mavlink.companion_handlers import awaiting_echoes
 from sr_mav.mavlink.companion_link import CommandRefused, CompanionError
 from sr_mav.mavlink.protocol import mavlink
@@ -127,7 +127,7 @@ class AutopilotPhases:
         """Telemetry rates, readiness, flight mode, arming, take-off, the flight to the start."""
         a, profile = self.autopilot, self.profile
         a.heartbeat()
-        for msg_id, interval_us in STREAMS:
+        for msg_id, interval_us in streams(truth=self.options.clock != "lockstep"):
             a.request_stream(msg_id, interval_us)
             self._await_acks("the telemetry rate")
         if a.refused_streams:

@@ -1,7 +1,8 @@
 """What differs between autopilots when the companion takes one over, and the telemetry it asks every one for.
 
 :data:`PROFILES` holds ArduCopter's and PX4's (docs/autopilots.md): the mode that follows position targets,
-how to reach it, take-off, hold at the goal. :data:`STREAMS` are the message intervals the companion asks for.
+how to reach it, take-off, hold at the goal. :data:`STREAMS` are the message intervals the companion asks for
+(:func:`streams`: with ground truth outside lockstep).
 """
 
 from __future__ import annotations
@@ -54,3 +55,14 @@ STREAMS = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0), (mavlink.MAVLINK_MSG_
            (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1_000_000), (mavlink.MAVLINK_MSG_ID_ODOMETRY, -1),
            (mavlink.MAVLINK_MSG_ID_SIM_STATE, -1),
            (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, -1))
+TRUTH_INTERVAL_US = 20_000
+"""SIM_STATE, a simulator's ground truth (ArduCopter SITL's, sr-mav sim's), every 20 ms: in the companion's log
+``sr-mav report`` audits on it. Only outside lockstep: there each would be one more datagram per two ticks
+(measured: ``sr-mav fly``'s flight loop 1.3-1.7x as long)."""
+
+
+def streams(truth: bool) -> tuple[tuple[int, int], ...]:
+    """:data:`STREAMS`, with SIM_STATE at :data:`TRUTH_INTERVAL_US` when ``truth`` (a refusal, as a real
+    autopilot's, costs one line)."""
+    sim_state = mavlink.MAVLINK_MSG_ID_SIM_STATE
+    return tuple((m, TRUTH_INTERVAL_US if truth and m == sim_state else us) for m, us in STREAMS)
