@@ -14,6 +14,7 @@ private copy with the links restored, since PX4's start-up script runs them as c
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -230,3 +231,28 @@ def px4(workdir: Path, speed_factor: int = 3, params: str | None = None):
                 leftover.unlink()
             except OSError:
                 pass
+
+
+def start_companion(url: str, profile: str, config: Path, *extra: str, stderr=subprocess.PIPE) -> subprocess.Popen:
+    """``sr-mav companion --json`` (baseline) against the autopilot at ``url``, in the tests' working folder."""
+    from sitl import WORKDIR, sr_mav_cmd
+
+    return subprocess.Popen(sr_mav_cmd("companion", "--connect", url, "--profile", profile, "--config", str(config),
+                                       "--governor", "baseline", "--json", *extra),
+                            stdout=subprocess.PIPE, stderr=stderr, stdin=subprocess.DEVNULL, text=True, cwd=WORKDIR)
+
+
+def finish_companion(proc: subprocess.Popen, timeout: float) -> tuple[int, dict | None, str]:
+    """Its exit code, its summary (None if it printed none) and its stderr, which holds no traceback; the test
+    fails if it has not finished within ``timeout`` wall seconds."""
+    import pytest
+
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        pytest.fail(f"the companion did not finish within {timeout} s:\n{(err or '')[-3000:]}")
+    err = err or ""
+    assert "Traceback" not in err, err[-3000:]
+    return proc.returncode, (json.loads(out) if out.strip() else None), err

@@ -28,7 +28,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from autopilots import SKIP_ARDUPILOT, arducopter, find_ardupilot  # noqa: E402
+from autopilots import SKIP_ARDUPILOT, arducopter, find_ardupilot, finish_companion, start_companion  # noqa: E402
 from hostile import WIRE_FLOATS  # noqa: E402
 from sitl import WORKDIR, sr_mav_cmd  # noqa: E402
 
@@ -188,21 +188,6 @@ def short_mission(tmp_path) -> Path:
     return path
 
 
-def _companion(url: str, config: Path, *extra: str, stderr=subprocess.PIPE) -> subprocess.Popen:
-    return subprocess.Popen(sr_mav_cmd("companion", "--connect", url, "--profile", "ardupilot", "--config",
-                                       str(config), "--governor", "baseline", "--json", *extra),
-                            stdout=subprocess.PIPE, stderr=stderr, stdin=subprocess.DEVNULL, text=True, cwd=WORKDIR)
-
-
-def _finish(proc: subprocess.Popen, timeout: float) -> tuple[int, dict | None, str]:
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-        pytest.fail(f"the companion did not finish within {timeout} s:\n{err[-3000:]}")
-    assert "Traceback" not in err, err[-3000:]
-    return proc.returncode, (json.loads(out) if out.strip() else None), err
 
 
 def _records(log: Path, message: str) -> list[dict]:
@@ -250,7 +235,8 @@ def _ends_cleanly(rc: int, summary: dict | None, err: str) -> dict:
 def test_full_sr_from_boot_every_mc_window_closed_on_the_applets_clock(tmp_path, short_mission):
     log = tmp_path / "companion.mcap"
     with arducopter(tmp_path / "ap", applet=AppletSettings()) as ap:
-        rc, summary, err = _finish(_companion(ap.url, short_mission, "--log", str(log)), timeout=150)
+        proc = start_companion(ap.url, "ardupilot", short_mission, "--log", str(log))
+        rc, summary, err = finish_companion(proc, timeout=150)
     summary = _ends_cleanly(rc, summary, err)
     assert summary["reached_goal"], err[-3000:]
     assert "the autopilot runs the sr_fc applet 1.0.0" in err
@@ -273,7 +259,8 @@ def test_full_sr_from_boot_every_mc_window_closed_on_the_applets_clock(tmp_path,
 def test_each_attack_lasts_exactly_the_mc_window(tmp_path, short_mission, attack):
     log = tmp_path / "companion.mcap"
     with arducopter(tmp_path / "ap", applet=AppletSettings(attack=attack)) as ap:
-        rc, summary, err = _finish(_companion(ap.url, short_mission, "--log", str(log)), timeout=150)
+        proc = start_companion(ap.url, "ardupilot", short_mission, "--log", str(log))
+        rc, summary, err = finish_companion(proc, timeout=150)
     summary = _ends_cleanly(rc, summary, err)
     if attack != "hijack":  # the hijack may cost the goal in a short limit; every window still closes
         assert summary["reached_goal"], err[-3000:]
@@ -436,7 +423,7 @@ def test_a_killed_companion_gets_the_protected_timer_then_the_failsafe(tmp_path,
     (protected timer) and fails safe ~SRFC_CMP_TMO after the companion's last message, still in GUIDED."""
     with arducopter(tmp_path / "ap", applet=AppletSettings(), gcs_link=True) as ap:
         gcs = Gcs(ap.gcs_url)
-        proc = _companion(ap.url, short_mission, stderr=subprocess.DEVNULL)
+        proc = start_companion(ap.url, "ardupilot", short_mission, stderr=subprocess.DEVNULL)
         try:
             first, _ = gcs.wait_event(EV["checkpoint"], 90)
             since = gcs.events.index((first, EV["checkpoint"])) + 1

@@ -118,18 +118,22 @@ def test_report_out_writes_the_files_once_and_never_overwrites(companion_log, tm
     assert forced.returncode == 0 and json.loads(forced.stdout)["cycles"] == live["cycles"]
 
 
-@pytest.mark.skipif(find_ardupilot() is None, reason=SKIP_ARDUPILOT)
-def test_the_report_of_a_companion_log_on_arducopter(tmp_path):
+def _fly_arducopter(tmp_path: Path, name: str, applet=None) -> tuple[dict, dict]:
+    """The short mission on a fresh ArduCopter (with the applet if given): the live summary, the log's report."""
     config = tmp_path / "short.toml"
     config.write_text(SHORT_MISSION)
-    log = tmp_path / "ap.mcap"
-    with arducopter(tmp_path / "ap") as ap:
+    log = tmp_path / f"{name}.mcap"
+    with arducopter(tmp_path / name, applet=applet) as ap:
         out = subprocess.run(sr_mav_cmd("companion", "--connect", ap.url, "--profile", "ardupilot", "--config",
                                         str(config), "--governor", "baseline", "--land", "--log", str(log), "--json"),
                              capture_output=True, text=True, timeout=180, cwd=WORKDIR)
     assert out.returncode == 0, out.stderr[-3000:]
-    live = json.loads(out.stdout)
-    report = _report(str(log))
+    return json.loads(out.stdout), _report(str(log))
+
+
+@pytest.mark.skipif(find_ardupilot() is None, reason=SKIP_ARDUPILOT)
+def test_the_report_of_a_companion_log_on_arducopter(tmp_path):
+    live, report = _fly_arducopter(tmp_path, "ap")
     _check_against_live(report, live)
     assert report["profile"] == "ardupilot" and report["companion_report"]
 
@@ -472,16 +476,7 @@ def test_sim_state_becomes_the_truth_in_mission_coordinates():
 def test_the_report_of_an_applet_flight_on_arducopter(tmp_path):
     from sr_mav.autopilots.applet import AppletSettings
 
-    config = tmp_path / "short.toml"
-    config.write_text(SHORT_MISSION)
-    log = tmp_path / "applet.mcap"
-    with arducopter(tmp_path / "ap", applet=AppletSettings()) as ap:
-        out = subprocess.run(sr_mav_cmd("companion", "--connect", ap.url, "--profile", "ardupilot", "--config",
-                                        str(config), "--governor", "baseline", "--land", "--log", str(log), "--json"),
-                             capture_output=True, text=True, timeout=180, cwd=WORKDIR)
-    assert out.returncode == 0, out.stderr[-3000:]
-    live = json.loads(out.stdout)
-    report = _report(str(log))
+    live, report = _fly_arducopter(tmp_path, "applet", AppletSettings())
     audit = report["audit"]
     assert audit["sr_events"] and audit["sr_applet"] == live["sr_applet"]
     assert report["cycles"] == live["cycles"] == audit["mc_windows"] == len(audit["rows"])

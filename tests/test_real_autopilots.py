@@ -20,7 +20,16 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from autopilots import SKIP_ARDUPILOT, SKIP_PX4, arducopter, find_ardupilot, find_px4, px4  # noqa: E402
+from autopilots import (  # noqa: E402
+    SKIP_ARDUPILOT,
+    SKIP_PX4,
+    arducopter,
+    find_ardupilot,
+    find_px4,
+    finish_companion,
+    px4,
+    start_companion,
+)
 from sitl import WORKDIR, sr_mav_cmd  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -44,21 +53,6 @@ def short_mission(tmp_path) -> Path:
     return path
 
 
-def companion(url: str, profile: str, config: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen(sr_mav_cmd("companion", "--connect", url, "--profile", profile, "--config", str(config),
-                                       "--governor", "baseline", "--json", *extra),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=WORKDIR)
-
-
-def finish(proc: subprocess.Popen, timeout: float) -> tuple[int, dict | None, str]:
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-        pytest.fail(f"the companion did not finish within {timeout} s:\n{err[-3000:]}")
-    summary = json.loads(out) if out.strip() else None
-    return proc.returncode, summary, err
 
 
 def one_error_line(err: str) -> str:
@@ -74,7 +68,7 @@ def one_error_line(err: str) -> str:
 def test_the_companion_flies_a_short_mission_on_arducopter_and_lands(tmp_path, short_mission):
     with arducopter(tmp_path / "ap") as ap:
         t0 = time.monotonic()
-        rc, summary, err = finish(companion(ap.url, "ardupilot", short_mission, "--land"), timeout=180)
+        rc, summary, err = finish_companion(start_companion(ap.url, "ardupilot", short_mission, "--land"), timeout=180)
         wall_s = time.monotonic() - t0
     assert rc == 0, err[-3000:]
     assert summary["reached_goal"] and summary["sr_commands"] is False  # governor-only: ArduCopter has no SR
@@ -88,7 +82,8 @@ def test_the_companion_flies_a_short_mission_on_arducopter_and_lands(tmp_path, s
 @needs_ardupilot
 def test_an_arducopter_never_ready_in_time_is_one_line_with_its_reason(tmp_path, short_mission):
     with arducopter(tmp_path / "ap") as ap:
-        rc, summary, err = finish(companion(ap.url, "ardupilot", short_mission, "--ready-timeout", "5"), timeout=60)
+        proc = start_companion(ap.url, "ardupilot", short_mission, "--ready-timeout", "5")
+        rc, summary, err = finish_companion(proc, timeout=60)
     line = one_error_line(err)
     assert rc == 2 and "not done after 5 s of autopilot time" in line
     assert "no position estimate yet" in line  # what was missing (the EKF had no origin yet)
@@ -97,7 +92,7 @@ def test_an_arducopter_never_ready_in_time_is_one_line_with_its_reason(tmp_path,
 @needs_ardupilot
 def test_an_arducopter_refusing_guided_is_one_line(tmp_path, short_mission):
     with arducopter(tmp_path / "ap", params={"FLTMODE_GCSBLOCK": 16}) as ap:  # bit 4: GUIDED blocked for GCSs
-        rc, summary, err = finish(companion(ap.url, "ardupilot", short_mission), timeout=120)
+        rc, summary, err = finish_companion(start_companion(ap.url, "ardupilot", short_mission), timeout=120)
     line = one_error_line(err)
     assert rc == 2 and "set mode refused by the autopilot" in line
 
@@ -119,14 +114,14 @@ def test_an_arducopter_disarmed_mid_mission_is_one_line(tmp_path, short_mission)
     with arducopter(tmp_path / "ap", gcs_link=True) as ap:
         gcs = mavutil.mavlink_connection(ap.gcs_url, source_system=255, source_component=190)
         try:
-            proc = companion(ap.url, "ardupilot", short_mission)
+            proc = start_companion(ap.url, "ardupilot", short_mission)
             _when_flying(proc)
             gcs.wait_heartbeat(timeout=10)
             for _ in range(3):  # force (21196): ArduCopter refuses a plain disarm in flight
                 gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196,
                                           0, 0, 0, 0, 0)
                 time.sleep(0.2)
-            rc, _, err = finish(proc, timeout=60)
+            rc, _, err = finish_companion(proc, timeout=60)
         finally:
             gcs.close()
     line = one_error_line(err)
@@ -136,11 +131,11 @@ def test_an_arducopter_disarmed_mid_mission_is_one_line(tmp_path, short_mission)
 @needs_ardupilot
 def test_an_arducopter_that_stops_talking_is_one_line(tmp_path, short_mission):
     with arducopter(tmp_path / "ap") as ap:
-        proc = companion(ap.url, "ardupilot", short_mission)
+        proc = start_companion(ap.url, "ardupilot", short_mission)
         _when_flying(proc)
         os.kill(ap.proc.pid, signal.SIGSTOP)  # frozen: not a datagram more
         try:
-            rc, _, err = finish(proc, timeout=60)
+            rc, _, err = finish_companion(proc, timeout=60)
         finally:
             os.kill(ap.proc.pid, signal.SIGCONT)
     line = one_error_line(err)
@@ -161,7 +156,8 @@ def test_identify_on_arducopter_writes_a_design_the_companion_flies(tmp_path, sh
     assert min(result["fit"]["sim_fit_pct"][axis] for axis in ("north", "east")) > 80  # ArduCopter tracks cleanly
     assert all(re < 0 for re, _ in result["fit"]["poles_c"])
     with arducopter(tmp_path / "ap2") as ap:
-        rc, summary, err = finish(companion(ap.url, "ardupilot", short_mission, "--design", str(design)), 180)
+        proc = start_companion(ap.url, "ardupilot", short_mission, "--design", str(design))
+        rc, summary, err = finish_companion(proc, 180)
     assert rc == 0 and summary["reached_goal"] and summary["cycles"] >= 3, err[-3000:]
 
 
@@ -179,7 +175,8 @@ def test_the_companion_flies_a_short_mission_on_px4_with_its_identified_design_a
     for attempt in range(2):
         with px4(tmp_path / f"px4-{attempt}") as ap:
             t0 = time.monotonic()
-            rc, summary, err = finish(companion(ap.url, "px4", config, "--land", "--design", str(PX4_DESIGN)), 300)
+            proc = start_companion(ap.url, "px4", config, "--land", "--design", str(PX4_DESIGN))
+            rc, summary, err = finish_companion(proc, 300)
             wall_s = time.monotonic() - t0
         # PX4's own quirk, about 1 boot in 25 (docs/autopilots.md): it takes off but hovers 1.5-2.4 m from the
         # start ("High Accelerometer Bias"); the companion's settle timeout says so. A fresh boot, once.
