@@ -282,10 +282,18 @@ local function finite(value)
   return value == value and value ~= math.huge and value ~= -math.huge
 end
 
-local function checkpoint(p, now)
+-- param2, the cycle id; nil (and the refusal said) when it is not a whole number in 0..2^24
+local function cycle_of(p, command)
   local cycle = whole(p[2], 0, MAX_CYCLE_ID)
   if cycle == nil then
-    say(SEV_WARNING, "refused: cmd 31010 cycle id " .. tostring(p[2]) .. ": not 0..2^24")
+    say(SEV_WARNING, "refused: cmd " .. command .. " cycle id " .. tostring(p[2]) .. ": not 0..2^24")
+  end
+  return cycle
+end
+
+local function checkpoint(p, now)
+  local cycle = cycle_of(p, CMD_CHECKPOINT)
+  if cycle == nil then
     return DENIED
   end
   local tick = whole(p[3], 0, MAX_TICK)
@@ -348,9 +356,8 @@ local function checkpoint(p, now)
 end
 
 local function rollback(p, now)
-  local cycle = whole(p[2], 0, MAX_CYCLE_ID)
+  local cycle = cycle_of(p, CMD_ROLLBACK)
   if cycle == nil then
-    say(SEV_WARNING, "refused: cmd 31011 cycle id " .. tostring(p[2]) .. ": not 0..2^24")
     return DENIED
   end
   if S.last_cp < 0 or cycle < S.last_cp then
