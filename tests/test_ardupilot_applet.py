@@ -600,3 +600,43 @@ def test_a_command_int_checkpoint_beyond_1000_m_in_int32_is_refused_for_its_rang
             gcs.close()
     assert reasons[(1001, 0)] == ["checkpoint refused: more than 1000 m from home"], reasons
     assert all(r == ["checkpoint refused: more than 1000 m from home"] for r in reasons.values()), reasons
+
+
+SRFC_NAMES = re.findall(r'^  \{"(\w+)", ', applet_source(), re.M)
+"""The names of the applet's parameters table (``SRFC_`` + each)."""
+
+
+@needs_ardupilot
+def test_the_srfc_parameters_are_arducopters_own_and_a_gcs_sets_them(tmp_path):
+    """The applet's parameters live in ArduCopter's parameter table: a ground station reads and sets each of
+    them with the plain parameter protocol, and the applet follows a change at once (SRFC_ENABLE 0: UNSUPPORTED, as
+    stock firmware; 1 again: the SR rules, here DENIED while disarmed)."""
+    with arducopter(tmp_path / "ap", applet=AppletSettings(), gcs_link=True) as ap:
+        gcs = Gcs(ap.gcs_url)
+        try:
+            assert gcs.pump(lambda: bool(gcs.applet_ms) and gcs.time_ms is not None, 60), gcs.texts
+            gcs.position = (0.0, 0.0, -1.5)
+
+            def param(name: str, value: float | None = None):
+                if value is None:
+                    gcs.conn.mav.param_request_read_send(1, 1, name.encode(), -1)
+                else:
+                    gcs.conn.mav.param_set_send(1, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32)
+                deadline = time.monotonic() + 3
+                while time.monotonic() < deadline:
+                    msg = gcs.conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.2)
+                    if msg is not None and msg.param_id == name:
+                        return msg.param_value
+                return None
+
+            assert param("SRFC_T_MC") == pytest.approx(0.2) and param("SRFC_CMP_COMP") == 191
+            assert param("SRFC_ENABLE", 0) == 0
+            assert [a.result for a in gcs.command(gcs.checkpoint(1))] == [UNSUPPORTED]
+            assert param("SRFC_ENABLE", 1) == 1
+            assert [a.result for a in gcs.command(gcs.checkpoint(1))] == [DENIED]  # disarmed: the SR rules again
+            values = {name: param(f"SRFC_{name}") for name in SRFC_NAMES}
+        finally:
+            gcs.close()
+    written = applet_parameters(SRMavConfig())
+    assert all(values[name] == pytest.approx(written.get(f"SRFC_{name}", values[name])) for name in SRFC_NAMES)
+    assert None not in values.values(), values  # every one of the table answers PARAM_REQUEST_READ
