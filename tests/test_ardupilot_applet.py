@@ -39,6 +39,7 @@ from pymavlink import mavutil  # noqa: E402
 from sr_mav.autopilots.applet import (  # noqa: E402
     AppletSettings,
     applet_parameters,
+    applet_ranges,
     applet_source,
     applet_version,
     version_code,
@@ -67,7 +68,8 @@ def _lua_table(name: str) -> dict[str, int]:
 def _lua_param_defaults() -> dict[str, float]:
     block = re.search(r"^local PARAMS = \{\n(.*?)^\}", SOURCE, re.M | re.S)
     assert block is not None, "sr_fc.lua has no PARAMS table"
-    entries = re.findall(r'^  \{"(\w+)", ([^}]+)\},', block.group(1), re.M)
+    entries = re.findall(r'^  \{"(\w+)", ([^,}]+), [^,}]+, [^,}]+\},', block.group(1), re.M)
+    assert len(entries) == len(re.findall(r'^  \{"', block.group(1), re.M))  # every entry: name, default, range
     return {f"SRFC_{name}": float(value) for name, value in entries}
 
 
@@ -123,9 +125,9 @@ def test_the_cli_writes_the_script_and_the_parm_with_the_configurations_timing(t
     script, parm = tmp_path / "ap/scripts/sr_fc.lua", tmp_path / "ap/sr_fc.parm"
     assert str(script) in out.stdout and str(parm) in out.stdout
     text = script.read_text()
-    assert re.search(r'^  \{"T_MC", 0\.35\},', text, re.M)
-    assert re.search(r'^  \{"ATTACK", 3\},', text, re.M) and re.search(r'^  \{"SPOOF_M", 2\.5\},', text, re.M)
-    masked = lambda lua: re.sub(r'^(  \{"\w+", )[^}]+\}', r"\g<1>V}", lua, flags=re.M)  # noqa: E731
+    assert re.search(r'^  \{"T_MC", 0\.35, 0\.01, 10\},', text, re.M)
+    assert re.search(r'^  \{"ATTACK", 3, ', text, re.M) and re.search(r'^  \{"SPOOF_M", 2\.5, ', text, re.M)
+    masked = lambda lua: re.sub(r'^(  \{"\w+", )[^,}]+,', r"\g<1>V,", lua, flags=re.M)  # noqa: E731
     assert masked(text) == masked(SOURCE)  # nothing but the defaults changed
     values = _parm(parm)
     assert values["SCR_ENABLE"] == 1 and values["SCR_HEAP_SIZE"] >= 100_000
@@ -144,13 +146,18 @@ def test_the_cli_json_is_one_object(tmp_path):
     assert report["values"] == pytest.approx(_parm(Path(report["parameters"])))
 
 
-@pytest.mark.parametrize("case", ["under a file", "bogus attack"])
+@pytest.mark.parametrize("case", ["under a file", "bogus attack", "t_mc the applet refuses", "huge spoof"])
 def test_bad_cli_input_is_one_line_exit_2(tmp_path, case):
     (tmp_path / "file").write_text("a regular file")
+    (tmp_path / "long.toml").write_text("[sr]\nt_mc_s = 20.0\n")  # the applet would read its 0.2 s instead
     if case == "under a file":
         args, fragment = [str(tmp_path / "file" / "ap")], "cannot write the applet into"
-    else:
+    elif case == "bogus attack":
         args, fragment = [str(tmp_path / "ap"), "--attack", "bogus"], "invalid choice: 'bogus'"
+    elif case == "huge spoof":
+        args, fragment = [str(tmp_path / "ap"), "--spoof-m", "1e300"], "SRFC_SPOOF_M = 1e+300 is outside"
+    else:
+        args, fragment = [str(tmp_path / "ap"), "--config", str(tmp_path / "long.toml")], "SRFC_T_MC = 20 is outside"
     out = _sr_mav("ardupilot-applet", *args)
     assert out.returncode == 2, out.stderr
     lines = out.stderr.strip().splitlines()
@@ -602,7 +609,7 @@ def test_a_command_int_checkpoint_beyond_1000_m_in_int32_is_refused_for_its_rang
     assert all(r == ["checkpoint refused: more than 1000 m from home"] for r in reasons.values()), reasons
 
 
-SRFC_NAMES = re.findall(r'^  \{"(\w+)", ', applet_source(), re.M)
+SRFC_NAMES = [name.removeprefix("SRFC_") for name in applet_ranges()]
 """The names of the applet's parameters table (``SRFC_`` + each)."""
 
 

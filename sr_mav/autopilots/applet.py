@@ -12,6 +12,7 @@ that folder (``EXTRA_DEFAULTS=DIR/sr_fc.parm run-arducopter PORT -w``); a real b
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from importlib import resources
@@ -62,31 +63,41 @@ class AppletSettings:
     """0: exactly the MC window; longer: the attack outlives the rollback (the comparison without SR)."""
 
 
+_PARAM_LINE = re.compile(r'^(  \{"(\w+)", )([^,]+)(, ([^,]+), ([^}]+)\},)', re.M)
+"""One entry of the applet's ``PARAMS`` table: name, default, lowest, highest (the one place they are set)."""
+
+
+def applet_ranges(source: str | None = None) -> dict[str, tuple[float, float, float]]:
+    """``SRFC_NAME``: (default, lowest, highest) of each applet parameter, read from its ``PARAMS`` table."""
+    text = applet_source() if source is None else source
+    return {PARAM_PREFIX + m[2]: (float(m[3]), float(m[5]), float(m[6])) for m in _PARAM_LINE.finditer(text)}
+
+
 def applet_parameters(config: SRMavConfig, settings: AppletSettings = AppletSettings()) -> dict[str, float]:
-    """Every parameter ``sr_fc.parm`` sets, in file order: scripting, then ``SRFC_*`` from the configuration."""
+    """Every parameter ``sr_fc.parm`` sets, in file order: scripting, then ``SRFC_*`` from the configuration;
+    a value the applet would not take (outside its range: it would read its default instead) is one line."""
     if settings.attack not in ATTACK_CODES:
         raise UsageError(f"unknown attack {settings.attack!r} (choose from: {', '.join(ATTACK_CODES)})")
     sr = config.sr
-    return {
-        "SCR_ENABLE": 1, "SCR_HEAP_SIZE": SCRIPT_HEAP_BYTES,
-        "SRFC_ENABLE": 1, "SRFC_T_MC": sr.t_mc_s, "SRFC_T_RB": sr.t_rb_s, "SRFC_CP_AGE": sr.cp_max_age_s,
-        "SRFC_TICK_MS": round(config.control.dt_control_s * 1000),
-        "SRFC_ATTACK": ATTACK_CODES[settings.attack], "SRFC_ATK_PWM": settings.hijack_pwm_us,
-        "SRFC_SPOOF_M": settings.spoof_offset_m, "SRFC_ATK_LEN": settings.attack_length_s,
-    }
+    srfc = {"SRFC_ENABLE": 1, "SRFC_T_MC": sr.t_mc_s, "SRFC_T_RB": sr.t_rb_s, "SRFC_CP_AGE": sr.cp_max_age_s,
+            "SRFC_TICK_MS": round(config.control.dt_control_s * 1000),
+            "SRFC_ATTACK": ATTACK_CODES[settings.attack], "SRFC_ATK_PWM": settings.hijack_pwm_us,
+            "SRFC_SPOOF_M": settings.spoof_offset_m, "SRFC_ATK_LEN": settings.attack_length_s}
+    ranges = applet_ranges()
+    for name, value in srfc.items():
+        _, lo, hi = ranges[name]
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise UsageError(f"{name} = {value:g} is outside what the applet takes ({lo:g} to {hi:g})")
+    return {"SCR_ENABLE": 1, "SCR_HEAP_SIZE": SCRIPT_HEAP_BYTES, **srfc}
 
 
 def configured_source(params: dict[str, float], source: str | None = None) -> str:
     """The applet's text with the defaults of its ``SRFC_*`` parameters replaced by ``params``' values."""
-    text = applet_source() if source is None else source
-    for name, value in params.items():
-        if not name.startswith(PARAM_PREFIX):
-            continue
-        text, count = re.subn(rf'^(  \{{"{name[len(PARAM_PREFIX):]}", )[^}}]+(\}},)', rf"\g<1>{value!r}\g<2>", text,
-                              count=1, flags=re.M)
-        if count != 1:
-            raise RuntimeError(f"sr_fc.lua has no default for {name}")
-    return text
+    def default(m: re.Match) -> str:
+        value = params.get(PARAM_PREFIX + m[2])
+        return m[0] if value is None else f"{m[1]}{value!r}{m[4]}"
+
+    return _PARAM_LINE.sub(default, applet_source() if source is None else source)
 
 
 def write_applet(directory: str | Path, config: SRMavConfig, settings: AppletSettings = AppletSettings()

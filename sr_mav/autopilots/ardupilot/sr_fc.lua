@@ -41,38 +41,40 @@ local MOTOR1_FUNCTION = 33 -- SERVOn_FUNCTION of Motor1; Motor2..4 follow
 -- parameters: SRFC_* through ArduPilot's own parameter system (a GCS sees and sets them)
 local PARAM_TABLE_KEY = 83 -- "S"
 local PARAM_PREFIX = "SRFC_"
+-- name, default, lowest, highest: a value outside [lowest, highest], or not a number, is read as the default
 local PARAMS = {
-  {"ENABLE", 1},      -- 0: SR off, the SR commands answered UNSUPPORTED as stock firmware answers them
-  {"T_MC", 0.2},      -- s: the MC window
-  {"T_RB", 0.01},     -- s: the rollback, outputs held
-  {"CP_AGE", 0.5},    -- s: a checkpoint decided longer ago is refused
-  {"CMP_TMO", 1.0},   -- s: companion silence before the failsafe (0: off)
-  {"TICK_MS", 10},    -- ms: the companion's tick (its decision tick is time_boot_ms // TICK_MS)
-  {"CMP_SYS", 1},     -- the companion's MAVLink system id
-  {"CMP_COMP", 191},  -- its component id (MAV_COMP_ID_ONBOARD_COMPUTER)
-  {"ATTACK", 0},      -- 0 none, 1 hijack, 2 freeze, 3 spoof (experiments only)
-  {"ATK_PWM", 50},    -- us: hijack authority, added to motor 1's output for the window
-  {"SPOOF_M", 5.0},   -- m: spoof offset, horizontal and across the step
-  {"ATK_LEN", 0},     -- s: how long an attack lasts; 0: exactly the MC window (longer: it outlives the
-                      -- rollback, the experiment without SR)
+  {"ENABLE", 1, 0, 1},          -- 0: SR off, the SR commands answered UNSUPPORTED as stock firmware answers them
+  {"T_MC", 0.2, 0.01, 10},      -- s: the MC window
+  {"T_RB", 0.01, 0, 1},         -- s: the rollback, outputs held
+  {"CP_AGE", 0.5, 0, 10},       -- s: a checkpoint decided longer ago is refused
+  {"CMP_TMO", 1.0, 0, 60},      -- s: companion silence before the failsafe (0: off)
+  {"TICK_MS", 10, 1, 1000},     -- ms: the companion's tick (its decision tick is time_boot_ms // TICK_MS)
+  {"CMP_SYS", 1, 1, 255},       -- the companion's MAVLink system id
+  {"CMP_COMP", 191, 0, 255},    -- its component id (MAV_COMP_ID_ONBOARD_COMPUTER)
+  {"ATTACK", 0, 0, 3},          -- 0 none, 1 hijack, 2 freeze, 3 spoof (experiments only)
+  {"ATK_PWM", 50, 0, 1000},     -- us: hijack authority, added to motor 1's output for the window
+  {"SPOOF_M", 5.0, 0, 100},     -- m: spoof offset, horizontal and across the step
+  {"ATK_LEN", 0, 0, 60},        -- s: how long an attack lasts; 0: exactly the MC window (longer: it outlives
+                                -- the rollback, the experiment without SR)
 }
 local ATTACK_NAMES = {"hijack", "freeze", "spoof"}
 
-local P = {}
+local P, SPEC = {}, {}
 
 local function add_params()
   assert(param:add_table(PARAM_TABLE_KEY, PARAM_PREFIX, #PARAMS), "SRFC_ parameter table not created")
   for i, entry in ipairs(PARAMS) do
     assert(param:add_param(PARAM_TABLE_KEY, i, entry[1], entry[2]), "SRFC_" .. entry[1] .. " not created")
     P[entry[1]] = Parameter(PARAM_PREFIX .. entry[1])
+    SPEC[entry[1]] = entry
   end
 end
 
--- the value of a parameter, or its default when it is not a finite number in [lo, hi]
-local function setting(name, lo, hi, default)
-  local value = P[name]:get()
-  if type(value) ~= "number" or value ~= value or value < lo or value > hi then
-    return default
+-- a parameter's value, or its default when it is not a number within its range
+local function setting(name)
+  local spec, value = SPEC[name], P[name]:get()
+  if type(value) ~= "number" or value ~= value or value < spec[3] or value > spec[4] then
+    return spec[2]
   end
   return value
 end
@@ -201,11 +203,11 @@ end
 
 local function begin_attack(previous)
   end_attack(S.cp_ms) -- one that outlived its window ends with the next checkpoint
-  local kind = math.floor(setting("ATTACK", 0, 3, 0))
+  local kind = math.floor(setting("ATTACK"))
   if kind == 0 then
     return
   end
-  local length_ms = math.floor(setting("ATK_LEN", 0, 60, 0) * 1000 + 0.5)
+  local length_ms = math.floor(setting("ATK_LEN") * 1000 + 0.5)
   S.attack_end_ms = S.cp_ms + (length_ms > 0 and length_ms or S.mc_ms)
   local window_ms = S.attack_end_ms - now_ms() -- the override ends by itself then, in main-loop time
   if window_ms < 1 then
@@ -218,7 +220,7 @@ local function begin_attack(previous)
       return
     end
     if kind == 1 then -- hijack: motor 1 taken over, held at its output + authority; the others still fly
-      local authority = setting("ATK_PWM", 0, 1000, 100)
+      local authority = setting("ATK_PWM")
       SRV_Channels:set_output_pwm_chan_timeout(chans[1], math.floor(math.min(2000, pwms[1] + authority)), window_ms)
     else -- freeze: every output held where it was
       hold_outputs(chans, pwms, window_ms)
@@ -230,7 +232,7 @@ local function begin_attack(previous)
     if len < 1e-3 then
       dn, de, len = 0, 1, 1
     end
-    local off = setting("SPOOF_M", 0, 100, 5)
+    local off = setting("SPOOF_M")
     S.spoof_target = {img[1] + off * de / len, img[2] - off * dn / len, img[3], img[4]}
     fly_to(table.unpack(S.spoof_target))
   end
@@ -250,7 +252,7 @@ local function begin_rollback(kind)
     fly_to(img[1], img[2], img[3], img[4])
   end
   local chans, pwms = motor_channels()
-  local hold_ms = math.floor(setting("T_RB", 0, 1, 0.01) * 1000 + 0.5)
+  local hold_ms = math.floor(setting("T_RB") * 1000 + 0.5)
   if chans ~= nil and hold_ms > 0 and not outlives then
     hold_outputs(chans, pwms, hold_ms)
   end
@@ -326,9 +328,9 @@ local function checkpoint(p, now)
     say(SEV_WARNING, "refused: checkpoint refused: not armed in GUIDED")
     return DENIED
   end
-  local tick_ms = math.floor(setting("TICK_MS", 1, 1000, 10))
+  local tick_ms = math.floor(setting("TICK_MS"))
   local age = now // tick_ms - tick
-  local max_age = math.floor(setting("CP_AGE", 0, 10, 0.5) * 1000 / tick_ms + 0.5)
+  local max_age = math.floor(setting("CP_AGE") * 1000 / tick_ms + 0.5)
   if age < 0 or age > max_age then
     say(SEV_WARNING, "refused: checkpoint " .. cycle .. " refused: decided at tick " .. tick .. ", " .. age
         .. " ticks ago (at most " .. max_age .. ")")
@@ -348,7 +350,7 @@ local function checkpoint(p, now)
   S.cp_age = age
   S.sr_mission = true
   S.cp_ms = now_ms() -- the new target is taken: the MC window starts here
-  S.mc_ms = math.floor(setting("T_MC", 0.01, 10, 0.2) * 1000 + 0.5)
+  S.mc_ms = math.floor(setting("T_MC") * 1000 + 0.5)
   set_mode("MC", S.cp_ms)
   event("checkpoint", S.cp_ms)
   begin_attack(previous)
@@ -389,7 +391,7 @@ local function our_sysid()
 end
 
 local function from_companion(sysid, compid)
-  return sysid == setting("CMP_SYS", 1, 255, 1) and compid == setting("CMP_COMP", 0, 255, 191)
+  return sysid == setting("CMP_SYS") and compid == setting("CMP_COMP")
 end
 
 -- one SR command (COMMAND_LONG or COMMAND_INT, already decoded into p[1..7])
@@ -401,7 +403,7 @@ local function handle_command(command, p, target_system, sysid, compid, chan)
     return -- for another vehicle: not ours to answer
   end
   local result
-  if setting("ENABLE", 0, 1, 1) < 0.5 or p[1] ~= SR_TAG then
+  if setting("ENABLE") < 0.5 or p[1] ~= SR_TAG then
     result = UNSUPPORTED -- another protocol on USER_1/2, or SR switched off
   elseif not from_companion(sysid, compid) then
     say(SEV_WARNING, "policy: SR command from " .. sysid .. "/" .. compid .. " refused")
@@ -457,7 +459,7 @@ end
 local function timers(now)
   if S.mode == "MC" and now - S.cp_ms >= S.mc_ms then
     begin_rollback(S.rollback_due == S.last_cp and "rollback" or "protected_timer")
-  elseif S.mode == "RB" and now - S.rb_ms >= math.floor(setting("T_RB", 0, 1, 0.01) * 1000 + 0.5) then
+  elseif S.mode == "RB" and now - S.rb_ms >= math.floor(setting("T_RB") * 1000 + 0.5) then
     end_rollback(now)
   end
   if S.attack ~= nil and now >= S.attack_end_ms then
@@ -472,7 +474,7 @@ local function timers(now)
   if not arming:is_armed() then
     S.sr_mission = false
   end
-  local timeout_ms = setting("CMP_TMO", 0, 60, 1.0) * 1000
+  local timeout_ms = setting("CMP_TMO") * 1000
   if S.sr_mission and not S.failsafe and timeout_ms > 0 and S.last_companion_ms ~= nil
       and now - S.last_companion_ms > timeout_ms and in_guided() then
     S.failsafe = true -- (out of GUIDED a pilot, a GCS or ArduCopter's own failsafe flies the vehicle)
@@ -498,7 +500,7 @@ local function next_delay(now)
   if S.mode == "MC" then
     delay = math.min(delay, S.cp_ms + S.mc_ms - now)
   elseif S.mode == "RB" then
-    delay = math.min(delay, S.rb_ms + math.floor(setting("T_RB", 0, 1, 0.01) * 1000 + 0.5) - now)
+    delay = math.min(delay, S.rb_ms + math.floor(setting("T_RB") * 1000 + 0.5) - now)
   end
   return math.max(1, delay)
 end
@@ -537,7 +539,7 @@ local function init()
   end
   mavlink:block_command(CMD_CHECKPOINT)
   mavlink:block_command(CMD_ROLLBACK)
-  gcs:send_text(SEV_INFO, "sr_fc " .. VERSION .. ": SR ready, T_MC " .. math.floor(setting("T_MC", 0.01, 10, 0.2)
+  gcs:send_text(SEV_INFO, "sr_fc " .. VERSION .. ": SR ready, T_MC " .. math.floor(setting("T_MC")
                 * 1000 + 0.5) .. " ms")
   return update, 10
 end
