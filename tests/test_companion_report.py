@@ -411,7 +411,7 @@ def test_the_text_report_of_an_applet_flight_says_where_its_windows_and_truth_co
     assert "1 ended by the rollback command, 1 by the protected timer; 1 OPEN" in text
     assert "length min/median/max 200/230/260 ms" in text
     assert "MC windows above rho_m: 1 on truth, 0 on the estimate" in text
-    assert "1 with an unknown code, 2 malformed" in text and "FINDINGS on truth and the estimate" in text
+    assert "1 with an unknown code, 2 malformed" in text and "FINDINGS on truth and the estimate (see above)" in text
     out_dir = tmp_path / "out"
     again = run_sr_mav("report", str(path), "--json", "--out", str(out_dir))
     assert again.returncode == 0, again.stderr[-2000:]
@@ -485,3 +485,20 @@ def test_the_report_of_an_applet_flight_on_arducopter(tmp_path):
     assert audit["mc_ms_min"] >= t_mc_ms  # the applet owns the window: never shorter than T_MC
     for row in audit["rows"]:
         assert row["rollback_by"] in ("command", "protected_timer") and row["mc_samples"] >= 15, row
+
+
+def test_the_verdict_says_when_only_truth_has_findings():
+    """Truth above rho_m while the estimate passed every check is the autopilot's estimation error: the verdict
+    names it apart from a finding on the estimate, which would be the supervisor's."""
+    from sr_mav.logs.companion_report_output import _autopilot_verdict
+
+    keys = ("sc_test_failed", "no_estimate", "not_taken", "mc_above_rho_m", "outside_e1_ticks", "open_windows",
+            "unknown_events", "malformed_events", "rollback_without_checkpoint", "failsafe", "mc_above_rho_m_truth",
+            "outside_e1_truth_samples")
+    clean = dict.fromkeys(keys, 0) | {"ground_truth": True, "truncated": False}
+    assert _autopilot_verdict(clean).startswith("CLEAN on truth and the estimate")
+    assert _autopilot_verdict(clean | {"mc_above_rho_m_truth": 3}).startswith("FINDINGS on truth only")
+    assert _autopilot_verdict(clean | {"mc_above_rho_m": 1}).startswith("FINDINGS on truth and the estimate")
+    assert _autopilot_verdict(clean | {"open_windows": 1, "mc_above_rho_m_truth": 3}).startswith(
+        "FINDINGS on truth and the estimate")
+    assert _autopilot_verdict(clean | {"ground_truth": False, "failsafe": 1}).startswith("FINDINGS on the estimate")

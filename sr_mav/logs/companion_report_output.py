@@ -141,15 +141,21 @@ def _autopilot_totals(audit: dict) -> list[str]:
 
 
 def _autopilot_verdict(audit: dict) -> str:
+    """CLEAN or FINDINGS, and where: findings on truth alone (the estimate the supervisor sees was clean) are
+    the autopilot's estimation error, not a step the supervisor got wrong."""
     a = audit
     on = "on truth and the estimate" if a["ground_truth"] else "on the estimate"
-    findings = any(a[k] for k in ("sc_test_failed", "no_estimate", "not_taken", "mc_above_rho_m",
-                                  "mc_above_rho_m_truth", "outside_e1_ticks", "outside_e1_truth_samples",
-                                  "open_windows", "unknown_events", "malformed_events",
-                                  "rollback_without_checkpoint", "failsafe"))
-    verdict = (f"FINDINGS {on} (see above)" if findings else
-               f"CLEAN {on}: every step after T_est with the SC condition held, every MC window of the autopilot "
-               f"within rho_m and closed by a rollback")
+    on_estimate = any(a[k] for k in ("sc_test_failed", "no_estimate", "not_taken", "mc_above_rho_m",
+                                     "outside_e1_ticks", "open_windows", "unknown_events", "malformed_events",
+                                     "rollback_without_checkpoint", "failsafe"))
+    on_truth = any(a[k] for k in ("mc_above_rho_m_truth", "outside_e1_truth_samples"))
+    if on_truth and not on_estimate:
+        verdict = "FINDINGS on truth only, the estimate the supervisor sees is clean (see above)"
+    elif on_estimate or on_truth:
+        verdict = f"FINDINGS {on} (see above)"
+    else:
+        verdict = (f"CLEAN {on}: every step after T_est with the SC condition held, every MC window of the "
+                   f"autopilot within rho_m and closed by a rollback")
     if a["truncated"]:
         verdict += "; the log is TRUNCATED"
     return verdict
