@@ -259,6 +259,17 @@ def test_full_sr_from_boot_every_mc_window_closed_on_the_applets_clock(tmp_path,
     assert all(0 <= a["progress"] <= 50 for a in acks)  # the checkpoint's age: at most SRFC_CP_AGE (50 ticks)
     texts = [t["text"] for t in _records(log, "STATUSTEXT")]
     assert not [t for t in texts if t.startswith("sr_fc error")], texts
+    # the same log through sr-mav report: its full-SR audit on the autopilot's own windows and SIM_STATE truth
+    report = _sr_mav("report", str(log), "--json")
+    assert report.returncode == 0, report.stderr
+    audit = json.loads(report.stdout)["audit"]
+    assert audit["sr_events"] and audit["sr_applet"] == summary["sr_applet"] and audit["ground_truth"]
+    assert audit["mc_windows"] == len(cycles) and audit["all_rolled_back"] and audit["not_taken"] == 0
+    assert audit["unknown_events"] == audit["malformed_events"] == 0 and audit["mc_above_rho_m"] == 0
+    assert audit["mc_ms_min"] >= audit["timing"]["n_mc"] * audit["timing"]["dt_control_s"] * 1000
+    assert [row["mc_ms"] for row in audit["rows"] if row["complete"]] == [length for length, _ in windows]
+    for row in audit["rows"]:
+        assert row["rollback_by"] in ("command", "protected_timer") and row["mc_samples"] >= 15, row
 
 
 @needs_ardupilot
@@ -586,10 +597,18 @@ def test_hostile_sr_commands_are_refused_by_the_rules_and_the_applet_keeps_runni
     assert not [t for t in gcs.texts if t.startswith("sr_fc error")], gcs.texts
 
 
+SRFC_NAMES = [name.removeprefix("SRFC_") for name in applet_ranges()]
+"""The names of the applet's parameters table (``SRFC_`` + each)."""
+
+
 @needs_ardupilot
-def test_a_command_int_checkpoint_beyond_1000_m_in_int32_is_refused_for_its_range(tmp_path):
-    """Disarmed, so nothing flies: a checkpoint beyond 1000 m is refused for its range before the armed
-    check; one the range check let through is refused only as "not armed in GUIDED"."""
+def test_disarmed_int32_ranges_and_the_srfc_parameters_from_a_gcs(tmp_path):
+    """One boot, disarmed, so nothing flies. (1) A COMMAND_INT checkpoint beyond 1000 m is refused for its range
+    before the armed check, also where its int32 x or y squared wraps a 32-bit integer (the applet's Lua has
+    them): one the range check let through would be refused only as "not armed in GUIDED". (2) The applet's
+    parameters live in ArduCopter's parameter table: a ground station reads and sets each of them with the plain
+    parameter protocol, and the applet follows a change at once (SRFC_ENABLE 0: UNSUPPORTED, as stock
+    firmware; 1 again: the SR rules, here DENIED while disarmed)."""
     with arducopter(tmp_path / "ap", applet=AppletSettings(), gcs_link=True) as ap:
         gcs = Gcs(ap.gcs_url)
         try:
@@ -603,26 +622,6 @@ def test_a_command_int_checkpoint_beyond_1000_m_in_int32_is_refused_for_its_rang
                 refusals = lambda: [t for t in gcs.texts[texts:] if "refused" in t]  # noqa: B023, E731
                 gcs.pump(lambda: bool(refusals()), 1.0)  # noqa: B023
                 reasons[(x, y)] = refusals()
-        finally:
-            gcs.close()
-    assert reasons[(1001, 0)] == ["checkpoint refused: more than 1000 m from home"], reasons
-    assert all(r == ["checkpoint refused: more than 1000 m from home"] for r in reasons.values()), reasons
-
-
-SRFC_NAMES = [name.removeprefix("SRFC_") for name in applet_ranges()]
-"""The names of the applet's parameters table (``SRFC_`` + each)."""
-
-
-@needs_ardupilot
-def test_the_srfc_parameters_are_arducopters_own_and_a_gcs_sets_them(tmp_path):
-    """The applet's parameters live in ArduCopter's parameter table: a ground station reads and sets each of
-    them with the plain parameter protocol, and the applet follows a change at once (SRFC_ENABLE 0: UNSUPPORTED, as
-    stock firmware; 1 again: the SR rules, here DENIED while disarmed)."""
-    with arducopter(tmp_path / "ap", applet=AppletSettings(), gcs_link=True) as ap:
-        gcs = Gcs(ap.gcs_url)
-        try:
-            assert gcs.pump(lambda: bool(gcs.applet_ms) and gcs.time_ms is not None, 60), gcs.texts
-            gcs.position = (0.0, 0.0, -1.5)
 
             def param(name: str, value: float | None = None):
                 if value is None:
@@ -644,6 +643,8 @@ def test_the_srfc_parameters_are_arducopters_own_and_a_gcs_sets_them(tmp_path):
             values = {name: param(f"SRFC_{name}") for name in SRFC_NAMES}
         finally:
             gcs.close()
+    assert reasons[(1001, 0)] == ["checkpoint refused: more than 1000 m from home"], reasons
+    assert all(r == ["checkpoint refused: more than 1000 m from home"] for r in reasons.values()), reasons
     written = applet_parameters(SRMavConfig())
     assert all(values[name] == pytest.approx(written.get(f"SRFC_{name}", values[name])) for name in SRFC_NAMES)
     assert None not in values.values(), values  # every one of the table answers PARAM_REQUEST_READ

@@ -472,21 +472,6 @@ def test_sim_state_becomes_the_truth_in_mission_coordinates():
     assert truth.refused == 5
 
 
-@pytest.mark.skipif(find_ardupilot() is None, reason=SKIP_ARDUPILOT)
-def test_the_report_of_an_applet_flight_on_arducopter(tmp_path):
-    from sr_mav.autopilots.applet import AppletSettings
-
-    live, report = _fly_arducopter(tmp_path, "applet", AppletSettings())
-    audit = report["audit"]
-    assert audit["sr_events"] and audit["sr_applet"] == live["sr_applet"]
-    assert report["cycles"] == live["cycles"] == audit["mc_windows"] == len(audit["rows"])
-    assert audit["all_rolled_back"] and audit["not_taken"] == 0 and audit["unknown_events"] == 0
-    t_mc_ms = audit["timing"]["n_mc"] * audit["timing"]["dt_control_s"] * 1000
-    assert audit["mc_ms_min"] >= t_mc_ms  # the applet owns the window: never shorter than T_MC
-    for row in audit["rows"]:
-        assert row["rollback_by"] in ("command", "protected_timer") and row["mc_samples"] >= 15, row
-
-
 def test_the_verdict_says_when_only_truth_has_findings():
     """Truth above rho_m while the estimate passed every check is the autopilot's estimation error: the verdict
     names it apart from a finding on the estimate, which would be the supervisor's."""
