@@ -41,7 +41,6 @@ from sr_mav.mavlink.protocol import (
     LOCKSTEP_GRANT_MAX_TICKS,
     LOCKSTEP_SPIN_S,
     PAIR_TOLERANCE_MS,
-    version_text,
 )
 from sr_mav.mavlink.signing import LinkSigning, refused_frames
 from sr_mav.sr.governors import Governor
@@ -190,7 +189,7 @@ class CompanionProcess(AutopilotPhases):
         if not self.supervisor.sr_commands:
             return "governor-only SR"
         version = self.autopilot.applet_version
-        return "full SR" if version is None else f"full SR, onboard by the sr_fc applet {version_text(version)}"
+        return "full SR" if version is None else f"full SR, onboard by the sr_fc applet {version}"
 
 
 def _grant_ticks() -> int:

@@ -176,10 +176,11 @@ def on_named_value_int(c: CompanionLink, msg) -> None:
     if v.text(msg.name, "name", 10) != APPLET_VERSION_NAME:
         return
     code = v.integer(msg.value, "value", (0, 999_999))
+    version = version_text(code)
     if c.applet_version is None:
-        c.log(f"the autopilot runs the sr_fc applet {version_text(code)}: full SR, its checkpoints, rollbacks "
-              "and MC windows onboard")
-    c.applet_version = code
+        c.log(f"the autopilot runs the sr_fc applet {version}: full SR, its checkpoints, rollbacks and MC windows "
+              "onboard")
+    c.applet_version = version
 
 
 def on_autopilot_heartbeat(c: CompanionLink, msg) -> None:

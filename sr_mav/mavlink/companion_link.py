@@ -25,7 +25,6 @@ from sr_mav.mavlink.protocol import (
     SR_PROTOCOL_VERSION,
     TYPE_MASK_POSITION_YAW,
     mavlink,
-    version_text,
 )
 from sr_mav.sr.state_machine import SRMode
 from sr_mav.sr.supervisor import SRCommand, Supervisor
@@ -166,8 +165,9 @@ class CompanionLink:
         self.retry_refused: set[int] = set()
         """Commands whose refusal is kept in :attr:`refused_commands` for the process to try again (not the end)."""
         self.refused_commands: dict[int, str] = {}
-        self.applet_version: int | None = None
-        """``SR_APPLET`` of an autopilot that runs sr-mav's onboard SR applet (None: none heard)."""
+        self.applet_version: str | None = None
+        """The version (``major.minor.patch``) an autopilot running sr-mav's onboard SR applet sends as ``SR_APPLET``
+        (None: none heard)."""
 
     # --- commands -----------------------------------------------------------------------------
     def command(self, command: int, params: list[float], queue: bool = False) -> None:
@@ -355,5 +355,5 @@ class CompanionLink:
             "refused": dict(sorted(self.refusals.items())),
             "foreign_source": self.foreign_source,
             "foreign_address": getattr(self.link, "foreign_datagrams", 0),
-            "sr_applet": None if self.applet_version is None else version_text(self.applet_version),
+            "sr_applet": self.applet_version,
         }
