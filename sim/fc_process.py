@@ -10,7 +10,6 @@ the wire surface is written down in ``docs/protocol.md``.
 from __future__ import annotations
 
 import json
-import os
 import select
 import signal
 import time
@@ -28,8 +27,9 @@ from sr_mav.mavlink.fc_params import make_params
 from sr_mav.mavlink.fc_telemetry import publish, publish_events, publish_heartbeat, telemetry
 from sr_mav.mavlink.link import MavLink, freeze_startup_objects
 from sr_mav.mavlink.lockstep_grant import publish_tick
-from sr_mav.mavlink.protocol import LOCKSTEP_SPIN_S, mavlink
+from sr_mav.mavlink.protocol import COMPANION_COMPONENT_ID, COMPANION_SYSTEM_ID, LOCKSTEP_SPIN_S, mavlink
 from sr_mav.mavlink.signing import LinkSigning
+from sr_mav.progress_file import Progress
 from sr_mav.sr.attacks import make_attack
 from sr_mav.sr.fc_core import FlightControllerCore
 from sr_mav.sr.mission import fc_summary
@@ -38,27 +38,6 @@ from sr_mav.sr.mission import fc_summary
 HEAL_FIRST_S = 0.004
 #: ... then after twice the previous gap, at most this (also the re-send period before the first answer).
 HEAL_MAX_S = 0.05
-
-
-class Progress:
-    """``--progress-out``: the FC's tick, written (atomically) at most twice a second of wall time, so that
-    ``sr-mav fly`` gives up on a flight that stopped advancing rather than on one that is merely slow."""
-
-    def __init__(self, path: str | None):
-        self.path = path
-        self._last = 0.0
-
-    def tick(self, tick: int, force: bool = False) -> None:
-        if self.path is None:
-            return
-        now = time.monotonic()
-        if not force and now - self._last < 0.5:
-            return
-        self._last = now
-        tmp = f"{self.path}.tmp"
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write(str(tick))
-        os.replace(tmp, self.path)
 
 
 class FlightControllerProcess:
@@ -79,7 +58,8 @@ class FlightControllerProcess:
                  lockstep_timeout_s: float = 1.0, duration_s: float | None = None, verbose: bool = False,
                  sr_commands: bool = True, log_path: str | None = None, log_feed_fd: int | None = None,
                  key: bytes | None = None, link_loss: float = 0.0, link_delay: tuple[float, float] | None = None,
-                 progress_out: str | None = None, link_seed: int = 0):
+                 progress_out: str | None = None, link_seed: int = 0, companion_fd: int | None = None,
+                 flight_id: str | None = None):
         if clock == "lockstep" and companion_url in (None, "", "none"):
             raise UsageError("--clock lockstep needs a companion link: the FC advances only when it answers")
         self.design = design = build_design(config)
@@ -91,15 +71,22 @@ class FlightControllerProcess:
         self.speedup = speedup
         self.lockstep_timeout_s = lockstep_timeout_s
         self.max_ticks = None if duration_s is None else int(round(duration_s / design.ticks.dt_control_s))
-        # one signing state for both links: a frame captured on one is a replay on the other
-        signing = LinkSigning(key, accept_unsigned=True) if key is not None else None
-        gcs, companion = open_fc_link(gcs_url, "gcs", signing), open_fc_link(companion_url, "companion", signing)
+        # one signing state for both links: a stream is the link's it first appeared on (signing.LinkSigning)
+        self.link_signing = signing = LinkSigning(key, accept_unsigned=True) if key is not None else None
+        gcs, companion = open_fc_link(gcs_url, "gcs", signing), open_fc_link(companion_url, "companion", signing,
+                                                                              companion_fd)
+        if signing is not None and companion is not None:
+            signing.reserve("companion", COMPANION_SYSTEM_ID, COMPANION_COMPONENT_ID)
         self.endpoint = FlightControllerEndpoint(core, design, make_params(config, core, seed, attack, speedup),
                                                  gcs, companion, verbose, sr_commands, signed=key is not None)
         if self.endpoint.companion is not None:  # --link-loss / --link-delay: on what the FC sends its companion
             self.endpoint.companion.faults = make_faults(link_loss, link_delay, link_seed, "companion")
             self.endpoint.companion.bind_peer()  # a private link: udpout hears only the address it sends to
         self.progress = Progress(progress_out)
+        self.flight_id = flight_id
+        """``sr-mav fly``'s nonce for this flight, written into the summary (the launcher checks it)."""
+        self.companion_addresses: dict | None = None
+        """The companion link's own and peer address, kept when it closes (the launcher checks the pairing)."""
         self.recorder = None
         if log_path:
             from sr_mav.logs.fc_log import FlightControllerLog  # only a logged flight pays for its imports
@@ -192,6 +179,8 @@ class FlightControllerProcess:
             self.poll(0.0)  # what the peers sent last (e.g. the companion's mission report) is handled and logged
             publish_events(ep)
             self.progress.tick(core.tick, force=True)
+            if ep.companion is not None:
+                self.companion_addresses = {"local": ep.companion.local_address(), "peer": ep.companion.peer}
             for link in ep.links:
                 self._bad_report_wall[link.name] = 0.0
                 self._report_bad_frames(link)
@@ -252,6 +241,7 @@ class FlightControllerProcess:
         return {
             **fc_summary(self.core),
             "fc_ticks": self.core.tick,
+            "flight_id": self.flight_id, "companion_link": self.companion_addresses,
             "first_tick_perf_s": getattr(self, "first_tick_perf_s", None),
             "fc_events": [[e.tick, e.kind, e.detail] for e in self.core.events],
             "counters": {**ep.counters, "bad_frames": sum(link.bad_frames for link in ep.links),
@@ -259,6 +249,8 @@ class FlightControllerProcess:
                          "log_forced_records": self.recorder.forced if self.recorder is not None else 0,
                          "bad_frame_reasons": _merged(link.bad_reasons for link in ep.links),
                          "link_faults": _fault_counters(ep.companion), "lockstep_resends": self.lockstep_resends,
+                         **({"foreign_stream": self.link_signing.refused_foreign_stream}
+                            if self.link_signing is not None else {}),
                          **_input_counters(ep)},
             "log": str(self.recorder.path) if self.recorder is not None else None,
             "tick_lateness_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
@@ -294,12 +286,13 @@ def run_fc(config: SRMavConfig, seed: int, attack: str | None, gcs_url: str | No
            lockstep_timeout_s: float = 1.0, verbose: bool = False, sr_commands: bool = True,
            log_path: str | None = None, log_feed_fd: int | None = None, key: bytes | None = None,
            link_loss: float = 0.0, link_delay: tuple[float, float] | None = None,
-           progress_out: str | None = None, link_seed: int | None = None) -> int:
+           progress_out: str | None = None, link_seed: int | None = None, companion_fd: int | None = None,
+           flight_id: str | None = None) -> int:
     """Entry point of ``sr-mav sim``."""
     process = FlightControllerProcess(config, seed, attack, gcs_url, companion_url, clock, speedup,
                                       lockstep_timeout_s, duration_s, verbose, sr_commands, log_path, log_feed_fd,
                                       key, link_loss, link_delay, progress_out,
-                                      seed if link_seed is None else link_seed)
+                                      seed if link_seed is None else link_seed, companion_fd, flight_id)
     summary = process.run()
     if summary_out:
         with open(summary_out, "w", encoding="utf-8") as fh:

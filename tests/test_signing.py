@@ -14,6 +14,7 @@ import subprocess
 import time
 
 import pytest
+from key_holder import KeyHolder
 from mcap.reader import make_reader
 from sitl import WORKDIR, free_port, process, read_json, run_sr_mav, sr_mav_cmd
 
@@ -359,3 +360,35 @@ def test_a_forged_frame_with_a_future_timestamp_does_not_lock_out_the_key_holder
     assert station.command("wrong key", SET_MODE, 1, LOITER)[1] is None  # and one it has
     assert station.command("signed", SET_MODE, 1, LOITER)[1] == mavlink.MAV_RESULT_ACCEPTED
     assert station.state()[0] == LOITER
+
+
+def test_a_key_holder_on_the_gcs_link_cannot_silence_the_companion(tmp_path):
+    """The issue's probe (tests/key_holder.py): a claim on the companion's stream and a frame a day ahead from
+    the GCS link; the flight equals the baseline and a new, correctly signed GCS stream is still heard."""
+    key_path = tmp_path / "flight.key"
+    keygen(key_path)
+    station = KeyHolder(load_key_file(key_path))
+    station.start()
+    try:
+        fly = _fly("--key", str(key_path), "--gcs", f"udpout:127.0.0.1:{station.port}", "--log", "none",
+                   "--timeout", "60")
+    finally:
+        station.stop()
+    assert station.fired_at is not None
+    mission = json.loads(run_sr_mav("mission", "--governor", "baseline", "--seed", "3", "--json").stdout)
+    assert fly["reached_goal"] and fly["cycles"] == mission["cycles"]
+    assert abs(fly["mission_time_s"] - mission["mission_time_s"]) <= 0.01 + 1e-9
+    counters = fly["fc"]["counters"]
+    assert counters["foreign_stream"] == 1, counters  # the claim (a HEARTBEAT: read-only, so not bad_signature)
+    assert counters["lockstep_fallbacks"] == 0 and fly["companion"]["ack_failures"] == 0
+    assert station.acks == [mavlink.MAV_RESULT_ACCEPTED], (station.acks, station.texts)
+
+
+def test_a_fifo_as_key_file_is_one_line_not_a_hang(tmp_path):
+    fifo = tmp_path / "key.fifo"
+    os.mkfifo(fifo, 0o600)
+    for command in (("sim", "--companion", "none", "--duration", "1"), ("fly",)):
+        started = time.monotonic()
+        out = run_sr_mav(*command, "--key", str(fifo), timeout=30)
+        assert out.returncode == 2 and "is not a regular file" in out.stderr, out.stderr
+        assert "Traceback" not in out.stderr and time.monotonic() - started < 20

@@ -9,7 +9,6 @@ from __future__ import annotations
 import gc
 import json
 import os
-import socket
 import time
 from pathlib import Path
 
@@ -17,6 +16,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from sr_mav.errors import UsageError  # noqa: E402
 from sr_mav.mavlink import protocol  # noqa: F401  (sets MAVLINK20 before pymavlink is imported)
+from sr_mav.mavlink.endpoint import Endpoint, parse_endpoint, udp_socket
 from sr_mav.mavlink.saturate import pack_saturating
 from sr_mav.mavlink.signing import LINK_IDS, LinkSigning, keep_timestamp_current, sign_connection
 from sr_mav.mavlink.validate import frame_error_class
@@ -32,6 +32,28 @@ def freeze_startup_objects() -> None:
     gc.freeze()
 
 
+def _open(endpoint: Endpoint, system_id: int, component_id: int, what: str, fd: int | None):
+    """pymavlink's connection for ``endpoint``; a UDP one around the socket :mod:`.endpoint` opened (bound without
+    ``SO_REUSEADDR``, or the launcher's ``fd``), so that a port in use is refused, never shared."""
+    url = endpoint.pymavlink_url
+    if not endpoint.udp:
+        return mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id,
+                                          dialect="common", autoreconnect=False)
+    sock = udp_socket(endpoint, what, fd)
+    try:
+        # pymavlink's sending form opens an unbound socket and binds nothing: ours replaces it
+        sending = "udpbcast" if endpoint.scheme == "udpbcast" else "udpout"
+        conn = mavutil.mavlink_connection(f"{sending}:{endpoint.address}:{endpoint.port}", source_system=system_id,
+                                          source_component=component_id, dialect="common", autoreconnect=False)
+    except BaseException:
+        sock.close()
+        raise
+    conn.port.close()
+    conn.port, conn.fd = sock, sock.fileno()
+    conn.udp_server = endpoint.listening
+    return conn
+
+
 class MavLink:
     """One MAVLink endpoint (``udpin:``, ``udpout:``, ``tcp:`` ... as pymavlink spells them).
 
@@ -42,13 +64,16 @@ class MavLink:
     :param signing: sign every frame and check received ones (:mod:`sr_mav.mavlink.signing`), or None
     """
 
-    def __init__(self, url: str, system_id: int, component_id: int, name: str, signing: LinkSigning | None = None):
+    def __init__(self, url: str, system_id: int, component_id: int, name: str, signing: LinkSigning | None = None,
+                 fd: int | None = None, peer: tuple[str, int] | None = None):
         self.url = url
         self.name = name
+        self.endpoint = endpoint = parse_endpoint(url, f"the {name} link")  # one line for a bad URL, before any socket
         try:
-            self.conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id,
-                                                   dialect="common", autoreconnect=False)
-        except (OSError, ValueError) as exc:
+            self.conn = _open(endpoint, system_id, component_id, f"the {name} link {url!r}", fd)
+        except UsageError:
+            raise
+        except (OSError, ValueError, OverflowError) as exc:
             raise UsageError(f"cannot open MAVLink endpoint {url!r}: {exc}") from None
         except Exception as exc:  # pymavlink raises bare Exceptions for unknown schemes
             raise UsageError(f"cannot open MAVLink endpoint {url!r}: {exc}") from None
@@ -56,7 +81,7 @@ class MavLink:
         self.mav.robust_parsing = True
         self.signed = signing is not None
         if signing is not None:
-            sign_connection(self.conn, signing, LINK_IDS.get(name, 0))
+            sign_connection(self.conn, signing, LINK_IDS.get(name, 0), name)
         self.rx_frames = 0
         self.tx_frames = 0
         self.bad_frames = 0
@@ -66,7 +91,7 @@ class MavLink:
         self.last_rx_wall = 0.0
         self.recorder = None
         """A :class:`sr_mav.logs.recorder.FlightRecorder` that gets every frame in and out, or None."""
-        self._datagrams = url.startswith(("udp", "udpin", "udpout", "udpbcast"))
+        self._datagrams = endpoint.udp
         self.timeline: list[tuple[float, int, str]] | None = [] if os.environ.get(TIMELINE_ENV) else None
         """With ``$SR_MAV_TIMELINE`` set (a directory): (perf_counter, 1 sent / 0 received, first message
         type) of every datagram, written there on :meth:`close` (``bench/bench_lockstep.py`` reads them)."""
@@ -80,6 +105,8 @@ class MavLink:
         """Once bound (:meth:`bind_peer`), the one UDP address this link hears and answers."""
         self.foreign_datagrams = 0
         """Datagrams from another address than :attr:`peer`, dropped unread."""
+        if peer is not None:
+            self.bind_peer(peer)  # told who the peer is (``--autopilot-address``): nobody else is ever heard
 
     def bind_peer(self, address: tuple[str, int] | None = None) -> None:
         """Hear only ``address`` from now on (default: a ``udpout`` link's destination) and, on a ``udpin``
@@ -91,8 +118,7 @@ class MavLink:
         if address is None:
             if conn.udp_server:
                 return  # a server learns its peer from the first valid message (the caller binds then)
-            host, port = conn.destination_addr
-            address = (socket.gethostbyname(host), int(port))
+            address = (self.endpoint.address, self.endpoint.port)  # resolved when the URL was checked
         self.peer = (str(address[0]), int(address[1]))
         if conn.udp_server:
             conn.clients = {self.peer}
@@ -116,6 +142,15 @@ class MavLink:
         elif conn.broadcast:
             conn.last_address = address
         return data, address
+
+    def local_address(self) -> tuple[str, int] | None:
+        """The (address, port) our UDP socket is bound to (None before a ``udpout`` socket's first datagram, or
+        not UDP): the launcher and the summaries use it to check that two processes flew with each other."""
+        conn = self.conn
+        if not isinstance(conn, mavutil.mavudp):
+            return None
+        address = conn.port.getsockname()
+        return (str(address[0]), int(address[1])) if address[1] else None
 
     def fileno(self) -> int:
         return self.conn.fd

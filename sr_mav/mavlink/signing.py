@@ -92,13 +92,18 @@ def load_key_file(path: str | Path) -> bytes:
     """The secret of a key file; missing, unreadable, readable by others or malformed: a UsageError."""
     path = Path(path)
     try:
-        with open(path, "rb") as fh:
-            mode = os.fstat(fh.fileno()).st_mode
-            data = fh.read(MAX_PASSPHRASE + 64)
+        # non-blocking: opening a FIFO for reading would otherwise wait for a writer, silently, for ever
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except OSError as exc:
         raise UsageError(f"cannot read key file {path}: {exc.strerror}") from None
-    if not stat.S_ISREG(mode):
-        raise UsageError(f"key file {path} is not a regular file")
+    with os.fdopen(fd, "rb") as fh:
+        mode = os.fstat(fh.fileno()).st_mode
+        if not stat.S_ISREG(mode):
+            raise UsageError(f"key file {path} is not a regular file")
+        try:
+            data = fh.read(MAX_PASSPHRASE + 64)
+        except OSError as exc:
+            raise UsageError(f"cannot read key file {path}: {exc.strerror}") from None
     if mode & 0o077:
         raise UsageError(f"key file {path} is readable by others (mode {stat.S_IMODE(mode):04o}); "
                          f"chmod 600 {path}")
@@ -140,6 +145,16 @@ def _ascii(data: bytes, where: str) -> str:
 
 
 # --- a signed pymavlink connection --------------------------------------------------------------
+#: The most a received frame may move our own signing clock ahead of the wall clock. The spec has a receiver
+#: raise its clock to any good frame's timestamp (so a peer whose clock is ahead is not taken for a replayer);
+#: unbounded, one key holder's frame stamped a day ahead would make every new stream at the true time look a
+#: day old and be refused.
+MAX_CLOCK_LEAD_S = 60.0
+#: Streams (link id, system, component) a process tracks at most; a new one beyond is refused. Only a key
+#: holder can open a stream (a frame that fails its signature opens none), so this bounds what it can allocate.
+MAX_STREAMS = 256
+
+
 @dataclass
 class LinkSigning:
     """How one process signs its links (:class:`sr_mav.mavlink.link.MavLink` takes it).
@@ -148,24 +163,39 @@ class LinkSigning:
     :param accept_unsigned: True hands unsigned and badly signed frames on, marked ``msg.get_signed() is
         False``, for a :class:`SigningGate` to judge (the FC); False lets pymavlink drop them as bad data (the
         companion, which takes nothing unsigned from its autopilot)
-    :param streams: the last timestamp of each (link id, system, component) stream, one table for all links
-        of the process (as ArduPilot keeps it): a frame captured on one link and replayed on another is then
-        the same stream, and refused
+    :param owners: the link each signed stream (link id, system, component) first appeared on, one table for
+        all links of the process. Replay state is kept per link (each connection's own
+        ``stream_timestamps``); a stream that belongs to another link is refused, so a frame captured on one
+        link and replayed on another is refused, and a key holder on one link cannot claim (and so silence)
+        the stream of a peer on another
     """
 
     key: bytes
     accept_unsigned: bool = False
-    streams: dict = field(default_factory=dict)
+    owners: dict = field(default_factory=dict)
+    reserved: dict = field(default_factory=dict)
+    """(system, component) -> the link every stream of that sender belongs to, whatever its link id, from the
+    start (:meth:`reserve`): a key holder's frame that comes before the peer's first cannot claim it."""
+    refused_foreign_stream: int = 0
+    """Well-signed frames refused because their stream belongs to another link (or the stream table is full)."""
+
+    def reserve(self, link_name: str, system: int, component: int) -> None:
+        """Every stream of ``system``/``component`` belongs to ``link_name`` (the FC: its companion's)."""
+        self.reserved[(system, component)] = link_name
+
+    def owner(self, stream: tuple[int, int, int]) -> str | None:
+        """The link ``stream`` (link id, system, component) belongs to, or None (a new stream)."""
+        return self.owners.get(stream) or self.reserved.get(stream[1:])
 
 
-def sign_connection(conn, signing: LinkSigning, link_id: int) -> None:
+def sign_connection(conn, signing: LinkSigning, link_id: int, link_name: str) -> None:
     """Sign everything ``conn`` (a pymavlink connection) sends with ``link_id``; check what it receives."""
     # a callback either way: with one, pymavlink counts what it refuses (``signing.reject_count``)
     conn.setup_signing(signing.key, sign_outgoing=True,
                        allow_unsigned_callback=_accept_all if signing.accept_unsigned else _accept_none,
                        initial_timestamp=signing_timestamp(), link_id=link_id)
-    conn.mav.signing.stream_timestamps = signing.streams
-    _guard_stream_timestamps(conn.mav)
+    conn.mav.signing.stream_timestamps = {}  # this link's replay state
+    _guard_signature_check(conn.mav, signing, link_name)
 
 
 def _accept_all(mav, msg_id: int) -> bool:
@@ -191,26 +221,39 @@ def keep_timestamp_current(mav) -> None:
     signing.timestamp = max(signing.timestamp, signing_timestamp())
 
 
-def _guard_stream_timestamps(mav) -> None:
-    """Undo the stream timestamp pymavlink records for a frame whose signature then fails.
+def _guard_signature_check(mav, signing: LinkSigning, link_name: str) -> None:
+    """pymavlink's signature check (untouched) inside the rules it lacks, per link.
 
-    pymavlink (2.4.50) stores a frame's timestamp before it checks the signature, so one forged frame with a
-    far-future timestamp would make every later genuine frame of that stream look like a replay. The
-    MAVLink C library records it only for a good signature; this restores that order around pymavlink's own
-    check (the check itself is untouched).
+    - A stream that belongs to another link, or a new one beyond :data:`MAX_STREAMS`, is refused before the
+      check (a well-signed frame there is a replay across links, or a key holder claiming a peer's stream).
+    - pymavlink (2.4.50) stores a frame's timestamp before it checks the signature, so one forged frame with
+      a far-future timestamp would make every later genuine frame of that stream look like a replay; the
+      MAVLink C library records it only for a good signature. The stored value is restored on failure.
+    - A good frame raises our own clock to its timestamp (the spec) but never more than
+      :data:`MAX_CLOCK_LEAD_S` ahead of the wall clock.
+    - A good frame makes its stream this link's.
     """
     check = mav.check_signature
+    lead = int(MAX_CLOCK_LEAD_S * 100_000)
 
     def checked(msgbuf, src_system, src_component):
         stream = (msgbuf[-13], src_system, src_component)
-        before = mav.signing.stream_timestamps.get(stream)
+        owner = signing.owner(stream)
+        if owner is not None and owner != link_name or owner is None and len(signing.owners) >= MAX_STREAMS:
+            signing.refused_foreign_stream += 1
+            return False
+        timestamps = mav.signing.stream_timestamps
+        before, clock = timestamps.get(stream), mav.signing.timestamp
         ok = check(msgbuf, src_system, src_component)
         if not ok:
             if before is None:
-                mav.signing.stream_timestamps.pop(stream, None)
+                timestamps.pop(stream, None)
             else:
-                mav.signing.stream_timestamps[stream] = before
-        return ok
+                timestamps[stream] = before
+            return False
+        mav.signing.timestamp = min(mav.signing.timestamp, max(clock, signing_timestamp() + lead))
+        signing.owners[stream] = link_name
+        return True
 
     mav.check_signature = checked
 
