@@ -416,3 +416,27 @@ def test_a_companion_setpoint_stamped_ahead_grants_the_ticks_through_its_stamp(e
     assert ep.ack_tick == core.tick + 50
     target(ep.companion, now)  # an older answer never takes a grant back
     assert ep.ack_tick == core.tick + 50
+
+
+def test_answers_to_read_only_requests_are_capped_per_link_on_the_tick_clock(ep):
+    """A flood of PARAM_REQUEST_LIST costs at most ANSWER_BURST frames, then one per ANSWER_REFILL_TICKS ticks;
+    each link has its own budget, and the requests over it are counted, not answered."""
+    from sr_mav.mavlink.rate_cap import ANSWER_BURST, ANSWER_REFILL_TICKS
+
+    request = received(mavlink.MAVLink_param_request_list_message(FC_SYSTEM_ID, 1))
+    for _ in range(100):
+        handle(ep, ep.gcs, request)
+    lists = ANSWER_BURST // len(ep.params)
+    assert len(ep.gcs.only("PARAM_VALUE")) == lists * len(ep.params)
+    assert ep.counters["answers_rate_limited"] == 100 - lists
+    handle(ep, ep.gcs, received(mavlink.MAVLink_timesync_message(0, 7)))  # the burst's remainder: 64 - 60 = 4
+    assert len(ep.gcs.only("TIMESYNC")) == 1
+    handle(ep, ep.companion, request)  # another link, its own budget
+    assert len(ep.companion.only("PARAM_VALUE")) == len(ep.params)
+    for _ in range(len(ep.params) * ANSWER_REFILL_TICKS):  # the tick clock refills one list's worth
+        ep.core.step()
+    ep.gcs.sent.clear()
+    handle(ep, ep.gcs, request)
+    handle(ep, ep.gcs, request)
+    assert len(ep.gcs.only("PARAM_VALUE")) == len(ep.params)
+    assert ep.counters["answers_rate_limited"] == 100 - lists + 1

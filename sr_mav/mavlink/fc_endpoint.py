@@ -14,7 +14,7 @@ from sr_mav.control.design import Design
 from sr_mav.mavlink.fc_params import Param
 from sr_mav.mavlink.link import MavLink
 from sr_mav.mavlink.protocol import FC_COMPONENT_ID, FC_SYSTEM_ID, mavlink
-from sr_mav.mavlink.rate_cap import RateCap
+from sr_mav.mavlink.rate_cap import ANSWER_BURST, ANSWER_REFILL_TICKS, RateCap
 from sr_mav.mavlink.signing import LinkSigning, SigningGate
 from sr_mav.mavlink.validate import Refused
 from sr_mav.sr.fc_core import FlightControllerCore
@@ -65,11 +65,13 @@ class FlightControllerEndpoint:
         """Telemetry periods per link: SET_MESSAGE_INTERVAL changes the requesting link's, as ArduPilot does."""
         self.counters = {"bad_frames": 0, "foreign_target": 0, "refused_setpoints": 0, "unsupported_commands": 0,
                          "lockstep_fallbacks": 0, "policy_refused": 0, "stale_cycle_ids": 0,
-                         "late_checkpoints": 0, "foreign_levels": 0}
+                         "late_checkpoints": 0, "foreign_levels": 0, "answers_rate_limited": 0}
         self.refusals: dict[str, int] = {}
         """Fields refused by :mod:`.validate`, by reason class (so at most ``len(validate.REASONS)`` keys)."""
         self.text_cap = RateCap()
         """Caps the STATUSTEXTs of each kind (:mod:`.rate_cap`)."""
+        self.answer_cap = RateCap(ANSWER_BURST, ANSWER_REFILL_TICKS)
+        """Caps the frames sent in answer to read-only requests, per link (:meth:`may_answer`)."""
         self.signing: SigningGate | None = SigningGate(self.counters, self._refusal_notice) if signed else None
         """With a key: what :func:`sr_mav.mavlink.fc_messages.handle` asks before any handler runs."""
         self.msg_signed = False
@@ -108,6 +110,14 @@ class FlightControllerEndpoint:
     def flush(self) -> None:
         for link in self.links:
             link.flush()
+
+    def may_answer(self, link: MavLink, frames: int) -> bool:
+        """True if ``link`` may get ``frames`` answer frames to a read-only request now; else the request is
+        counted (``answers_rate_limited``) and goes unanswered, as over a radio a ground station retries."""
+        if self.answer_cap.allow(link.name, self.core.tick, frames):
+            return True
+        self.counters["answers_rate_limited"] += 1
+        return False
 
     def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO, kind: str | None = None) -> None:
         """Broadcast ``text`` (cut at 50 characters) unless its kind is over the rate cap (then only counted).

@@ -155,7 +155,7 @@ def _checked_setpoint(core, msg) -> tuple[str | None, np.ndarray | None]:
 
 
 def _on_param_request_list(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
-    if _for_us(ep, msg, "PARAM_REQUEST_LIST"):
+    if _for_us(ep, msg, "PARAM_REQUEST_LIST") and ep.may_answer(link, len(ep.params)):
         for i, name in enumerate(ep.params):
             link.send(param_value(ep.params, name, i))
 
@@ -167,7 +167,7 @@ def _on_param_request_read(ep: FlightControllerEndpoint, link: MavLink, msg) -> 
     names = list(ep.params)
     index = v.integer(msg.param_index, "param_index", v.INT16)
     name = v.text(msg.param_id, "param_id") if index < 0 else (names[index] if index < len(names) else "")
-    if name in ep.params:
+    if name in ep.params and ep.may_answer(link, 1):
         link.send(param_value(ep.params, name, names.index(name)))
 
 
@@ -200,6 +200,8 @@ def _on_mission_request_list(ep: FlightControllerEndpoint, link: MavLink, msg) -
     """No missions on board: a count of 0, so a ground station's mission download ends at once."""
     if _for_us(ep, msg, "MISSION_REQUEST_LIST"):
         mission_type = v.integer(msg.mission_type, "mission_type", v.UINT8)
+        if not ep.may_answer(link, 1):
+            return
         link.send(mavlink.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0,
                                                         mission_type))
 
@@ -208,6 +210,8 @@ def _on_file_transfer_protocol(ep: FlightControllerEndpoint, link: MavLink, msg)
     if not _for_us(ep, msg, "FILE_TRANSFER_PROTOCOL"):
         return
     req = v.byte_array(msg.payload, "payload", 4)
+    if not ep.may_answer(link, 1):
+        return
     # NAK (opcode 129) of the request's opcode with error FileNotFound (10): no MAVFTP here;
     # a reply carries the request's sequence number + 1
     seq = (int.from_bytes(req[0:2], "little") + 1) % 65536
@@ -224,7 +228,7 @@ def _on_named_value_float(ep: FlightControllerEndpoint, link: MavLink, msg) -> N
 
 def _on_timesync(ep: FlightControllerEndpoint, link: MavLink, msg) -> None:
     """A request (tc1 0) is answered with our clock; answers to requests are not ours to take."""
-    if v.integer(msg.tc1, "tc1", v.INT64) == 0:
+    if v.integer(msg.tc1, "tc1", v.INT64) == 0 and ep.may_answer(link, 1):
         now_ns = int((time.monotonic() - ep.boot_wall) * 1e9)
         link.send(mavlink.MAVLink_timesync_message(now_ns, v.integer(msg.ts1, "ts1", v.INT64)))
 

@@ -22,6 +22,9 @@ from sr_mav.mavlink.signing import LINK_IDS, LinkSigning, keep_timestamp_current
 from sr_mav.mavlink.validate import frame_error_class
 
 TIMELINE_ENV = "SR_MAV_TIMELINE"
+#: Datagrams one :meth:`MavLink.receive` reads at most: the rest wait in the socket's buffer for the next call,
+#: so a flood on one link cannot hold its owner (the FC's tick, the other link) for longer than this many.
+MAX_DATAGRAMS_PER_RECEIVE = 256
 
 
 def freeze_startup_objects() -> None:
@@ -221,11 +224,12 @@ class MavLink:
         return timeout_s if due is None else min(timeout_s, due)
 
     def receive(self) -> list:
-        """Every complete, valid message waiting on the socket (never blocks)."""
+        """The complete, valid messages of the datagrams waiting on the socket, at most
+        :data:`MAX_DATAGRAMS_PER_RECEIVE` of them (never blocks)."""
         if self.faults is not None:
             self._release_delayed()
         out = []
-        while True:
+        for _ in range(MAX_DATAGRAMS_PER_RECEIVE):
             try:
                 data, address = self._recv()
             except OSError:

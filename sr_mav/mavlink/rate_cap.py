@@ -15,6 +15,13 @@ BURST = 10
 REFILL_TICKS = 100
 #: Kinds tracked at most; any further kind shares one bucket (kinds come from code, so this is a backstop).
 MAX_KINDS = 64
+#: Frames the FC may send at once in answer to read-only requests (PARAM_REQUEST_LIST, PARAM_REQUEST_READ,
+#: MISSION_REQUEST_LIST, TIMESYNC, MAVFTP) on one link: a ground station's parameter download at connect (12
+#: frames) five times over. Such requests need no signature, so without a cap one datagram asking for the
+#: parameter list made the FC send 12 and a flood took the tick's budget.
+ANSWER_BURST = 64
+#: ... then one more answer frame per this many control ticks (50 a second of simulation time per link).
+ANSWER_REFILL_TICKS = 2
 
 
 class RateCap:
@@ -29,13 +36,14 @@ class RateCap:
         """kind -> texts dropped since the last one of that kind went out."""
         self.dropped_total = 0
 
-    def allow(self, kind: str, tick: int) -> bool:
+    def allow(self, kind: str, tick: int, cost: int = 1) -> bool:
+        """Spend ``cost`` tokens of ``kind`` if it has them (all or nothing); else count one drop."""
         if kind not in self._buckets and len(self._buckets) >= MAX_KINDS:
             kind = "other"
         tokens, since = self._buckets.get(kind, (float(self.burst), tick))
         tokens = min(float(self.burst), tokens + (tick - since) / self.refill_ticks)
-        if tokens >= 1.0:
-            self._buckets[kind] = (tokens - 1.0, tick)
+        if tokens >= cost:
+            self._buckets[kind] = (tokens - cost, tick)
             return True
         self._buckets[kind] = (tokens, tick)
         self.dropped[kind] = self.dropped.get(kind, 0) + 1
