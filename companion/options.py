@@ -35,6 +35,16 @@ class CompanionOptions:
     link_loss: float = 0.0
     link_delay: tuple[float, float] | None = None
     link_seed: int = 0
+    autopilot_address: tuple[str, int] | None = None
+    """``--autopilot-address``: a UDP link hears and answers only this (IPv4, port) from the start; None: the
+    source of the first autopilot heartbeat taken (``sr-mav fly`` passes its FC's socket, so a reflected frame
+    of the FC's, validly signed or not, is never taken for it)."""
+    connect_fd: int | None = None
+    """``sr-mav fly``: the link's UDP socket, already bound by the launcher (which holds the port)."""
+    flight_id: str | None = None
+    """``sr-mav fly``'s nonce for this flight, written into the summary."""
+    progress_out: str | None = None
+    """``sr-mav fly``: the autopilot clock heard, for the launcher's ``--timeout`` (:mod:`sr_mav.progress_file`)."""
 
 
 #: Settled at the start: within this distance (m) and under this speed (m/s) ...

@@ -43,6 +43,7 @@ from sr_mav.mavlink.protocol import (
     PAIR_TOLERANCE_MS,
 )
 from sr_mav.mavlink.signing import LinkSigning, refused_frames
+from sr_mav.progress_file import Progress
 from sr_mav.sr.governors import Governor
 from sr_mav.sr.supervisor import Supervisor
 from sr_mav.vehicle.frames import paper_to_ned
@@ -63,7 +64,9 @@ class CompanionProcess(AutopilotPhases):
         self.design = load_design(o.design_path, config) if o.design_path else build_design(config)
         self.supervisor = Supervisor(self.design, governor)
         self.link = MavLink(o.url, COMPANION_SYSTEM_ID, COMPANION_COMPONENT_ID, "fc",
-                            LinkSigning(o.key) if o.key is not None else None)
+                            LinkSigning(o.key) if o.key is not None else None, fd=o.connect_fd,
+                            peer=o.autopilot_address)
+        self.progress = Progress(o.progress_out)
         self.link.faults = make_faults(o.link_loss, o.link_delay, o.link_seed, "fc")  # --link-loss / --link-delay
         self.profile = PROFILES[o.profile]
         self.next_job = f"flying {governor.name}"
@@ -125,6 +128,7 @@ class CompanionProcess(AutopilotPhases):
             ready, _, _ = select.select(fds, [], [], self.link.wait_s(timeout_s))  # new log records wake us too
             msgs = self.link.receive() if self.link.fileno() in ready else []
         dispatch(self.autopilot, msgs, MESSAGE_HANDLERS)
+        self.progress.tick(self.autopilot.autopilot_ms)
         return msgs
     # --- phases -------------------------------------------------------------------------------
     def wait_for_autopilot(self) -> None:
@@ -169,11 +173,13 @@ class CompanionProcess(AutopilotPhases):
                 self.log(f"goal reached after {self.supervisor.machine.cycle} cycles ({self._sr_mode()})")
             self.finish()
         finally:
+            self.addresses = {"local": self.link.local_address(), "peer": self.link.peer}
             self.link.close()
             if self.recorder is not None:
                 self.recorder.close()
         summary = self.autopilot.summary()
         summary["fly_perf_s"] = getattr(self, "fly_perf_s", None)
+        summary |= self.identity()
         faults = self.link.faults
         summary["link_faults"] = faults.counters() if faults is not None else {"sent": 0, "dropped": 0, "delayed": 0}
         if self.link.signed:
@@ -182,6 +188,12 @@ class CompanionProcess(AutopilotPhases):
 
     def stop(self) -> None:
         self._stop = True
+
+    def identity(self) -> dict:
+        """Which flight and which autopilot this was: ``sr-mav fly``'s nonce and the link's own and peer address
+        (the launcher refuses a summary of another flight's, or of another FC's)."""
+        addresses = getattr(self, "addresses", None) or {"local": self.link.local_address(), "peer": self.link.peer}
+        return {"flight_id": self.options.flight_id, "link": addresses}
 
     def _sr_mode(self) -> str:
         """Which SR flew: full (the autopilot took checkpoints and rollbacks; which applet, if one said so) or
@@ -233,7 +245,7 @@ def run_companion(config: SRMavConfig, governor: Governor, options: CompanionOpt
     try:
         summary = process.run()
     except CompanionError as exc:
-        summary = process.autopilot.summary()
+        summary = process.autopilot.summary() | process.identity()
         summary["error"] = str(exc)
         _write_summary(summary, summary_out)
         if process.sink is not None:

@@ -141,6 +141,7 @@ class FlightControllerProcess:
         freeze_startup_objects()
         self.first_tick_perf_s = time.perf_counter()  # start-up ends here: imports, design, links are done
         publish(ep, log_tick=False)  # the boot state goes out; the log starts with the first tick
+        self.progress.tick(core.tick, force=True)  # booted: `fly --timeout` counts from here
         self._next_wall = time.monotonic() + dt_wall
         instability_reported = False
         try:

@@ -73,3 +73,50 @@ def delay_arg(text: str) -> tuple[float, float]:
         return parse_delay(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def url_arg(text: str) -> str:
+    """A MAVLink endpoint URL (:func:`sr_mav.mavlink.endpoint.parse_endpoint`: scheme, host that resolves, port
+    1-65535) or ``none``; kept as written (the link resolves it again when it opens)."""
+    from sr_mav.errors import UsageError
+    from sr_mav.mavlink.endpoint import NONE, parse_endpoint
+
+    if text.lower() == NONE:
+        return text
+    try:
+        parse_endpoint(text, "URL")
+    except UsageError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def port_arg(text: str) -> int:
+    from sr_mav.errors import UsageError
+    from sr_mav.mavlink.endpoint import check_port
+
+    try:
+        return check_port(text)
+    except UsageError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def address_arg(text: str) -> tuple[str, int]:
+    """``HOST:PORT``, resolved to (IPv4, port)."""
+    from sr_mav.errors import UsageError
+    from sr_mav.mavlink.endpoint import parse_address
+
+    try:
+        return parse_address(text, "the address")
+    except UsageError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+#: ``sr-mav fly``'s per-flight nonce: this many lower-case hex digits (64 random bits).
+FLIGHT_ID_HEX = 16
+
+
+def flight_id_arg(text: str) -> str:
+    """``--flight-id``, the nonce ``sr-mav fly`` gives both children for their summaries."""
+    if len(text) != FLIGHT_ID_HEX or any(c not in "0123456789abcdef" for c in text):
+        raise argparse.ArgumentTypeError(f"a flight id is {FLIGHT_ID_HEX} lower-case hex digits, got {text[:40]!r}")
+    return text

@@ -101,7 +101,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return run_fc(_load(args), args.seed, args.attack, _url(args.gcs), _url(args.companion), args.clock,
                   args.speedup, args.summary_out, args.duration, args.lockstep_timeout, args.verbose,
                   not args.no_sr, args.log, args.log_feed, key, args.link_loss, args.link_delay,
-                  args.progress_out, link_seed=_link_seed(args))
+                  args.progress_out, link_seed=_link_seed(args), companion_fd=args.companion_fd,
+                  flight_id=args.flight_id)
 
 
 def _cmd_companion(args: argparse.Namespace) -> int:
@@ -111,7 +112,8 @@ def _cmd_companion(args: argparse.Namespace) -> int:
     governor = make_governor(args.governor, args.policy)  # fails before connecting
     options = _companion_options(
         args, clock=args.clock, design_path=args.design, log_feed_fd=args.log_feed, log_path=args.log,
-        link_loss=args.link_loss, link_delay=args.link_delay, link_seed=_link_seed(args))
+        link_loss=args.link_loss, link_delay=args.link_delay, link_seed=_link_seed(args), connect_fd=args.connect_fd,
+        flight_id=args.flight_id, progress_out=args.progress_out)
     return run_companion(_load(args), governor, options, args.summary_out, args.json)
 
 
@@ -122,7 +124,7 @@ def _companion_options(args: argparse.Namespace, **extra) -> CompanionOptions:
     return CompanionOptions(
         url=args.connect, profile=args.profile, connect_timeout_s=args.connect_timeout,
         ready_timeout_s=args.ready_timeout, verbose=args.verbose, land=args.land, origin=args.origin,
-        key=_signing_key(args), **extra)
+        key=_signing_key(args), autopilot_address=args.autopilot_address, **extra)
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -18,23 +19,46 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from sr_mav.cli.arg_types import FLIGHT_ID_HEX
 from sr_mav.errors import SRMavError
 from sr_mav.logs.feed import make_pipe
+from sr_mav.mavlink.endpoint import bind_udp, parse_endpoint
 from sr_mav.mavlink.signing import key_pipe, new_passphrase
+from sr_mav.progress_file import read_progress
 from sr_mav.sr.mission import MissionSummary, summarize
 
 #: ``fly`` gives up when the simulation has not advanced for this many wall seconds (``--timeout``).
 STALL_S = 60.0
+#: A child still running when ``fly`` ends gets SIGTERM, and SIGKILL after this many seconds.
+CLEANUP_GRACE_S = 5.0
 
 
 class FlightError(SRMavError):
     """A child process failed; the message carries its reason."""
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+_NAMES = {"fc": "flight controller", "companion": "companion"}
+
+
+#: Both children's link sockets are on this address: the launcher binds them and hands them over.
+LOCALHOST = "127.0.0.1"
+
+
+def check_same_flight(flight_id: str, fc: dict, sup: dict) -> None:
+    """Refuse two halves that are not of one flight: each child carries the launcher's nonce, and the
+    companion's peer is the FC's own socket and the FC's the companion's (a crossed pair is one line)."""
+    for who, half in (("flight controller", fc), ("companion", sup)):
+        if half.get("flight_id") != flight_id:
+            raise FlightError(f"the {who}'s summary is of another flight (flight id {half.get('flight_id')!r}, "
+                              f"this flight's {flight_id!r}); nothing merged")
+    fc_link, comp_link = fc.get("companion_link") or {}, sup.get("link") or {}
+
+    def same(a, b) -> bool:
+        return a is not None and b is not None and list(a) == list(b)
+
+    if not (same(comp_link.get("peer"), fc_link.get("local")) and same(fc_link.get("peer"), comp_link.get("local"))):
+        raise FlightError(f"the companion flew with another flight controller (its peer {comp_link.get('peer')}, "
+                          f"this flight's FC at {fc_link.get('local')}); nothing merged")
 
 
 @dataclass
@@ -93,11 +117,24 @@ class Flight:
 
     def __init__(self, options: FlyOptions, mission_time_hint_s: float):
         self.o = options
+        if options.gcs_url and options.gcs_url.lower() != "none":
+            parse_endpoint(options.gcs_url, "--gcs")  # one line here, not in the FC child
+        # Both link sockets are bound here, exclusively (no SO_REUSEADDR), and handed to the children: the port
+        # is this flight's from now until its children exit (a second flight on it is "in use" at once), and the
+        # companion knows its FC's source address before the first datagram (a --gcs reflecting the FC's own
+        # frames to the companion's port is a stranger, signed or not).
+        self.sockets: dict[str, socket.socket] = {}
+        self.sockets["companion"] = bind_udp(LOCALHOST, options.companion_port or 0, "--port")
+        self.sockets["fc"] = bind_udp(LOCALHOST, 0, "the FC's companion link")
+        self.port = self.sockets["companion"].getsockname()[1]
+        self.fc_port = self.sockets["fc"].getsockname()[1]
+        self.flight_id = secrets.token_hex(FLIGHT_ID_HEX // 2)
+        """This flight's nonce: both children write it into their summaries, which must carry it."""
         self.tmp = Path(tempfile.mkdtemp(prefix="sr-mav-fly-"))
-        self.port = options.companion_port or free_udp_port()
         self.procs: dict[str, subprocess.Popen] = {}
-        self._progress = (-1, time.monotonic())
-        """(the FC's last reported tick, when it changed)"""
+        now = time.monotonic()
+        self._progress = {"fc": (None, now), "companion": (None, now)}
+        """Each child's last reported progress (``--progress-out``) and when it changed."""
         self.logs: dict[str, Path] = {}
         self.signing = "insecure" if not options.signed else "key file" if options.key_path else "per-flight key"
         self.stall_s = options.timeout_s or STALL_S
@@ -135,8 +172,9 @@ class Flight:
             raise FlightError(f"log {log} exists; sr-mav never overwrites a log (choose another --log)")
         gcs = self.o.gcs_url or "none"
         fc_cmd = _child_cmd("sim", "--clock", self.o.clock, "--speedup", repr(self.o.speedup),
-                            "--seed", str(self.o.seed), "--companion", f"udpout:127.0.0.1:{self.port}",
-                            "--gcs", gcs, "--summary-out", str(fc_out), "--progress-out", str(self.tmp / "progress"),
+                            "--seed", str(self.o.seed), "--companion", f"udpout:{LOCALHOST}:{self.port}",
+                            "--companion-fd", str(self.sockets["fc"].fileno()), "--flight-id", self.flight_id,
+                            "--gcs", gcs, "--summary-out", str(fc_out), "--progress-out", str(self.tmp / "fc.progress"),
                             *self._common())
         feed = make_pipe() if record else None
         if record:
@@ -148,7 +186,11 @@ class Flight:
 
         if self.o.attack:
             fc_cmd += ["--attack", self.o.attack]
-        comp_cmd = _child_cmd("companion", "--connect", f"udpin:127.0.0.1:{self.port}", "--governor",
+        comp_cmd = _child_cmd("companion", "--connect", f"udpin:{LOCALHOST}:{self.port}",
+                              "--connect-fd", str(self.sockets["companion"].fileno()),
+                              "--autopilot-address", f"{LOCALHOST}:{self.fc_port}", "--flight-id", self.flight_id,
+                              "--progress-out", str(self.tmp / "companion.progress"),
+                              "--connect-timeout", repr(self.stall_s), "--governor",
                               self.o.governor, "--summary-out", str(comp_out), "--clock", self.o.clock,
                               *self._common())
         if self.o.policy:
@@ -167,23 +209,26 @@ class Flight:
                 comp_cmd += ["--key-fd", str(key_fds[0])]
                 fc_cmd += ["--key-fd", str(key_fds[1])]
             # the companion listens first, so the FC's first datagrams are not lost
-            self._start("companion", comp_cmd, ((feed[0],) if record else ()) + tuple(key_fds[:1]))
-            self._start("fc", fc_cmd, ((feed[1],) if record else ()) + tuple(key_fds[1:]))
+            self._start("companion", comp_cmd, ((feed[0],) if record else ()) + tuple(key_fds[:1])
+                        + (self.sockets["companion"].fileno(),))
+            self._start("fc", fc_cmd, ((feed[1],) if record else ()) + tuple(key_fds[1:])
+                        + (self.sockets["fc"].fileno(),))
             while key_fds:
                 os.close(key_fds.pop())
+            self._close_sockets()  # the children hold them now
             if feed:
                 os.close(feed[0])
                 os.close(feed[1])
                 feed = None
             self._wait_companion(wall0, comp_out, early=record)
             self._stop("fc")
-            fc_rc = self.procs["fc"].wait(timeout=15)
-            if fc_rc != 0:
-                raise FlightError(f"flight controller failed (exit {fc_rc}): {_last_line(self.logs['fc'].read_text())}")
+            self._wait_exit("fc", self.stall_s, "stop", ok=(0,))
             if record:  # the companion finishes the log once the FC has closed the feed
-                self._wait_exit("companion", 120.0)
+                self._wait_exit("companion", self.stall_s, "finish the flight log")
             sup, fc = self._read(comp_out, "companion"), self._read(fc_out, "fc")
+            check_same_flight(self.flight_id, fc, sup)
         finally:
+            self._close_sockets()
             if feed:
                 os.close(feed[0])
                 os.close(feed[1])
@@ -196,7 +241,7 @@ class Flight:
                       "companion": {k: sup[k] for k in ("acks", "ack_failures", "ack_retries", "reaction_latency_ms",
                                                         "timesync_rtt_ms", "bad_frames", "answer_repeats",
                                                         "clock_resyncs", "lost_cycles", "checkpoint_acks_lost",
-                                                        "link_faults")}}
+                                                        "link_faults", "foreign_address")}}
         return summary
 
     def _wait_companion(self, wall0: float, summary: Path, early: bool = False) -> None:
@@ -214,30 +259,50 @@ class Flight:
             if fc.poll() is not None:
                 raise FlightError(f"flight controller exited early (exit {fc.returncode}): "
                                   f"{_last_line(self.logs['fc'].read_text())}")
-            if self._stalled():
-                raise FlightError(f"the flight made no progress for {self.stall_s:.0f} s of wall time "
-                                  f"(simulated time stuck at {self._progress[0] / 100:.2f} s)")
+            stuck = self._stalled()
+            if stuck:
+                raise FlightError(f"the flight made no progress for {self.stall_s:g} s of wall time (--timeout): "
+                                  + "; ".join(self._stuck_at(name) for name in stuck))
             time.sleep(0.02)
 
-    def _stalled(self) -> bool:
-        """True once the FC's tick (its ``--progress-out`` file) has not changed for :attr:`stall_s`: the
-        limit follows simulated progress, so a loaded machine makes a flight slow, never failed."""
-        try:
-            tick = int((self.tmp / "progress").read_text() or -1)
-        except (OSError, ValueError):
-            tick = -1  # not started yet: the companion's own connect timeout covers a FC that never speaks
+    def _stalled(self) -> list[str]:
+        """The children whose clock (its ``--progress-out`` file: the FC's tick, the autopilot time the companion
+        has heard) has not changed for :attr:`stall_s`, from the launch on (start-up, handshake and flight alike);
+        empty while both advance. The limit follows simulated progress, so a loaded machine makes a flight slow,
+        never failed."""
         now = time.monotonic()
-        if tick != self._progress[0]:
-            self._progress = (tick, now)
-        return now - self._progress[1] > self.stall_s
+        stuck = []
+        for name, (value, since) in self._progress.items():
+            current = read_progress(self.tmp / f"{name}.progress")
+            if current != value:
+                self._progress[name] = (current, now)
+            elif now - since > self.stall_s:
+                stuck.append(name)
+        return stuck
 
-    def _wait_exit(self, name: str, timeout_s: float) -> None:
+    def _wait_exit(self, name: str, timeout_s: float, what: str, ok: tuple[int, ...] = (0, 1)) -> None:
+        """Wait for ``name`` to exit (to ``what``) at most ``timeout_s``; an exit code outside ``ok`` is its failure
+        (1 from the companion: the mission ended without reaching the goal, which the summary reports)."""
         try:
             rc = self.procs[name].wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            raise FlightError(f"{name} did not finish the flight log within {timeout_s:.0f} s") from None
-        if rc not in (0, 1):  # 1: the mission ended without reaching the goal, which the summary reports
-            raise FlightError(f"{name} failed (exit {rc}): {_last_line(self.logs[name].read_text())}")
+            raise FlightError(f"the {_NAMES[name]} did not {what} within {timeout_s:g} s (--timeout)") from None
+        if rc not in ok:
+            raise FlightError(f"{_NAMES[name]} failed (exit {rc}): {_last_line(self.logs[name].read_text())}")
+
+    def _close_sockets(self) -> None:
+        for sock in self.sockets.values():
+            sock.close()
+        self.sockets.clear()
+
+    def _stuck_at(self, name: str) -> str:
+        value = self._progress[name][0]
+        if value is None:
+            return f"the {_NAMES[name]} never started"
+        if value < 0:
+            return "the companion has heard no autopilot"
+        seconds = value / 100 if name == "fc" else value / 1000  # FC ticks of 10 ms; autopilot milliseconds
+        return f"the {_NAMES[name]}'s clock stuck at {seconds:.2f} s"
 
     def _read(self, path: Path, who: str) -> dict:
         try:
@@ -254,7 +319,8 @@ class Flight:
         for proc in self.procs.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + 5
+                proc.send_signal(signal.SIGCONT)  # a stopped child (SIGSTOP, Ctrl-Z) ends now, not at the SIGKILL
+        deadline = time.monotonic() + CLEANUP_GRACE_S
         for proc in self.procs.values():
             try:
                 proc.wait(timeout=max(deadline - time.monotonic(), 0.1))
@@ -280,5 +346,6 @@ def fly(options: FlyOptions, mission_time_hint_s: float = 300.0) -> tuple[Missio
     try:
         summary = flight.run()
     finally:
+        flight._close_sockets()
         signal.signal(signal.SIGTERM, previous)
     return summary, flight.extra

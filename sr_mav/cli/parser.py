@@ -9,7 +9,19 @@ from __future__ import annotations
 import argparse
 
 from sr_mav.cli.applet_command import cmd_ardupilot_applet
-from sr_mav.cli.arg_types import count_arg, delay_arg, loss_arg, noise_arg, point_arg, positive_arg, seed_arg
+from sr_mav.cli.arg_types import (
+    address_arg,
+    count_arg,
+    delay_arg,
+    flight_id_arg,
+    loss_arg,
+    noise_arg,
+    point_arg,
+    port_arg,
+    positive_arg,
+    seed_arg,
+    url_arg,
+)
 from sr_mav.cli.commands import (
     _cmd_campaign,
     _cmd_companion,
@@ -119,10 +131,12 @@ def build_parser() -> argparse.ArgumentParser:
                                    "software image, speaking MAVLink 2 like an ArduCopter in GUIDED. It sends to "
                                    "the GCS and the companion endpoints and answers whoever talks to it. "
                                    "Stop with Ctrl-C.")
-    p.add_argument("--gcs", default=DEFAULT_GCS_URL, metavar="URL",
+    p.add_argument("--gcs", default=DEFAULT_GCS_URL, metavar="URL", type=url_arg,
                    help=f"ground-station link, a pymavlink URL or 'none' (default {DEFAULT_GCS_URL})")
-    p.add_argument("--companion", default=DEFAULT_COMPANION_URL, metavar="URL",
+    p.add_argument("--companion", default=DEFAULT_COMPANION_URL, metavar="URL", type=url_arg,
                    help=f"companion link, a pymavlink URL or 'none' (default {DEFAULT_COMPANION_URL})")
+    p.add_argument("--companion-fd", type=int, default=None, metavar="FD", help=argparse.SUPPRESS)  # set by `fly`
+    p.add_argument("--flight-id", type=flight_id_arg, default=None, help=argparse.SUPPRESS)  # set by `fly`
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
                    help="realtime (wall clock, --speedup) or lockstep (a tick advances only once the companion "
                         "has answered the previous one; default realtime)")
@@ -142,8 +156,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_sim)
 
     autopilot = _Parser(add_help=False)  # what companion and identify both take
-    autopilot.add_argument("--connect", default="udpin:127.0.0.1:14540", metavar="URL",
-                   help="the autopilot, a pymavlink URL (default udpin:127.0.0.1:14540)")
+    autopilot.add_argument("--connect", default="udpin:127.0.0.1:14540", metavar="URL", type=url_arg,
+                   help="the autopilot, a pymavlink URL (default udpin:127.0.0.1:14540; udpin binds the port "
+                        "exclusively: a port in use is an error)")
+    autopilot.add_argument("--autopilot-address", type=address_arg, default=None, metavar="HOST:PORT",
+                   help="a UDP --connect hears and answers only this source address (the autopilot's own socket); "
+                        "datagrams from anywhere else are dropped and counted (foreign_address). Default: the "
+                        "address of the first autopilot heartbeat taken")
     autopilot.add_argument("--profile", choices=("ardupilot", "px4"), default="ardupilot",
                    help="ardupilot: GUIDED mode; px4: stream setpoints, then OFFBOARD (default ardupilot)")
     autopilot.add_argument("--connect-timeout", type=positive_arg, default=30.0, metavar="S",
@@ -177,6 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="record the companion's view (its link's frames both ways, the SR commands it sends) to "
                         "this MCAP file (never overwritten); `sr-mav fly` records the FC's log instead")
     p.add_argument("--log-feed", type=int, default=None, metavar="FD", help=argparse.SUPPRESS)  # set by `fly`
+    p.add_argument("--connect-fd", type=int, default=None, metavar="FD", help=argparse.SUPPRESS)  # set by `fly`
+    p.add_argument("--flight-id", type=flight_id_arg, default=None, help=argparse.SUPPRESS)  # set by `fly`
+    p.add_argument("--progress-out", default=None, metavar="PATH", help=argparse.SUPPRESS)  # set by `fly`
     _add_key_options(p)
 
     p.set_defaults(func=_cmd_companion)
@@ -344,9 +366,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="lockstep",
                    help="lockstep (deterministic, as fast as the link allows; default) or realtime")
     p.add_argument("--speedup", type=positive_arg, default=1.0, metavar="N", help="realtime: N times faster")
-    p.add_argument("--gcs", default=None, metavar="URL",
-                   help="also stream to a ground station, e.g. udpout:127.0.0.1:14550 (default: none)")
-    p.add_argument("--port", type=int, default=None, help="UDP port of the companion link (default: a free one)")
+    p.add_argument("--gcs", default=None, metavar="URL", type=url_arg,
+                   help="also stream to a ground station, e.g. udpout:127.0.0.1:14550 (default: none); it can "
+                        "only watch: the companion hears only its FC's own socket")
+    p.add_argument("--port", type=port_arg, default=None,
+                   help="UDP port of the companion link (default: a free one); a port in use is an error")
     p.add_argument("--timeout", type=positive_arg, default=None, metavar="S",
                    help="give up when the FC's simulated time has not advanced for S wall seconds (default 60): "
                         "a loaded machine is slow, not failed")

@@ -29,12 +29,14 @@ MESSAGE_IDS = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in DEFA
 MESSAGE_NAMES = {msg_id: name for name, msg_id in MESSAGE_IDS.items()}
 
 
-def open_fc_link(url: str | None, name: str, signing: LinkSigning | None = None) -> MavLink | None:
+def open_fc_link(url: str | None, name: str, signing: LinkSigning | None = None,
+                 fd: int | None = None) -> MavLink | None:
     """The FC's end of one link (``gcs`` or ``companion``), or None for no URL / ``none``; with ``signing``
-    (``accept_unsigned=True``: the :class:`SigningGate` judges) every frame out is signed."""
+    (``accept_unsigned=True``: the :class:`SigningGate` judges) every frame out is signed. ``fd``: the bound
+    socket ``sr-mav fly`` chose for it (so the companion knows which source address is its FC)."""
     if url in (None, "", "none"):
         return None
-    return MavLink(url, FC_SYSTEM_ID, FC_COMPONENT_ID, name, signing)
+    return MavLink(url, FC_SYSTEM_ID, FC_COMPONENT_ID, name, signing, fd=fd)
 
 
 class FlightControllerEndpoint:

@@ -1,0 +1,232 @@
+"""A flight's processes find each other, not someone else (issue 25, parts 5 and 6), over real UDP with real
+``sr-mav`` processes: a ``--gcs`` that reflects the FC's own (validly signed) frames to the companion's port is
+a stranger, two flights on one port are "in use", ``--timeout`` holds when a peer never appears, and a bad
+endpoint is one line and exit 2 in the parent and in each child."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from sitl import WORKDIR, free_port, run_sr_mav, sr_mav_cmd
+
+from sr_mav.cli.launch import check_same_flight
+from sr_mav.errors import UsageError
+from sr_mav.mavlink.endpoint import bind_udp, parse_endpoint
+
+#: A short mission (7 SR cycles): the race is at the start, the flight only has to finish.
+SHORT = "[mission]\ngoal = [1.5, 1.5, 1.5]\n"
+#: The reflector forwards this many of the FC's GCS datagrams to the companion's port (the tester's attack).
+REFLECTED = 20
+
+
+@pytest.fixture(scope="module")
+def short_config(tmp_path_factory) -> str:
+    path = tmp_path_factory.mktemp("races") / "short.toml"
+    path.write_text(SHORT)
+    return str(path)
+
+
+class Reflector:
+    """A ``--gcs`` listener that sends the FC's first :data:`REFLECTED` datagrams on to ``target`` (from its own
+    socket): the FC's frames, signed with the flight's key when the flight is signed."""
+
+    def __init__(self, target_port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.2)
+        self.port = self.sock.getsockname()[1]
+        self.target = ("127.0.0.1", target_port)
+        self.forwarded = 0
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set() and self.forwarded < REFLECTED:
+            try:
+                data, _ = self.sock.recvfrom(65536)
+            except TimeoutError:
+                continue
+            self.sock.sendto(data, self.target)
+            self.forwarded += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(2)
+        self.sock.close()
+
+
+def _fly(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(sr_mav_cmd("fly", "--log", "none", "--json", *args), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=WORKDIR)
+
+
+def _one_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def test_a_gcs_reflecting_the_fcs_frames_to_the_companion_breaks_no_flight(short_config):
+    """6 lockstep flights at once, 3 signed with their per-flight key and 3 unsigned, each with a reflector on
+    its --gcs: every one completes, and the companion dropped exactly the reflected datagrams, unread."""
+    flights = []
+    for i in range(6):
+        port = free_port()
+        reflector = Reflector(port)
+        signing = () if i % 2 else ("--insecure",)
+        flights.append((reflector, _fly("--config", short_config, "--seed", str(i), "--port", str(port),
+                                        "--gcs", f"udpout:127.0.0.1:{reflector.port}", *signing)))
+    try:
+        for reflector, proc in flights:
+            out, err = proc.communicate(timeout=120)
+            assert proc.returncode == 0, err[-2000:]
+            summary = json.loads(out)
+            assert summary["reached_goal"] and reflector.forwarded == REFLECTED
+            assert summary["companion"]["foreign_address"] == REFLECTED
+    finally:
+        for reflector, proc in flights:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+            reflector.close()
+
+
+def test_a_second_flight_on_the_same_port_is_port_in_use_and_the_first_completes(short_config):
+    port = free_port()
+    first = _fly("--config", short_config, "--insecure", "--port", str(port))
+    try:
+        time.sleep(0.5)
+        started = time.monotonic()
+        second = run_sr_mav("fly", "--config", short_config, "--insecure", "--port", str(port), "--log", "none",
+                            timeout=60)
+        took = time.monotonic() - started
+        out, err = first.communicate(timeout=120)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.communicate()
+    assert second.returncode == 2 and f"UDP port {port} on 127.0.0.1 is in use" in _one_line(second.stderr)
+    assert second.stdout == "" and took < 15  # the parent's bind: before any child starts
+    assert first.returncode == 0, err[-2000:]
+    summary = json.loads(out)
+    assert summary["reached_goal"] and summary["companion"]["foreign_address"] == 0
+
+
+def _children(pid: int) -> list[tuple[int, str]]:
+    """(pid, command line) of ``pid``'s child processes, from /proc."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+            out.append((int(entry.name), cmdline))
+    return out
+
+
+@pytest.mark.parametrize("absent", ["sim", "companion"])
+def test_timeout_holds_when_a_peer_never_appears(absent, short_config):
+    """The child ``absent`` is stopped (SIGSTOP) the moment it is spawned, before it can open a socket: ``fly
+    --timeout 3`` ends within the timeout plus the launch and the children's 5-s grace, in one line, exit 2."""
+    timeout_s = 3.0
+    started = time.monotonic()
+    proc = _fly("--config", short_config, "--insecure", "--timeout", str(timeout_s))
+    stopped = None
+    try:
+        while stopped is None and time.monotonic() - started < 30:
+            for pid, cmdline in _children(proc.pid):
+                if f"sr_mav.cli {absent} " in cmdline:
+                    os.kill(pid, signal.SIGSTOP)
+                    stopped = pid
+            time.sleep(0.005)
+        assert stopped is not None, "the child never started"
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    took = time.monotonic() - started
+    line = _one_line(err)
+    assert proc.returncode == 2 and "made no progress for 3 s of wall time (--timeout)" in line, line
+    assert out == "" and took < timeout_s + 15, took
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["sim", "--companion", "udpout:no.such.host.invalid:14540"], "cannot resolve host 'no.such.host.invalid'"),
+        (["sim", "--gcs", "udpout:127.0.0.1:99999"], "the port must be a whole number in 1-65535, got '99999'"),
+        (["sim", "--gcs", "warp:127.0.0.1:14550"], "unknown scheme 'warp'"),
+        (["sim", "--companion", "udpout:127.0.0.1"], "expected udpout:HOST:PORT"),
+        (["companion", "--connect", "udpin:127.0.0.1:0"], "in 1-65535, got '0'"),
+        (["companion", "--connect", "udpin:no.such.host.invalid:14540"], "cannot resolve host"),
+        (["companion", "--autopilot-address", "127.0.0.1:70000"], "in 1-65535, got '70000'"),
+        (["companion", "--autopilot-address", "nowhere"], "must be HOST:PORT"),
+        (["identify", "--out", "x.json", "--connect", "tcp:127.0.0.1:-5"], "in 1-65535, got '-5'"),
+        (["fly", "--gcs", "udpout:127.0.0.1:99999"], "in 1-65535, got '99999'"),
+        (["fly", "--gcs", "udpout:no.such.host.invalid:14550"], "cannot resolve host"),
+        (["fly", "--port", "0"], "in 1-65535, got '0'"),
+        (["fly", "--port", "65536"], "in 1-65535, got '65536'"),
+    ],
+)
+def test_a_bad_endpoint_is_one_line_and_exit_2(args, fragment):
+    out = run_sr_mav(*args, timeout=60)
+    assert out.returncode == 2 and fragment in _one_line(out.stderr), out.stderr
+    assert out.stdout == ""
+
+
+def test_a_listening_port_in_use_is_one_line_in_each_child():
+    """A child binds its udpin exclusively: pymavlink's SO_REUSEADDR would let it share a port held by another
+    socket that set it too (as a second ``sr-mav companion`` would)."""
+    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    holder.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as pymavlink's udpin
+    holder.bind(("127.0.0.1", 0))
+    port = holder.getsockname()[1]
+    try:
+        for args in (["companion", "--connect", f"udpin:127.0.0.1:{port}", "--connect-timeout", "1"],
+                     ["sim", "--gcs", f"udpin:127.0.0.1:{port}", "--companion", "none", "--duration", "0.1"]):
+            out = run_sr_mav(*args, timeout=60)
+            assert out.returncode == 2 and f"UDP port {port} on 127.0.0.1 is in use" in _one_line(out.stderr)
+    finally:
+        holder.close()
+
+
+def test_endpoint_checks_in_process():
+    assert parse_endpoint("udpout:localhost:14550").address == "127.0.0.1"
+    assert parse_endpoint("/dev/ttyACM0,57600").scheme == "serial"
+    for bad in ("", "udpin:127.0.0.1:1e3", "udpin::14550", "udpin:127.0.0.1:14550\n", "x" * 400):
+        with pytest.raises(UsageError):
+            parse_endpoint(bad)
+    sock = bind_udp("127.0.0.1", 0, "test")
+    try:
+        with pytest.raises(UsageError, match="is in use"):
+            bind_udp("127.0.0.1", sock.getsockname()[1], "test")
+    finally:
+        sock.close()
+
+
+def test_the_launcher_refuses_halves_of_two_flights():
+    """What each child writes (its flight id, its link's own and peer address) must pair up; a crossed pair
+    (this flight's FC merged with another flight's companion) is one line and nothing is merged."""
+    fc = {"flight_id": "a" * 16, "companion_link": {"local": ["127.0.0.1", 5001], "peer": ["127.0.0.1", 6001]}}
+    sup = {"flight_id": "a" * 16, "link": {"local": ["127.0.0.1", 6001], "peer": ["127.0.0.1", 5001]}}
+    check_same_flight("a" * 16, fc, sup)
+    with pytest.raises(Exception, match="companion's summary is of another flight"):
+        check_same_flight("a" * 16, fc, sup | {"flight_id": "b" * 16})
+    with pytest.raises(Exception, match="flew with another flight controller"):
+        check_same_flight("a" * 16, fc, sup | {"link": {"local": ["127.0.0.1", 6001], "peer": ["127.0.0.1", 5002]}})
+    with pytest.raises(Exception, match="flew with another flight controller"):
+        check_same_flight("a" * 16, fc, sup | {"link": {"local": None, "peer": None}})
