@@ -96,7 +96,7 @@ def test_a_spec_file_is_read_and_its_errors_are_one_line(tmp_path):
     path.write_text('[campaign]\ngovernors = ["baseline"]\nseeds = "0-1"\n[config.mission]\nmax_time_s = 30.0\n')
     assert len(CampaignSpec.load(path).missions()) == 2
     path.write_text("[campaign\n")
-    with pytest.raises(UsageError, match="not readable TOML"):
+    with pytest.raises(UsageError, match="not valid TOML"):
         CampaignSpec.load(path)
     with pytest.raises(UsageError, match="does not exist"):
         CampaignSpec.load(tmp_path / "missing.toml")

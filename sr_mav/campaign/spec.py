@@ -23,16 +23,22 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sr_mav.config import SRMavConfig, load_spec
+from sr_mav.config import SRMavConfig, load_spec, show
 from sr_mav.errors import ConfigError, UsageError
 from sr_mav.rl.evaluate import seed_list
 from sr_mav.sr.attacks import ATTACKS
 from sr_mav.sr.governors import make_governor
 from sr_mav.sr.sc_exit import check_entry_rule, parse_entry
 from sr_mav.vehicle.airframe import load_airframe
+
+MAX_CELLS = 10_000
+"""Cells a campaign may have (each is checked before anything flies: about 0.1 ms a cell)."""
+MAX_MISSIONS = 100_000
+"""Missions (cells x seeds) a campaign may fly: their ids alone take about 33 MB and 10 s to build here."""
 
 
 @dataclass(frozen=True)
@@ -81,27 +87,61 @@ class CampaignSpec:
     def from_dict(cls, doc: dict, where: str = "spec") -> CampaignSpec:
         unknown = set(doc) - {"campaign", "grid", "config"}
         if unknown:
-            raise UsageError(f"{where}: unknown table(s) {sorted(unknown)} (use [campaign], [grid.sr], [config.*])")
-        c = dict(doc.get("campaign", {}))
+            raise UsageError(f"{where}: unknown table(s) {show(sorted(map(str, unknown)))} "
+                             f"(use [campaign], [grid.sr], [config.*])")
+        c, grid, overrides = (_table(doc, name, where) for name in ("campaign", "grid", "config"))
         known = {"governors", "attacks", "noise_sigma", "airframes", "seeds"}
         if set(c) - known:
-            raise UsageError(f"{where}: unknown [campaign] key(s) {sorted(set(c) - known)} (known: {sorted(known)})")
+            raise UsageError(f"{where}: unknown [campaign] key(s) {show(sorted(map(str, set(c) - known)))} "
+                             f"(known: {sorted(known)})")
         try:
-            config = SRMavConfig().replace(**doc.get("config", {}))
+            config = SRMavConfig().replace(**overrides)
         except ConfigError as exc:
             raise UsageError(f"{where}: [config]: {exc}") from None
-        grid = doc.get("grid", {})
         if set(grid) - {"sr"}:
-            raise UsageError(f"{where}: only [grid.sr] is a grid table, got {sorted(grid)}")
+            raise UsageError(f"{where}: only [grid.sr] is a grid table, got {show(sorted(map(str, grid)))}")
         spec = cls(governors=_list(c.get("governors"), "governors", where, str),
                    attacks=_list(c.get("attacks", ["none"]), "attacks", where, str),
                    noise_sigma=_list(c.get("noise_sigma", []), "noise_sigma", where, float, empty_ok=True),
                    airframes=_list(c.get("airframes", []), "airframes", where, str, empty_ok=True),
                    seeds=seed_list(c.get("seeds", 0), f"{where}: seeds"),
-                   sr_grid={k: _list(v, f"grid.sr.{k}", where, None) for k, v in grid.get("sr", {}).items()},
+                   sr_grid={k: _list(v, f"grid.sr.{k}", where, None) for k, v in _table(grid, "sr", where).items()},
                    config=config)
+        spec.check_size(where)
+        spec.check_values(where)
         spec.check(where)
         return spec
+
+    def cell_count(self) -> int:
+        """The number of cells, by arithmetic: nothing is expanded."""
+        return math.prod([len(self.airframes) or 1, len(self.governors), len(self.attacks), len(self.noise_sigma) or 1,
+                          *(len(values) for values in self.sr_grid.values())])
+
+    def check_size(self, where: str = "spec") -> None:
+        """Refuse a grid of more than :data:`MAX_CELLS` cells or :data:`MAX_MISSIONS` missions before any is built."""
+        cells = self.cell_count()
+        if cells > MAX_CELLS:
+            raise UsageError(f"{where}: the grid has {cells:,} cells, more than the {MAX_CELLS:,} a campaign may "
+                             f"have: split it into several specs")
+        missions = cells * len(self.seeds)
+        if missions > MAX_MISSIONS:
+            raise UsageError(f"{where}: {cells:,} cells x {len(self.seeds):,} seeds = {missions:,} missions, more than "
+                             f"the {MAX_MISSIONS:,} a campaign may fly: split it into several specs")
+
+    def check_values(self, where: str = "spec") -> None:
+        """Each noise level and ``[grid.sr]`` value checked once against its configuration field's bound, so
+        that every cell is built of numbers and strings the configuration takes."""
+        for sigma in self.noise_sigma:
+            self._checked(f"[campaign] noise_sigma: {show(sigma)}", where, noise={"sigma": sigma})
+        for key, values in self.sr_grid.items():
+            for value in values:
+                self._checked(f"[grid.sr] {key} = {show(value)}", where, sr={key: value})
+
+    def _checked(self, what: str, where: str, **override) -> None:
+        try:
+            self.config.replace(**override)
+        except ConfigError as exc:
+            raise UsageError(f"{where}: {what}: {exc}") from None
 
     def check(self, where: str = "spec") -> None:
         """Fail before anything flies: unknown governors or attacks, a governor that times the SC exit under
@@ -143,6 +183,13 @@ class CampaignSpec:
         return self.config.replace(airframe=cell.airframe, noise={"sigma": cell.noise_sigma}, sr=dict(cell.sr))
 
 
+def _table(doc: dict, name: str, where: str) -> dict:
+    value = doc.get(name, {})
+    if not isinstance(value, dict):
+        raise UsageError(f"{where}: {name} must be a table, got {show(value)}")
+    return value
+
+
 def _list(value, name: str, where: str, kind, empty_ok: bool = False) -> list:
     if value is None:
         raise UsageError(f"{where}: [campaign] {name} is missing")
@@ -152,6 +199,6 @@ def _list(value, name: str, where: str, kind, empty_ok: bool = False) -> list:
     if kind is not None:
         try:
             values = [kind(v) for v in values]
-        except (TypeError, ValueError):
-            raise UsageError(f"{where}: {name} must hold {kind.__name__} values, got {value!r}") from None
+        except (TypeError, ValueError, OverflowError):
+            raise UsageError(f"{where}: {name} must hold {kind.__name__} values, got {show(value)}") from None
     return values

@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from sr_mav.config import SRMavConfig
+from sr_mav.config import SRConfig, SRMavConfig, checked_number, show
+from sr_mav.config.files import read_document
 from sr_mav.control.design import Design, build_design
 from sr_mav.control.identify import ClosedLoopFit, IdentifiedDesign
 from sr_mav.errors import ConfigError
@@ -27,6 +28,15 @@ VERSION = 1
 SR_KEYS = ("rho_s", "rho_m", "t_est_s")
 """The ``sr`` settings a design file may override."""
 REQUIRED = ("format", "version", "source", "state_order", "dt_s", "a_d", "a_c", "p")
+P_EIGENVALUE_RANGE = (1e-6, 1e6)
+"""P's eigenvalues (SI units): E(1)'s semi-axes 1/sqrt(lambda) between 1 mm and 1 km. The reference, identified
+and the paper authors' P: 0.038 to 9.0."""
+P_MAX_CONDITION = 1e6
+"""P's largest over smallest eigenvalue: E(1)'s axes within a factor 1000 (the reference P: 229, PX4's: 135)."""
+MAX_ENTRY = 1e6
+"""Largest magnitude of an entry of a_d, a_c and p (a closed loop faster than 1e6 1/s is no quadrotor's)."""
+DT_RANGE_S = (1e-4, 1.0)
+"""The identified loop's sample period."""
 
 
 def design_document(fit: ClosedLoopFit, identified: IdentifiedDesign, source: dict[str, str],
@@ -79,20 +89,11 @@ def write_design(path: str | Path, document: dict[str, Any], force: bool = False
 def read_design(path: str | Path) -> dict[str, Any]:
     """The checked content of a design file: matrices as arrays, ``sr`` as a dict of floats."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"cannot read design file {path}: {exc.strerror or exc}") from None
-    try:
-        doc = json.loads(text, parse_constant=_no_constant)
-    except ValueError as exc:
-        raise ConfigError(f"design file {path} is not valid JSON: {exc}") from None
-    if not isinstance(doc, dict):
-        raise ConfigError(f"design file {path}: the top level must be a JSON object")
+    doc = read_document(path, "design file", syntax="JSON")
     if doc.get("format") != FORMAT:
-        raise ConfigError(f"design file {path}: unknown format {doc.get('format')!r} (expected {FORMAT!r})")
+        raise ConfigError(f"design file {path}: unknown format {show(doc.get('format'))} (expected {FORMAT!r})")
     if isinstance(doc.get("version"), bool) or doc.get("version") != VERSION:
-        raise ConfigError(f"design file {path}: unsupported version {doc.get('version')!r} (this sr-mav reads "
+        raise ConfigError(f"design file {path}: unsupported version {show(doc.get('version'))} (this sr-mav reads "
                           f"version {VERSION})")
     missing = [k for k in REQUIRED if k not in doc]
     if missing:
@@ -102,16 +103,13 @@ def read_design(path: str | Path) -> dict[str, Any]:
     if not isinstance(doc["source"], dict):
         raise ConfigError(f"design file {path}: source must be an object")
     dt = doc["dt_s"]
-    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
-        raise ConfigError(f"design file {path}: dt_s must be a positive number, got {dt!r}")
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not DT_RANGE_S[0] <= dt <= DT_RANGE_S[1]:
+        raise ConfigError(f"design file {path}: dt_s must be a positive number in [{DT_RANGE_S[0]:g}, "
+                          f"{DT_RANGE_S[1]:g}] s, got {show(dt)}")
     out = {**doc, "dt_s": float(dt)}
     for key in ("a_d", "a_c", "p"):
         out[key] = _matrix(doc[key], key, path)
-    p = out["p"]
-    if not np.allclose(p, p.T, rtol=1e-9, atol=1e-12 * np.max(np.abs(p))):
-        raise ConfigError(f"design file {path}: p is not symmetric")
-    if np.min(np.linalg.eigvalsh(0.5 * (p + p.T))) <= 0:
-        raise ConfigError(f"design file {path}: p is not positive definite")
+    _check_p(out["p"], path)
     if np.max(np.linalg.eigvals(out["a_c"]).real) >= 0:
         raise ConfigError(f"design file {path}: a_c is not Hurwitz (the identified loop is not stable)")
     out["sr"] = _check_sr(doc.get("sr", {}), path)
@@ -132,11 +130,11 @@ def load_design(path: str | Path, config: SRMavConfig | None = None) -> Design:
         ours = config.control.box.half_widths()
         try:
             same = np.allclose(np.asarray(box, dtype=float), ours, rtol=1e-9, atol=0.0)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise ConfigError(f"design file {path}: box must be {len(ours)} numbers") from None
         if not same:
-            raise ConfigError(f"design file {path}: its P was derived in the safety box {box}, the configuration's "
-                              f"is {ours}: fly with the --config it was identified with")
+            raise ConfigError(f"design file {path}: its P was derived in the safety box {show(box)}, the "
+                              f"configuration's is {ours}: fly with the --config it was identified with")
     if doc["sr"]:
         config = config.replace(sr=doc["sr"])
     try:
@@ -158,20 +156,37 @@ def _finite_or_none(value: Any) -> Any:
     return value
 
 
-def _no_constant(name: str) -> float:
-    raise ValueError(f"{name} is not a number JSON allows")
-
-
 def _matrix(value: Any, key: str, path: Path) -> np.ndarray:
     try:
         m = np.array(value, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ConfigError(f"design file {path}: {key} must be a {N_STATES}x{N_STATES} matrix of numbers") from None
     if m.shape != (N_STATES, N_STATES):
         raise ConfigError(f"design file {path}: {key} must be {N_STATES}x{N_STATES}, got shape {m.shape}")
     if not np.all(np.isfinite(m)):
         raise ConfigError(f"design file {path}: {key} holds a non-finite number")
+    if np.max(np.abs(m)) > MAX_ENTRY:
+        raise ConfigError(f"design file {path}: {key} holds an entry of magnitude {np.max(np.abs(m)):.3g}, above "
+                          f"{MAX_ENTRY:g}")
     return m
+
+
+def _check_p(p: np.ndarray, path: Path) -> None:
+    """P symmetric positive definite, its eigenvalues in :data:`P_EIGENVALUE_RANGE` and its condition number
+    at most :data:`P_MAX_CONDITION`."""
+    if not np.allclose(p, p.T, rtol=1e-9, atol=1e-12 * np.max(np.abs(p))):
+        raise ConfigError(f"design file {path}: p is not symmetric")
+    eigenvalues = np.linalg.eigvalsh(0.5 * (p + p.T))
+    lo, hi = float(eigenvalues[0]), float(eigenvalues[-1])
+    if lo <= 0:
+        raise ConfigError(f"design file {path}: p is not positive definite (smallest eigenvalue {lo:.3g})")
+    if lo < P_EIGENVALUE_RANGE[0] or hi > P_EIGENVALUE_RANGE[1]:
+        raise ConfigError(f"design file {path}: p's eigenvalues span [{lo:.3g}, {hi:.3g}], outside "
+                          f"[{P_EIGENVALUE_RANGE[0]:g}, {P_EIGENVALUE_RANGE[1]:g}] (E(1)'s semi-axes between 1 mm "
+                          f"and 1 km, in SI units)")
+    if hi / lo > P_MAX_CONDITION:
+        raise ConfigError(f"design file {path}: p's condition number {hi / lo:.3g} is above {P_MAX_CONDITION:g} "
+                          f"(E(1)'s longest semi-axis more than {P_MAX_CONDITION ** 0.5:g} times its shortest)")
 
 
 def _check_sr(sr: Any, path: Path) -> dict[str, float]:
@@ -179,13 +194,20 @@ def _check_sr(sr: Any, path: Path) -> dict[str, float]:
         raise ConfigError(f"design file {path}: sr must be an object")
     unknown = sorted(set(sr) - set(SR_KEYS))
     if unknown:
-        raise ConfigError(f"design file {path}: unknown sr setting {', '.join(unknown)} (known: {', '.join(SR_KEYS)})")
+        raise ConfigError(f"design file {path}: unknown sr setting "
+                          f"{', '.join(k if k.isidentifier() else show(k) for k in unknown[:5])} "
+                          f"(known: {', '.join(SR_KEYS)})")
+    for key, value in sr.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+            raise ConfigError(f"design file {path}: sr.{key} must be a positive number, got {show(value)}")
+    rho_s, rho_m = sr.get("rho_s"), sr.get("rho_m")
+    if rho_s is not None and rho_m is not None and not rho_s < rho_m < 1:
+        raise ConfigError(f"design file {path}: need 0 < rho_s < rho_m < 1, got rho_s={show(rho_s)}, "
+                          f"rho_m={show(rho_m)}")
     out = {}
     for key, value in sr.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-            raise ConfigError(f"design file {path}: sr.{key} must be a positive number, got {value!r}")
-        out[key] = float(value)
-    rho_s, rho_m = out.get("rho_s"), out.get("rho_m")
-    if rho_s is not None and rho_m is not None and not rho_s < rho_m < 1:
-        raise ConfigError(f"design file {path}: need 0 < rho_s < rho_m < 1, got rho_s={rho_s:g}, rho_m={rho_m:g}")
+        try:
+            out[key] = checked_number(SRConfig, key, value, f"sr.{key}")
+        except ConfigError as exc:
+            raise ConfigError(f"design file {path}: {exc}") from None
     return out

@@ -15,16 +15,22 @@ from sr_mav.sr.governors import make_governor
 from sr_mav.sr.mission import run_mission
 from sr_mav.sr.sc_exit import check_entry_rule, parse_entry
 
+MAX_SEEDS = 100_000
+"""Seeds one range or list may hold (``--seeds``, a campaign's or a sweep's ``seeds``), checked before it is built."""
+
 
 def parse_seeds(text: str) -> list[int]:
-    """``A-B`` (inclusive) or a single ``N``; an empty or malformed range is a one-line error."""
-    match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", text)
+    """``A-B`` (inclusive) or a single ``N``; an empty, malformed or too long range is a one-line error."""
+    match = re.fullmatch(r"\s*(\d{1,30})\s*(?:-\s*(\d{1,30})\s*)?", text)
     if not match:
-        raise UsageError(f"--seeds wants A-B or N with non-negative integers, got {text!r}")
+        raise UsageError(f"--seeds wants A-B or N with non-negative integers, got {text[:60]!r}")
     first = int(match.group(1))
     last = int(match.group(2)) if match.group(2) is not None else first
     if last < first:
         raise UsageError(f"--seeds {text} is an empty range (the last seed is below the first)")
+    if last - first + 1 > MAX_SEEDS:
+        raise UsageError(f"--seeds {text.strip()} holds {last - first + 1:,} seeds, more than the {MAX_SEEDS:,} "
+                         f"allowed")
     return list(range(first, last + 1))
 
 
@@ -37,7 +43,9 @@ def seed_list(value, where: str) -> list[int]:
             raise UsageError(f"{where}: {exc}") from None
     values = value if isinstance(value, list) else [value]
     if not values or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in values):
-        raise UsageError(f"{where} must be 'A-B', N or a non-empty list of integers >= 0, got {value!r}")
+        raise UsageError(f"{where} must be 'A-B', N or a non-empty list of integers >= 0, got {str(value)[:60]}")
+    if len(values) > MAX_SEEDS:
+        raise UsageError(f"{where} holds {len(values):,} seeds, more than the {MAX_SEEDS:,} allowed")
     return list(values)
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sr_mav.config.files import read_document
 from sr_mav.errors import ConfigError
 
 _SPIN_SIGN = {"ccw": 1.0, "cw": -1.0}
@@ -82,24 +83,13 @@ def bundled_airframes() -> list[str]:
 
 def load_airframe(name_or_path: str) -> Airframe:
     """Load a bundled airframe by name (``jmavsim``, ``iris``) or any airframe JSON file by path."""
-    if name_or_path.endswith(".json") or "/" in name_or_path:
-        path = Path(name_or_path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"cannot read airframe {path}: {exc.strerror or exc}") from None
-    else:
-        try:
-            text = resources.files(AIRFRAMES_PACKAGE).joinpath(f"{name_or_path}.json").read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise ConfigError(
-                f"unknown airframe {name_or_path!r} (bundled: {', '.join(bundled_airframes())}; or give a .json path)"
-            ) from None
-    try:
-        data = json.loads(text)
-    except ValueError as exc:
-        raise ConfigError(f"airframe {name_or_path} is not valid JSON: {exc}") from None
-    return airframe_from_dict(data, name_or_path)
+    if name_or_path.endswith(".json") or "/" in name_or_path:  # a user's file: read bounded, like a config
+        return airframe_from_dict(read_document(Path(name_or_path), "airframe", syntax="JSON"), name_or_path)
+    if name_or_path not in bundled_airframes():
+        raise ConfigError(f"unknown airframe {name_or_path[:60]!r} (bundled: {', '.join(bundled_airframes())}; "
+                          f"or give a .json path)")
+    text = resources.files(AIRFRAMES_PACKAGE).joinpath(f"{name_or_path}.json").read_text(encoding="utf-8")
+    return airframe_from_dict(json.loads(text), name_or_path)
 
 
 def airframe_from_dict(data: dict, where: str = "airframe") -> Airframe:
@@ -121,7 +111,7 @@ def airframe_from_dict(data: dict, where: str = "airframe") -> Airframe:
         )
     except KeyError as exc:
         raise ConfigError(f"airframe {where} lacks the field {exc.args[0]!r}") from None
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise ConfigError(f"airframe {where} has a malformed field: {exc}") from None
     _validate(airframe, where)
     return airframe
