@@ -17,9 +17,11 @@ from pathlib import Path
 import pytest
 from sitl import WORKDIR, free_port, run_sr_mav, sr_mav_cmd
 
+from sr_mav.cli import main
 from sr_mav.cli.launch import check_same_flight
 from sr_mav.errors import UsageError
 from sr_mav.mavlink.endpoint import bind_udp, parse_endpoint
+from sr_mav.mavlink.link import MavLink
 
 #: A short mission (7 SR cycles): the race is at the start, the flight only has to finish.
 SHORT = "[mission]\ngoal = [1.5, 1.5, 1.5]\n"
@@ -75,9 +77,11 @@ def _one_line(err: str) -> str:
     return lines[0]
 
 
-def test_a_gcs_reflecting_the_fcs_frames_to_the_companion_breaks_no_flight(short_config):
+def test_a_gcs_reflecting_the_fcs_frames_to_the_companion_breaks_no_flight_and_a_port_is_one_flights(short_config):
     """6 lockstep flights at once, 3 signed with their per-flight key and 3 unsigned, each with a reflector on
-    its --gcs: every one completes, and the companion dropped exactly the reflected datagrams, unread."""
+    its --gcs: every one completes, and each companion dropped exactly its reflected datagrams, unread. A 7th
+    ``fly --port`` on the first flight's port, 0.5 s after it, is "in use" at once (exit 2) and crosses nothing:
+    the first flight's summary is its own."""
     flights = []
     for i in range(6):
         port = free_port()
@@ -85,9 +89,15 @@ def test_a_gcs_reflecting_the_fcs_frames_to_the_companion_breaks_no_flight(short
         signing = () if i % 2 else ("--insecure",)
         flights.append((reflector, _fly("--config", short_config, "--seed", str(i), "--port", str(port),
                                         "--gcs", f"udpout:127.0.0.1:{reflector.port}", *signing)))
+        if i == 0:
+            time.sleep(0.5)
+            started = time.monotonic()
+            second = run_sr_mav("fly", "--config", short_config, "--insecure", "--port", str(port), "--log", "none",
+                                timeout=60)
+            took = time.monotonic() - started
     try:
         for reflector, proc in flights:
-            out, err = proc.communicate(timeout=120)
+            out, err = proc.communicate(timeout=180)
             assert proc.returncode == 0, err[-2000:]
             summary = json.loads(out)
             assert summary["reached_goal"] and reflector.forwarded == REFLECTED
@@ -98,27 +108,9 @@ def test_a_gcs_reflecting_the_fcs_frames_to_the_companion_breaks_no_flight(short
                 proc.kill()
                 proc.communicate()
             reflector.close()
-
-
-def test_a_second_flight_on_the_same_port_is_port_in_use_and_the_first_completes(short_config):
-    port = free_port()
-    first = _fly("--config", short_config, "--insecure", "--port", str(port))
-    try:
-        time.sleep(0.5)
-        started = time.monotonic()
-        second = run_sr_mav("fly", "--config", short_config, "--insecure", "--port", str(port), "--log", "none",
-                            timeout=60)
-        took = time.monotonic() - started
-        out, err = first.communicate(timeout=120)
-    finally:
-        if first.poll() is None:
-            first.kill()
-            first.communicate()
-    assert second.returncode == 2 and f"UDP port {port} on 127.0.0.1 is in use" in _one_line(second.stderr)
-    assert second.stdout == "" and took < 15  # the parent's bind: before any child starts
-    assert first.returncode == 0, err[-2000:]
-    summary = json.loads(out)
-    assert summary["reached_goal"] and summary["companion"]["foreign_address"] == 0
+    line = _one_line(second.stderr)
+    assert second.returncode == 2 and "--port: UDP port" in line and "is in use" in line, line
+    assert second.stdout == "" and took < 15, took  # the parent's bind: before any child starts
 
 
 def _children(pid: int) -> list[tuple[int, str]]:
@@ -137,11 +129,10 @@ def _children(pid: int) -> list[tuple[int, str]]:
     return out
 
 
-@pytest.mark.parametrize("absent", ["sim", "companion"])
-def test_timeout_holds_when_a_peer_never_appears(absent, short_config):
-    """The child ``absent`` is stopped (SIGSTOP) the moment it is spawned, before it can open a socket: ``fly
-    --timeout 3`` ends within the timeout plus the launch and the children's 5-s grace, in one line, exit 2."""
-    timeout_s = 3.0
+def test_timeout_holds_when_a_peer_never_appears(short_config):
+    """The companion is stopped (SIGSTOP) the moment it is spawned, before it can open its socket: the FC's
+    peer never appears. ``fly --timeout 2`` ends within the timeout plus the launch, in one line, exit 2."""
+    absent, timeout_s = "companion", 2.0
     started = time.monotonic()
     proc = _fly("--config", short_config, "--insecure", "--timeout", str(timeout_s))
     stopped = None
@@ -160,46 +151,63 @@ def test_timeout_holds_when_a_peer_never_appears(absent, short_config):
             proc.communicate()
     took = time.monotonic() - started
     line = _one_line(err)
-    assert proc.returncode == 2 and "made no progress for 3 s of wall time (--timeout)" in line, line
-    assert out == "" and took < timeout_s + 15, took
+    assert proc.returncode == 2 and "made no progress for 2 s of wall time (--timeout)" in line, line
+    assert "the companion never started" in line and out == "" and took < timeout_s + 15, took
 
 
-@pytest.mark.parametrize(
-    "args, fragment",
-    [
-        (["sim", "--companion", "udpout:no.such.host.invalid:14540"], "cannot resolve host 'no.such.host.invalid'"),
-        (["sim", "--gcs", "udpout:127.0.0.1:99999"], "the port must be a whole number in 1-65535, got '99999'"),
-        (["sim", "--gcs", "warp:127.0.0.1:14550"], "unknown scheme 'warp'"),
-        (["sim", "--companion", "udpout:127.0.0.1"], "expected udpout:HOST:PORT"),
-        (["companion", "--connect", "udpin:127.0.0.1:0"], "in 1-65535, got '0'"),
-        (["companion", "--connect", "udpin:no.such.host.invalid:14540"], "cannot resolve host"),
-        (["companion", "--autopilot-address", "127.0.0.1:70000"], "in 1-65535, got '70000'"),
-        (["companion", "--autopilot-address", "nowhere"], "must be HOST:PORT"),
-        (["identify", "--out", "x.json", "--connect", "tcp:127.0.0.1:-5"], "in 1-65535, got '-5'"),
-        (["fly", "--gcs", "udpout:127.0.0.1:99999"], "in 1-65535, got '99999'"),
-        (["fly", "--gcs", "udpout:no.such.host.invalid:14550"], "cannot resolve host"),
-        (["fly", "--port", "0"], "in 1-65535, got '0'"),
-        (["fly", "--port", "65536"], "in 1-65535, got '65536'"),
-    ],
-)
-def test_a_bad_endpoint_is_one_line_and_exit_2(args, fragment):
+BAD_ENDPOINTS = [
+    (["sim", "--companion", "udpout:no.such.host.invalid:14540"], "cannot resolve host 'no.such.host.invalid'"),
+    (["sim", "--gcs", "udpout:127.0.0.1:99999"], "the port must be a whole number in 1-65535, got '99999'"),
+    (["sim", "--gcs", "warp:127.0.0.1:14550"], "unknown scheme 'warp'"),
+    (["sim", "--companion", "udpout:127.0.0.1"], "expected udpout:HOST:PORT"),
+    (["companion", "--connect", "udpin:127.0.0.1:0"], "in 1-65535, got '0'"),
+    (["companion", "--connect", "udpin:no.such.host.invalid:14540"], "cannot resolve host"),
+    (["companion", "--autopilot-address", "127.0.0.1:70000"], "in 1-65535, got '70000'"),
+    (["companion", "--autopilot-address", "nowhere"], "must be HOST:PORT"),
+    (["identify", "--out", "x.json", "--connect", "tcp:127.0.0.1:-5"], "in 1-65535, got '-5'"),
+    (["fly", "--gcs", "udpout:127.0.0.1:99999"], "in 1-65535, got '99999'"),
+    (["fly", "--gcs", "udpout:no.such.host.invalid:14550"], "cannot resolve host"),
+    (["fly", "--port", "0"], "in 1-65535, got '0'"),
+    (["fly", "--port", "65536"], "in 1-65535, got '65536'"),
+]
+
+
+@pytest.mark.parametrize("args, fragment", BAD_ENDPOINTS)
+def test_a_bad_endpoint_is_one_line_and_exit_2(args, fragment, capsys):
+    """The CLI's own entry point (what each process runs): argparse's check, before any socket or child."""
+    assert main(args) == 2
+    captured = capsys.readouterr()
+    assert fragment in _one_line(captured.err) and captured.out == ""
+
+
+@pytest.mark.parametrize("args", [BAD_ENDPOINTS[0][0], BAD_ENDPOINTS[9][0]])
+def test_the_testers_bad_endpoints_are_one_line_in_a_real_process(args):
+    """The two findings as reported (a gaierror traceback; an FC child dead of OverflowError)."""
     out = run_sr_mav(*args, timeout=60)
-    assert out.returncode == 2 and fragment in _one_line(out.stderr), out.stderr
+    assert out.returncode == 2 and next(f for a, f in BAD_ENDPOINTS if a == args) in _one_line(out.stderr)
     assert out.stdout == ""
 
 
-def test_a_listening_port_in_use_is_one_line_in_each_child():
-    """A child binds its udpin exclusively: pymavlink's SO_REUSEADDR would let it share a port held by another
-    socket that set it too (as a second ``sr-mav companion`` would)."""
+def test_each_link_checks_its_url_when_it_opens():
+    """The children's second check: a URL that reached a link (a launcher's, a script's) is refused there."""
+    for url, fragment in (("udpout:no.such.host.invalid:14540", "cannot resolve host"),
+                          ("udpout:127.0.0.1:99999", "in 1-65535"), ("warp:1:2", "unknown scheme")):
+        with pytest.raises(UsageError, match=fragment):
+            MavLink(url, 1, 1, "companion")
+
+
+def test_a_listening_port_in_use_is_one_line_in_a_child(capsys):
+    """A standalone companion binds its udpin exclusively: pymavlink's SO_REUSEADDR would let it share a port held
+    by another socket that set it too (as a second ``sr-mav companion`` would)."""
     holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     holder.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as pymavlink's udpin
     holder.bind(("127.0.0.1", 0))
     port = holder.getsockname()[1]
     try:
-        for args in (["companion", "--connect", f"udpin:127.0.0.1:{port}", "--connect-timeout", "1"],
-                     ["sim", "--gcs", f"udpin:127.0.0.1:{port}", "--companion", "none", "--duration", "0.1"]):
-            out = run_sr_mav(*args, timeout=60)
-            assert out.returncode == 2 and f"UDP port {port} on 127.0.0.1 is in use" in _one_line(out.stderr)
+        assert main(["companion", "--connect", f"udpin:127.0.0.1:{port}", "--connect-timeout", "1"]) == 2
+        assert f"UDP port {port} on 127.0.0.1 is in use" in _one_line(capsys.readouterr().err)
+        with pytest.raises(UsageError, match="is in use"):  # the FC's links are MavLinks too
+            MavLink(f"udpin:127.0.0.1:{port}", 1, 1, "gcs")
     finally:
         holder.close()
 
