@@ -33,17 +33,17 @@ def read_document(path: str | Path, what: str, error: type[SRMavError] = ConfigE
     syntax = syntax or ("JSON" if path.suffix.lower() == ".json" else "TOML")
     text = _read_bounded(path, what, error)
     if syntax == "TOML" and _toml_nesting(text) > MAX_NESTING:
-        raise error(f"{what} {path} nests tables, arrays or dotted keys deeper than {MAX_NESTING}")
+        raise error(f"{what} {_shown(path)} nests tables, arrays or dotted keys deeper than {MAX_NESTING}")
     try:
         doc = json.loads(text, parse_constant=_no_constant) if syntax == "JSON" else load_toml(text)
     except RecursionError:
-        raise error(f"{what} {path} nests deeper than {MAX_NESTING}") from None
+        raise error(f"{what} {_shown(path)} nests deeper than {MAX_NESTING}") from None
     except ValueError as exc:  # json.JSONDecodeError and tomllib.TOMLDecodeError are ValueErrors
-        raise error(f"{what} {path} is not valid {syntax}: {exc}") from None
+        raise error(f"{what} {_shown(path)} is not valid {syntax}: {exc}") from None
     if _depth(doc) > MAX_NESTING:
-        raise error(f"{what} {path} nests deeper than {MAX_NESTING}")
+        raise error(f"{what} {_shown(path)} nests deeper than {MAX_NESTING}")
     if not isinstance(doc, dict):
-        raise error(f"{what} {path}: the top level must be a {'JSON object' if syntax == 'JSON' else 'table'}")
+        raise error(f"{what} {_shown(path)}: the top level must be a {'JSON object' if syntax == 'JSON' else 'table'}")
     return doc
 
 
@@ -58,25 +58,28 @@ def load_toml(text: str) -> dict[str, Any]:
 
 def _read_bounded(path: Path, what: str, error: type[SRMavError]) -> str:
     """At most :data:`MAX_FILE_BYTES` + 1 bytes of a regular file (never a FIFO, a device or /dev/zero)."""
+    shown = _shown(path)
     try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))  # a FIFO without a writer: no wait
     except FileNotFoundError:
-        raise error(f"cannot read {what} {path}: it does not exist") from None
+        raise error(f"cannot read {what} {shown}: it does not exist") from None
     except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
-        raise error(f"cannot read {what} {_shown(path)}: {getattr(exc, 'strerror', None) or exc}") from None
+        raise error(f"cannot read {what} {shown}: {getattr(exc, 'strerror', None) or exc}") from None
     try:
-        with os.fdopen(fd, "rb") as fh:
-            if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
-                raise error(f"cannot read {what} {path}: not a regular file")
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise error(f"cannot read {what} {shown}: not a regular file")
+        with open(fd, "rb", closefd=False) as fh:
             data = fh.read(MAX_FILE_BYTES + 1)
     except OSError as exc:
-        raise error(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+        raise error(f"cannot read {what} {shown}: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
     if len(data) > MAX_FILE_BYTES:
-        raise error(f"{what} {path} is larger than {MAX_FILE_BYTES:,} bytes")
+        raise error(f"{what} {shown} is larger than {MAX_FILE_BYTES:,} bytes")
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise error(f"{what} {path} is not UTF-8 text: {exc}") from None
+        raise error(f"{what} {shown} is not UTF-8 text: {exc}") from None
 
 
 def _no_constant(name: str) -> float:
@@ -166,7 +169,7 @@ def _toml_string_end(text: str, i: int) -> int:
         return k + len(end)
 
 
-def _shown(path: Path, limit: int = 80) -> str:
+def _shown(path: Path, limit: int = 200) -> str:
     """A path for a one-line message: as typed, or its cut repr if it is long or holds control characters."""
     text = str(path)
     return text if len(text) <= limit and text.isprintable() else repr(text)[:limit] + "..."
