@@ -97,11 +97,11 @@ def test_fly_under_attack_stays_in_the_safe_set():
 def test_fly_reports_a_failing_child_in_one_line():
     port = free_port()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as blocker:
-        blocker.bind(("127.0.0.1", port))  # the companion cannot listen there
-        out = run_sr_mav("fly", "--port", str(port), timeout=120)
+        blocker.bind(("127.0.0.1", port))  # the FC cannot listen there (a --port in use is the launcher's own line)
+        out = run_sr_mav("fly", "--gcs", f"udpin:127.0.0.1:{port}", timeout=120)
     assert out.returncode != 0
     lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and "companion failed" in lines[0] and "cannot open MAVLink endpoint" in lines[0]
+    assert len(lines) == 1 and "flight controller exited early" in lines[0] and "is in use" in lines[0], lines
     assert "Traceback" not in out.stderr
     ps = subprocess.run(["pgrep", "-f", f"127.0.0.1:{port}"], capture_output=True, text=True)
     assert ps.stdout.strip() == "", "a child process was left behind"
