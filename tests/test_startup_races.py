@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from pymavlink import mavutil
 from sitl import WORKDIR, free_port, run_sr_mav, sr_mav_cmd
 
 from sr_mav.cli import main
@@ -238,3 +239,31 @@ def test_the_launcher_refuses_halves_of_two_flights():
         check_same_flight("a" * 16, fc, sup | {"link": {"local": ["127.0.0.1", 6001], "peer": ["127.0.0.1", 5002]}})
     with pytest.raises(Exception, match="flew with another flight controller"):
         check_same_flight("a" * 16, fc, sup | {"link": {"local": None, "peer": None}})
+
+
+def test_a_link_told_its_peer_hears_only_it_from_the_first_datagram():
+    """``--autopilot-address``: a udpin link given its peer drops a stranger's datagram even before the peer has
+    spoken (a reflected copy of the autopilot's own frame, here), and answers only the peer."""
+    autopilot, stranger = bind_udp("127.0.0.1", 0, "test"), bind_udp("127.0.0.1", 0, "test")
+    autopilot.setblocking(True)
+    autopilot.settimeout(5)
+    link = MavLink(f"udpin:127.0.0.1:{free_port()}", 1, 1, "fc", peer=autopilot.getsockname())
+    own = link.local_address()
+    try:
+        mav = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        frame = mav.heartbeat_encode(2, 3, 0, 0, 4, 3).pack(mav)
+        stranger.sendto(frame, own)  # first: before the autopilot ever spoke
+        autopilot.sendto(frame, own)
+        deadline, got = time.monotonic() + 5, []
+        while time.monotonic() < deadline and not got:
+            got = link.receive()
+            time.sleep(0.01)
+        assert [m.get_type() for m in got] == ["HEARTBEAT"] and got[0].source_address == autopilot.getsockname()
+        assert link.foreign_datagrams == 1
+        link.send(mavutil.mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))
+        data, sender = autopilot.recvfrom(2048)
+        assert sender == own and data
+    finally:
+        link.close()
+        autopilot.close()
+        stranger.close()

@@ -123,8 +123,9 @@ def adopt_udp(fd: int, what: str) -> socket.socket:
     """The bound UDP socket a launcher handed over as file descriptor ``fd`` (it chose and holds the port)."""
     try:
         sock = socket.socket(fileno=fd)
-    except OSError as exc:
-        raise UsageError(f"{what}: file descriptor {fd} is not an open socket ({exc.strerror or exc})") from None
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"{what}: file descriptor {fd} is not an open socket "
+                         f"({getattr(exc, 'strerror', None) or exc})") from None
     if sock.type != socket.SOCK_DGRAM or sock.family != socket.AF_INET:
         sock.detach()
         raise UsageError(f"{what}: file descriptor {fd} is not an IPv4 UDP socket")

@@ -35,6 +35,11 @@ def freeze_startup_objects() -> None:
     gc.freeze()
 
 
+LINK_LABELS = {"gcs": "the GCS link (--gcs)", "companion": "the companion link (--companion)",
+               "fc": "the autopilot link (--connect)"}
+"""How a bad URL or socket names the link it is for (by :attr:`MavLink.name`)."""
+
+
 def _open(endpoint: Endpoint, system_id: int, component_id: int, what: str, fd: int | None):
     """pymavlink's connection for ``endpoint``; a UDP one around the socket :mod:`.endpoint` opened (bound without
     ``SO_REUSEADDR``, or the launcher's ``fd``), so that a port in use is refused, never shared."""
@@ -71,9 +76,10 @@ class MavLink:
                  fd: int | None = None, peer: tuple[str, int] | None = None):
         self.url = url
         self.name = name
-        self.endpoint = endpoint = parse_endpoint(url, f"the {name} link")  # one line for a bad URL, before any socket
+        label = LINK_LABELS.get(name, f"the {name} link")
+        self.endpoint = endpoint = parse_endpoint(url, label)  # one line for a bad URL, before any socket
         try:
-            self.conn = _open(endpoint, system_id, component_id, f"the {name} link {url!r}", fd)
+            self.conn = _open(endpoint, system_id, component_id, f"{label} {url!r}", fd)
         except UsageError:
             raise
         except (OSError, ValueError, OverflowError) as exc:
