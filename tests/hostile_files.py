@@ -1,7 +1,7 @@
 """The file fuzz's generator and harness, shared by ``tests/test_hostile_files.py`` (CI-sized) and
 ``bench/bench_fuzz_files.py`` (10,000 files a kind).
 
-:func:`mutants` turns the shipped configuration, campaign spec and design files into hostile ones (numbers
+:func:`mutants` turns the shipped configuration, campaign spec, design and airframe files into hostile ones (numbers
 replaced by extreme values, NaN, inf, strings and huge ints; keys dropped or renamed; deep nesting, long
 dotted keys, huge arrays; truncation, byte flips; whole matrices and levels replaced in a design), each
 written to a real file; :func:`load_one` loads one in-process as the CLI would, under a time bound, and
@@ -24,11 +24,14 @@ from pathlib import Path
 
 from sr_mav.campaign.spec import CampaignSpec
 from sr_mav.config import SRMavConfig, load_config
+from sr_mav.control.design import build_design
 from sr_mav.control.design_file import load_design
 from sr_mav.errors import SRMavError
+from sr_mav.vehicle.airframe import load_airframe
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "docs" / "examples"
+AIRFRAMES = ROOT / "sr_mav" / "vehicle" / "airframes"
 
 FULL_SPEC = """\
 [campaign]
@@ -65,6 +68,7 @@ def shipped() -> dict[str, list[tuple[str, str]]]:
                    (".toml", "airframe = \"iris\"\n[noise]\nsigma = 0.01\n[sr]\nt_mc_s = 0.1\n")],
         "campaign": [(".toml", (EXAMPLES / "campaign.toml").read_text()), (".toml", FULL_SPEC)],
         "design": [(".json", (EXAMPLES / "px4_sih_design.json").read_text())],
+        "airframe": [(".json", (AIRFRAMES / f"{name}.json").read_text()) for name in ("jmavsim", "iris")],
     }
 
 
@@ -72,10 +76,8 @@ def _replace_number(rng: random.Random, text: str) -> str:
     spans = [m.span() for m in _NUMBER.finditer(text)]
     if not spans:
         return text
-    for _ in range(rng.choice((1, 1, 2, 5))):
-        a, b = rng.choice(spans)
-        text = text[:a] + rng.choice(EXTREMES) + text[b:]
-        spans = [m.span() for m in _NUMBER.finditer(text)] or [(0, 0)]
+    for a, b in sorted(rng.sample(spans, min(len(spans), rng.choice((1, 1, 2, 5)))), reverse=True):
+        text = text[:a] + rng.choice(EXTREMES) + text[b:]  # from the end: the earlier spans stay valid
     return text
 
 
@@ -182,8 +184,12 @@ LOADERS: dict[str, Callable[[Path], object]] = {
     "config": load_config,
     "campaign": CampaignSpec.load,
     "design": lambda path: load_design(path, PX4_CONFIG),
+    "airframe": lambda path: load_airframe(str(path)),
+    "config+design": lambda path: build_design(load_config(path)),
 }
-"""What the CLI calls on each kind of file (``--config``, ``sr-mav campaign SPEC``, ``companion --design``)."""
+"""What the CLI calls on each kind of file (``--config``, ``sr-mav campaign SPEC``, ``companion --design``, a
+config's ``airframe = "PATH.json"``); ``config+design`` also builds the loaded configuration's design (LQR,
+observer, the safe-set programs), as every command that flies does."""
 
 
 class Hang(Exception):

@@ -33,6 +33,7 @@ from sr_mav.control.design import build_design
 from sr_mav.control.design_file import P_EIGENVALUE_RANGE, P_MAX_CONDITION, load_design
 from sr_mav.errors import ConfigError, SRMavError
 from sr_mav.rl.evaluate import MAX_SEEDS
+from sr_mav.vehicle.airframe import BOUNDS as AIRFRAME_BOUNDS
 
 EXAMPLES = ROOT / "docs" / "examples"
 PX4_DESIGN = json.loads((EXAMPLES / "px4_sih_design.json").read_text())
@@ -72,8 +73,10 @@ def test_every_numeric_field_states_a_bound_that_holds_its_default():
         assert all(bound.holds(v) for v in (default if isinstance(default, tuple) else (default,))), name
 
 
-def test_the_docs_table_is_the_bounds():
-    assert bounds_markdown() in (ROOT / "docs" / "config.md").read_text()
+def test_the_docs_tables_are_the_bounds():
+    docs = (ROOT / "docs" / "config.md").read_text()
+    assert bounds_markdown() in docs
+    assert all(f"| `{name}` | {bound.text()} |" in docs for name, bound in AIRFRAME_BOUNDS.items())
 
 
 @pytest.mark.parametrize(("text", "fragment"), [
@@ -233,7 +236,7 @@ def test_spec_values_are_checked_once_each(tmp_path, text, fragment):
 # --------------------------------------------------------------------------------------------- fuzz, CI-sized
 
 
-@pytest.mark.parametrize("kind", ["config", "campaign", "design"])
+@pytest.mark.parametrize("kind", ["config", "campaign", "design", "airframe"])
 def test_mutated_shipped_files_never_raise_anything_else(tmp_path, kind):
     """80 mutants a kind (bench/bench_fuzz_files.py: 10,000): ok or one refusal line, each within 2 s."""
     for i, (suffix, data) in enumerate(mutants(kind, 80, seed=0)):
@@ -269,7 +272,7 @@ def test_any_values_load_within_bounds_or_are_refused(tmp_path, values):
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.sampled_from(["config", "campaign", "design"]), st.integers(min_value=0, max_value=2**32))
+@given(st.sampled_from(["config", "campaign", "design", "airframe"]), st.integers(min_value=0, max_value=2**32))
 def test_random_mutations_are_ok_or_one_line(tmp_path, kind, seed):
     suffix, text = random.Random(seed).choice(shipped()[kind])
     from hostile_files import mutate

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sr_mav.config import Bound
 from sr_mav.config.files import read_document
 from sr_mav.errors import ConfigError
 
@@ -73,6 +74,18 @@ class Airframe:
         return np.array([self.mass_kg, self.gravity_m_s2, jx, jy, jz, self.drag_n_s_per_m])
 
 
+BOUNDS = {
+    "mass_kg": Bound(0.01, 500.0, "kg"),
+    "inertia_kg_m2": Bound(1e-7, 1000.0, "kg m^2"),
+    "gravity_m_s2": Bound(0.1, 100.0, "m/s^2"),
+    "drag_n_s_per_m": Bound(0.0, 1000.0, "N s/m"),
+    "rotor_max_thrust_n": Bound(0.01, 1e5, "N"),
+    "rotor_max_torque_nm": Bound(1e-6, 1e4, "N m"),
+    "rotor_time_constant_s": Bound(0.0, 10.0, "s"),
+    "rotor_position_m": Bound(-100.0, 100.0, "m"),
+}
+"""The physical range of each number of an airframe file (a 10-g to 500-kg quadrotor, Mars to 10 g)."""
+
 AIRFRAMES_PACKAGE = "sr_mav.vehicle.airframes"
 """Where the bundled airframe JSON files live."""
 
@@ -129,6 +142,13 @@ def _validate(a: Airframe, where: str) -> None:
         raise ConfigError(f"airframe {where}: rotor spin must be 'cw' or 'ccw'")
     if a.drag_n_s_per_m < 0 or not math.isfinite(a.drag_n_s_per_m):
         raise ConfigError(f"airframe {where}: drag_n_s_per_m must be >= 0")
+    values = {name: [getattr(a, name)] for name in BOUNDS if hasattr(a, name)}
+    values["inertia_kg_m2"] = list(a.inertia_kg_m2)
+    values["rotor_position_m"] = [v for r in a.rotors for v in (r.x_m, r.y_m)]
+    for name, numbers in values.items():
+        outside = [v for v in numbers if not BOUNDS[name].holds(v)]
+        if outside:
+            raise ConfigError(f"airframe {where}: {name} must be in {BOUNDS[name].text()}, got {outside[0]:g}")
     if abs(np.linalg.det(a.mixer())) < 1e-9:
         raise ConfigError(f"airframe {where}: the rotor layout cannot produce independent thrust, roll, pitch and yaw")
     hover = a.hover_rotor_thrusts()
