@@ -29,6 +29,7 @@ from __future__ import annotations
 import io
 import itertools
 import json
+import math
 import shutil
 import tarfile
 import tempfile
@@ -36,12 +37,14 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 from sr_mav.backends import Backend
-from sr_mav.config import SRMavConfig, load_spec
+from sr_mav.config import SRMavConfig, load_spec, show
 from sr_mav.errors import ConfigError, UsageError
 from sr_mav.rl.evaluate import aggregate, evaluate, seed_list
 from sr_mav.rl.train import TrainOptions, train
 
 NOT_SWEPT = ("out_dir", "resume", "progress", "seed")
+MAX_RUNS = 1_000
+"""Training runs (grid combinations x seeds) a sweep may have, counted before any is built."""
 """Training options a spec does not set: the folder, resuming and the bar are the sweep's; seeds are [sweep]'s."""
 SWEEP_FILE = "sweep.json"
 
@@ -72,6 +75,9 @@ class SweepSpec:
         if unknown:
             raise UsageError(f"{where}: unknown table(s) {sorted(unknown)} "
                              "(use [sweep], [grid], [options], [config.*])")
+        for table in ("sweep", "grid", "options", "config"):
+            if not isinstance(doc.get(table, {}), dict):
+                raise UsageError(f"{where}: {table} must be a table, got {show(doc[table])}")
         sweep = dict(doc.get("sweep", {}))
         if set(sweep) - {"seeds", "select_seeds"}:
             raise UsageError(f"{where}: unknown [sweep] key(s) {sorted(set(sweep) - {'seeds', 'select_seeds'})}")
@@ -87,10 +93,13 @@ class SweepSpec:
                                  f"(settable: {', '.join(settable)})")
         for key, values in grid.items():
             if not isinstance(values, list) or not values:
-                raise UsageError(f"{where}: [grid] {key} must be a non-empty list, got {values!r}")
+                raise UsageError(f"{where}: [grid] {key} must be a non-empty list, got {show(values)}")
         base = replace(base, **options, progress=False)
         seeds = seed_list(sweep.get("seeds", base.seed), f"{where}: [sweep] seeds")
         select = seed_list(sweep.get("select_seeds", "100-109"), f"{where}: [sweep] select_seeds")
+        count = math.prod(len(values) for values in grid.values()) * len(seeds)
+        if count > MAX_RUNS:
+            raise UsageError(f"{where}: {count:,} training runs, more than the {MAX_RUNS:,} a sweep may have")
         keys = sorted(grid)
         combos = list(itertools.product(*(grid[k] for k in keys))) if keys else [()]
         runs = [SweepRun(f"run-{i:02d}", seed, tuple(zip(keys, combo)))
