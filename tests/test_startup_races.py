@@ -181,12 +181,12 @@ def test_a_bad_endpoint_is_one_line_and_exit_2(args, fragment, capsys):
     assert fragment in _one_line(captured.err) and captured.out == ""
 
 
-@pytest.mark.parametrize("args", [BAD_ENDPOINTS[0][0], BAD_ENDPOINTS[9][0]])
-def test_the_testers_bad_endpoints_are_one_line_in_a_real_process(args):
-    """The two findings as reported (a gaierror traceback; an FC child dead of OverflowError)."""
+def test_the_testers_unresolvable_host_is_one_line_in_a_real_process():
+    """The finding as reported (``sim`` died of a socket.gaierror traceback); ``fly --gcs`` with port 99999 (whose
+    FC child died of OverflowError) is refused by the parent above and by the FC's link below."""
+    args, fragment = BAD_ENDPOINTS[0]
     out = run_sr_mav(*args, timeout=60)
-    assert out.returncode == 2 and next(f for a, f in BAD_ENDPOINTS if a == args) in _one_line(out.stderr)
-    assert out.stdout == ""
+    assert out.returncode == 2 and fragment in _one_line(out.stderr) and out.stdout == ""
 
 
 def test_each_link_checks_its_url_when_it_opens():
