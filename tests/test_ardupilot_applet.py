@@ -146,10 +146,10 @@ def test_the_cli_json_is_one_object(tmp_path):
     assert report["values"] == pytest.approx(_parm(Path(report["parameters"])))
 
 
-@pytest.mark.parametrize("case", ["under a file", "bogus attack", "t_mc the applet refuses", "huge spoof"])
+@pytest.mark.parametrize("case", ["under a file", "bogus attack", "t_rb the applet refuses", "huge spoof"])
 def test_bad_cli_input_is_one_line_exit_2(tmp_path, case):
     (tmp_path / "file").write_text("a regular file")
-    (tmp_path / "long.toml").write_text("[sr]\nt_mc_s = 20.0\n")  # the applet would read its 0.2 s instead
+    (tmp_path / "long.toml").write_text("[sr]\nt_rb_s = 2.0\n")  # in the config's range, not in the applet's
     if case == "under a file":
         args, fragment = [str(tmp_path / "file" / "ap")], "cannot write the applet into"
     elif case == "bogus attack":
@@ -157,7 +157,7 @@ def test_bad_cli_input_is_one_line_exit_2(tmp_path, case):
     elif case == "huge spoof":
         args, fragment = [str(tmp_path / "ap"), "--spoof-m", "1e300"], "SRFC_SPOOF_M = 1e+300 is outside"
     else:
-        args, fragment = [str(tmp_path / "ap"), "--config", str(tmp_path / "long.toml")], "SRFC_T_MC = 20 is outside"
+        args, fragment = [str(tmp_path / "ap"), "--config", str(tmp_path / "long.toml")], "SRFC_T_RB = 2 is outside"
     out = _sr_mav("ardupilot-applet", *args)
     assert out.returncode == 2, out.stderr
     lines = out.stderr.strip().splitlines()
