@@ -367,12 +367,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep (deterministic, as fast as the link allows; default) or realtime")
     p.add_argument("--speedup", type=positive_arg, default=1.0, metavar="N", help="realtime: N times faster")
     p.add_argument("--gcs", default=None, metavar="URL", type=url_arg,
-                   help="also stream to a ground station, e.g. udpout:127.0.0.1:14550 (default: none); it can "
-                        "only watch: the companion hears only its FC's own socket")
+                   help="also stream to a ground station, e.g. udpout:127.0.0.1:14550 (default: none); the "
+                        "companion hears only its FC's own socket, whatever the station sends to its port")
     p.add_argument("--port", type=port_arg, default=None,
                    help="UDP port of the companion link (default: a free one); a port in use is an error")
     p.add_argument("--timeout", type=positive_arg, default=None, metavar="S",
-                   help="give up when the FC's simulated time has not advanced for S wall seconds (default 60): "
+                   help="give up when the FC's simulated time, or the autopilot time the companion has heard, has "
+                        "not advanced for S wall seconds, from the launch to the end of the shutdown (default 60): "
                         "a loaded machine is slow, not failed")
     p.add_argument("--log", default=None, metavar="PATH",
                    help="MCAP log of the flight (default logs/<timestamp>-<governor>-<seed>.mcap; never overwritten; "
