@@ -132,7 +132,8 @@ def _children(pid: int) -> list[tuple[int, str]]:
 
 def test_timeout_holds_when_a_peer_never_appears(short_config):
     """The companion is stopped (SIGSTOP) the moment it is spawned, before it can open its socket: the FC's
-    peer never appears. ``fly --timeout 2`` ends within the timeout plus the launch, in one line, exit 2."""
+    peer never appears. ``fly --timeout 2`` ends within the timeout plus the FC's own start-up (its CPU time is
+    progress: a slow start is not a stall), in one line, exit 2."""
     absent, timeout_s = "companion", 2.0
     started = time.monotonic()
     proc = _fly("--config", short_config, "--insecure", "--timeout", str(timeout_s))
@@ -142,7 +143,7 @@ def test_timeout_holds_when_a_peer_never_appears(short_config):
             for pid, cmdline in _children(proc.pid):
                 if f"sr_mav.cli {absent} " in cmdline:
                     os.kill(pid, signal.SIGSTOP)
-                    stopped = pid
+                    stopped, started = pid, time.monotonic()
             time.sleep(0.005)
         assert stopped is not None, "the child never started"
         out, err = proc.communicate(timeout=60)
@@ -153,7 +154,7 @@ def test_timeout_holds_when_a_peer_never_appears(short_config):
     took = time.monotonic() - started
     line = _one_line(err)
     assert proc.returncode == 2 and "made no progress for 2 s of wall time (--timeout)" in line, line
-    assert "the companion never started" in line and out == "" and took < timeout_s + 15, took
+    assert "the companion never started" in line and out == "" and took < timeout_s + 20, took
 
 
 BAD_ENDPOINTS = [

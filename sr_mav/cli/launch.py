@@ -29,6 +29,9 @@ from sr_mav.sr.mission import MissionSummary, summarize
 
 #: ``fly`` gives up when the simulation has not advanced for this many wall seconds (``--timeout``).
 STALL_S = 60.0
+#: The companion's own wait for its FC's first heartbeat (``--connect-timeout``): long, because ``--timeout``
+#: judges (a FC still starting on a loaded machine is slow, not absent).
+CHILD_CONNECT_TIMEOUT_S = 3600.0
 #: A child still running when ``fly`` ends gets SIGTERM, and SIGKILL after this many seconds.
 CLEANUP_GRACE_S = 5.0
 
@@ -107,6 +110,17 @@ def _timing(wall0: float, fc: dict, sup: dict, summary: MissionSummary) -> dict:
     return out
 
 
+def _starting(pid: int) -> str | None:
+    """A child that has not reported progress yet, by its CPU time so far (``/proc/PID/stat``, Linux): imports on
+    a loaded machine advance it, a stopped or blocked child does not. None where it cannot be read."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+            fields = fh.read(1024).rsplit(")", 1)[1].split()
+        return f"starting: {int(fields[11]) + int(fields[12])} CPU ticks"  # utime, stime (fields 14, 15)
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def _last_line(text: str) -> str:
     lines = [line for line in text.strip().splitlines() if line.strip()]
     return lines[-1] if lines else "(no output)"
@@ -133,8 +147,9 @@ class Flight:
         self.tmp = Path(tempfile.mkdtemp(prefix="sr-mav-fly-"))
         self.procs: dict[str, subprocess.Popen] = {}
         now = time.monotonic()
-        self._progress = {"fc": (None, now), "companion": (None, now)}
-        """Each child's last reported progress (``--progress-out``) and when it changed."""
+        self._progress: dict[str, tuple[int | str | None, float]] = {"fc": (None, now), "companion": (None, now)}
+        """Each child's last reported progress (``--progress-out``; while starting, its CPU time) and when it
+        changed."""
         self.logs: dict[str, Path] = {}
         self.signing = "insecure" if not options.signed else "key file" if options.key_path else "per-flight key"
         self.stall_s = options.timeout_s or STALL_S
@@ -190,7 +205,7 @@ class Flight:
                               "--connect-fd", str(self.sockets["companion"].fileno()),
                               "--autopilot-address", f"{LOCALHOST}:{self.fc_port}", "--flight-id", self.flight_id,
                               "--progress-out", str(self.tmp / "companion.progress"),
-                              "--connect-timeout", repr(self.stall_s), "--governor",
+                              "--connect-timeout", repr(max(self.stall_s, CHILD_CONNECT_TIMEOUT_S)), "--governor",
                               self.o.governor, "--summary-out", str(comp_out), "--clock", self.o.clock,
                               *self._common())
         if self.o.policy:
@@ -266,19 +281,26 @@ class Flight:
             time.sleep(0.02)
 
     def _stalled(self) -> list[str]:
-        """The children whose clock (its ``--progress-out`` file: the FC's tick, the autopilot time the companion
-        has heard) has not changed for :attr:`stall_s`, from the launch on (start-up, handshake and flight alike);
-        empty while both advance. The limit follows simulated progress, so a loaded machine makes a flight slow,
-        never failed."""
+        """The children that stopped the flight, or none. Each child's progress is its clock (its
+        ``--progress-out`` file: the FC's tick, the autopilot time the companion has heard) or, until it writes
+        one, its CPU time (start-up). The flight has stalled when neither child's progress changed for
+        :attr:`stall_s`, from the launch on (start-up, handshake and flight alike: a child waiting for its peer is
+        not stuck while that peer still starts), or, in real time, when the companion's did not while the FC's
+        clock runs on its own. The limit follows progress, so a loaded machine makes a flight slow, never failed."""
         now = time.monotonic()
         stuck = []
         for name, (value, since) in self._progress.items():
             current = read_progress(self.tmp / f"{name}.progress")
+            if current is None and name in self.procs:  # still starting: its CPU time is its progress
+                current = _starting(self.procs[name].pid)
             if current != value:
                 self._progress[name] = (current, now)
             elif now - since > self.stall_s:
                 stuck.append(name)
-        return stuck
+        if len(stuck) == len(self._progress):
+            return stuck
+        fc_ticking = isinstance(self._progress["fc"][0], int) and self._progress["fc"][0] > 0
+        return ["companion"] if self.o.clock == "realtime" and fc_ticking and "companion" in stuck else []
 
     def _wait_exit(self, name: str, timeout_s: float, what: str, ok: tuple[int, ...] = (0, 1)) -> None:
         """Wait for ``name`` to exit (to ``what``) at most ``timeout_s``; an exit code outside ``ok`` is its failure
@@ -297,7 +319,7 @@ class Flight:
 
     def _stuck_at(self, name: str) -> str:
         value = self._progress[name][0]
-        if value is None:
+        if value is None or isinstance(value, str):
             return f"the {_NAMES[name]} never started"
         if value < 0:
             return "the companion has heard no autopilot"
