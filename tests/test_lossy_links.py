@@ -85,14 +85,14 @@ def test_no_faults_means_no_layer_and_the_directions_differ():
 def test_fly_gives_up_only_when_the_simulation_stops_advancing():
     flight = Flight(FlyOptions(timeout_s=0.3), 300.0)
     try:
-        progress = flight.tmp / "progress"
         for tick in range(1, 6):  # slow but advancing: never stalled, however long it takes
-            progress.write_text(str(tick))
+            (flight.tmp / "fc.progress").write_text(str(tick))  # the FC's tick (the companion hears it later)
             assert not flight._stalled()
             time.sleep(0.1)
         time.sleep(0.35)
-        assert flight._stalled()  # stuck at tick 5 for longer than the limit
+        assert flight._stalled() == ["fc", "companion"]  # stuck at tick 5 for longer than the limit
     finally:
+        flight._close_sockets()
         shutil.rmtree(flight.tmp)
 
 
