@@ -153,7 +153,7 @@ class Flight:
         self.logs: dict[str, Path] = {}
         self.signing = "insecure" if not options.signed else "key file" if options.key_path else "per-flight key"
         self.stall_s = options.timeout_s or STALL_S
-        """Give up once the FC's simulated time has not advanced for this long (wall seconds)."""
+        """Give up once neither child has progressed for this long (wall seconds; :meth:`_stalled`)."""
 
     def _common(self) -> list[str]:
         out = ["--link-seed", str(self.o.link_seed)]
