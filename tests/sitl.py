@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import socket
@@ -26,12 +27,41 @@ def free_port() -> int:
 WORKDIR = tempfile.mkdtemp(prefix="sr-mav-tests-")
 
 
+SHORT_GOAL_M = 2.0
+"""The short mission flies from (1, 1, 1) to this on every axis, a quarter of the reference path to (5, 5, 5):
+baseline 14 SR cycles in 36.5 s (seed 3) instead of 54 in 138 s, every phase flown. For the checks that hold
+tick by tick or cycle by cycle, whatever the mission's length."""
+
+
+def short_mission(goal_m: float = SHORT_GOAL_M) -> str:
+    """The path of a config file (``--config``) for the mission from (1, 1, 1) to ``goal_m`` on every axis,
+    within 120 s; written once per session."""
+    path = Path(WORKDIR) / f"mission-to-{goal_m:g}.toml"
+    if not path.exists():
+        path.write_text(f"[mission]\nstart = [1.0, 1.0, 1.0]\ngoal = [{goal_m:g}, {goal_m:g}, {goal_m:g}]\n"
+                        "max_time_s = 120.0\n")
+    return str(path)
+
+
 def sr_mav_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "sr_mav.cli", *args]
 
 
 def run_sr_mav(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     return subprocess.run(sr_mav_cmd(*args), capture_output=True, text=True, timeout=timeout, cwd=WORKDIR)
+
+
+@functools.cache
+def _mission_stdout(args: tuple[str, ...]) -> str:
+    out = run_sr_mav("mission", *args, "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
+def mission_summary(*args: str) -> dict:
+    """``sr-mav mission ARGS --json`` (the in-process mission a flight must reproduce), run once per test
+    session for each ARGS: the mission is seeded, so a second run prints the same (all but its wall time)."""
+    return json.loads(_mission_stdout(args))
 
 
 def fly_with_log(path: Path, seed: int, governor: str = "baseline") -> dict:

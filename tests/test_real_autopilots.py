@@ -144,20 +144,21 @@ def test_an_arducopter_that_stops_talking_is_one_line(tmp_path, short_mission):
 
 @needs_ardupilot
 def test_identify_on_arducopter_writes_a_design_the_companion_flies(tmp_path, short_mission):
-    """Short holds (3 s, 51 s of autopilot time in all): the fit, the file, and the short mission with it."""
+    """Short holds (3 s, 51 s of autopilot time in all): the fit, the file, and, once identify has landed, the
+    short mission with it on the same boot (a landed, disarmed ArduCopter takes off again)."""
     design = tmp_path / "ap-design.json"
     with arducopter(tmp_path / "ap") as ap:
         out = subprocess.run(sr_mav_cmd("identify", "--connect", ap.url, "--out", str(design), "--hold", "3",
-                                        "--json", "--config", str(short_mission), "--at", "1.5,1.5,2.5"),
+                                        "--json", "--config", str(short_mission), "--at", "1.5,1.5,2.5", "--land"),
                              capture_output=True, text=True, cwd=WORKDIR, timeout=240)
-    assert out.returncode == 0, out.stderr[-3000:]
+        assert out.returncode == 0, out.stderr[-3000:]
+        assert "landed and disarmed" in out.stderr, out.stderr[-3000:]
+        proc = start_companion(ap.url, "ardupilot", short_mission, "--design", str(design))
+        rc, summary, err = finish_companion(proc, 180)
     result = json.loads(out.stdout)
     assert result["samples"] > 3000 and result["fit"]["n_segments"] == 17
     assert min(result["fit"]["sim_fit_pct"][axis] for axis in ("north", "east")) > 80  # ArduCopter tracks cleanly
     assert all(re < 0 for re, _ in result["fit"]["poles_c"])
-    with arducopter(tmp_path / "ap2") as ap:
-        proc = start_companion(ap.url, "ardupilot", short_mission, "--design", str(design))
-        rc, summary, err = finish_companion(proc, 180)
     assert rc == 0 and summary["reached_goal"] and summary["cycles"] >= 3, err[-3000:]
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from sitl import run_sr_mav
+from sitl import run_sr_mav, short_mission
 from test_companion_handlers import MemoryLink
 from test_companion_handlers import received as from_autopilot
 
@@ -23,13 +23,14 @@ from sr_mav.sr.supervisor import Supervisor
 def test_a_speed_up_beyond_the_machine_ends_with_its_summary_and_says_what_it_could_not_keep():
     """1000x real time is 10 us a tick: no FC here keeps it. Before, the FC starved its links while it caught
     up (no ACK for the mode change) and a companion 5 s behind refused every estimate for ever."""
-    out = run_sr_mav("fly", "--clock", "realtime", "--speedup", "1000", "--log", "none", "--json", "--timeout", "60")
+    out = run_sr_mav("fly", "--clock", "realtime", "--speedup", "1000", "--log", "none", "--json", "--timeout", "60",
+                     "--config", short_mission())  # the goal in 36.5 s, 3,650 ticks (the mission time: 12,000)
     assert out.returncode in (0, 1), out.stderr[-2000:]  # 1: the goal not reached in the mission time
     fly = json.loads(out.stdout)
     factor = fly["timing"]["flight_loop_realtime_factor"]
     assert factor < 950 and f"real time asked 1000x and achieved {factor:.1f}x" in out.stderr
     assert "--clock lockstep gives the exact flight" in out.stderr
-    assert fly["fc"]["fc_ticks"] > 10_000  # it flew the mission time (or to the goal), not stuck at the start
+    assert fly["fc"]["fc_ticks"] > 3_000  # it flew the mission time (or to the goal), not stuck at the start
 
 
 def _summary(factor: float, late: int = 0, protected: int = 0) -> dict:
