@@ -2,8 +2,9 @@
 
 Real processes, real UDP: `sr-mav fly --gcs udpout:...` streams to a pymavlink socket of the test, which
 waits until the FC reports the first checkpoint (SR_EVENT, as a ground station sees it) and then, as system
-66, sends what the link policy refuses in an SR mission (docs/security.md#policy-table). Both flights equal
-the in-process mission (cycles, mission time within a tick, max_pnorm_mc).
+66, sends what the link policy refuses in an SR mission (docs/security.md#policy-table). Both flights (the short
+mission of tests/sitl.py: the burst comes in its first cycles) equal the in-process mission (cycles, mission
+time within a tick, max_pnorm_mc).
 
 - `--insecure`: without a key there is no override, so every one of them is refused by the policy.
 - `--key K`: the test also holds K and, before the mission, is a legitimate ground station (system 255)
@@ -23,7 +24,7 @@ import time
 from collections.abc import Callable
 
 import pytest
-from sitl import WORKDIR, free_port, run_sr_mav, sr_mav_cmd
+from sitl import WORKDIR, free_port, mission_summary, run_sr_mav, short_mission, sr_mav_cmd
 
 from sr_mav.mavlink.protocol import (
     CMD_SR_CHECKPOINT,
@@ -139,9 +140,7 @@ def _json(out: str | subprocess.CompletedProcess) -> dict:
 
 @pytest.fixture(scope="module")
 def reference() -> dict:
-    mission = run_sr_mav("mission", "--governor", "baseline", "--seed", SEED, "--json")
-    assert mission.returncode == 0, mission.stderr[-2000:]
-    return _json(mission)
+    return mission_summary("--governor", "baseline", "--seed", SEED, "--config", short_mission())
 
 
 def fly_with_a_stranger(*fly_args: str, before_mission: Callable[[Station, subprocess.Popen], None],
@@ -152,7 +151,8 @@ def fly_with_a_stranger(*fly_args: str, before_mission: Callable[[Station, subpr
     port = free_port()
     station = Station(port)
     proc = subprocess.Popen(sr_mav_cmd("fly", *fly_args, "--governor", "baseline", "--seed", SEED, "--gcs",
-                                       f"udpout:127.0.0.1:{port}", "--log", "none", "--json"),
+                                       f"udpout:127.0.0.1:{port}", "--log", "none", "--json", "--config",
+                                       short_mission()),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=WORKDIR)
     try:
         assert station.pump(lambda: station.frames >= 1, proc, 60), "the FC streams nothing to the GCS port"
