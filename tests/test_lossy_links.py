@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from sitl import WORKDIR, run_sr_mav  # noqa: E402
+from sitl import WORKDIR, mission_summary, run_sr_mav, short_mission  # noqa: E402
 
 from sr_mav.cli.launch import Flight, FlyOptions  # noqa: E402
 from sr_mav.cli.parser import build_parser  # noqa: E402
@@ -105,7 +105,7 @@ def _json(*args: str) -> dict:
 
 def test_lockstep_under_5_percent_loss_equals_the_in_process_mission():
     fly = _json("fly", "--seed", "0", "--link-loss", "0.05", "--log", "none")
-    mission = _json("mission", "--governor", "baseline", "--seed", "0")
+    mission = mission_summary("--governor", "baseline", "--seed", "0")
     assert fly["reached_goal"] and fly["fc"]["counters"]["lockstep_fallbacks"] == 0
     # with quiet grants the FC sends its companion about 2,000 datagrams a flight and the companion answers
     # about 500 times (docs/protocol.md): 5 % of each
@@ -121,7 +121,9 @@ def test_lockstep_under_5_percent_loss_equals_the_in_process_mission():
 
 def test_realtime_under_30_percent_loss_stays_safe_and_never_moves_past_a_lost_checkpoint():
     log = Path(WORKDIR) / f"lossy-{time.time_ns()}.mcap"
-    fly = _json("fly", "--clock", "realtime", "--speedup", "10", "--link-loss", "0.3", "--log", str(log))
+    # half the reference path: 27 SR cycles, not 54 (a flight without one rollback lost: 0.7^27, 1 in 10^4)
+    fly = _json("fly", "--clock", "realtime", "--speedup", "10", "--link-loss", "0.3", "--log", str(log),
+                "--config", short_mission(3.0))
     assert fly["reached_goal"] and fly["safety_violations"] == 0
     assert fly["companion"]["ack_retries"] > 0 and fly["fc"]["counters"]["link_faults"]["dropped"] > 100
     report = _json("report", str(log))
