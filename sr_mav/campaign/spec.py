@@ -36,7 +36,7 @@ from sr_mav.sr.sc_exit import check_entry_rule, parse_entry
 from sr_mav.vehicle.airframe import load_airframe
 
 MAX_CELLS = 10_000
-"""Cells a campaign may have (each is checked before anything flies: about 0.1 ms a cell)."""
+"""Cells a campaign may have (each is checked before anything flies: 10,000 take 2.9 s here)."""
 MAX_MISSIONS = 100_000
 """Missions (cells x seeds) a campaign may fly: their ids alone take about 33 MB and 10 s to build here."""
 
