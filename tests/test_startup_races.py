@@ -7,9 +7,11 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -19,7 +21,7 @@ from pymavlink import mavutil
 from sitl import WORKDIR, free_port, run_sr_mav, sr_mav_cmd
 
 from sr_mav.cli import main
-from sr_mav.cli.launch import check_same_flight
+from sr_mav.cli.launch import Flight, FlyOptions, check_same_flight
 from sr_mav.errors import UsageError
 from sr_mav.mavlink.endpoint import bind_udp, parse_endpoint
 from sr_mav.mavlink.link import MavLink
@@ -268,3 +270,39 @@ def test_a_link_told_its_peer_hears_only_it_from_the_first_datagram():
         link.close()
         autopilot.close()
         stranger.close()
+
+
+def test_the_give_up_rule_counts_a_start_up_by_cpu_time_and_a_real_time_companion_by_its_clock():
+    """Lockstep: the FC booted and waits (tick 0) while the companion still starts (a real busy process, its CPU
+    time advancing): no stall, however long; once the companion stands still (exited), both are stuck. Real
+    time: the FC's clock runs on its own, so a companion whose heard clock stands still is the stall."""
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    flight = Flight(FlyOptions(timeout_s=1.0), 300.0)  # 1 s: a busy child gets CPU in it even at load 10
+    try:
+        flight.procs = {"companion": busy}
+        (flight.tmp / "fc.progress").write_text("0")
+        for _ in range(15):
+            assert not flight._stalled()
+            time.sleep(0.1)
+        busy.kill()
+        busy.wait()
+        assert flight._stalled() == []  # (the launcher looks every 20 ms: it sees the companion stop here)
+        time.sleep(1.05)
+        assert flight._stalled() == ["fc", "companion"]
+        assert "the companion never started" in flight._stuck_at("companion")
+    finally:
+        busy.kill()
+        flight._close_sockets()
+        shutil.rmtree(flight.tmp)
+    flight = Flight(FlyOptions(timeout_s=0.3, clock="realtime"), 300.0)
+    try:
+        (flight.tmp / "companion.progress").write_text("-1")
+        for tick in range(1, 9):
+            (flight.tmp / "fc.progress").write_text(str(tick))
+            assert "fc" not in flight._stalled()  # its clock runs
+            time.sleep(0.1)
+        assert flight._stalled() == ["companion"]
+        assert flight._stuck_at("companion") == "the companion has heard no autopilot"
+    finally:
+        flight._close_sockets()
+        shutil.rmtree(flight.tmp)
