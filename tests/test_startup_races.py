@@ -219,7 +219,8 @@ def test_a_listening_port_in_use_is_one_line_in_a_child(capsys):
 def test_endpoint_checks_in_process():
     assert parse_endpoint("udpout:localhost:14550").address == "127.0.0.1"
     assert parse_endpoint("/dev/ttyACM0,57600").scheme == "serial"
-    for bad in ("", "udpin:127.0.0.1:1e3", "udpin::14550", "udpin:127.0.0.1:14550\n", "x" * 400):
+    for bad in ("", "udpin:127.0.0.1:1e3", "udpin::14550", "udpin:127.0.0.1:14550\n", "x" * 400,
+                "udpin:127.0.0.1:\u0661\u0664\u0665\u0665\u0660"):  # Arabic-Indic digits: int() would take them
         with pytest.raises(UsageError):
             parse_endpoint(bad)
     sock = bind_udp("127.0.0.1", 0, "test")

@@ -61,7 +61,7 @@ class Endpoint:
 def check_port(value: object, what: str = "port") -> int:
     """A UDP/TCP port, 1-65535 (``what`` names it in the error)."""
     text = str(value).strip()
-    if not text.isdigit() or not 1 <= int(text) <= 65535:
+    if not (text.isascii() and text.isdigit()) or not 1 <= int(text) <= 65535:
         raise UsageError(f"{what} must be a whole number in 1-65535, got {str(value)[:40]!r}")
     return int(text)
 
