@@ -10,7 +10,18 @@ import subprocess
 import time
 
 import pytest
-from sitl import WORKDIR, free_port, listener, process, read_json, run_sr_mav, sr_mav_cmd, wait_for
+from sitl import (
+    WORKDIR,
+    free_port,
+    listener,
+    mission_summary,
+    process,
+    read_json,
+    run_sr_mav,
+    short_mission,
+    sr_mav_cmd,
+    wait_for,
+)
 
 from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, SR_EVENT_CODES, mavlink
 
@@ -21,12 +32,16 @@ def summary_of(*args):
     return json.loads(out.stdout)
 
 
-@pytest.mark.parametrize("governor, noise", [("baseline", None), ("baseline", "0"), ("analytic", None),
-                                             ("analytic", "0"), ("rl", None)])
-def test_lockstep_fly_reproduces_the_in_process_mission(governor, noise):
+@pytest.mark.parametrize("governor, noise, length", [("baseline", None, "reference"), ("baseline", "0", "short"),
+                                                     ("analytic", None, "short"), ("analytic", "0", "short"),
+                                                     ("rl", None, "short")])
+def test_lockstep_fly_reproduces_the_in_process_mission(governor, noise, length):
+    """The reference mission once; the others on the short one (parity holds tick by tick, whatever the length)."""
     extra = ["--noise", noise] if noise is not None else []
+    if length == "short":
+        extra += ["--config", short_mission()]
     fly = summary_of("fly", "--governor", governor, "--seed", "3", *extra)
-    mission = summary_of("mission", "--governor", governor, "--seed", "3", *extra)
+    mission = mission_summary("--governor", governor, "--seed", "3", *extra)
     assert fly["clock"] == "lockstep" and fly["reached_goal"] and mission["reached_goal"]
     assert fly["cycles"] == mission["cycles"]
     assert abs(fly["mission_time_s"] - mission["mission_time_s"]) <= 0.01 + 1e-9
@@ -42,9 +57,11 @@ def test_the_one_tick_handshake_of_a_third_party_companion_still_reproduces_the_
     """``SR_MAV_LOCKSTEP_GRANT_TICKS=0``: the companion stamps every answer with its own tick, as any third-party
     companion does; no grant, every tick one round trip, the same flight as with grants and in process."""
     monkeypatch.setenv("SR_MAV_LOCKSTEP_GRANT_TICKS", "0")
-    one_tick = summary_of("fly", "--governor", "analytic", "--seed", "3", "--attack", "hijack", "--log", "none")
+    short = ("--config", short_mission())  # every tick a round trip: the short mission (13 cycles) is enough
+    one_tick = summary_of("fly", "--governor", "analytic", "--seed", "3", "--attack", "hijack", "--log", "none",
+                          *short)
     monkeypatch.delenv("SR_MAV_LOCKSTEP_GRANT_TICKS")
-    mission = summary_of("mission", "--governor", "analytic", "--seed", "3", "--attack", "hijack")
+    mission = mission_summary("--governor", "analytic", "--seed", "3", "--attack", "hijack", *short)
     assert (one_tick["mission_time_s"], one_tick["cycles"]) == (mission["mission_time_s"], mission["cycles"])
     assert one_tick["max_pnorm_mc"] == pytest.approx(mission["max_pnorm_mc"], rel=1e-3)
     monkeypatch.setenv("SR_MAV_LOCKSTEP_GRANT_TICKS", "51")
@@ -58,9 +75,10 @@ def test_loud_level_grants_and_plain_grants_reproduce_the_mission_too(monkeypatc
     """``SR_MAV_LOCKSTEP_GRANTS``: loud level grants (what a companion keeping its own log uses: it sees every
     tick and answers within the margin) and plain grants (docs/protocol.md, items 4-5) fly the same flight."""
     monkeypatch.setenv("SR_MAV_LOCKSTEP_GRANTS", mode)
+    extra = [*extra, "--config", short_mission()]  # the grants' rule holds grant by grant: the short mission
     fly = summary_of("fly", "--governor", governor, "--seed", "3", "--log", "none", *extra)
     monkeypatch.delenv("SR_MAV_LOCKSTEP_GRANTS")
-    mission = summary_of("mission", "--governor", governor, "--seed", "3", *extra)
+    mission = mission_summary("--governor", governor, "--seed", "3", *extra)
     assert (fly["mission_time_s"], fly["cycles"]) == (mission["mission_time_s"], mission["cycles"])
     assert fly["max_pnorm_mc"] == pytest.approx(mission["max_pnorm_mc"], rel=1e-3)
     assert fly["fc"]["counters"]["foreign_levels"] == 0
@@ -77,9 +95,9 @@ def test_an_unknown_grant_kind_is_one_line(monkeypatch):
 def test_lockstep_fly_reproduces_the_in_process_mission_under_the_governed_rule(governor):
     """The governor times the SC exit: the companion and the FC's checkpoint check apply the one rule over UDP
     as the in-process loop does (``early-exit``: tests/test_sc_exit.py, with the log's audit)."""
-    rule = ["--sc-exit", "governed"]
+    rule = ["--sc-exit", "governed", "--config", short_mission()]  # the rule holds cycle by cycle: short mission
     fly = summary_of("fly", "--governor", governor, "--seed", "3", *rule)
-    mission = summary_of("mission", "--governor", governor, "--seed", "3", *rule)
+    mission = mission_summary("--governor", governor, "--seed", "3", *rule)
     assert fly["reached_goal"] and mission["reached_goal"] and fly["cycles"] == mission["cycles"]
     assert abs(fly["mission_time_s"] - mission["mission_time_s"]) <= 0.01 + 1e-9
     assert fly["max_pnorm_mc"] == pytest.approx(mission["max_pnorm_mc"], rel=1e-3)
@@ -87,8 +105,11 @@ def test_lockstep_fly_reproduces_the_in_process_mission_under_the_governed_rule(
 
 
 def test_fly_under_attack_stays_in_the_safe_set():
-    fly = summary_of("fly", "--governor", "baseline", "--attack", "hijack")
-    mission = summary_of("mission", "--governor", "baseline", "--attack", "hijack")
+    """On the short mission: 14 hijacked MC windows in 79 s (the reference path: 54 in 296 s), whose largest
+    ||x - x_sp||_P^2 by phase is the whole path's (in process: MC 0.4561 both, SC 0.5764 against 0.5776)."""
+    short = ("--config", short_mission())
+    fly = summary_of("fly", "--governor", "baseline", "--attack", "hijack", *short)
+    mission = mission_summary("--governor", "baseline", "--attack", "hijack", *short)
     assert fly["reached_goal"] and fly["attack"] == "hijack"
     assert not fly["left_safe_set"] and max(fly["max_pnorm_by_phase"].values()) < 1.0
     assert fly["cycles"] == mission["cycles"]
@@ -194,10 +215,11 @@ def test_bad_input_is_counted_logged_and_harmless(tmp_path):
 def test_companion_runs_governor_only_against_an_autopilot_without_sr(tmp_path):
     comp_port = free_port()
     comp_json = tmp_path / "c.json"
+    short = ("--config", short_mission())  # the mode is chosen before the mission: its length does not matter
     with process("sim", "--no-sr", "--clock", "lockstep", "--companion", f"udpout:127.0.0.1:{comp_port}",
-                 "--gcs", "none"):
+                 "--gcs", "none", *short):
         out = subprocess.run(sr_mav_cmd("companion", "--connect", f"udpin:127.0.0.1:{comp_port}", "--clock",
-                                        "lockstep", "--summary-out", str(comp_json)),
+                                        "lockstep", "--summary-out", str(comp_json), *short),
                              capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stderr[-2000:]
     lines = [line for line in out.stderr.splitlines() if "does not support SR" in line]
@@ -207,9 +229,12 @@ def test_companion_runs_governor_only_against_an_autopilot_without_sr(tmp_path):
 
 
 def test_ctrl_c_stops_fly_and_both_children():
+    """Real time at speed-up 1: the flight lasts minutes of wall time, so the SIGINT always lands in it (a
+    lockstep flight could end first on a loaded machine, exit 0); Python's own SIGINT handler is in place
+    long before the children it starts exist."""
     port = free_port()
-    proc = subprocess.Popen(sr_mav_cmd("fly", "--port", str(port)), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, cwd=WORKDIR)
+    proc = subprocess.Popen(sr_mav_cmd("fly", "--port", str(port), "--clock", "realtime", "--speedup", "1"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=WORKDIR)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:  # wait until both children run
         ps = subprocess.run(["pgrep", "-f", f"127.0.0.1:{port}"], capture_output=True, text=True)
@@ -217,6 +242,7 @@ def test_ctrl_c_stops_fly_and_both_children():
             break
         time.sleep(0.1)
     time.sleep(1.0)
+    assert proc.poll() is None, "the flight ended before the SIGINT"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130
