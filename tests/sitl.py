@@ -33,13 +33,16 @@ baseline 14 SR cycles in 36.5 s (seed 3) instead of 54 in 138 s, every phase flo
 tick by tick or cycle by cycle, whatever the mission's length."""
 
 
+def mission_section(goal_m: float = SHORT_GOAL_M) -> dict:
+    """The ``[mission]`` from (1, 1, 1) to ``goal_m`` on every axis, within 120 s (``SRMavConfig().replace``)."""
+    return {"start": [1.0, 1.0, 1.0], "goal": [goal_m] * 3, "max_time_s": 120.0}
+
+
 def short_mission(goal_m: float = SHORT_GOAL_M) -> str:
-    """The path of a config file (``--config``) for the mission from (1, 1, 1) to ``goal_m`` on every axis,
-    within 120 s; written once per session."""
-    path = Path(WORKDIR) / f"mission-to-{goal_m:g}.toml"
+    """The path of a config file (``--config``) with :func:`mission_section`, written once per session."""
+    path = Path(WORKDIR) / f"mission-to-{goal_m:g}.json"
     if not path.exists():
-        path.write_text(f"[mission]\nstart = [1.0, 1.0, 1.0]\ngoal = [{goal_m:g}, {goal_m:g}, {goal_m:g}]\n"
-                        "max_time_s = 120.0\n")
+        path.write_text(json.dumps({"mission": mission_section(goal_m)}))
     return str(path)
 
 

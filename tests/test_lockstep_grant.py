@@ -273,7 +273,7 @@ def test_a_ground_station_watching_a_lockstep_flight_gets_every_ticks_estimate_i
     import socket
     import threading
 
-    from sitl import free_port, run_sr_mav
+    from sitl import free_port, run_sr_mav, short_mission
 
     port = free_port()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -293,7 +293,8 @@ def test_a_ground_station_watching_a_lockstep_flight_gets_every_ticks_estimate_i
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
     try:
-        out = run_sr_mav("fly", "--seed", "1", "--log", "none", "--gcs", f"udpout:127.0.0.1:{port}", "--json")
+        out = run_sr_mav("fly", "--seed", "1", "--log", "none", "--gcs", f"udpout:127.0.0.1:{port}", "--json",
+                         "--config", short_mission())  # tick by tick: the short mission's 3,700 ticks will do
     finally:
         done.set()
         reader.join()

@@ -1,4 +1,5 @@
 import pytest
+from sitl import mission_section
 
 from sr_mav.config import SRMavConfig
 from sr_mav.control.design import min_mission_time_s
@@ -64,9 +65,11 @@ def test_bad_seed_is_a_usage_error():
 
 @pytest.mark.parametrize("seed, attack", [(0, None), (3, None), (1, "hijack")])
 def test_compiled_sc_ticks_equal_the_per_tick_path(seed, attack):
-    """Recording a trace forces the per-tick path; without it SC ticks run compiled. Same numbers."""
-    fast, _ = run_mission("analytic", seed, attack=attack)
-    slow, trace = run_mission("analytic", seed, attack=attack, record=True)
+    """Recording a trace forces the per-tick path; without it SC ticks run compiled. Same numbers, tick by tick:
+    the short mission of tests/sitl.py (13-14 SC phases) shows it as well as the reference path."""
+    config = SRMavConfig().replace(mission=mission_section())
+    fast, _ = run_mission("analytic", seed, config, attack=attack)
+    slow, trace = run_mission("analytic", seed, config, attack=attack, record=True)
     a, b = fast.to_dict(), slow.to_dict()
     a.pop("wall_s"), b.pop("wall_s")
     assert a == b
