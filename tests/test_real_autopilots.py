@@ -80,16 +80,6 @@ def test_the_companion_flies_a_short_mission_on_arducopter_and_lands(tmp_path, s
 
 
 @needs_ardupilot
-def test_an_arducopter_never_ready_in_time_is_one_line_with_its_reason(tmp_path, short_mission):
-    with arducopter(tmp_path / "ap") as ap:
-        proc = start_companion(ap.url, "ardupilot", short_mission, "--ready-timeout", "5")
-        rc, summary, err = finish_companion(proc, timeout=60)
-    line = one_error_line(err)
-    assert rc == 2 and "not done after 5 s of autopilot time" in line
-    assert "no position estimate yet" in line  # what was missing (the EKF had no origin yet)
-
-
-@needs_ardupilot
 def test_an_arducopter_refusing_guided_is_one_line(tmp_path, short_mission):
     with arducopter(tmp_path / "ap", params={"FLTMODE_GCSBLOCK": 16}) as ap:  # bit 4: GUIDED blocked for GCSs
         rc, summary, err = finish_companion(start_companion(ap.url, "ardupilot", short_mission), timeout=120)
@@ -142,26 +132,6 @@ def test_an_arducopter_that_stops_talking_is_one_line(tmp_path, short_mission):
     assert rc == 2 and "lost the autopilot: no telemetry for 5 s" in line
 
 
-@needs_ardupilot
-def test_identify_on_arducopter_writes_a_design_the_companion_flies(tmp_path, short_mission):
-    """Short holds (3 s, 51 s of autopilot time in all): the fit, the file, and, once identify has landed, the
-    short mission with it on the same boot (a landed, disarmed ArduCopter takes off again)."""
-    design = tmp_path / "ap-design.json"
-    with arducopter(tmp_path / "ap") as ap:
-        out = subprocess.run(sr_mav_cmd("identify", "--connect", ap.url, "--out", str(design), "--hold", "3",
-                                        "--json", "--config", str(short_mission), "--at", "1.5,1.5,2.5", "--land"),
-                             capture_output=True, text=True, cwd=WORKDIR, timeout=240)
-        assert out.returncode == 0, out.stderr[-3000:]
-        assert "landed and disarmed" in out.stderr, out.stderr[-3000:]
-        proc = start_companion(ap.url, "ardupilot", short_mission, "--design", str(design))
-        rc, summary, err = finish_companion(proc, 180)
-    result = json.loads(out.stdout)
-    assert result["samples"] > 3000 and result["fit"]["n_segments"] == 17
-    assert min(result["fit"]["sim_fit_pct"][axis] for axis in ("north", "east")) > 80  # ArduCopter tracks cleanly
-    assert all(re < 0 for re, _ in result["fit"]["poles_c"])
-    assert rc == 0 and summary["reached_goal"] and summary["cycles"] >= 3, err[-3000:]
-
-
 # --- PX4 -----------------------------------------------------------------------------------------------
 PX4_DESIGN = Path(__file__).resolve().parent.parent / "docs/examples/px4_sih_design.json"
 PX4_BOX = Path(__file__).resolve().parent.parent / "docs/examples/px4_sih.toml"
@@ -188,3 +158,43 @@ def test_the_companion_flies_a_short_mission_on_px4_with_its_identified_design_a
     assert "landed and disarmed" in err  # (PX4 answers SIM_STATE's interval FAILED on some boots, not on all)
     assert summary["reached_goal"] and summary["sr_commands"] is False and summary["cycles"] >= 1
     assert wall_s < 240
+
+
+# --- ArduCopter, one boot for two tests (last in the file: a module fixture stops with the module) ---------
+@pytest.fixture(scope="module")
+def shared_boot(tmp_path_factory):
+    """One ArduCopter boot for two tests in a row: the companion that gives up before the EKF is ready (it
+    touches nothing), then identify, which lands, and the flight with its design."""
+    if find_ardupilot() is None:
+        pytest.skip(SKIP_ARDUPILOT)
+    with arducopter(tmp_path_factory.mktemp("shared-boot") / "ap") as ap:
+        yield ap
+
+
+@needs_ardupilot
+def test_an_arducopter_never_ready_in_time_is_one_line_with_its_reason(shared_boot, short_mission):
+    proc = start_companion(shared_boot.url, "ardupilot", short_mission, "--ready-timeout", "5")
+    rc, summary, err = finish_companion(proc, timeout=60)
+    line = one_error_line(err)
+    assert rc == 2 and "not done after 5 s of autopilot time" in line
+    assert "no position estimate yet" in line  # what was missing (the EKF had no origin yet)
+
+
+@needs_ardupilot
+def test_identify_on_arducopter_writes_a_design_the_companion_flies(tmp_path, shared_boot, short_mission):
+    """Short holds (3 s, 51 s of autopilot time in all): the fit, the file, and, once identify has landed, the
+    short mission with it on the same boot (a landed, disarmed ArduCopter takes off again); the boot the
+    never-ready companion had (defined right above; both last in the file, so the boot stops right after)."""
+    design = tmp_path / "ap-design.json"
+    out = subprocess.run(sr_mav_cmd("identify", "--connect", shared_boot.url, "--out", str(design), "--hold", "3",
+                                    "--json", "--config", str(short_mission), "--at", "1.5,1.5,2.5", "--land"),
+                         capture_output=True, text=True, cwd=WORKDIR, timeout=240)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "landed and disarmed" in out.stderr, out.stderr[-3000:]
+    proc = start_companion(shared_boot.url, "ardupilot", short_mission, "--design", str(design))
+    rc, summary, err = finish_companion(proc, 180)
+    result = json.loads(out.stdout)
+    assert result["samples"] > 3000 and result["fit"]["n_segments"] == 17
+    assert min(result["fit"]["sim_fit_pct"][axis] for axis in ("north", "east")) > 80  # ArduCopter tracks cleanly
+    assert all(re < 0 for re, _ in result["fit"]["poles_c"])
+    assert rc == 0 and summary["reached_goal"] and summary["cycles"] >= 3, err[-3000:]
