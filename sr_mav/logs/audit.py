@@ -29,6 +29,7 @@ Output: :class:`~sr_mav.logs.audit_rows.CycleRow` per cycle and
 
 from __future__ import annotations
 
+import heapq
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -69,7 +70,8 @@ class SRAudit:
         self._armed_tick: int | None = None
         self._guided_tick: int | None = None
         self._samples: deque = deque()
-        self._events: list[dict] = []
+        self._events: list[tuple[int, int, dict]] = []  # a heap by (tick, arrival): a far-future tick costs log n
+        self._arrivals = 0
         self._sp_moves: set[int] = set()    # ticks at which an event moved the setpoint (checkpoint, failsafe)
         # setpoint moves before the first CP: set-up or not, decided at the end
         self._early_sp: list[tuple[int, str]] = []
@@ -100,12 +102,16 @@ class SRAudit:
             self.late_events += 1  # its tick's samples are already processed: handle it now
             self._on_event(event)
             return
-        self._events.append(event)
+        self._push(event)
 
     def parameter(self, tick: int, name: str, value: float) -> None:
         """A parameter the FC reported (``PARAM_VALUE``); ``SR_PROT_MARGIN`` changes the margin from ``tick`` on."""
         if name == "SR_PROT_MARGIN":  # merged with the events in tick order, not counted as one
-            self._events.append({"tick": tick, "kind": "_margin", "detail": "", "value": int(value)})
+            self._push({"tick": tick, "kind": "_margin", "detail": "", "value": int(value)})
+
+    def _push(self, event: dict) -> None:
+        self._arrivals += 1
+        heapq.heappush(self._events, (event["tick"], self._arrivals, event))
 
     def sample(self, tick: int, phase: str, pnorm: float, setpoint_xyz: Sequence[float],
                estimate: Sequence[float] | None = None) -> None:
@@ -123,13 +129,9 @@ class SRAudit:
         self._events_upto(upto)
 
     def _events_upto(self, tick: float) -> None:
-        if not self._events:
-            return
-        ready = [e for e in self._events if e["tick"] <= tick]
-        if ready:
-            self._events = [e for e in self._events if e["tick"] > tick]
-            for e in sorted(ready, key=lambda e: e["tick"]):  # stable: same-tick events keep their order
-                self._on_event(e)
+        events = self._events
+        while events and events[0][0] <= tick:  # in tick order; same-tick events in the order they came
+            self._on_event(heapq.heappop(events)[2])
 
     def _find(self, tick: int, kind: str, detail: str = "", row=_OPEN) -> None:
         """Count a finding and keep it (up to MAX_FINDINGS); ``row``: the cycle it belongs to (default the open one)."""

@@ -36,6 +36,8 @@ import numpy as np
 from sr_mav.errors import UsageError
 from sr_mav.logs.audit_rows import AuditTiming
 from sr_mav.logs.companion_audit import PLAUSIBLE, AutopilotWindows, build_audit, degrees_e7, finite_fields, time_ms
+from sr_mav.logs.hostile_log import LogRejected, load_json
+from sr_mav.logs.log_metadata import check_flight_metadata
 from sr_mav.logs.log_reader import LogStream, logged_config
 from sr_mav.mavlink.protocol import APPLET_VERSION_NAME, PAIR_TOLERANCE_MS, SR_EVENT_NAME, paired
 from sr_mav.vehicle.frames import paper_to_ned
@@ -122,15 +124,16 @@ class SimStateTruth:
 class CompanionPass:
     """The state of one streaming pass over a companion log."""
 
-    def __init__(self, metadata: dict):
+    def __init__(self, metadata: dict, path: Path):
         try:
+            check_flight_metadata(path, metadata, companion=True)  # types, shapes and ranges of what is read here
             run, design = metadata["run"], metadata["design"]
             self.timing = AuditTiming.from_metadata(run, design)
             self.p = np.array(json.loads(design["P"]), dtype=np.float64)
             self.config = logged_config(metadata)
             self.origin = np.array(json.loads(run.get("origin_ned", "[0, 0, 0]")), dtype=np.float64)
             start = self.config["mission"]["start"]
-        except (KeyError, ValueError, TypeError) as exc:
+        except (LogRejected, KeyError, ValueError, TypeError) as exc:
             raise UsageError(f"the companion log's metadata is incomplete, damaged or cut off ({exc}): "
                              f"no SR audit") from None
         self.run = run
@@ -154,7 +157,7 @@ class CompanionPass:
         return float(e @ self.p @ e)
 
     def take(self, topic: str, data: bytes) -> None:
-        rec = json.loads(data)
+        rec = load_json(data, f"a {topic} record")
         if topic == "/companion/sr_commands":
             self._on_command(rec)
             return
@@ -366,12 +369,12 @@ def companion_report(path: str | Path) -> tuple[dict, dict, CompanionPass]:
         if topic not in _TOPICS:
             continue
         if state is None:
-            state = CompanionPass(stream.metadata)
+            state = CompanionPass(stream.metadata, path)
         try:
             state.take(topic, record.data)
         except (ValueError, KeyError, TypeError, AttributeError):
             continue  # a record damaged inside (its chunk's CRC held) or crafted (fields missing): skipped
     if state is None:  # no record of interest (the log was cut early): the metadata still says what it can
-        state = CompanionPass(stream.metadata)
+        state = CompanionPass(stream.metadata, path)
     summary, audit = state.result(path, stream.truncated)
     return summary, audit, state

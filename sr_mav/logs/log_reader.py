@@ -9,16 +9,16 @@ is sent. The ``--start``/``--end`` window of flight seconds is checked here for 
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from mcap.records import Channel, Message, Metadata
-from mcap.stream_reader import StreamReader
 
 from sr_mav.errors import UsageError
+from sr_mav.logs.hostile_log import MAX_RECORD_BYTES, chunk_records, open_log, records
+from sr_mav.logs.log_metadata import check_run, config_sections
 from sr_mav.logs.recorder import LOG_DAMAGE_ERRORS, LOG_FORMAT_VERSION, check_log_file
 
 _CUT = LOG_DAMAGE_ERRORS  # what a cut-off or damaged tail raises
@@ -41,9 +41,9 @@ class LogStream:
 
     def messages(self) -> Iterator[tuple[str, Message]]:
         checked = False
-        with open(self.path, "rb") as fh:
+        with open_log(self.path) as fh:
             try:
-                for record in StreamReader(fh, validate_crcs=True).records:
+                for record in records(fh):
                     if isinstance(record, Message):
                         if not checked:
                             check_run_metadata(self.path, self.metadata)
@@ -63,12 +63,26 @@ class LogStream:
         finished log: the chunks that end before ``start_ns`` are never read (``--start`` late in a long
         flight starts at once). A damaged chunk ends the stream and sets ``truncated``, as in :meth:`messages`."""
         from mcap.reader import SeekingReader
+        from mcap.records import Chunk
+        from mcap.stream_reader import StreamReader
 
-        with open(self.path, "rb") as fh:
+        with open_log(self.path) as fh:
             try:
-                for _, channel, msg in SeekingReader(fh, validate_crcs=True).iter_messages(
-                        topics=[topic], start_time=start_ns, log_time_order=False):
-                    yield channel.topic, msg
+                summary = SeekingReader(fh, record_size_limit=MAX_RECORD_BYTES).get_summary()
+                if summary is None:
+                    return
+                ids = {cid for cid, c in summary.channels.items() if c.topic == topic}
+                for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                    if index.message_end_time < start_ns:
+                        continue
+                    fh.seek(index.chunk_start_offset)
+                    chunk = next(iter(StreamReader(fh, skip_magic=True, emit_chunks=True,
+                                                   record_size_limit=MAX_RECORD_BYTES).records))
+                    if not isinstance(chunk, Chunk):
+                        raise ValueError(f"no chunk at offset {index.chunk_start_offset}")
+                    for record in chunk_records(chunk):
+                        if isinstance(record, Message) and record.channel_id in ids and record.log_time >= start_ns:
+                            yield topic, record
             except _CUT:
                 self.truncated = True
 
@@ -81,12 +95,16 @@ def check_run_metadata(path: Path, metadata: dict) -> None:
     if version != LOG_FORMAT_VERSION:
         raise UsageError(f"{path} is log format {version!r}; this sr-mav reads format {LOG_FORMAT_VERSION!r} "
                          f"(its raw MAVLink frames do not depend on it: `sr-mav export-tlog` still exports them)")
+    check_run(path, metadata["run"])
 
 
 def logged_config(metadata: dict) -> dict:
     """The flight's configuration from a log's ``config`` metadata (one JSON text per section) as a dict of
-    sections (``SRMavConfig().replace(**it)`` rebuilds it); ``KeyError`` or ``ValueError`` if absent or damaged."""
-    return {k: json.loads(v) for k, v in metadata["config"].items()}
+    sections (``SRMavConfig().replace(**it)`` rebuilds it); :class:`~sr_mav.logs.hostile_log.LogRejected` if
+    absent or damaged."""
+    if "config" not in metadata:
+        raise UsageError("the log has no config metadata (cut before it was written?)")
+    return config_sections(metadata["config"])
 
 
 @dataclass
@@ -126,8 +144,8 @@ def _summary(path: Path):
     from mcap.reader import SeekingReader
 
     try:
-        with open(path, "rb") as fh:
-            return SeekingReader(fh).get_summary()
+        with open_log(path) as fh:
+            return SeekingReader(fh, record_size_limit=MAX_RECORD_BYTES).get_summary()
     except (*_CUT, OSError):
         return None  # no footer: a cut log
 

@@ -40,7 +40,9 @@ def _damage_errors() -> tuple[type[BaseException], ...]:
     import zstandard
     from mcap.exceptions import McapError
 
-    errors: list[type[BaseException]] = [McapError, EOFError, ValueError, struct.error, zstandard.ZstdError]
+    # OverflowError: a length field beyond Py_ssize_t (2^64 - 1) inside a chunk, as mcap reads it
+    errors: list[type[BaseException]] = [McapError, EOFError, ValueError, struct.error, OverflowError,
+                                         zstandard.ZstdError]
     try:
         import lz4.frame  # noqa: F401 - lz4 reports a damaged frame as RuntimeError
         errors.append(RuntimeError)

@@ -28,6 +28,14 @@ import numpy as np
 from sr_mav.errors import UsageError
 from sr_mav.logs.audit import SRAudit
 from sr_mav.logs.audit_rows import AuditTiming
+from sr_mav.logs.hostile_log import (
+    LogRejected,
+    check_event,
+    check_record,
+    is_number,
+    load_json,
+)
+from sr_mav.logs.log_metadata import check_flight_metadata
 from sr_mav.logs.log_reader import check_run_metadata, logged_config
 from sr_mav.logs.recorder import STATE_FIELDS, check_log_file
 from sr_mav.logs.split_read import TopicMessages
@@ -39,6 +47,10 @@ _COMPANION_TOPICS = ("/mavlink/decoded/NAMED_VALUE_INT", "/mavlink/decoded/NAMED
 REPORT_TOPICS = ("/sr/pnorm", "/fc/estimate", "/sim/truth", "/sr/events", "/mavlink/decoded/PARAM_VALUE",
                  *_COMPANION_TOPICS)
 _PHASE_CODES = {"SC": 0, "MC": 1, "RB": 2}
+_PNORM_NUMBERS = ("t_s", "pnorm", "sp_x", "sp_y", "sp_z")
+_STATE_NUMBERS = ("t_s", *STATE_FIELDS)
+MAX_FILLED_TICKS = 100_000
+"""Ticks :class:`LogTraces` may fill in for gaps and a late first tick (sr-mav logs have none): about 13 MB."""
 
 
 class LogTraces:
@@ -54,9 +66,14 @@ class LogTraces:
     def add(self, tick: int, pnorm: float, phase: str, sp: tuple, truth: list[float] | None) -> None:
         if self.first_tick is None:
             self.first_tick = tick
+            self.filled = max(tick, 0)  # mission_trace holds the first sample back to tick 0
         n = len(self.pnorm)
         if tick < self.first_tick + n:
             return  # a repeated tick
+        self.filled += tick - self.first_tick - n
+        if self.filled > MAX_FILLED_TICKS:
+            raise LogRejected(f"the log's /sr/pnorm ticks skip {self.filled} ticks in all (over {MAX_FILLED_TICKS}; "
+                              "sr-mav writes every tick): a damaged or crafted log")
         while tick > self.first_tick + n:  # a gap (never seen in sr-mav logs): hold the last values
             self._repeat()
             n += 1
@@ -100,7 +117,8 @@ class LogTraces:
             k, kind = e["tick"], e["kind"]
             if kind == "checkpoint":
                 trace_events.append((k, "checkpoint"))
-                b_points.append(e["value"])
+                if e["value"] is not None:
+                    b_points.append(e["value"])
             elif kind in ("rollback", "protected_timer"):
                 trace_events.append((k, "rollback"))
             elif kind == "restored":
@@ -118,7 +136,8 @@ class LogTraces:
 class _LogPass:
     """The state of one streaming pass over a log."""
 
-    def __init__(self, audit: bool, traces: bool):
+    def __init__(self, path: Path, audit: bool, traces: bool):
+        self.path = path
         self.want_audit = audit
         self.out = {"metadata": {}, "events": [], "pnorm_max": 0.0, "last_truth": None, "companion": {},
                     "truncated": False, "audit": None, "traces": LogTraces() if traces else None}
@@ -134,16 +153,16 @@ class _LogPass:
         """At the first message: the metadata records (written first) are known; set up the audit."""
         self._started = True
         meta = self.out["metadata"]
-        if "run" not in meta or "design" not in meta:
-            return
+        check_run_metadata(self.path, meta)
+        check_flight_metadata(self.path, meta)  # every field used below, in range
         try:
             self.timing = AuditTiming.from_metadata(meta["run"], meta["design"])
-            self._boot_ns = int(meta["run"].get("boot_epoch_ns", 0))
-            if self.want_audit:
-                self.audit = SRAudit(self.timing, np.array(json.loads(meta["design"]["P"])))
-                self.out["audit"] = self.audit
-        except (KeyError, ValueError):
-            self.timing = None  # metadata of another kind of log: the version check below reports it
+        except ValueError as exc:  # a timing that is not a whole number of ticks
+            raise LogRejected(f"the log's SR timing does not fit its tick: {exc}") from None
+        self._boot_ns = int(meta["run"].get("boot_epoch_ns", 0))
+        if self.want_audit:
+            self.audit = SRAudit(self.timing, np.array(json.loads(meta["design"]["P"])))
+            self.out["audit"] = self.audit
 
     def take(self, topic: str, log_time: int, data) -> None:
         """One message: its JSON already decoded, except ``/sim/truth`` without traces (only the last is)."""
@@ -151,7 +170,7 @@ class _LogPass:
             self._start()
         audit, traces = self.audit, self.out["traces"]
         if topic == "/sr/pnorm":
-            d = data
+            d = check_record(data, _PNORM_NUMBERS, ("phase",), topic, log_time)
             self.out["pnorm_max"] = max(self.out["pnorm_max"], d["pnorm"])
             if self.timing is None or (audit is None and traces is None):
                 return
@@ -167,40 +186,42 @@ class _LogPass:
                 traces.add(tick, d["pnorm"], d["phase"], sp, truth)
         elif topic == "/fc/estimate":
             if audit is not None:
-                self._estimate = data
+                self._estimate = check_record(data, _STATE_NUMBERS, (), topic, log_time)
         elif topic == "/sim/truth":
             if traces is not None:
-                self._truth = data
+                self._truth = check_record(data, _STATE_NUMBERS, (), topic, log_time)
             self._last_truth_raw = data  # decoded once, at the end, when it comes as text
         elif topic == "/sr/events":
-            e = data
+            e = check_event(data, topic, log_time)
             self.out["events"].append(e)
             if audit is not None:
                 audit.event(e)
         elif topic in _COMPANION_TOPICS:
-            rec = data
-            if rec["_dir"] != "rx" or rec["_link"] != "companion":
+            rec = data  # what the companion sent, as decoded: anything else in its place is not its report
+            if type(rec) is not dict or rec.get("_dir") != "rx" or rec.get("_link") != "companion":
                 return
             comp = self.out["companion"]
-            if "name" in rec and rec["name"].startswith("SR_"):
-                comp[rec["name"]] = rec["value"]
-            elif "text" in rec and rec["text"].startswith("governor: "):
+            if type(rec.get("name")) is str and rec["name"].startswith("SR_"):
+                if is_number(rec.get("value")):
+                    comp[rec["name"]] = rec["value"]
+            elif type(rec.get("text")) is str and rec["text"].startswith("governor: "):
                 comp["governor"] = rec["text"][len("governor: "):].strip()
         elif topic == "/mavlink/decoded/PARAM_VALUE" and audit is not None:
             rec = data
-            if rec["_dir"] == "tx" and self.timing is not None:
+            if type(rec) is dict and rec.get("_dir") == "tx" and self.timing is not None \
+                    and is_number(rec.get("param_value")) and abs(rec["param_value"]) < 2**31:
                 tick = (log_time - self._boot_ns) // (self.timing.dt_ms * 1_000_000)
                 audit.parameter(int(tick), str(rec.get("param_id", "")), rec["param_value"])
 
     def close(self) -> None:
         last = self._last_truth_raw
-        if isinstance(last, dict):
-            self.out["last_truth"] = last
-        elif last is not None:
+        if last is not None and not isinstance(last, dict):
             try:
-                self.out["last_truth"] = json.loads(last)
+                last = load_json(last, "the last /sim/truth record")
             except ValueError:
-                pass
+                last = None
+        if last is not None:
+            self.out["last_truth"] = check_record(last, ("x", "y", "z"), (), "the last /sim/truth record")
 
 
 def read_log(path: str | Path, audit: bool = False, traces: bool = False) -> dict:
@@ -211,7 +232,7 @@ def read_log(path: str | Path, audit: bool = False, traces: bool = False) -> dic
     """
     path = Path(path)
     check_log_file(path)
-    state = _LogPass(audit, traces)
+    state = _LogPass(path, audit, traces)
     # the topics read, in file order, on two cores for a finished log; a cut-off or damaged tail ends
     # them (everything before it counts)
     topics = [t for t in REPORT_TOPICS if audit or t not in ("/fc/estimate", "/mavlink/decoded/PARAM_VALUE")]
@@ -226,8 +247,9 @@ def read_log(path: str | Path, audit: bool = False, traces: bool = False) -> dic
         if collecting:
             gc.enable()
     state.out["truncated"] = messages.truncated
+    if not state._started:  # no message before the cut: the metadata still says what it can
+        state._start()
     state.close()
-    check_run_metadata(path, state.out["metadata"])
     return state.out
 
 
@@ -238,8 +260,8 @@ def _summary(log: dict, path: Path) -> dict:
     rho_m = json.loads(design["rho_m"])
     rho_terminate = config["sr"]["rho_terminate"]
     events = log["events"]
-    b_points = [e["value"] for e in events if e["kind"] == "checkpoint"]
-    windows = [e["value"] for e in events if e["kind"] in ("rollback", "protected_timer")]
+    b_points = [e["value"] for e in events if e["kind"] == "checkpoint" and e["value"] is not None]
+    windows = [e["value"] for e in events if e["kind"] in ("rollback", "protected_timer") and e["value"] is not None]
     if len(windows) < len(b_points):  # a window still open when the log ends
         windows.append(b_points[-1])
     comp = log["companion"]

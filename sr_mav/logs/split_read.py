@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import fcntl
 import io
-import json
 import marshal
 import os
 import select
@@ -30,8 +29,9 @@ from pathlib import Path
 from mcap.data_stream import ReadDataStream
 from mcap.reader import FOOTER_SIZE, SeekingReader
 from mcap.records import Chunk, DataEnd, Footer, Message, MessageIndex
-from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk, get_chunk_data_stream
+from mcap.stream_reader import MAGIC_SIZE, StreamReader
 
+from sr_mav.logs.hostile_log import MAX_RECORD_BYTES, chunk_data, chunk_records, load_json, open_log
 from sr_mav.logs.log_reader import LogStream
 from sr_mav.logs.recorder import LOG_DAMAGE_ERRORS
 
@@ -78,7 +78,8 @@ class TopicMessages:
             for topic, record in stream.messages():
                 if self.wanted is None or topic in self.wanted:
                     data = record.data
-                    yield topic, record.log_time, json.loads(data) if topic in self.json_topics else data
+                    yield topic, record.log_time, (load_json(data, _what(topic, record.log_time))
+                                                   if topic in self.json_topics else data)
         except LOG_DAMAGE_ERRORS:
             self.truncated = True
             return
@@ -94,8 +95,8 @@ class TopicMessages:
         if not can_fork_helpers():
             return None
         try:
-            with open(self.path, "rb") as fh:
-                reader = SeekingReader(fh, validate_crcs=True)
+            with open_log(self.path) as fh:
+                reader = SeekingReader(fh, validate_crcs=True, record_size_limit=MAX_RECORD_BYTES)
                 summary = reader.get_summary()
                 if summary is None or len(summary.chunk_indexes) < MIN_CHUNKS:
                     return None
@@ -108,7 +109,7 @@ class TopicMessages:
             return None  # no summary (a cut log), or a damaged one
         self.topics_by_id = {cid: c.topic for cid, c in summary.channels.items()}
         ids = None if self.wanted is None else {cid for cid, t in self.topics_by_id.items() if t in self.wanted}
-        decoded = {cid for cid, t in self.topics_by_id.items() if t in self.json_topics}
+        decoded = {cid: t for cid, t in self.topics_by_id.items() if t in self.json_topics}  # id -> topic
         chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
         total, acc, cut = sum(c.chunk_length for c in chunks), 0, 0
         while cut < len(chunks) - 1 and acc < CHILD_SHARE * total:
@@ -131,7 +132,7 @@ class TopicMessages:
         buffered: list[tuple[int, int, bytes | dict]] = []
         damaged = False  # in my own chunks (the child's part comes first)
         received = 0
-        with open(self.path, "rb") as fh, os.fdopen(r, "rb") as pipe:
+        with open_log(self.path) as fh, os.fdopen(r, "rb") as pipe:
             try:
                 while received < len(theirs):
                     if mine and not damaged and not select.select([pipe], [], [], 0)[0]:
@@ -177,35 +178,41 @@ def _chunk_messages(fh, index, ids: tuple) -> list[tuple[int, int, bytes | dict]
     mcap reads just those (a third of a flight's records: mcap's parse of a record costs ~6 µs)."""
     wanted, decoded = ids
     fh.seek(index.chunk_start_offset)
-    chunk = next(iter(StreamReader(fh, skip_magic=True, emit_chunks=True).records))
+    chunk = next(iter(StreamReader(fh, skip_magic=True, emit_chunks=True, record_size_limit=MAX_RECORD_BYTES).records))
     if not isinstance(chunk, Chunk):
         raise ValueError(f"no chunk at offset {index.chunk_start_offset}")
     if wanted is None or not index.message_index_offsets:  # every record, or no message indexes
-        messages = [m for m in breakup_chunk(chunk, validate_crc=True)
+        messages = [m for m in chunk_records(chunk)
                     if isinstance(m, Message) and (wanted is None or m.channel_id in wanted)]
     else:
-        stream, size = get_chunk_data_stream(chunk, validate_crc=True)
-        data = stream.read(size)
+        data = chunk_data(chunk)
         offsets = []
         for cid in wanted & index.message_index_offsets.keys():
             fh.seek(index.message_index_offsets[cid])
-            message_index = next(iter(StreamReader(fh, skip_magic=True).records))
+            message_index = next(iter(StreamReader(fh, skip_magic=True, record_size_limit=MAX_RECORD_BYTES).records))
             if not isinstance(message_index, MessageIndex):
                 raise ValueError(f"no message index at offset {index.message_index_offsets[cid]}")
             offsets.extend(offset for _, offset in message_index.records)
-        offsets.sort()
+        offsets = sorted({at for at in offsets if at < len(data)})  # each record once: a crafted index repeats none
         messages = []
         for at in offsets:  # a record: opcode (1 byte), length (8), the message
             length = _U64.unpack_from(data, at + 1)[0]
             messages.append(Message.read(ReadDataStream(io.BytesIO(data[at + 9:at + 9 + length])), length))
-    return [(m.channel_id, m.log_time, json.loads(m.data) if m.channel_id in decoded else m.data) for m in messages]
+    return [(m.channel_id, m.log_time,
+             load_json(m.data, _what(decoded[m.channel_id], m.log_time)) if m.channel_id in decoded else m.data)
+            for m in messages]
+
+
+def _what(topic: str, log_time: int) -> str:
+    """How a refused record is named: its topic and log time."""
+    return f"the {topic} record at log time {log_time} ns"
 
 
 def _child(path: Path, chunks: list, ids: tuple, w: int) -> None:
     """Parse ``chunks``, one marshal batch each; ``False`` for a damaged one (and stop). Never returns."""
     code = 1
     try:
-        with open(path, "rb") as fh, os.fdopen(w, "wb") as out:
+        with open_log(path) as fh, os.fdopen(w, "wb") as out:
             for chunk in chunks:
                 try:
                     batch = _chunk_messages(fh, chunk, ids)

@@ -11,9 +11,10 @@ from __future__ import annotations
 import struct
 from pathlib import Path
 
-from mcap.reader import NonSeekingReader
+from mcap.records import Channel, Message
 
 from sr_mav.errors import UsageError
+from sr_mav.logs.hostile_log import open_log, records
 from sr_mav.logs.recorder import LOG_DAMAGE_ERRORS, check_log_file
 
 
@@ -25,15 +26,30 @@ def export_tlog(log_path: str | Path, out_path: str | Path) -> dict:
         out = open(out_path, "xb")
     except FileExistsError:
         raise UsageError(f"{out_path} exists; sr-mav never overwrites a file") from None
+    try:
+        frames, truncated = _copy_frames(log_path, out)
+    except BaseException:  # refused (a limit), or interrupted: no half-written tlog is left behind
+        out.close()
+        out_path.unlink(missing_ok=True)
+        raise
+    return {"frames": frames, "truncated": truncated, "out": str(out_path)}
+
+
+def _copy_frames(log_path: Path, out) -> tuple[int, bool]:
+    """Every frame of the log's raw channels to ``out``, in file order: (frames, truncated)."""
     frames, truncated = 0, False
-    with open(log_path, "rb") as fh, out:
-        reader = NonSeekingReader(fh, validate_crcs=True)
+    raw: set[int] = set()  # the ids of the channels whose messages are frames
+    with open_log(log_path) as fh, out:
         try:
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                if channel.message_encoding != "mavlink" or channel.metadata.get("direction") == "rx_invalid":
-                    continue
-                out.write(struct.pack(">Q", message.log_time // 1000) + message.data)
-                frames += 1
+            for record in records(fh):
+                if isinstance(record, Channel):
+                    if record.message_encoding == "mavlink" and record.metadata.get("direction") != "rx_invalid":
+                        raw.add(record.id)
+                    else:
+                        raw.discard(record.id)
+                elif isinstance(record, Message) and record.channel_id in raw:
+                    out.write(struct.pack(">Q", record.log_time // 1000) + record.data)
+                    frames += 1
         except LOG_DAMAGE_ERRORS:
             truncated = True  # a cut-off or damaged tail: everything before it is exported
-    return {"frames": frames, "truncated": truncated, "out": str(out_path)}
+    return frames, truncated

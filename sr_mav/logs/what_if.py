@@ -8,7 +8,6 @@ flight would have gone; nothing is re-simulated.
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from collections import OrderedDict
@@ -17,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from sr_mav.errors import UsageError
-from sr_mav.logs.log_reader import LogStream, check_run_metadata, check_window
+from sr_mav.logs.hostile_log import STATE_DIM, LogRejected, check_event, check_record, load_record, metadata_matrix
+from sr_mav.logs.log_reader import LogStream, check_run_metadata, check_window, logged_config
 from sr_mav.logs.recorder import STATE_FIELDS
 from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, SR_PROTOCOL_TAG, mavlink, setpoint_state
 from sr_mav.sr.wire import wire_round
@@ -31,6 +31,11 @@ def _msg_id(frame: bytes) -> int:
     if frame[:1] == b"\xfe" and len(frame) >= 6:
         return frame[5]
     return -1
+
+
+def _finite(*values: float) -> bool:
+    """Every field a finite number (a crafted frame carries NaN as easily as a setpoint)."""
+    return all(math.isfinite(v) for v in values)
 
 
 def _decode(frame: bytes):
@@ -48,10 +53,14 @@ def design_from_log(metadata: dict):
 
     if "config" not in metadata:
         raise UsageError("the log has no config metadata: the what-if cannot rebuild the design")
-    config = SRMavConfig().replace(**{k: json.loads(v) for k, v in metadata["config"].items()})
-    design = build_design(config)
-    logged = metadata.get("design", {}).get("P")
-    same = logged is not None and np.allclose(np.array(json.loads(logged)), design.p, rtol=1e-9, atol=1e-12)
+    try:  # the config's types are checked by SRMavConfig (ConfigError); what is left is a design that fails
+        design = build_design(SRMavConfig().replace(**logged_config(metadata)))
+    except (ArithmeticError, ValueError, TypeError) as exc:  # LinAlgError is a ValueError
+        raise LogRejected(f"the log's config metadata does not make a design ({type(exc).__name__}: "
+                          f"{str(exc)[:120]})") from None
+    design_meta = metadata.get("design", {})
+    same = "P" in design_meta and np.allclose(np.array(metadata_matrix(design_meta, "design", "P", STATE_DIM)),
+                                              design.p, rtol=1e-9, atol=1e-12)
     return design, same
 
 
@@ -96,12 +105,13 @@ def what_if(path: str | Path, governor_name: str, policy: str | None = None, tol
             rule = SCExitRule.from_design(design)
             dt_ms = int(round(design.ticks.dt_control_s * 1000))
         if topic == "/fc/estimate":
-            recent[(msg.log_time - t0) // 1_000_000] = msg.data
+            recent[(msg.log_time - t0) // 1_000_000] = msg.data  # checked when used
             if len(recent) > 2000:
                 recent.popitem(last=False)
         elif topic == "/sr/events":
-            event = json.loads(msg.data)
-            match = re.match(r"cycle (\d+)", event.get("detail") or "")
+            event = check_event(load_record(msg.data, f"the {topic} record at log time {msg.log_time} ns"), topic,
+                                msg.log_time)
+            match = re.match(r"cycle (\d{1,9})\b", event.get("detail") or "")
             if event["kind"] == "checkpoint" and match:
                 b_points[int(match.group(1))] = event["value"]
                 if int(match.group(1)) in by_cycle:
@@ -114,7 +124,8 @@ def what_if(path: str | Path, governor_name: str, policy: str | None = None, tol
             if m is None:
                 continue
             decided = None
-            if kind == _MSG_COMMAND_LONG and m.command == CMD_SR_CHECKPOINT and abs(m.param1 - SR_PROTOCOL_TAG) < 0.5:
+            if (kind == _MSG_COMMAND_LONG and m.command == CMD_SR_CHECKPOINT and abs(m.param1 - SR_PROTOCOL_TAG) < 0.5
+                    and _finite(m.param2, m.param5, m.param6, m.param7) and 0 <= m.param2 < 2**31):
                 cycle = int(m.param2)
                 if cycle not in seen_cycles:  # retries repeat a decision, they are not new ones
                     seen_cycles.add(cycle)
@@ -134,7 +145,8 @@ def what_if(path: str | Path, governor_name: str, policy: str | None = None, tol
                 if in_window and data is None:
                     missing += 1
                 elif in_window:
-                    est = json.loads(data)
+                    est = check_record(load_record(data, f"the /fc/estimate record of {t_ms} ms"), STATE_FIELDS, (),
+                                       f"the /fc/estimate record of {t_ms} ms")
                     estimate = wire_round(np.array([est[f] for f in STATE_FIELDS], dtype=np.float64))
                     new, _, _ = governed_step(governor, estimate, previous, design.goal_state, design.p, rule)
                     diff = float(np.linalg.norm(new[:3] - recorded[:3]))
