@@ -128,6 +128,22 @@ def _stop(ap: RunningAutopilot, sig: int) -> None:
         raise StrayProcess(f"{ap.name}: UDP port(s) {busy} still bound after it stopped")
 
 
+def udp_port_bound(port: int, timeout_s: float) -> bool:
+    """Whether a socket binds UDP ``port`` within ``timeout_s`` (from /proc/net/udp: probing it with a bind of
+    our own could take it from the process about to bind it)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            rows = Path("/proc/net/udp").read_text().splitlines()[1:]
+        except OSError:
+            rows = []
+        if any(int(row.split()[1].rsplit(":", 1)[1], 16) == port for row in rows):
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.05)
+
+
 def _free_instance(ports_of, lock_of=None) -> int:
     for instance in range(1, 10):
         if all(udp_port_free(p) for p in ports_of(instance)) and (lock_of is None or not lock_of(instance).exists()):
@@ -137,14 +153,15 @@ def _free_instance(ports_of, lock_of=None) -> int:
 
 @contextmanager
 def arducopter(workdir: Path, speedup: int = 10, params: dict[str, float] | None = None, gcs_link: bool = False,
-               applet: AppletSettings | None = None, config: SRMavConfig | None = None):
+               applet: AppletSettings | None = None, config: SRMavConfig | None = None, port: int | None = None):
     """ArduCopter SITL (``-w``: default parameters, plus ``params``) sending to a free port on 127.0.0.1.
 
     ``gcs_link``: also open serial1 as a second link to another free port (:attr:`RunningAutopilot.gcs_url`).
     ``applet``: boot with sr-mav's onboard SR applet (``AppletSettings()``: no attack): ``write_applet`` puts
     ``workdir/scripts/sr_fc.lua`` where SITL looks for scripts (its current folder) and its parameters
     (scripting on, ``SRFC_*`` from ``config``, default :class:`SRMavConfig`) go first into the defaults, so
-    ``params`` can still override any of them."""
+    ``params`` can still override any of them. ``port``: where it sends (default: a free one), for a companion
+    started before the boot."""
     script = find_ardupilot()
     if script is None:
         raise FileNotFoundError(SKIP_ARDUPILOT)
@@ -153,7 +170,7 @@ def arducopter(workdir: Path, speedup: int = 10, params: dict[str, float] | None
         config = SRMavConfig() if config is None else config
         write_applet(workdir, config, applet)
         params = {**applet_parameters(config, applet), **(params or {})}
-    port = free_udp_port()
+    port = free_udp_port() if port is None else port
     instance = _free_instance(lambda i: (5501 + 10 * i,))
     env = dict(os.environ, SPEEDUP=str(speedup), INSTANCE=str(instance))
     if params:

@@ -27,8 +27,10 @@ from autopilots import (  # noqa: E402
     find_ardupilot,
     find_px4,
     finish_companion,
+    free_udp_port,
     px4,
     start_companion,
+    udp_port_bound,
 )
 from sitl import WORKDIR, sr_mav_cmd  # noqa: E402
 
@@ -163,18 +165,31 @@ def test_the_companion_flies_a_short_mission_on_px4_with_its_identified_design_a
 # --- ArduCopter, one boot for two tests (last in the file: a module fixture stops with the module) ---------
 @pytest.fixture(scope="module")
 def shared_boot(tmp_path_factory):
-    """One ArduCopter boot for two tests in a row: the companion that gives up before the EKF is ready (it
-    touches nothing), then identify, which lands, and the flight with its design."""
+    """One ArduCopter boot for two tests in a row: first a companion with a 5-s ready timeout, listening before
+    the boot (started after it, on a loaded machine it came up when the EKF was ready, 40 s of autopilot time
+    in, and flew), which gives up touching nothing; then identify, which lands, and the flight with its design.
+    Yields the autopilot and the first companion's (exit code, summary, stderr)."""
     if find_ardupilot() is None:
         pytest.skip(SKIP_ARDUPILOT)
-    with arducopter(tmp_path_factory.mktemp("shared-boot") / "ap") as ap:
-        yield ap
+    folder = tmp_path_factory.mktemp("shared-boot")
+    mission = folder / "short.toml"
+    mission.write_text(SHORT_MISSION)
+    port = free_udp_port()
+    proc = start_companion(f"udpin:127.0.0.1:{port}", "ardupilot", mission, "--ready-timeout", "5")
+    try:
+        assert udp_port_bound(port, 60), "the companion never listened"
+        with arducopter(folder / "ap", port=port) as ap:
+            never_ready = finish_companion(proc, timeout=90)
+            yield ap, never_ready
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
 
 
 @needs_ardupilot
-def test_an_arducopter_never_ready_in_time_is_one_line_with_its_reason(shared_boot, short_mission):
-    proc = start_companion(shared_boot.url, "ardupilot", short_mission, "--ready-timeout", "5")
-    rc, summary, err = finish_companion(proc, timeout=60)
+def test_an_arducopter_never_ready_in_time_is_one_line_with_its_reason(shared_boot):
+    rc, summary, err = shared_boot[1]
     line = one_error_line(err)
     assert rc == 2 and "not done after 5 s of autopilot time" in line
     assert "no position estimate yet" in line  # what was missing (the EKF had no origin yet)
@@ -186,12 +201,13 @@ def test_identify_on_arducopter_writes_a_design_the_companion_flies(tmp_path, sh
     short mission with it on the same boot (a landed, disarmed ArduCopter takes off again); the boot the
     never-ready companion had (defined right above; both last in the file, so the boot stops right after)."""
     design = tmp_path / "ap-design.json"
-    out = subprocess.run(sr_mav_cmd("identify", "--connect", shared_boot.url, "--out", str(design), "--hold", "3",
+    ap, _ = shared_boot
+    out = subprocess.run(sr_mav_cmd("identify", "--connect", ap.url, "--out", str(design), "--hold", "3",
                                     "--json", "--config", str(short_mission), "--at", "1.5,1.5,2.5", "--land"),
                          capture_output=True, text=True, cwd=WORKDIR, timeout=240)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "landed and disarmed" in out.stderr, out.stderr[-3000:]
-    proc = start_companion(shared_boot.url, "ardupilot", short_mission, "--design", str(design))
+    proc = start_companion(ap.url, "ardupilot", short_mission, "--design", str(design))
     rc, summary, err = finish_companion(proc, 180)
     result = json.loads(out.stdout)
     assert result["samples"] > 3000 and result["fit"]["n_segments"] == 17
