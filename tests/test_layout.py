@@ -24,6 +24,7 @@ ALLOWED: dict[str, set[str]] = {
     "config": {"errors"},
     "vehicle": set(),
     "backends": set(),
+    "progress_file": set(),  # a child of `sr-mav fly` tells the launcher how far its clock has come
     "control": {"vehicle"},
     "sr": {"control", "vehicle"},
     "mavlink": {"sr", "control", "vehicle"},
@@ -31,8 +32,9 @@ ALLOWED: dict[str, set[str]] = {
     "rl": {"backends", "sr", "control", "vehicle"},
     "campaign": {"backends", "logs", "rl", "sr", "control", "vehicle"},
     "autopilots": {"mavlink", "sr", "control", "vehicle"},
-    "process": {"mavlink", "logs", "rl", "sr", "control", "vehicle"},
-    "cli": {"process", "campaign", "backends", "autopilots", "mavlink", "logs", "rl", "sr", "control", "vehicle"},
+    "process": {"progress_file", "mavlink", "logs", "rl", "sr", "control", "vehicle"},
+    "cli": {"process", "progress_file", "campaign", "backends", "autopilots", "mavlink", "logs", "rl", "sr", "control",
+            "vehicle"},
 }
 """What each layer may import besides :data:`BASE` (and itself)."""
 
@@ -87,7 +89,7 @@ def violations(path: Path, source: str | None = None) -> list[str]:
     if path.name == "__main__.py":
         return []  # an entry point: nothing imports it
     mine = layer(here)
-    allowed = ALLOWED[mine] | ({mine} if mine not in BASE else set()) | (BASE if mine not in BASE else set())
+    allowed = ALLOWED[mine] | {mine} | (BASE if mine not in BASE else set())  # (config is a package)
     bad = []
     for line, target in imports_of(path, source):
         theirs = layer(target)
