@@ -1,6 +1,6 @@
 """A flood of unsigned PARAM_REQUEST_LIST at the FC's GCS port in a real-time flight: what it costs the tick.
 
-    PYTHONPATH=$PWD .venv/bin/python bench/bench_amplification.py [--rate 600] [--speedup 1] [--before REV]
+    PYTHONPATH=$PWD .venv/bin/python bench/bench_amplification.py [--rate 600] [--speedup 1] [--before/--after REV]
 
 PARAM_REQUEST_LIST is read-only, so a signed FC answers it unsigned; each answer is the whole parameter table
 (12 PARAM_VALUE frames). One run flies ``sr-mav fly --clock realtime --gcs udpout:...`` (signed, the default)
@@ -101,21 +101,27 @@ def main() -> None:
     ap.add_argument("--speedup", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--before", default=BEFORE, help="the revision to compare against (a git worktree of it)")
+    ap.add_argument("--after", default=None, help="a revision for the other two flights (default: this checkout)")
     ap.add_argument("--out", type=Path, default=None, help="write the result JSON here")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="sr-mav-amp-") as tmp:
         before = Path(tmp) / "before"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "-q", "--detach", str(before), args.before],
-                       check=True)
+        after = Path(tmp) / "after" if args.after else ROOT
+        for path, rev in ((before, args.before), (after, args.after)):
+            if rev:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "-q", "--detach", str(path), rev],
+                               check=True)
         try:
             runs = {}
-            for name, code, rate in (("baseline", ROOT, 0.0), ("flood, before", before, args.rate),
-                                     ("flood, after", ROOT, args.rate)):
+            for name, code, rate in (("baseline", after, 0.0), ("flood, before", before, args.rate),
+                                     ("flood, after", after, args.rate)):
                 runs[name] = fly(code, rate, args.speedup, args.seed)
                 print(f"{name:14s} {json.dumps(runs[name])}", flush=True)
         finally:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(before)], check=False)
-    result = {"rate": args.rate, "speedup": args.speedup, "seed": args.seed, "before": args.before, "runs": runs}
+            for path in {before, after} - {ROOT}:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], check=False)
+    result = {"rate": args.rate, "speedup": args.speedup, "seed": args.seed, "before": args.before,
+              "after": args.after or "checkout", "runs": runs}
     if args.out:
         args.out.write_text(json.dumps(result, indent=2))
 
