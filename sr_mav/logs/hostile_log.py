@@ -33,13 +33,13 @@ from sr_mav.errors import UsageError
 MiB = 1 << 20
 MAX_RECORD_BYTES = 64 * MiB
 """Largest MCAP record read from the file (sr-mav writes chunks of 512 KiB before compression)."""
-MAX_CHUNK_BYTES = 2 * MiB
-"""Largest chunk, declared and decompressed (sr-mav writes 512 KiB): a decompression bomb stops here, and
-parsing one chunk of the smallest records mcap knows (9 bytes each) stays near a second."""
+MAX_CHUNK_BYTES = 1 * MiB
+"""Largest chunk, declared and decompressed (sr-mav writes 512 KiB, its largest 524,677 bytes): a decompression
+bomb stops here, and parsing one chunk of the smallest records mcap knows (9 bytes each) stays near a second."""
 MAX_INFLATE_RATIO = 32
 """Largest ratio of a chunk's declared size to its compressed size (sr-mav's chunks: 3.5 to 10): the records
 parsed, and so the work, stay proportional to the file's size."""
-MAX_PAYLOAD_BYTES = 1 * MiB
+MAX_PAYLOAD_BYTES = 256 * 1024
 """Largest JSON message payload parsed (sr-mav's largest, a 3D-scene update, is a few KiB)."""
 MAX_METADATA_BYTES = 1 * MiB
 """Largest metadata value parsed (the design's matrices are about 20 KiB)."""
