@@ -228,13 +228,21 @@ def test_companion_runs_governor_only_against_an_autopilot_without_sr(tmp_path):
     assert summary["reached_goal"] and summary["sr_commands"] is False and summary["ack_failures"] == 0
 
 
+def _sigint_as_at_a_terminal() -> None:
+    """In the child before exec: SIGINT's default action. A test run started in the background (``pytest &``,
+    some CI runners) inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler: fly
+    ignored the Ctrl-C and a lockstep flight ended normally (exit 0 instead of 130)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_stops_fly_and_both_children():
     """Real time at speed-up 1: the flight lasts minutes of wall time, so the SIGINT always lands in it (a
-    lockstep flight could end first on a loaded machine, exit 0); Python's own SIGINT handler is in place
-    long before the children it starts exist."""
+    lockstep flight can end first on a loaded machine); Python's own SIGINT handler is in place long before
+    the children it starts exist."""
     port = free_port()
     proc = subprocess.Popen(sr_mav_cmd("fly", "--port", str(port), "--clock", "realtime", "--speedup", "1"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=WORKDIR)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=WORKDIR,
+                            preexec_fn=_sigint_as_at_a_terminal)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:  # wait until both children run
         ps = subprocess.run(["pgrep", "-f", f"127.0.0.1:{port}"], capture_output=True, text=True)
