@@ -240,6 +240,18 @@ def test_a_50_mb_bracket_payload_is_refused_at_once_through_the_cli(base, tmp_pa
     assert time.perf_counter() - t0 < 20
 
 
+@pytest.mark.parametrize("kind", ["checkpoint", "rollback"])
+def test_an_event_without_its_value_or_detail_is_taken_as_null(base, tmp_path, drain, kind):
+    """Found by the bench: a checkpoint or rollback event with no ``value`` key (KeyError in report and what-if)."""
+    _, log = base
+    nth = 2 if kind == "checkpoint" else 3  # the base's events: mode, armed, checkpoint, rollback, restored
+    path = tmp_path / "event.mcap"
+    path.write_bytes(with_payload(log, "/sr/events", nth, json.dumps({"tick": 170 + 20 * (nth - 2),
+                                                                       "kind": kind}).encode()))
+    outcomes = _each_tool(path, tmp_path, drain)
+    assert outcomes["report"].kind == "ok" and outcomes["what-if"].kind == "ok"
+
+
 def test_companion_values_that_are_not_numbers_are_not_the_report(base, tmp_path, drain):
     """A NAMED_VALUE_FLOAT the companion sent as NaN is logged as null: not a report value, and no error."""
     _, log = base

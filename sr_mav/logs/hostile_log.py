@@ -300,6 +300,8 @@ def check_event(rec: Any, what: str, log_time: int | None = None) -> dict:
         if not ok:
             raise LogRejected(f"{_name(what, log_time)} has {name} = {_short(rec.get(name))}: not an event "
                               "sr-mav writes")
+    rec.setdefault("value", None)  # absent is null, as the readers take it
+    rec.setdefault("detail", None)
     return rec
 
 
