@@ -252,6 +252,20 @@ def test_an_event_without_its_value_or_detail_is_taken_as_null(base, tmp_path, d
     assert outcomes["report"].kind == "ok" and outcomes["what-if"].kind == "ok"
 
 
+def test_an_estimate_beyond_float32_is_one_line_in_the_what_if(base, tmp_path, drain):
+    """Found by the bench: 1e300 is a finite double, inf as the float32 the companion saw (the governor raised
+    ValueError on the NaN alpha it made)."""
+    _, log = base
+    ids = log.topic_ids("/fc/estimate")
+    at = next(i for i, m in enumerate(log.messages) if m[0] in ids and b'"t_s": 1.7,' in m[4])  # the decision's
+    rec = json.loads(log.messages[at][4])
+    payload = json.dumps({**rec, "x": 1e300}).encode()
+    path = tmp_path / "huge.mcap"
+    path.write_bytes(with_payload(log, "/fc/estimate", sum(m[0] in ids for m in log.messages[:at]), payload))
+    outcome = _each_tool(path, tmp_path, drain)["what-if"]
+    assert outcome.kind == "error" and "beyond any flight" in outcome.detail, outcome
+
+
 def test_companion_values_that_are_not_numbers_are_not_the_report(base, tmp_path, drain):
     """A NAMED_VALUE_FLOAT the companion sent as NaN is logged as null: not a report value, and no error."""
     _, log = base

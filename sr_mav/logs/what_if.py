@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from sr_mav.errors import UsageError
+from sr_mav.logs.companion_audit import PLAUSIBLE
 from sr_mav.logs.hostile_log import STATE_DIM, LogRejected, check_event, check_record, load_record, metadata_matrix
 from sr_mav.logs.log_reader import LogStream, check_run_metadata, check_window, logged_config
 from sr_mav.logs.recorder import STATE_FIELDS
@@ -125,7 +126,8 @@ def what_if(path: str | Path, governor_name: str, policy: str | None = None, tol
                 continue
             decided = None
             if (kind == _MSG_COMMAND_LONG and m.command == CMD_SR_CHECKPOINT and abs(m.param1 - SR_PROTOCOL_TAG) < 0.5
-                    and _finite(m.param2, m.param5, m.param6, m.param7) and 0 <= m.param2 < 2**31):
+                    and _finite(m.param2, m.param5, m.param6, m.param7) and 0 <= m.param2 < 2**31
+                    and max(abs(m.param5), abs(m.param6), abs(m.param7)) <= PLAUSIBLE):
                 cycle = int(m.param2)
                 if cycle not in seen_cycles:  # retries repeat a decision, they are not new ones
                     seen_cycles.add(cycle)
@@ -148,6 +150,9 @@ def what_if(path: str | Path, governor_name: str, policy: str | None = None, tol
                     est = check_record(load_record(data, f"the /fc/estimate record of {t_ms} ms"), STATE_FIELDS, (),
                                        f"the /fc/estimate record of {t_ms} ms")
                     estimate = wire_round(np.array([est[f] for f in STATE_FIELDS], dtype=np.float64))
+                    if not np.abs(estimate).max() <= PLAUSIBLE:  # beyond float32, or any flight: no decision on it
+                        raise LogRejected(f"the /fc/estimate record of {t_ms} ms is beyond any flight (a field over "
+                                          f"{PLAUSIBLE:g} as float32): not a record sr-mav writes")
                     new, _, _ = governed_step(governor, estimate, previous, design.goal_state, design.p, rule)
                     diff = float(np.linalg.norm(new[:3] - recorded[:3]))
                     row = {"cycle": cycle, "t_s": t_s, "recorded": recorded[:3].tolist(), "what_if": new[:3].tolist(),
