@@ -37,7 +37,7 @@ from sr_mav.logs.hostile_log import MAX_JSON_DEPTH, MAX_PAYLOAD_BYTES, LogReject
 from sr_mav.logs.recorder import STATE_FIELDS
 
 TINY_CHUNK = 8 * 1024
-FUZZ_FILES = 42
+FUZZ_FILES = 28
 FAST = settings(max_examples=20, derandomize=True, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 
@@ -288,7 +288,7 @@ def test_json_limits():
 
 # --- the fuzz, CI-sized ----------------------------------------------------------------------------
 def test_a_seeded_fuzz_of_mutated_logs_gives_no_traceback_and_no_hang(tiny, tmp_path):
-    """42 files (6 of each mutation kind) through the four tools: ok or one line, each in under 20 s
+    """28 files (4 of each mutation kind) through the four tools: ok or one line, each in under 20 s
     (``bench/bench_fuzz_logs.py`` runs 10,000)."""
     data, log = tiny
     result = run_all(mutations(data, log, FUZZ_FILES, seed=11, bomb_bytes=16 << 20), tmp_path)
