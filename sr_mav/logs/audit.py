@@ -22,9 +22,8 @@ legitimate setpoint's position, and the FC's estimate after the tick (the one th
 tick k + 1). The FC writes a tick's events after that tick's sample, so samples are held back
 ``REORDER_TICKS`` ticks and merged with the events in tick order.
 
-Output: :class:`~sr_mav.logs.audit_rows.CycleRow` per cycle and
-:class:`~sr_mav.logs.audit_rows.Finding` per finding (``audit_rows``, the data model), returned by
-:meth:`SRAudit.finish` as one JSON-ready dict.
+Output: :class:`~sr_mav.logs.audit_rows.CycleRow` per cycle and :class:`~sr_mav.logs.audit_rows.Finding` per
+finding (``audit_rows``, the data model), returned by :meth:`SRAudit.finish` as one JSON-ready dict.
 """
 
 from __future__ import annotations
