@@ -268,11 +268,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
-    from sr_mav.campaign.report import cell_rows, format_rows
-    from sr_mav.campaign.run import RESULTS, run_campaign
     from sr_mav.campaign.spec import CampaignSpec
 
-    spec = CampaignSpec.load(args.spec)
+    spec = CampaignSpec.load(args.spec)  # a bad spec is refused before scipy and the runner are imported
+
+    from sr_mav.campaign.report import cell_rows, format_rows
+    from sr_mav.campaign.run import RESULTS, run_campaign
+
     out = Path(args.out) if args.out else Path("campaigns") / Path(args.spec).stem
     results = run_campaign(spec, out, _backend(args), args.resume, progress=not args.json)
     report = {"spec": str(args.spec), "results": str(out / RESULTS), "missions": len(results),
