@@ -16,7 +16,7 @@ import time
 import pytest
 from key_holder import KeyHolder
 from mcap.reader import make_reader
-from sitl import WORKDIR, free_port, process, read_json, run_sr_mav, sr_mav_cmd
+from sitl import WORKDIR, free_port, mission_summary, process, read_json, run_sr_mav, short_mission, sr_mav_cmd
 
 from sr_mav.mavlink.protocol import mavlink
 from sr_mav.mavlink.signing import (
@@ -371,11 +371,11 @@ def test_a_key_holder_on_the_gcs_link_cannot_silence_the_companion(tmp_path):
     station.start()
     try:
         fly = _fly("--key", str(key_path), "--gcs", f"udpout:127.0.0.1:{station.port}", "--log", "none",
-                   "--timeout", "60")
+                   "--timeout", "60", "--config", short_mission())  # the claim comes at boot: any length will do
     finally:
         station.stop()
     assert station.fired_at is not None
-    mission = json.loads(run_sr_mav("mission", "--governor", "baseline", "--seed", "3", "--json").stdout)
+    mission = mission_summary("--governor", "baseline", "--seed", "3", "--config", short_mission())
     assert fly["reached_goal"] and fly["cycles"] == mission["cycles"]
     assert abs(fly["mission_time_s"] - mission["mission_time_s"]) <= 0.01 + 1e-9
     counters = fly["fc"]["counters"]
