@@ -186,9 +186,10 @@ class Station:
         self.conn.write(frame)
         return frame
 
-    def pump(self, seconds: float) -> None:
+    def pump(self, seconds: float, until=lambda: False) -> None:
+        """Read what the FC sends for ``seconds``, or until ``until()`` holds."""
         end = time.monotonic() + seconds
-        while time.monotonic() < end:
+        while time.monotonic() < end and not until():
             msg = self.conn.recv_match(blocking=True, timeout=0.05)
             if msg is None or msg.get_srcSystem() != 1:
                 continue
@@ -224,7 +225,7 @@ class Station:
         self.acks.clear()
         p = list(params) + [0.0] * (7 - len(params))
         frame = self.send(how, mavlink.MAVLink_command_long_message(1, 1, cmd, 0, *p))
-        self.pump(1.0)
+        self.pump(1.0, until=lambda: any(a.command == cmd for a in self.acks))  # a refusal: no ACK in 1 s
         results = [a.result for a in self.acks if a.command == cmd]
         return frame, results[-1] if results else None
 
