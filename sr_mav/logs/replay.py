@@ -17,7 +17,6 @@ import os
 import re
 import select
 import signal
-import socket
 import sys
 import threading
 import time
@@ -28,6 +27,7 @@ from typing import TextIO
 from sr_mav.errors import UsageError
 from sr_mav.logs.log_reader import LogInfo, LogStream, check_window, scan_log
 from sr_mav.mavlink import protocol  # noqa: F401  (sets MAVLINK20 before pymavlink is imported)
+from sr_mav.mavlink.endpoint import parse_endpoint
 
 DEFAULT_TO = "udpout:127.0.0.1:14550"
 """Where MAVProxy (``--master udpin:0.0.0.0:14550``) and QGroundControl listen by default."""
@@ -282,14 +282,11 @@ def open_connection(url: str):
     if match is None or not 0 < int(match.group(3)) < 65536:
         raise UsageError(f"--to {url!r} is not a URL replay can send to: use udpout:HOST:PORT (a ground station "
                          f"listening there, e.g. {DEFAULT_TO}) or udpbcast:HOST:PORT")
-    try:
-        socket.getaddrinfo(match.group(2), int(match.group(3)), socket.AF_INET, socket.SOCK_DGRAM)
-    except OSError as exc:
-        raise UsageError(f"--to {url!r}: cannot resolve host {match.group(2)!r} ({exc})") from None
+    endpoint = parse_endpoint(url, "--to")  # the host resolved once, within the endpoints' time bound
     from pymavlink import mavutil  # sr_mav.mavlink.protocol, imported above, has set MAVLINK20
 
     try:
-        conn = mavutil.mavlink_connection(url, dialect="common", autoreconnect=False)
+        conn = mavutil.mavlink_connection(endpoint.pymavlink_url, dialect="common", autoreconnect=False)
     except (OSError, ValueError) as exc:
         raise UsageError(f"cannot open {url!r}: {exc}") from None
     # pymavlink's write swallows socket errors: a blocking socket waits for a full buffer instead of
