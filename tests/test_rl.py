@@ -264,3 +264,12 @@ def test_a_list_of_attacks_is_drawn_per_episode_from_the_seeded_generator():
     assert (again.loop.fc.attack.name if again.loop.fc.attack else "none") == drawn[5]
     with pytest.raises(UsageError, match="unknown attack 'warp'"):
         SRMavEnv(attack="none,warp")
+
+
+def test_a_training_shorter_than_learning_starts_is_refused_in_one_line():
+    from sr_mav.rl.train import TrainOptions
+
+    with pytest.raises(UsageError, match="300 decisions train nothing: .* learning_starts = 500"):
+        TrainOptions(decisions=300).check()
+    TrainOptions(decisions=501).check()
+    TrainOptions(decisions=20, resume="model.zip").check()  # a resumed model has learnt already

@@ -59,6 +59,10 @@ class TrainOptions:
                                  f"got {value!r}")
         if self.gamma > 1.0:
             raise UsageError(f"{where}: gamma must be at most 1, got {self.gamma!r}")
+        if self.resume is None and self.decisions <= self.learning_starts:
+            # SAC only fills its buffer for the first learning_starts decisions: the "best" policy would be untrained
+            raise UsageError(f"{where}: {self.decisions} decisions train nothing: SAC's first gradient step comes "
+                             f"after learning_starts = {self.learning_starts} decisions (train for more)")
         if self.noise is not None and (not isinstance(self.noise, (int, float)) or isinstance(self.noise, bool)
                                        or not math.isfinite(self.noise) or self.noise < 0):
             raise UsageError(f"{where}: noise must be a finite sigma >= 0 (metres), got {self.noise!r}")
