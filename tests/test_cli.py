@@ -100,3 +100,15 @@ def test_airframe_that_cannot_hover_is_refused(tmp_path):
     (tmp_path / "c.json").write_text(json.dumps({"airframe": str(tmp_path / "heavy.json")}))
     out = sr_mav("design", "--config", str(tmp_path / "c.json"))
     assert out.returncode == 2 and "cannot hover" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_a_value_that_starts_with_a_minus_reaches_its_own_check():
+    """argparse would take `-3-2` for an unknown option ("expected one argument"); the value's own check speaks."""
+    from sr_mav.cli import join_signed_values
+
+    assert join_signed_values(["eval", "--seeds", "-3-2", "--json"]) == ["eval", "--seeds=-3-2", "--json"]
+    assert join_signed_values(["x", "--origin", "-1,0,0"]) == ["x", "--origin=-1,0,0"]
+    assert join_signed_values(["x", "--seeds", "--json"]) == ["x", "--seeds", "--json"]  # a real option stays
+    out = sr_mav("eval", "--seeds", "-3-2")
+    assert out.returncode == 2 and "--seeds wants A-B or N with non-negative integers, got '-3-2'" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
