@@ -57,22 +57,24 @@ def point_arg(text: str) -> tuple[float, float, float]:
     return values
 
 
+def _checked(check, text: str, errors: type[Exception] | tuple[type[Exception], ...]):
+    """``check(text)``, its error as argparse's (``argument --x: MESSAGE``, exit 2)."""
+    try:
+        return check(text)
+    except errors as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def loss_arg(text: str) -> float:
     from sr_mav.mavlink.faults import parse_loss
 
-    try:
-        return parse_loss(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+    return _checked(parse_loss, text, ValueError)
 
 
 def delay_arg(text: str) -> tuple[float, float]:
     from sr_mav.mavlink.faults import parse_delay
 
-    try:
-        return parse_delay(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+    return _checked(parse_delay, text, ValueError)
 
 
 def url_arg(text: str) -> str:
@@ -81,12 +83,8 @@ def url_arg(text: str) -> str:
     from sr_mav.errors import UsageError
     from sr_mav.mavlink.endpoint import NONE, parse_endpoint
 
-    if text.lower() == NONE:
-        return text
-    try:
-        parse_endpoint(text, "URL")
-    except UsageError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+    if text.lower() != NONE:
+        _checked(lambda url: parse_endpoint(url, "URL"), text, UsageError)
     return text
 
 
@@ -94,10 +92,7 @@ def port_arg(text: str) -> int:
     from sr_mav.errors import UsageError
     from sr_mav.mavlink.endpoint import check_port
 
-    try:
-        return check_port(text)
-    except UsageError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+    return _checked(check_port, text, UsageError)
 
 
 def address_arg(text: str) -> tuple[str, int]:
@@ -105,10 +100,7 @@ def address_arg(text: str) -> tuple[str, int]:
     from sr_mav.errors import UsageError
     from sr_mav.mavlink.endpoint import parse_address
 
-    try:
-        return parse_address(text, "the address")
-    except UsageError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+    return _checked(lambda address: parse_address(address, "the address"), text, UsageError)
 
 
 #: ``sr-mav fly``'s per-flight nonce: this many lower-case hex digits (64 random bits).
