@@ -137,3 +137,25 @@ def test_zero_order_hold_is_scipy_signals_to_the_bit():
         ad, bd = discretize(a, b, dt)
         ref_a, ref_b, *_ = scipy.signal.cont2discrete((a, b, np.eye(a.shape[0]), np.zeros_like(b)), dt, method="zoh")
         assert np.array_equal(ad, ref_a) and np.array_equal(bd, ref_b)
+
+
+def test_design_text_names_the_attacker_t_mc_is_certified_against(design):
+    from sr_mav.control.design_report import design_report, format_design
+
+    text = format_design(design_report(design, reference_check=False))
+    assert "NOT safe" not in text and "SAFE" not in text
+    line = next(ln for ln in text.splitlines() if ln.startswith("T_MC = 200 ms"))
+    assert "keeps the state in E(1) against an attacker limited to 4.06 % of each rotor's headroom" in line
+    assert "against full actuator authority T_MC would have to be <= 8.0 ms" in line
+
+
+@pytest.mark.parametrize("authority, expected", [
+    (1.0, "T_MC = 5 ms keeps the state in E(1) against an attacker with full actuator authority; "
+          "the longest T_MC certified against it is 8.0 ms"),
+    (0.0, "T_MC = 5 ms is certified against no attacker"),
+])
+def test_design_text_at_the_ends_of_the_authority_range(authority, expected):
+    from sr_mav.control.design_report import t_mc_lines
+
+    lines = t_mc_lines({"T_MC": 0.005, "t_mc_max_s": 0.008, "certified_attack_authority": authority})
+    assert lines[0].startswith(expected)

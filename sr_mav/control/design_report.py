@@ -132,14 +132,10 @@ def format_design(report: dict) -> str:
                f"{report['mission_distance_p']:.4f} in P-norm")
     out.append(f"largest safe step sqrt(rho_s) + sqrt(rho_m) = {report['max_safe_step_p']:.4f} -> "
                f">= {report['min_mission_cycles']} cycles -> min_mission_time_s = {report['min_mission_time_s']:.2f} s")
+    out.extend(t_mc_lines(report))
     safe = report["paper_defaults_safe"]
-    out.append(f"longest safe T_MC under a worst-case admissible input: {report['t_mc_max_s'] * 1000:.1f} ms "
-               f"-> T_MC = {report['T_MC'] * 1000:g} ms is {'SAFE' if safe['T_MC'] else 'NOT safe'} for this model")
-    out.append(f"T_MC = {report['T_MC'] * 1000:g} ms is certified against an attacker limited to "
-               f"{report['certified_attack_authority'] * 100:.2f} % of each rotor's headroom "
-               f"(the attack model of --attack)")
     out.append(f"observer time T_est needed after a rollback: {report['t_est_required_s']:.2f} s "
-               f"-> T_est = {report['T_est']:g} s is {'SAFE' if safe['T_est'] else 'NOT safe'}")
+               f"-> T_est = {report['T_est']:g} s is {'enough' if safe['T_est'] else 'too short'}")
     if "reference_check" in report:
         ref = report["reference_check"]
         section("Against the authors' design")
@@ -151,3 +147,26 @@ def format_design(report: dict) -> str:
                    f"their E(1) asks rotors for +-{ref['authors_p_rotor_thrust_range_n']:.2f} N around hover; "
                    f"their mission length {ref['authors_p_mission_distance']:.4f} in P-norm")
     return "\n".join(out)
+
+
+def t_mc_lines(report: dict) -> list[str]:
+    """What ``design`` certifies about T_MC, and against which attacker (``docs/sr.md``, "Safety vocabulary"):
+    the state stays in E(1) through T_MC + T_RB from any start in E(rho_m), whatever the attacker sends
+    within its authority (a fraction of each rotor's headroom around hover)."""
+    t_mc_ms, full_ms = report["T_MC"] * 1000, report["t_mc_max_s"] * 1000
+    authority = report["certified_attack_authority"]
+    head = f"T_MC = {t_mc_ms:g} ms"
+    full = (f"against full actuator authority T_MC would have to be <= {full_ms:.1f} ms" if full_ms > 0 else
+            "against full actuator authority no T_MC keeps the state in E(1)")
+    if authority >= 1.0:
+        certified = f"{head} keeps the state in E(1) against an attacker with full actuator authority"
+        full = f"the longest T_MC certified against it is {full_ms:.1f} ms"
+    elif authority > 0.0:
+        certified = (f"{head} keeps the state in E(1) against an attacker limited to {authority * 100:.2f} % "
+                     f"of each rotor's headroom (the attack model of --attack)")
+    else:
+        certified = (f"{head} is certified against no attacker: from the edge of E(rho_m) the state may leave "
+                     f"E(1) within T_MC + T_RB even without one")
+    return [f"{certified}; {full}",
+            "(certified: from any start in E(rho_m), through T_MC + T_RB, the state stays in the safe set E(1); "
+            "see docs/sr.md, Safety vocabulary)"]
