@@ -175,7 +175,7 @@ def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
                     export_actor(self.model, meta | {"decisions": self.done}).save(out / "best_policy.npz")
                 self.bar.write(file=sys.stderr, s=f"eval @ {self.done}: mission {result['mission_time_mean_s']:.2f} s, "
                                f"reached {result['reached']}/{result['episodes']}, "
-                               f"violations {result['safety_violations']}")
+                               f"MC windows above rho_m {result['safety_violations']}")
             if self.done % options.checkpoint_every == 0:
                 path = out / "checkpoints" / f"sac_{self.done}.zip"
                 self.model.save(path)
