@@ -114,7 +114,7 @@ def test_clopper_pearson_gives_the_exact_interval():
 
 
 def test_the_report_has_a_row_per_cell_and_the_attack_cost(tmp_path):
-    from sr_mav.campaign.report import cell_rows, format_rows
+    from sr_mav.campaign.report import cell_rows, clopper_pearson, format_rows
 
     s = spec(governors=["baseline"], attacks=["none", "hijack"], seeds="0-1")
     rows = cell_rows(s, run_campaign(s, tmp_path, Backend(workers=2), progress=False))
@@ -124,7 +124,33 @@ def test_the_report_has_a_row_per_cell_and_the_attack_cost(tmp_path):
     assert none["attack_time_cost_s"] is None
     assert hijack["attack_time_cost_s"] == pytest.approx(hijack["mission_time_mean_s"] - none["mission_time_mean_s"])
     assert none["violation_rate_ci"][0] == 0.0 or none["missions_with_violation"] > 0
-    assert "hijack" in format_rows(rows)
+    # each cell's violation is its own criterion: a window above rho_m without attack, E(1) under attack
+    assert (none["criterion"], hijack["criterion"]) == ("rho_m", "E(1)")
+    assert none["missions_with_violation"] == none["missions_above_rho_m"] == 0
+    assert hijack["missions_above_rho_m"] == 2 and hijack["windows_above_rho_m"] > 2  # the attack's effect
+    assert hijack["missions_with_violation"] == hijack["left_safe_set"] == 0  # never left E(1)
+    assert hijack["violation_rate_ci"] == list(clopper_pearson(0, 2))
+    table = format_rows(rows).splitlines()
+    assert "missions violating" in table[0] and "MC windows above rho_m" in table[0] and "viol." not in table[0]
+    assert " window above rho_m " in table[1] and " 0/2 " in table[1]
+    assert " left E(1) " in table[2] and " 0/2 " in table[2]
+    assert f"{hijack['windows_above_rho_m']} (attack's effect)" in table[2]
+    assert table[3].startswith("violation: without attack, a mission with an MC window above rho_m; under attack")
+
+
+def test_the_progress_bar_counts_missions_against_the_criterion_that_applies(capsys):
+    from sr_mav.campaign.run import _progress, progress_postfix
+
+    assert progress_postfix(40, 1, 40, 0) == ("no attack: 1/40 missions with a window above rho_m; "
+                                              "attack: 0/40 missions left E(1)")
+    assert progress_postfix(3, 0, 0, 0) == "no attack: 0/3 missions with a window above rho_m"
+    assert progress_postfix(0, 0, 2, 1) == "attack: 1/2 missions left E(1)"
+    lines = [{"attack": "none", "safety_violations": 0, "left_safe_set": False},
+             {"attack": "hijack", "safety_violations": 54, "left_safe_set": False}]
+    assert list(_progress(iter(lines), 2, 0, enabled=True)) == lines
+    bar = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    assert bar.endswith("no attack: 0/1 missions with a window above rho_m; attack: 0/1 missions left E(1)]"), bar
+    assert "violations=" not in bar
 
 
 def test_the_command_runs_resumes_and_refuses_in_one_line(tmp_path):

@@ -22,6 +22,7 @@ from sr_mav.campaign.plots import (
 from sr_mav.campaign.report import cell_rows
 from sr_mav.campaign.run import run_campaign
 from sr_mav.campaign.spec import CampaignSpec
+from sr_mav.logs.plots import RHO_M
 
 SHORT = {"mission": {"start": [1.0, 1.0, 1.0], "goal": [1.3, 1.3, 1.3], "max_time_s": 30.0}}
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -74,7 +75,8 @@ def test_the_violation_rate_is_one_line_per_group_with_its_interval(campaign):
     ax = violation_rate_figure(rows).axes[0]
     bars = ax.containers
     assert len(bars) == 2  # none, hijack: one line each over T_MC
-    assert [c.get_label() for c in bars] == ["none", "hijack"]
+    assert [c.get_label() for c in bars] == [f"none (had a window above {RHO_M})", "hijack (left E(1))"]
+    assert ax.get_ylabel() == f"violating missions (no attack: a window above {RHO_M}; attack: left E(1))"
     for container, attack in zip(bars, ["none", "hijack"]):
         mine = [r for r in rows if r["cell"]["attack"] == attack]
         line, _, (segments,) = container.lines
@@ -82,7 +84,9 @@ def test_the_violation_rate_is_one_line_per_group_with_its_interval(campaign):
         ends = [s[:, 1] for s in segments.get_segments()]  # each bar from the lower bound to the upper
         assert np.allclose(ends, [r["violation_rate_ci"] for r in mine])
         assert np.allclose(line.get_xdata(), [0.2, 0.3], atol=0.01)  # side by side, near their T_MC
-    assert [r["violation_rate"] for r in rows if r["cell"]["attack"] == "hijack"] == [1.0, 1.0]
+    hijack = [r for r in rows if r["cell"]["attack"] == "hijack"]
+    assert [r["violation_rate"] for r in hijack] == [0.0, 0.0]  # under attack the criterion is E(1): never left
+    assert [r["missions_above_rho_m"] for r in hijack] == [2, 2]  # the attack's expected effect, not drawn
     assert ax.get_ylim()[0] <= 0.0 and ax.get_ylim()[1] >= 1.0
 
 

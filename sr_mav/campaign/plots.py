@@ -3,8 +3,9 @@
 :func:`plot_campaign` writes, into ``out_dir``:
 
 * ``mission_times.png``: mission time per cell (missions that reached the goal; the others counted);
-* ``violation_rate_t_mc.png`` (only when the grid varies ``t_mc_s``): the share of missions with a window
-  above rho_m over T_MC, with its Clopper-Pearson interval, one line per group of the other grid values;
+* ``violation_rate_t_mc.png`` (only when the grid varies ``t_mc_s``): the share of violating missions over
+  T_MC, with its Clopper-Pearson interval, one line per group of the other grid values; a violation is
+  against the criterion of the cell (without attack a window above rho_m, under attack leaving E(1));
 * ``max_pnorm_mc.png``: each mission's largest ``||x - x_sp||_P^2`` in MC windows per cell, against rho_m
   and the edge of E(1).
 
@@ -21,6 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from sr_mav.campaign.report import CRITERION_E1, CRITERION_RHO_M
 from sr_mav.campaign.spec import CampaignSpec
 from sr_mav.logs.plots import DPI, PNORM, RHO_M, fixed_layout, new_figure, save
 
@@ -31,6 +33,7 @@ if TYPE_CHECKING:  # the annotations only: matplotlib comes with the first figur
 MISSION_TIMES, VIOLATION_RATE, MAX_PNORM = "mission_times.png", "violation_rate_t_mc.png", "max_pnorm_mc.png"
 T_MC = "t_mc_s"
 _CHAR_IN = 0.064  # about one character's width at 9 pt, in inches: the label margins follow the labels
+_VIOLATION = {CRITERION_RHO_M: f"had a window above {RHO_M}", CRITERION_E1: "left E(1)"}
 _FIELDS = (("airframe", ""), ("governor", ""), ("attack", ""), ("noise_sigma", "σ "))
 
 
@@ -126,10 +129,15 @@ def max_pnorm_figure(rows: list[dict], results: list[dict], rho_m: list[float]) 
 
 
 def violation_rate_figure(rows: list[dict]) -> Figure:
-    """The share of missions with a window above rho_m over T_MC, one line per group of the other grid
-    values, with the 95% Clopper-Pearson interval (with 0 of n seen, the upper bound is the claim)."""
+    """The share of violating missions over T_MC, one line per group of the other grid values, with the 95%
+    Clopper-Pearson interval (with 0 of n seen, the upper bound is the claim). Each row's violation is the
+    criterion of its cell (``cell_rows``): a window above rho_m without attack, leaving E(1) under attack;
+    when the lines mix both, each line's label names its own."""
     rows = [r for r in rows if r["missions"] and T_MC in r["cell"]["sr"]]
     labels, common = cell_labels([r["cell"] for r in rows], skip=(f"sr.{T_MC}",))
+    criteria = {r["criterion"] for r in rows}
+    if len(criteria) > 1:
+        labels = [f"{label} ({_VIOLATION[r['criterion']]})" for label, r in zip(labels, rows)]
     groups: dict[str, list[dict]] = {}
     for label, row in zip(labels, rows):
         groups.setdefault(label, []).append(row)
@@ -151,9 +159,11 @@ def violation_rate_figure(rows: list[dict]) -> Figure:
     ax.set_ylim(-0.03, 1.03)  # 0 to 1, a little over so that a rate of 0 or 1 is not drawn on the frame
     ax.set_yticks(np.linspace(0.0, 1.0, 6))
     ax.set_xlabel("T_MC (s)")
-    ax.set_ylabel(f"missions with a window above {RHO_M}")
+    ylabel = (f"missions that {_VIOLATION[criteria.pop()]}" if len(criteria) == 1 else
+              f"violating missions (no attack: a window above {RHO_M}; attack: left E(1))")
+    ax.set_ylabel(ylabel)
     n = sorted({r["missions"] for r in rows})
-    ax.set_title(f"Missions above {RHO_M} over T_MC, 95% Clopper-Pearson interval"
+    ax.set_title(f"Violating missions over T_MC, 95% Clopper-Pearson interval"
                  f"{': ' + common if common else ''} ({'/'.join(map(str, n))} missions per cell)", fontsize=10)
     ax.grid(alpha=0.3)
     longest = max(map(len, groups), default=0)

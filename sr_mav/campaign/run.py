@@ -89,15 +89,32 @@ def run_campaign(spec: CampaignSpec, out_dir: str | Path, backend: Backend | Non
 
 
 def _progress(results: Iterator[dict], total: int, already: int, enabled: bool) -> Iterator[dict]:
-    """A tqdm bar with the running safety figures (windows above rho_m, missions that left E(1))."""
+    """A tqdm bar with the running violations, each against the criterion that applies (``docs/sr.md``,
+    "Safety vocabulary"), counted in missions: without attack, missions with an MC window above rho_m; under
+    attack, missions that left E(1). A part appears once a mission of its kind has finished."""
     from tqdm import tqdm
 
-    violations = left = 0
+    plain = above = attacked = left = 0
     with tqdm(total=total, unit="mission", disable=not enabled, dynamic_ncols=True,
               desc=f"campaign ({already} already done)" if already else "campaign") as bar:
         for result in results:
-            violations += result["safety_violations"]
-            left += bool(result["left_safe_set"])
-            bar.set_postfix(violations=violations, left_E1=left, refresh=False)
+            if result.get("attack", "none") == "none":
+                plain += 1
+                above += result["safety_violations"] > 0
+            else:
+                attacked += 1
+                left += bool(result["left_safe_set"])
+            bar.set_postfix_str(progress_postfix(plain, above, attacked, left), refresh=False)
             bar.update()
             yield result
+
+
+def progress_postfix(plain: int, above: int, attacked: int, left: int) -> str:
+    """The bar's safety figures: of ``plain`` missions without attack, ``above`` had an MC window above
+    rho_m; of ``attacked`` missions, ``left`` left E(1)."""
+    parts = []
+    if plain:
+        parts.append(f"no attack: {above}/{plain} missions with a window above rho_m")
+    if attacked:
+        parts.append(f"attack: {left}/{attacked} missions left E(1)")
+    return "; ".join(parts)
