@@ -11,7 +11,9 @@ May import: ``sr_mav.sr``, ``sr_mav.control``, ``sr_mav.vehicle``, ``sr_mav.conf
 
 def _register_envs() -> None:
     """``gym.make("SRMav-v0")`` after ``import sr_mav.rl`` (or ``gym.make("sr_mav.rl:SRMav-v0")``), as
-    Gymnasium's own packages register; here and not in ``sr_mav`` so the log tools never import gymnasium."""
+    Gymnasium's own packages register. ``import sr_mav`` has registered it already (by an import hook that
+    keeps gymnasium out of the processes that never use it); the same entry here is then a no-op, and keeps
+    this package's promise true on its own."""
     from gymnasium.envs.registration import register, registry
 
     if "SRMav-v0" not in registry:
