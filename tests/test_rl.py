@@ -273,3 +273,23 @@ def test_a_training_shorter_than_learning_starts_is_refused_in_one_line():
         TrainOptions(decisions=300).check()
     TrainOptions(decisions=501).check()
     TrainOptions(decisions=20, resume="model.zip").check()  # a resumed model has learnt already
+
+
+def test_eval_names_its_units_and_under_attack_the_e1_criterion():
+    from sr_mav.config import SRMavConfig
+    from sr_mav.rl.evaluate import format_eval
+
+    short = SRMavConfig().replace(mission={"goal": [1.3, 1.3, 1.3], "max_time_s": 30.0})
+    plain = evaluate(["baseline"], [0], short, backend=Backend(workers=1), progress=False)
+    hijack = evaluate(["baseline"], [0], short, attack="hijack", backend=Backend(workers=1), progress=False)
+    assert (plain["criterion"], hijack["criterion"]) == ("rho_m", "E(1)")
+    g = hijack["governors"]["baseline"]
+    assert g["missions_above_rho_m"] == 1 and g["safety_violations"] >= 1 and g["left_safe_set"] == 0
+    text = format_eval(hijack).splitlines()
+    assert text[1].startswith("violation (attack hijack): a mission that left E(1); MC windows above rho_m are "
+                              "the attack's expected effect")
+    head, row = text[2], text[3].split()
+    assert head.index("missions left E(1)") < head.index("MC windows above rho_m") < head.index("missions above")
+    assert "viol." not in head and "left E1" not in head
+    assert row[8:11] == ["0", str(g["safety_violations"]), "1"]  # left E(1), windows, missions above rho_m
+    assert format_eval(plain).splitlines()[1].startswith("violation (no attack): an MC window above rho_m")

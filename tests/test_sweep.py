@@ -87,7 +87,8 @@ def test_a_sweep_trains_each_run_in_its_own_folder_and_picks_the_best(tmp_path):
     assert report["best"] == (best and best["id"])
     if best:
         RLGovernor(tmp_path / "sw" / "best_policy.npz")  # the copy loads as a governor
-    assert "run-01" in format_sweep(report)
+    table = format_sweep(report).splitlines()
+    assert "run-01" in table[2] and "MC windows above rho_m" in table[0] and "missions left E(1)" in table[0]
     with pytest.raises(UsageError, match="exists"):
         run_sweep(s, tmp_path / "sw", Backend(workers=1), progress=False)
 

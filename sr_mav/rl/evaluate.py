@@ -56,7 +56,9 @@ def _one(_, task: tuple) -> dict:
 
 
 def aggregate(runs: list[dict]) -> dict:
-    """The per-governor figures of ``sr-mav eval --json``."""
+    """The per-governor figures of ``sr-mav eval --json``: ``safety_violations`` counts MC windows above
+    rho_m (summed over the missions), ``missions_above_rho_m`` the missions with at least one, and
+    ``left_safe_set`` the missions that left E(1) (``docs/sr.md``, "Safety vocabulary")."""
     times = np.array([r["mission_time_s"] for r in runs if r["reached_goal"]])
     return {
         "missions": len(runs),
@@ -67,6 +69,7 @@ def aggregate(runs: list[dict]) -> dict:
         "b_point_mean": float(np.mean([r["b_point_mean"] for r in runs])),
         "max_pnorm_mc": float(max(r["max_pnorm_mc"] for r in runs)),
         "safety_violations": int(sum(r["safety_violations"] for r in runs)),
+        "missions_above_rho_m": int(sum(r["safety_violations"] > 0 for r in runs)),
         "left_safe_set": int(sum(r["left_safe_set"] for r in runs)),
         "shield_interventions": int(sum(r.get("shield_interventions", 0) for r in runs)),
     }
@@ -96,6 +99,7 @@ def evaluate(governors: list[str], seeds: list[int], config: SRMavConfig | None 
                       for label, _, rule in entries},
         "min_mission_time_s": min_mission_time_s(build_design(config)),
         "attack": attack or "none",
+        "criterion": "E(1)" if attack else "rho_m",
         "noise_sigma": config.noise.sigma,
         "seeds": [seeds[0], seeds[-1]],
         "runs": runs,
@@ -109,19 +113,35 @@ def _progress(iterator, total: int, enabled: bool):
     yield from tqdm(iterator, total=total, unit="mission", disable=not enabled, dynamic_ncols=True)
 
 
+def criterion_line(attack: str) -> str:
+    """What counts as a violation in this evaluation (``docs/sr.md``, "Safety vocabulary")."""
+    if attack == "none":
+        return "violation (no attack): an MC window above rho_m, counted in windows and in missions"
+    return (f"violation (attack {attack}): a mission that left E(1); MC windows above rho_m are the attack's "
+            f"expected effect, not violations")
+
+
 def format_eval(result: dict) -> str:
-    head = (f"{'governor':<22} {'rule':<8} {'reached':>8} {'time mean (s)':>13} {'std':>5} {'cycles':>6} {'B mean':>8} "
-            f"{'max MC':>8} {'viol.':>5} {'left E1':>7} {'shield':>6}")
+    """The table of ``sr-mav eval``, its columns named with their units."""
+    attack = result["attack"]
+    first = f"{'missions left E(1)':>18}" if attack != "none" else f"{'missions above rho_m':>20}"
+    head = (f"{'governor':<22} {'rule':<8} {'reached':>8} {'time mean (s)':>13} {'std (s)':>7} {'cycles':>6} "
+            f"{'B mean':>8} {'max in MC':>9} {first} {'MC windows above rho_m':>22} "
+            f"{'missions left E(1)' if attack == 'none' else 'missions above rho_m':>20} {'shield clips':>12}")
     lines = [f"seeds {result['seeds'][0]}-{result['seeds'][1]}, noise {result['noise_sigma']:g} m, "
-             f"attack {result['attack']}; bound for any safe governor {result['min_mission_time_s']:.2f} s", head]
+             f"attack {attack}; bound for any safe governor {result['min_mission_time_s']:.2f} s",
+             criterion_line(attack), head]
     base = result["governors"].get("baseline", {}).get("mission_time_mean_s")
     for name, g in result["governors"].items():
         t = g["mission_time_mean_s"]
         t_txt = f"{t:13.2f}" if t is not None else f"{'-':>13}"
+        above = g.get("missions_above_rho_m", "-")
+        first, last = (f"{g['left_safe_set']:>18}", f"{above:>20}") if attack != "none" else \
+            (f"{above:>20}", f"{g['left_safe_set']:>20}")
         lines.append(f"{name:<22} {g.get('sc_exit', 'paper'):<8} {g['reached']:>4}/{g['missions']:<3} {t_txt} "
-                     f"{g['mission_time_std_s'] or 0:5.2f} "
-                     f"{g['cycles_mean']:6.1f} {g['b_point_mean']:8.5f} {g['max_pnorm_mc']:8.5f} "
-                     f"{g['safety_violations']:5d} {g['left_safe_set']:7d} {g['shield_interventions']:6d}"
+                     f"{g['mission_time_std_s'] or 0:7.2f} "
+                     f"{g['cycles_mean']:6.1f} {g['b_point_mean']:8.5f} {g['max_pnorm_mc']:9.5f} "
+                     f"{first} {g['safety_violations']:22d} {last} {g['shield_interventions']:12d}"
                      + (f"   {100 * (t - base) / base:+.1f} % vs baseline"
                         if base and t and name != "baseline" else ""))
     return "\n".join(lines)

@@ -190,14 +190,14 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, backend: Backend | None = No
 
 def format_sweep(report: dict) -> str:
     lines = [f"{'run':<7} {'seed':>4} {'overrides':<34} {'train (s)':>9} {'reached':>8} {'time (s)':>9} "
-             f"{'viol.':>5} {'left E1':>7}  best"]
+             f"{'MC windows above rho_m':>22} {'missions left E(1)':>18}  best"]
     for r in report["runs"]:
         s = r["selection"]
         over = ",".join(f"{k}={v}" for k, v in r["overrides"].items()) or "-"
         t = "-" if s["mission_time_mean_s"] is None else f"{s['mission_time_mean_s']:9.2f}"
         lines.append(f"{r['id']:<7} {r['seed']:>4} {over:<34} {r['train']['wall_s']:9.1f} "
-                     f"{s['reached']:>4}/{s['missions']:<3} {t:>9} {s['safety_violations']:5d} "
-                     f"{s['left_safe_set']:7d}  {'*' if r['id'] == report['best'] else ''}")
+                     f"{s['reached']:>4}/{s['missions']:<3} {t:>9} {s['safety_violations']:22d} "
+                     f"{s['left_safe_set']:18d}  {'*' if r['id'] == report['best'] else ''}")
     lines.append(f"best: {report['best']} -> {report['best_policy']}" if report["best"]
                  else "no run qualified (every select seed reached, no window above rho_m, no E(1) exit)")
     return "\n".join(lines)
