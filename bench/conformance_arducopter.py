@@ -4,6 +4,7 @@
     python bench/conformance_arducopter.py --target sim       # one target's answers only
     python bench/conformance_arducopter.py --target arducopter --ardupilot PATH/run-arducopter
     python bench/conformance_arducopter.py --json             # one JSON object (tests/test_conformance.py)
+    python bench/conformance_arducopter.py --parallel         # both targets at once (half the wall time)
 
 The session (the same pymavlink client, `udpin:127.0.0.1:PORT`, for both): HEARTBEAT fields, SET_MESSAGE_INTERVAL,
 REQUEST_MESSAGE, parameters, DO_SET_MODE GUIDED, arming (ArduCopter: retried every 1 s of wall time until
@@ -25,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -284,13 +286,20 @@ def main(argv: list[str] | None = None) -> int:
                     "../shared/ardupilot from the repository root)")
     ap.add_argument("--instance", type=int, default=7, help="ArduCopter INSTANCE (its RC port 5501 + 10 I)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--parallel", action="store_true", help="run the two targets at the same time (each on its "
+                    "own port and process; the session mostly waits on the wire, so about half the wall time)")
     args = ap.parse_args(argv)
     targets = [args.target] if args.target and not args.both else ["sim", "arducopter"]
     binary = args.ardupilot or find_ardupilot()
     if "arducopter" in targets and (binary is None or not binary.exists()):
         print("no run-arducopter found (use --ardupilot PATH)", file=sys.stderr)
         return 2
-    results = {t: run_target(t, binary, args.instance) for t in targets}
+    if args.parallel and len(targets) == 2:
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            futures = {t: pool.submit(run_target, t, binary, args.instance) for t in targets}
+            results = {t: f.result() for t, f in futures.items()}
+    else:
+        results = {t: run_target(t, binary, args.instance) for t in targets}
     out: dict = {"targets": results}
     if len(targets) == 2:
         out["diff"] = diff(results["sim"], results["arducopter"])

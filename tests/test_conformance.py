@@ -1,8 +1,9 @@
 """Differential conformance against the real ArduCopter SITL: every difference is a documented one.
 
-Runs ``bench/conformance_arducopter.py --both --json`` (one `sr-mav sim` and one ArduCopter at speed-up 10,
-about 30 s) and checks each item it reports as DIFFERENT against the table of docs/protocol.md,
-"Differences from ArduCopter". Skipped when the ArduCopter SITL is not on this machine.
+Runs ``bench/conformance_arducopter.py --both --json --parallel`` (one `sr-mav sim` and one ArduCopter at
+speed-up 10, side by side: about 20 s instead of 35 s one after the other; the answers are the same)
+and checks each item it reports as DIFFERENT against the table of docs/protocol.md, "Differences from
+ArduCopter". Skipped when the ArduCopter SITL is not on this machine.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def test_the_documented_list_is_read():
 @pytest.mark.skipif(ARDUPILOT is None, reason="no ArduCopter SITL: neither /work/shared/ardupilot/run-arducopter "
                     "nor ../shared/ardupilot/run-arducopter (from the repository root) exists")
 def test_every_difference_from_arducopter_is_documented():
-    out = subprocess.run([sys.executable, str(SCRIPT), "--both", "--json", "--ardupilot", str(ARDUPILOT)],
+    out = subprocess.run([sys.executable, str(SCRIPT), "--both", "--json", "--parallel", "--ardupilot", str(ARDUPILOT)],
                          capture_output=True, text=True, timeout=150, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     report = json.loads(out.stdout)
