@@ -130,9 +130,7 @@ class AutopilotPhases:
         for msg_id, interval_us in streams(truth=self.options.clock != "lockstep"):
             a.request_stream(msg_id, interval_us)
             self._await_acks("the telemetry rate")
-        if a.refused_streams:
-            self.log(f"the autopilot refused message intervals: {', '.join(a.refused_streams)} "
-                     "(the estimate comes from LOCAL_POSITION_NED + ATTITUDE)")
+        self._report_refused_streams(a.refused_streams)
         self.wait_until_ready()
         if profile.setpoints_before_mode_s > 0:  # PX4: the stream must run before OFFBOARD
             self._pass_time(profile.setpoints_before_mode_s, "streaming setpoints before the mode change")
@@ -144,6 +142,19 @@ class AutopilotPhases:
             self.take_off()
         self.go_to_start()
         self.log(f"{profile.mode}, armed and at the start; {self.next_job}")
+
+    def _report_refused_streams(self, refused: list[str]) -> None:
+        """A refused "on" in one line (SIM_STATE: a real vehicle has no simulator truth); a refused "off" only
+        with ``--verbose``: ArduCopter has no ODOMETRY to turn off, every flight, and nothing is lost."""
+        truth = [r for r in refused if r.startswith("SIM_STATE on ")]
+        wanted = [r for r in refused if " on " in r and r not in truth]
+        if truth:
+            self.log(f"no simulator ground truth in the log: the autopilot refused {truth[0]}")
+        if wanted:
+            self.log(f"the autopilot refused telemetry the companion asked for: {', '.join(wanted)}")
+        off = [r for r in refused if " off " in r]
+        if off and self.options.verbose:
+            self.log(f"the autopilot refused to turn off what it does not send: {', '.join(off)}")
 
     def wait_until_ready(self) -> None:
         """A position estimate, and the pre-arm checks passing where SYS_STATUS reports them."""

@@ -17,6 +17,7 @@ import select
 import signal
 import sys
 import time
+from collections.abc import Callable
 
 from companion.options import CompanionOptions
 from companion.phases import AutopilotPhases
@@ -238,9 +239,10 @@ def _write_summary(summary: dict, path: str | None) -> None:
 
 
 def run_companion(config: SRMavConfig, governor: Governor, options: CompanionOptions, summary_out: str | None = None,
-                  as_json: bool = False) -> int:
+                  as_json: bool = False, show: Callable[[dict], None] | None = None) -> int:
     """Entry point of ``sr-mav companion``. With a log feed, the FC's log is finished after the summary
-    is out: the launcher then stops the FC, whose last records close the feed."""
+    is out: the launcher then stops the FC, whose last records close the feed. The summary is printed as JSON
+    (``as_json``) or handed to ``show`` (the command line's text)."""
     process = CompanionProcess(config, governor, options)
     try:
         summary = process.run()
@@ -256,4 +258,6 @@ def run_companion(config: SRMavConfig, governor: Governor, options: CompanionOpt
         process.sink.drain()
     if as_json:
         print(json.dumps(summary))
+    elif show is not None:
+        show(summary)
     return 0 if summary["reached_goal"] else 1

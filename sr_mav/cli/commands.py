@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from sr_mav.cli.summary_table import format_summary
+from sr_mav.cli.summary_table import fly_next_steps, fly_start_line, format_companion_summary, format_summary
 from sr_mav.errors import UsageError
 
 if TYPE_CHECKING:
@@ -114,7 +114,8 @@ def _cmd_companion(args: argparse.Namespace) -> int:
         args, clock=args.clock, design_path=args.design, log_feed_fd=args.log_feed, log_path=args.log,
         link_loss=args.link_loss, link_delay=args.link_delay, link_seed=_link_seed(args), connect_fd=args.connect_fd,
         flight_id=args.flight_id, progress_out=args.progress_out)
-    return run_companion(_load(args), governor, options, args.summary_out, args.json)
+    return run_companion(_load(args), governor, options, args.summary_out, args.json,
+                         show=lambda summary: print(format_companion_summary(summary, args.log)))
 
 
 def _companion_options(args: argparse.Namespace, **extra) -> CompanionOptions:
@@ -182,6 +183,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
                          log_path=args.log, signed=not args.insecure,
                          key_path=str(Path(args.key).resolve()) if args.key else None,
                          link_loss=args.link_loss, link_delay=args.link_delay, link_seed=_link_seed(args))
+    if not args.json:
+        print(fly_start_line(args.governor, args.seed, args.clock, args.speedup, config.mission), flush=True)
     summary, extra = fly(options, config.mission.max_time_s)
     result = summary.to_dict()
     result["min_mission_time_s"] = min_mission_time_s(build_design(config))
@@ -192,6 +195,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         for line in realtime_warnings(result, args.speedup):
             print(f"sr-mav: warning: {line}", file=sys.stderr)
     _print_summary(result, args.json)
+    if not args.json:
+        print(f"\n{fly_next_steps(result)}")
     return 0 if summary.reached_goal else 1
 
 
