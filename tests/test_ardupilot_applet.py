@@ -238,15 +238,55 @@ def _ends_cleanly(rc: int, summary: dict | None, err: str) -> dict:
     return summary
 
 
+SCRIPT = Path(__file__).resolve().parents[1] / "docs" / "examples" / "fly_ardupilot.sh"
+
+
+def _processes_naming(text: str) -> list[str]:
+    """The command lines of the processes that hold ``text`` (the script's folder: SITL's parameter file)."""
+    found = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in argv:
+            found.append(f"{pid}: {argv}")
+    return found
+
+
+def _run_script(tmp_path: Path, *args: str, **popen) -> subprocess.Popen:
+    """docs/examples/fly_ardupilot.sh as a user starts it (its folder under ``tmp_path``), with this venv's sr-mav
+    where the checkout has no .venv of its own."""
+    env = dict(os.environ, TMPDIR=str(tmp_path))
+    if not (SCRIPT.parents[2] / ".venv" / "bin" / "sr-mav").exists():
+        env["SR_MAV"] = str(Path(sys.executable).with_name("sr-mav"))
+    return subprocess.Popen([str(SCRIPT), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            stdin=subprocess.DEVNULL, cwd=WORKDIR, env=env, **popen)
+
+
 @needs_ardupilot
 def test_full_sr_from_boot_every_mc_window_closed_on_the_applets_clock(tmp_path, short_mission):
-    log = tmp_path / "companion.mcap"
-    with arducopter(tmp_path / "ap", applet=AppletSettings()) as ap:
-        proc = start_companion(ap.url, "ardupilot", short_mission, "--log", str(log))
-        rc, summary, err = finish_companion(proc, timeout=150)
-    summary = _ends_cleanly(rc, summary, err)
+    """docs/examples/fly_ardupilot.sh, the README's ArduPilot flight (baseline, the short mission): the mission
+    completes with full SR, its time is printed, no SITL process is left, and its log and report hold every
+    MC window, each closed once on the applet's clock."""
+    summary_path = tmp_path / "summary.json"
+    proc = _run_script(tmp_path, "baseline", str(find_ardupilot()), "--config", str(short_mission),
+                       "--summary-out", str(summary_path))
+    try:
+        out, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0 and "Traceback" not in err, f"{out[-3000:]}\n{err[-3000:]}"
+    work = Path(re.search(r"everything in (\S+)", out).group(1))
+    assert work.parent == tmp_path and _processes_naming(str(work)) == []  # SITL's --defaults name the folder
+    summary = _ends_cleanly(proc.returncode, json.loads(summary_path.read_text()), err)
     assert summary["reached_goal"], err[-3000:]
+    assert re.search(rf"^mission time +{summary['mission_time_s']:.2f} s \(the autopilot's clock\)$", out, re.M), out
+    assert re.search(r"^reached goal +yes$", out, re.M), out
     assert "the autopilot runs the sr_fc applet 1.0.0" in err
+    log = work / "companion.mcap"
     cycles = _cycles(_sr_events(log))
     assert len(cycles) == summary["cycles"] - summary["lost_cycles"]  # every checkpoint taken, and only those
     windows = [_window(cp_ms, after) for cp_ms, after in cycles]
@@ -259,10 +299,10 @@ def test_full_sr_from_boot_every_mc_window_closed_on_the_applets_clock(tmp_path,
     assert all(0 <= a["progress"] <= 50 for a in acks)  # the checkpoint's age: at most SRFC_CP_AGE (50 ticks)
     texts = [t["text"] for t in _records(log, "STATUSTEXT")]
     assert not [t for t in texts if t.startswith("sr_fc error")], texts
-    # the same log through sr-mav report: its full-SR audit on the autopilot's own windows and SIM_STATE truth
-    report = _sr_mav("report", str(log), "--json")
-    assert report.returncode == 0, report.stderr
-    audit = json.loads(report.stdout)["audit"]
+    # the script's sr-mav report of the log: its full-SR audit on the autopilot's own windows and SIM_STATE truth
+    report = json.loads((work / "report" / "summary.json").read_text())
+    assert all(Path(f).is_file() for f in report["files"]) and len(report["files"]) >= 3, report["files"]
+    audit = report["audit"]
     assert audit["sr_events"] and audit["sr_applet"] == summary["sr_applet"] and audit["ground_truth"]
     assert audit["mc_windows"] == len(cycles) and audit["all_rolled_back"] and audit["not_taken"] == 0
     assert audit["unknown_events"] == audit["malformed_events"] == 0 and audit["mc_above_rho_m"] == 0
@@ -270,6 +310,40 @@ def test_full_sr_from_boot_every_mc_window_closed_on_the_applets_clock(tmp_path,
     assert [row["mc_ms"] for row in audit["rows"] if row["complete"]] == [length for length, _ in windows]
     for row in audit["rows"]:
         assert row["rollback_by"] in ("command", "protected_timer") and row["mc_samples"] >= 15, row
+
+
+def _sigint_as_at_a_terminal() -> None:
+    """SIGINT's default action in the child: a test run in the background inherits it ignored, and a shell
+    cannot trap a signal ignored at its start."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@needs_ardupilot
+@pytest.mark.parametrize("how", ["ctrl-c", "kill"])
+def test_the_script_stops_sitl_when_interrupted(tmp_path, how):
+    """A Ctrl-C (SIGINT to the terminal's process group: the script and its companion) or a kill of the script
+    alone, once SITL runs: SITL, in a process group of its own, is stopped and gone, the exit code 130 or 143."""
+    proc = _run_script(tmp_path, start_new_session=True, preexec_fn=_sigint_as_at_a_terminal)
+    try:
+        deadline = time.monotonic() + 60
+        sitl: list[str] = []
+        while not sitl and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+            sitl = [p for p in _processes_naming(str(tmp_path)) if "/arducopter " in p]
+        assert sitl and proc.poll() is None, proc.communicate()
+        time.sleep(1.0)  # the companion is starting or waiting for the EKF
+        if how == "ctrl-c":
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == (130 if how == "ctrl-c" else 143), f"{out}\n{err}"
+    assert "fly_ardupilot.sh: interrupted; ArduCopter SITL stopped" in err and "Traceback" not in err, err
+    assert _processes_naming(str(tmp_path)) == [], sitl  # SITL and the companion are gone
 
 
 @needs_ardupilot

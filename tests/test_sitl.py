@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import signal
 import socket
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 from sitl import (
@@ -104,15 +106,36 @@ def test_lockstep_fly_reproduces_the_in_process_mission_under_the_governed_rule(
     assert fly["companion"]["ack_failures"] == 0 and fly["fc"]["counters"]["bad_frames"] == 0
 
 
+def _table(text: str) -> dict[str, str]:
+    """The rows of a two-column text summary (the label, two spaces or more, the value)."""
+    return dict(re.split(r"\s{2,}", line.strip(), maxsplit=1) for line in text.splitlines()
+                if re.match(r"^\S.*\S\s{2,}\S", line))
+
+
 def test_fly_under_attack_stays_in_the_safe_set():
     """On the short mission: 14 hijacked MC windows in 79 s (the reference path: 54 in 296 s), whose largest
-    ||x - x_sp||_P^2 by phase is the whole path's (in process: MC 0.4561 both, SC 0.5764 against 0.5776)."""
+    ||x - x_sp||_P^2 by phase is the whole path's (in process: MC 0.4561 both, SC 0.5764 against 0.5776). Read
+    from the text a person reads: the table, then the log's path and what to run next with that path filled in."""
     short = ("--config", short_mission())
-    fly = summary_of("fly", "--governor", "baseline", "--attack", "hijack", *short)
+    out = run_sr_mav("fly", "--governor", "baseline", "--attack", "hijack", *short)
+    assert out.returncode == 0, out.stderr[-2000:]
     mission = mission_summary("--governor", "baseline", "--attack", "hijack", *short)
-    assert fly["reached_goal"] and fly["attack"] == "hijack"
-    assert not fly["left_safe_set"] and max(fly["max_pnorm_by_phase"].values()) < 1.0
-    assert fly["cycles"] == mission["cycles"]
+    lines = out.stdout.splitlines()
+    assert lines[0] == ("flying (1,1,1) -> (2,2,2) m: baseline governor, seed 0, lockstep; flight controller and "
+                        "companion are two processes on MAVLink/UDP..."), lines[0]
+    fly = _table(out.stdout)
+    assert fly["reached goal"] == "yes" and fly["attack"] == "hijack" and fly["left E(1)"] == "no"
+    assert max(float(v) for v in fly["max ||x-x_sp||_P^2 SC/MC/RB"].split(" / ")) < 1.0
+    assert int(fly["SR cycles"]) == mission["cycles"]
+    log = fly["log"]
+    assert re.fullmatch(r"logs/\d{8}-\d{6}-baseline-0\.mcap", log) and (Path(WORKDIR) / log).is_file(), log
+    steps = lines[lines.index("what next:"):]
+    assert steps[1:5] == ["  # this flight's figures and its per-cycle SR audit",
+                          f"  sr-mav report {log} --out {log.removesuffix('.mcap')}",
+                          "  # compare the governors on 20 missions", "  sr-mav eval --seeds 0-19"], steps
+    script = Path(__file__).resolve().parents[1] / "docs" / "examples" / "fly_ardupilot.sh"
+    assert steps[5:] == ["  # the same SR on ArduPilot's ArduCopter SITL (needs ../shared/ardupilot)",
+                         f"  {script} baseline"], steps  # absolute: the flight ran outside the checkout
 
 
 def test_fly_reports_a_failing_child_in_one_line():
@@ -226,6 +249,10 @@ def test_companion_runs_governor_only_against_an_autopilot_without_sr(tmp_path):
     assert len(lines) == 1 and "governor-only" in lines[0]
     summary = json.loads(comp_json.read_text())
     assert summary["reached_goal"] and summary["sr_commands"] is False and summary["ack_failures"] == 0
+    text = _table(out.stdout)  # what the companion prints for a person: the mission, which SR flew, no log
+    assert text["mission time"] == f"{summary['mission_time_s']:.2f} s (the autopilot's clock)", out.stdout
+    assert text["SR cycles"] == f"{summary['cycles']} (governor-only: the autopilot does not take SR commands)"
+    assert text["reached goal"] == "yes" and text["log"] == "none (--log PATH records one)", out.stdout
 
 
 def _sigint_as_at_a_terminal() -> None:
