@@ -6,6 +6,7 @@ import csv
 import inspect
 import json
 import os
+import re
 import signal
 import time
 
@@ -85,7 +86,9 @@ def test_the_text_report_shows_the_audit_at_a_glance(flight):
     text = out.stdout
     assert f"SR audit: {live['cycles']} cycles ({live['cycles']} complete)" in text
     assert ("more cycles without findings" in text
-            and text.rstrip().endswith("CLEAN: every cycle followed the SR protocol"))
+            and text.rstrip().endswith("CLEAN: every cycle followed the SR protocol, no MC window above rho_m"))
+    assert ("safety, no attack (a violation is an MC window above rho_m): 0 of "
+            f"{live['cycles']} MC windows above rho_m; the state stayed in E(1)") in text
     assert len(text.splitlines()) < 60
 
 
@@ -201,7 +204,11 @@ def test_a_flight_that_breaks_the_protocol_is_flagged(broken_log):
     assert row["sc_condition_ok"]  # at rest at the start: only the timing and the step were wrong
     assert audit["mission_start_from"] == "armed"  # no companion report: the first SC counts from arming
     text = run_sr_mav("report", str(broken_log)).stdout
-    assert "VIOLATIONS: the SR protocol and the safety levels broken" in text and "protected_timer" in text
+    assert text.rstrip().endswith("PROTOCOL VIOLATIONS and SAFETY VIOLATIONS (see above)")
+    assert "protected_timer" in text and "protocol violations: failsafe x1, t_est x1;" in text
+    kinds = {line.split(" tick ")[0].strip(): line.split(": ", 1)[1].split(" ")[0]
+             for line in text.splitlines() if line.startswith("  ") and " tick " in line}
+    assert kinds["protocol violation"] in ("t_est", "failsafe") and kinds["safety violation"] in ("b_point", "mc_max")
     assert not audit["protocol_ok"] and not audit["safety_ok"]
 
 
@@ -224,6 +231,50 @@ def test_an_attacked_flight_shows_the_attack_in_every_window(tmp_path):
     assert audit["protocol_ok"] and audit["violations"] == ({"mc_max": n} if (n := live["safety_violations"]) else {})
     assert all(r["mc_max"] >= r["b_point"] and r["mc_ticks"] == 20 and r["b_ok"] for r in audit["rows"])
     assert sum(not r["mc_ok"] for r in audit["rows"]) == live["safety_violations"]
+    # the text: under attack the criterion is E(1); a window above rho_m is the attack's effect, not a violation
+    text = run_sr_mav("report", str(path)).stdout
+    assert (f"safety under attack (a violation is leaving E(1)): the state stayed in E(1); "
+            f"{live['safety_violations']} of {live['cycles']} attacked MC windows above rho_m, the attack's "
+            f"expected effect") in text
+    assert text.rstrip().endswith("OK: the SR protocol followed, the state in E(1) under attack")
+    assert "protocol violations: none;" in text and "safety violation " not in text
+    if live["safety_violations"]:
+        assert "  attack's effect    tick " in text and "mc_max (attack's effect)" in text
+
+
+LONG_FLOAT = re.compile(r"\d*\.\d+(?:e[-+]?\d+)?")
+
+
+def significant_digits(number: str) -> int:
+    mantissa = number.split("e")[0].replace(".", "").lstrip("0")
+    return len(mantissa)
+
+
+def test_significant_digits_counts_what_a_reader_sees():
+    assert [significant_digits(n) for n in ("0.45443274406331535", "0.00546", "24.42", "1.5e-05", "139.0")] == \
+        [17, 3, 4, 2, 4]
+
+
+def test_report_text_has_no_long_float(tmp_path):
+    """Every number of the report's text (summary and audit, of a real attacked log) has at most 6 significant
+    digits; the JSON keeps full precision."""
+    from sr_mav.logs.report import report_from_log
+    from sr_mav.logs.report_output import format_audit, format_summary
+
+    config = tmp_path / "short.toml"
+    config.write_text(SHORT_MISSION)
+    path = tmp_path / "hijack.mcap"
+    out = run_sr_mav("fly", "--attack", "hijack", "--config", str(config), "--seed", "2", "--log", str(path), "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    summary, audit, _, _ = report_from_log(str(path))
+    text = format_summary(summary) + "\n" + format_audit(audit)
+    long = [n for n in LONG_FLOAT.findall(text) if significant_digits(n) > 6]
+    assert not long, long
+    assert any(significant_digits(repr(v)) > 6 for v in summary.values() if isinstance(v, float))  # JSON: full
+    assert "safety_violations  " in text and "(MC windows above rho_m: " in text and "(never left E(1))" in text
+    cli = run_sr_mav("report", str(path)).stdout
+    audit_text = cli[cli.index("SR audit:"):]
+    assert not [n for n in LONG_FLOAT.findall(audit_text) if significant_digits(n) > 6]
 
 
 # --- hand-built streams ------------------------------------------------------------------------------

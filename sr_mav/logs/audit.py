@@ -9,8 +9,8 @@ What is checked, per cycle (``docs/sr.md`` has the timeline, ``docs/logs.md`` th
   mission start) and, under ``sc_exit = "paper"``, while ``||x_hat - x_sp||_P^2 <= rho_s`` held on the float32
   estimate of the decision (as the supervisor tests it); under ``"governed"``, with the estimate inside
   E(rho_m) around the new setpoint (``mc_start_pnorm``, ``sr_mav/sr/sc_exit.py``);
-* the B point (ground truth, new setpoint) and the MC window's maximum against rho_m;
-* MC lasted T_MC (``n_mc`` ticks; any longer window is a violation, whatever the protected-timer
+* the B point (ground truth, new setpoint) and the MC window's maximum against rho_m; the state against E(1);
+* MC lasted T_MC (``n_mc`` ticks; any longer window is a protocol violation, whatever the protected-timer
   margin), RB lasted T_RB (``n_rb``), the rollback came by command or by the protected timer;
 * the setpoint changed at no other tick than a checkpoint (or the failsafe hold); checkpoint, rollback
   and restore came in that order; the per-tick phase channel agrees with the events.
@@ -193,7 +193,7 @@ class SRAudit:
             if (row.mc_max_fc is not None and row.mc_max_samples is not None
                     and not math.isclose(row.mc_max_fc, max(row.mc_max_samples, row.b_point or 0.0),
                                          rel_tol=1e-9, abs_tol=1e-15)):
-                self._find(tick, "mc_max_mismatch", f"event {row.mc_max_fc!r}, samples {row.mc_max_samples!r}")
+                self._find(tick, "mc_max_mismatch", f"event {row.mc_max_fc:.6g}, samples {row.mc_max_samples:.6g}")
             self._check_mc_max(row)
         elif kind == "restored":
             row = self._open

@@ -32,11 +32,14 @@ VIOLATIONS = {
     "phase_mismatch": "the per-tick phase disagrees with the events (log inconsistent)",
     "mc_max_mismatch": "the rollback event's MC maximum disagrees with the samples (log inconsistent)",
 }
-"""Finding kinds that break the protocol or the safety levels; ``ok`` is False if any occurred."""
+"""Finding kinds that break the SR protocol (protocol violations) or concern the state (:data:`SAFETY_KINDS`);
+``ok`` is False if any occurred."""
 
 SAFETY_KINDS = frozenset({"b_point", "mc_max", "left_safe_set"})
-"""The violations that are about the state (safety levels), not about the protocol's steps: an attack in
-MC may cause them while the protocol is followed to the tick."""
+"""The findings about the state (safety), not about the protocol's steps. Which of them is a violation depends
+on the criterion that applies (``docs/sr.md``, "Safety vocabulary"): without attack an MC window above rho_m
+is; in an attacked window (``CycleRow.attack``) it is the attack's expected effect, and only leaving E(1) is
+a violation. The text report (:mod:`sr_mav.logs.report_output`) names them so; the JSON keeps the kinds."""
 
 NOTICES = {
     "protected_timer": "the FC's protected timer rolled back: no rollback command within T_MC + margin",

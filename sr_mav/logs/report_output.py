@@ -16,7 +16,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 from sr_mav.errors import UsageError
-from sr_mav.logs.audit_rows import CSV_COLUMNS, csv_value
+from sr_mav.logs.audit_rows import CSV_COLUMNS, SAFETY_KINDS, csv_value
 from sr_mav.logs.report import LogTraces
 
 AUDIT_CSV = "audit.csv"
@@ -31,6 +31,81 @@ def _flag(ok) -> str:
     return "-" if ok is None else ("ok" if ok else "NO")
 
 
+def short_number(value, key: str = "") -> str:
+    """A number for the text output (JSON keeps full precision): a duration (``*_s``) to 10 ms, an integer
+    as is, any other float to 4 significant digits."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return str(value)
+    if isinstance(value, int):
+        return str(value)
+    if key.endswith("_s"):
+        return f"{value:.2f}"
+    return f"{value:.4g}"
+
+
+_SUMMARY_UNITS = {
+    "safety_violations": lambda v: f"MC windows above rho_m: {v}",
+    "safety_violations_truth": lambda v: f"MC windows above rho_m on truth: {v}",
+    "left_safe_set": lambda v: "left E(1)" if v else "never left E(1)",
+}
+"""Summary keys whose text says what they count (``docs/sr.md``, "Safety vocabulary"); the key stays the
+JSON contract's."""
+
+
+def format_summary(summary: dict) -> str:
+    """The mission summary as ``key  value`` lines, every number short (:func:`short_number`), the safety
+    keys with what they count."""
+    width = max((len(k) for k in summary), default=0)
+    lines = []
+    for k, v in summary.items():
+        text = ("{" + ", ".join(f"{kk}: {short_number(vv, kk)}" for kk, vv in v.items()) + "}"
+                if isinstance(v, dict) else short_number(v, k))
+        if k in _SUMMARY_UNITS and isinstance(v, (bool, int)):
+            text = f"{text}  ({_SUMMARY_UNITS[k](v)})"
+        lines.append(f"{k:<{width}}  {text}")
+    return "\n".join(lines)
+
+
+def _label(finding: dict, effect_cycles: set) -> str:
+    """A finding as the text names it: a protocol violation (the SR steps), a safety violation (the state
+    against the criterion that applies), the attack's expected effect (an attacked MC window above rho_m),
+    or a notice."""
+    if finding["severity"] != "violation":
+        return "notice"
+    if finding["kind"] not in SAFETY_KINDS:
+        return "protocol violation"
+    if finding["kind"] == "mc_max" and finding["cycle"] in effect_cycles:
+        return "attack's effect"
+    return "safety violation"
+
+
+def safety_figures(audit: dict) -> dict:
+    """The audit's safety, against the criterion that applies: ``effect``, attacked MC windows above rho_m
+    (the attack's expected effect; their B point within rho_m); ``above``, the other MC windows above rho_m
+    (violations: no attack in the window, or a B point above rho_m); ``left``, E(1) exits."""
+    rows = audit["rows"]
+    attacked = {r["cycle"] for r in rows if r.get("attack")}
+    out = [r for r in rows if r["mc_ok"] is False]
+    effect = {r["cycle"] for r in out if r["cycle"] in attacked and r["b_ok"] is not False}
+    return {"attacked": attacked, "windows": sum(r["mc_ok"] is not None for r in rows), "effect": len(effect),
+            "effect_cycles": effect, "above": len(out) - len(effect),
+            "left": audit["violations"].get("left_safe_set", 0), "b_above": sum(r["b_ok"] is False for r in rows)}
+
+
+def _safety_line(f: dict) -> str:
+    stay = "LEFT E(1)" if f["left"] else "stayed in E(1)"
+    if not f["attacked"]:
+        b = f" (of them with a B point above rho_m: {f['b_above']})" if f["b_above"] else ""
+        return (f"safety, no attack (a violation is an MC window above rho_m): {f['above']} of {f['windows']} MC "
+                f"windows above rho_m{b}; the state {stay}")
+    line = (f"safety under attack (a violation is leaving E(1)): the state {stay}; {f['effect']} of "
+            f"{len(f['attacked'])} attacked MC windows above rho_m, the attack's expected effect")
+    if f["above"]:
+        line += (f"; {f['above']} MC windows above rho_m not explained by the attack (no attack in the window, "
+                 f"or a B point above rho_m): safety violations")
+    return line
+
+
 def format_audit(audit: dict, max_rows: int = 12) -> str:
     """The audit as text: the timing checked against, one row per cycle (the first ``max_rows`` and
     every cycle with a finding), the findings, and a one-line verdict."""
@@ -43,6 +118,7 @@ def format_audit(audit: dict, max_rows: int = 12) -> str:
             f"{'cond':>4} {'B':>8} {'MC max':>8} {'<=rho_m':>7} {'rollback':>9}  findings")
     lines.append(head)
     rows = audit["rows"]
+    figures = safety_figures(audit)
     skipped = 0
 
     def more(n: int) -> None:
@@ -56,7 +132,9 @@ def format_audit(audit: dict, max_rows: int = 12) -> str:
         more(skipped)
         skipped = 0
         safe = None if r["b_ok"] is None and r["mc_ok"] is None else bool(r["b_ok"] is not False and r["mc_ok"])
-        extra = ",".join(r["findings"]) or "-"
+        kinds = [k + " (attack's effect)" if k == "mc_max" and r["cycle"] in figures["effect_cycles"] else k
+                 for k in r["findings"]]
+        extra = ",".join(kinds) or "-"
         if not r["complete"]:
             cut = "" if r["cut_at_tick"] is None else f" (log cut at tick {r['cut_at_tick']})"
             extra = "incomplete" + cut + ("" if extra == "-" else ", " + extra)
@@ -70,7 +148,7 @@ def format_audit(audit: dict, max_rows: int = 12) -> str:
         lines.append(f"finish at tick {f['tick']}: SC {f['sc_ticks']} ticks ({_flag(f['t_est_ok'])}), "
                      f"SC test {_num(f['sc_test_pnorm'])} ({_flag(f['sc_condition_ok'])})")
     for f in audit["findings"]:
-        lines.append(f"  {f['severity']:<9} tick {f['tick']} (t {f['t_s']:.2f} s)"
+        lines.append(f"  {_label(f, figures['effect_cycles']):<18} tick {f['tick']} (t {f['t_s']:.2f} s)"
                      + (f", cycle {f['cycle']}" if f["cycle"] is not None else "") + f": {f['kind']}"
                      + (f" ({f['detail']})" if f["detail"] else ""))
     if audit["findings_total"] > len(audit["findings"]):
@@ -79,16 +157,19 @@ def format_audit(audit: dict, max_rows: int = 12) -> str:
     def counts(d: dict) -> str:
         return ", ".join(f"{k} x{v}" for k, v in sorted(d.items())) or "none"
 
-    lines.append(f"violations: {counts(audit['violations'])}; notices: {counts(audit['notices'])}; "
+    protocol = {k: v for k, v in audit["violations"].items() if k not in SAFETY_KINDS}
+    lines.append(f"protocol violations: {counts(protocol)}; notices: {counts(audit['notices'])}; "
                  f"protected-timer firings: {audit['protected_timer_firings']}")
+    lines.append(_safety_line(figures))
+    safe = not (figures["above"] or figures["left"])
     if audit["clean"]:
-        verdict = "CLEAN: every cycle followed the SR protocol"
-    elif audit["ok"]:
-        verdict = "OK: no violation (notices only)"
+        verdict = "CLEAN: every cycle followed the SR protocol, no MC window above rho_m"
+    elif not protocol and safe:
+        verdict = ("OK: the SR protocol followed, the state in E(1) under attack" if figures["effect"] else
+                   "OK: no violation") + (" (notices only)" if audit["notices"] else "")
     else:
-        broken = [what for what, ok in (("the SR protocol", audit["protocol_ok"]),
-                                        ("the safety levels", audit["safety_ok"])) if not ok]
-        verdict = "VIOLATIONS: " + " and ".join(broken) + " broken (see above)"
+        broken = [what for what, bad in (("PROTOCOL VIOLATIONS", protocol), ("SAFETY VIOLATIONS", not safe)) if bad]
+        verdict = " and ".join(broken) + " (see above)"
     if audit["truncated"]:
         verdict += ("; the log is TRUNCATED"
                     + (": the last cycle is incomplete" if audit["last_cycle_incomplete"] else ""))
