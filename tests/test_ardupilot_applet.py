@@ -5,9 +5,10 @@ Static (always): the Lua compiles; its protocol constants and ``SRFC_*`` default
 JSON object with ``--json``, and turns a bad directory or attack into one line and exit 2.
 
 On ArduCopter SITL (speed-up 10, skipped where ``../shared/ardupilot`` is absent), one boot each: full SR from
-boot (every MC window closed once, by the applet's clock, then restored); each attack (hijack, freeze, spoof)
-for exactly its window; the companion killed in an MC window (the protected timer, then the companion
-failsafe); hostile SR commands (each refused with the rule's ACK, no checkpoint taken, the applet still up).
+boot, flown by ``docs/examples/fly_ardupilot.sh`` as the README runs it (every MC window closed once, by the
+applet's clock, then restored; the script leaves no SITL behind, also when interrupted); each attack (hijack,
+freeze, spoof) for exactly its window; the companion killed in an MC window (the protected timer, then the
+companion failsafe); hostile SR commands (each refused with the rule's ACK, no checkpoint taken, the applet still up).
 A COMMAND_INT checkpoint whose int32 x or y squares past 2^31 is refused for its range (the applet's Lua
 integers are 32-bit: it squares them as floats).
 """

@@ -115,7 +115,7 @@ def fly_next_steps(s: dict) -> str:
 
 def format_companion_summary(s: dict, log: str | None) -> str:
     """The end of ``sr-mav companion``'s text: the mission on the autopilot's clock, which SR flew, its log."""
-    mode = "governor-only (the autopilot does not take SR commands)" if not s.get("sr_commands") else (
+    mode = "governor-only: the autopilot does not take SR commands" if not s.get("sr_commands") else (
         f"full SR, onboard by the sr_fc applet {s['sr_applet']}" if s.get("sr_applet") else "full SR")
     rows = [("governor", s["governor"]),
             ("reached goal", "yes" if s["reached_goal"] else "NO"),
