@@ -283,7 +283,7 @@ def pnorm_time_figure(runs: list[Run], config: SRMavConfig, seed: int, attack: s
                 zax.set_yscale(zscale)
                 zax.set_ylim(zlo, zhi)
                 zax.set_xlim(t0, t1)
-                zax.xaxis.set_major_locator(_locator())
+                zax.set_xticks(_inner_ticks(t0, t1))
                 zax.set_xlabel("time (s)", labelpad=1)
                 zax.grid(alpha=0.3)
                 zax.set_title(title, fontsize=9, loc="left")
@@ -304,10 +304,12 @@ def pnorm_time_figure(runs: list[Run], config: SRMavConfig, seed: int, attack: s
     return fig
 
 
-def _locator():
+def _inner_ticks(t0: float, t1: float) -> list[float]:
+    """Up to four round times, none at the panel's edges (where they would meet the next panel's)."""
     from matplotlib.ticker import MaxNLocator
 
-    return MaxNLocator(nbins=4)
+    margin = 0.1 * (t1 - t0)
+    return [t for t in MaxNLocator(nbins=4).tick_values(t0, t1) if t0 + margin <= t <= t1 - margin]
 
 
 def _next_a(run: Run, pts: CyclePoints) -> list[tuple[str, float, float]]:
