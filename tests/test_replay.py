@@ -17,6 +17,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata
@@ -24,8 +25,9 @@ from mcap.stream_reader import StreamReader
 from sitl import WORKDIR, fly_with_log, sr_mav_cmd
 
 from sr_mav.config import SRMavConfig
-from sr_mav.logs.recorder import LOG_FORMAT_VERSION, FlightRecorder
+from sr_mav.logs.recorder import LOG_FORMAT_VERSION, STATE_FIELDS, FlightRecorder
 from sr_mav.logs.replay import Player
+from sr_mav.mavlink.fc_endpoint import DEFAULT_PERIODS
 from sr_mav.mavlink.protocol import mavlink
 
 TX = "/mavlink/companion/tx"
@@ -112,21 +114,22 @@ def replay(*args: str) -> subprocess.CompletedProcess:
 
 def test_replay_sends_every_recorded_tx_frame_byte_for_byte(flight, receiver):
     path, _ = flight
-    out = replay(str(path), "--to", receiver.url, "--speed", "0", "--json")
+    out = replay(str(path), "--to", receiver.url, "--speed", "0", "--link", "companion", "--json")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     got, want = receiver.settle(), recorded(path)
     # (the companion link of a lockstep flight carries the estimate at the ticks the FC waited at: quiet grants)
     assert len(want) > 3_000 and result["frames_sent"] == len(want)
     assert got == want  # one datagram per frame, in file order, the flight's own bytes (seq, sysid, CRC)
-    assert result["link"] == "companion" and not result["truncated"] and result["first_s"] == 0.0
-    assert "replaying" in out.stderr and "companion link" in out.stderr and "quiet grants" in out.stderr
+    assert result["link"] == "companion" and result["mode"] == "recorded" and not result["truncated"]
+    assert result["first_s"] == 0.0 and "replaying" in out.stderr and "quiet grants" in out.stderr
+    assert "mode recorded: the FC's frames on the companion link, byte for byte" in out.stderr
 
 
 def test_replay_window_sends_exactly_the_frames_inside_it(flight, receiver):
     path, _ = flight
     out = replay(str(path), "--to", receiver.url, "--speed", "max", "--start", "20", "--end", "25.5", "--json",
-                 "--quiet")
+                 "--quiet", "--link", "companion")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     want = recorded(path, start_s=20, end_s=25.5)
@@ -138,7 +141,7 @@ def test_replay_window_sends_exactly_the_frames_inside_it(flight, receiver):
 def test_speed_n_takes_window_over_n_wall_seconds(flight, receiver, speed, start, end):
     path, _ = flight
     out = replay(str(path), "--to", receiver.url, "--speed", speed, "--start", str(start), "--end", str(end),
-                 "--json", "--quiet")
+                 "--json", "--quiet", "--link", "companion")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     expected_s = (end - start) / float(speed)  # 1 s both times: the speed divides, it does not multiply
@@ -146,6 +149,40 @@ def test_speed_n_takes_window_over_n_wall_seconds(flight, receiver, speed, start
     # upper bound still tells a divide from a multiply: speed 4 multiplying would take 16 s
     assert 0.9 * expected_s <= result["wall_s"] <= expected_s + 3.0
     assert len(receiver.settle()) == result["frames_sent"] == len(recorded(path, start_s=start, end_s=end))
+
+
+def test_rebuilt_replay_of_a_lockstep_log_gives_every_ticks_telemetry_at_the_live_gcs_rate(flight, receiver):
+    """In lockstep the recorded companion stream is sparse (quiet grants); without a GCS stream in the log,
+    replay rebuilds the GCS link's telemetry from every tick's rows: LOCAL_POSITION_NED at its live rate, each
+    equal to that tick's /fc/estimate row as the wire's float32 carries it, in one sequence from the FC's ids."""
+    path, _ = flight
+    start, end = 20.0, 24.0
+    out = replay(str(path), "--to", receiver.url, "--speed", "20", "--start", str(start), "--end", str(end),
+                 "--json")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["mode"] == "rebuilt" and "mode rebuilt: the log has no GCS stream" in out.stderr
+    got = [FlightRecorder.decoder()(d) for d in receiver.settle()]
+    assert None not in got and len(got) == result["frames_sent"]
+    with open(path, "rb") as fh:
+        run = next(m for m in StreamReader(fh).records if isinstance(m, Metadata) and m.name == "run").metadata
+    live_hz = 1 / (DEFAULT_PERIODS["LOCAL_POSITION_NED"] * float(run["dt_control_s"]))  # the GCS link's period
+    rows = {round(r["t_s"] * 1000): r for r in map(json.loads, recorded(path, "/fc/estimate", start, end))}
+    lpn = [m for m in got if m.get_type() == "LOCAL_POSITION_NED"]
+    assert live_hz == 100 and len(lpn) >= 0.9 * live_hz * (end - start) and len(lpn) == len(rows)
+    for m in lpn:
+        row = rows[m.time_boot_ms]
+        assert [m.x, m.y, m.z, m.vx, m.vy, m.vz] == [float(np.float32(row[f])) for f in STATE_FIELDS[:6]]
+    att = {m.time_boot_ms: m for m in got if m.get_type() == "ATTITUDE"}
+    assert all(att[t].yaw == float(np.float32(r["yaw"])) for t, r in rows.items())
+    assert {m.get_type() for m in got} >= {"HEARTBEAT", "SYS_STATUS", "GLOBAL_POSITION_INT", "NAMED_VALUE_INT"}
+    assert {(m.get_srcSystem(), m.get_srcComponent()) for m in got} == {(1, mavlink.MAV_COMP_ID_AUTOPILOT1)}
+    seqs = [m.get_seq() for m in got]
+    assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:]))
+    # what the recorded companion link would have given: the sparse stream this mode exists for
+    sparse = [f for f in recorded(path, start_s=start, end_s=end) if FlightRecorder.decoder()(f).get_type()
+              == "LOCAL_POSITION_NED"]
+    assert len(sparse) < len(lpn) / 5
 
 
 def test_player_paces_without_sockets():
@@ -221,33 +258,39 @@ def test_a_truncated_log_replays_up_to_its_cut_and_says_so(flight, receiver, tmp
     path, live = flight
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-    out = replay(str(cut), "--to", receiver.url, "--speed", "0", "--json", "--quiet")
+    out = replay(str(cut), "--to", receiver.url, "--speed", "0", "--json", "--quiet", "--link", "companion")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     got, full = receiver.settle(), recorded(path)
     assert result["truncated"] and 1000 < result["frames_sent"] < len(full)
     assert got == full[: len(got)] and len(got) == result["frames_sent"]
-    text = replay(str(cut), "--to", receiver.url, "--speed", "0", "--quiet")
+    text = replay(str(cut), "--to", receiver.url, "--speed", "0", "--quiet", "--link", "companion")
     assert text.returncode == 0 and "truncated" in text.stdout
+    rebuilt = json.loads(replay(str(cut), "--to", receiver.url, "--speed", "0", "--quiet", "--json", "--start",
+                                "40").stdout)
+    assert rebuilt["mode"] == "rebuilt" and rebuilt["truncated"] and rebuilt["first_s"] == 40 < rebuilt["last_s"]
     what_if = json.loads(replay(str(cut), "--governor", "baseline", "--json").stdout)
     assert what_if["truncated"] and 0 < what_if["decisions"] < live["cycles"] and what_if["differ"] == 0
 
 
 def _synthetic_log(path: Path, version: str = LOG_FORMAT_VERSION,
-                   links: tuple[str, ...] = ("gcs", "companion")) -> dict:
-    """A small log written by the real recorder: heartbeats sent on ``links``, 10 ms apart."""
+                   links: tuple[str, ...] = ("gcs", "companion"), directions: tuple[str, ...] = ("tx",),
+                   role: str | None = None) -> dict:
+    """A small log written by the real recorder: heartbeats on ``links`` in each of ``directions``, 10 ms
+    apart; ``role`` ``companion``: a companion's log. Returns the frames by ``(link, direction)``."""
     config = {k: json.dumps(v) for k, v in SRMavConfig().to_dict().items()}
-    recorder = FlightRecorder(path, {"run": {"format_version": version, "boot_epoch_ns": 0}, "config": config},
-                              clock=lambda: 0)
+    run = {"format_version": version, "boot_epoch_ns": 0} | ({"role": role} if role else {})
+    recorder = FlightRecorder(path, {"run": run, "config": config}, clock=lambda: 0)
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-    sent: dict[str, list[bytes]] = {link: [] for link in links}
+    sent: dict = {}
     for i in range(20):
         for link in links:
-            msg = mavlink.MAVLink_heartbeat_message(2, 3, 129, 4, 4, 3)
-            raw = msg.pack(mav)
-            mav.seq = (mav.seq + 1) % 256
-            recorder.frame(link, "tx", raw, msg, t_ns=i * 10_000_000)
-            sent[link].append(raw)
+            for direction in directions:
+                msg = mavlink.MAVLink_heartbeat_message(2, 3, 129, 4 + len(direction), 4, 3)
+                raw = msg.pack(mav)
+                mav.seq = (mav.seq + 1) % 256
+                recorder.frame(link, direction, raw, msg, t_ns=i * 10_000_000)
+                sent.setdefault((link, direction), []).append(raw)
     recorder.json("/sr/events", "sr_mav.Event", {"tick": 0, "kind": "armed"}, t_ns=0)
     recorder.close()
     return sent
@@ -256,12 +299,33 @@ def _synthetic_log(path: Path, version: str = LOG_FORMAT_VERSION,
 def test_default_link_is_the_gcs_one_and_link_chooses(tmp_path, receiver):
     path = tmp_path / "two-links.mcap"
     sent = _synthetic_log(path)
-    out = replay(str(path), "--to", receiver.url, "--speed", "0", "--json", "--quiet")
+    out = replay(str(path), "--to", receiver.url, "--speed", "0", "--json")
     assert out.returncode == 0 and json.loads(out.stdout)["link"] == "gcs"
-    assert receiver.settle(0.2) == sent["gcs"]
+    assert json.loads(out.stdout)["mode"] == "recorded" and "mode recorded: the FC's GCS stream" in out.stderr
+    assert receiver.settle(0.2) == sent["gcs", "tx"]
     receiver.datagrams.clear()
     out = replay(str(path), "--to", receiver.url, "--speed", "0", "--link", "companion", "--json", "--quiet")
-    assert out.returncode == 0 and receiver.settle(0.2) == sent["companion"]
+    assert out.returncode == 0 and receiver.settle(0.2) == sent["companion", "tx"]
+
+
+def test_a_companion_log_replays_the_autopilots_frames_it_received(tmp_path, receiver):
+    """A companion's log (against ArduCopter, or sr-mav sim) has no FC rows: what reaches a ground station is
+    the autopilot's telemetry as the companion received it, not the companion's own commands."""
+    path = tmp_path / "companion.mcap"
+    sent = _synthetic_log(path, links=("fc",), directions=("rx", "tx"), role="companion")
+    out = replay(str(path), "--to", receiver.url, "--speed", "0", "--json")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["mode"] == "received" and receiver.settle(0.2) == sent["fc", "rx"]
+    assert "mode received: the autopilot's frames as the companion received them on the fc link" in out.stderr
+
+
+def test_a_log_with_no_gcs_stream_and_no_rows_replays_the_link_it_has(tmp_path, receiver):
+    path = tmp_path / "companion-link-only.mcap"
+    sent = _synthetic_log(path, links=("companion",))
+    out = replay(str(path), "--to", receiver.url, "--speed", "0", "--json")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["mode"] == "recorded" and receiver.settle(0.2) == sent["companion", "tx"]
+    assert "no GCS stream and no per-tick rows; the FC's frames on the companion link" in out.stderr
 
 
 @pytest.fixture(scope="module")
@@ -279,7 +343,7 @@ def bad_logs(tmp_path_factory):
     (["{bad}/text.mcap"], "is not an MCAP file"),
     (["{bad}/junk.mcap"], "no sr-mav run metadata"),
     (["{bad}/old.mcap"], "is log format '0'"),
-    (["{bad}/silent.mcap"], "no transmitted MAVLink frames"),
+    (["{bad}/silent.mcap"], "nothing to replay: the log has no MAVLink frames"),
     (["{log}", "--to", "udpin:0.0.0.0:14550"], "not a URL replay can send to"),
     (["{log}", "--to", "14550"], "not a URL replay can send to"),
     (["{log}", "--to", "udpout:127.0.0.1:0"], "not a URL replay can send to"),
@@ -412,10 +476,11 @@ def test_start_reads_only_the_chunks_from_there(flight, receiver, tmp_path):
     bad = tmp_path / "damaged-early.mcap"
     bad.write_bytes(bytes(data))
     start_s = math.ceil((chunk.message_end_time - t0) / 1e9) + 1.0
-    out = replay(str(bad), "--to", receiver.url, "--speed", "max", "--start", str(start_s), "--json", "--quiet")
+    out = replay(str(bad), "--to", receiver.url, "--speed", "max", "--start", str(start_s), "--json", "--quiet",
+                 "--link", "companion")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     assert not result["truncated"] and receiver.settle() == recorded(path, start_s=start_s) != []
     receiver.datagrams.clear()
-    out = replay(str(bad), "--to", receiver.url, "--speed", "max", "--json", "--quiet")
+    out = replay(str(bad), "--to", receiver.url, "--speed", "max", "--json", "--quiet", "--link", "companion")
     assert out.returncode == 0 and json.loads(out.stdout)["truncated"]

@@ -10,7 +10,7 @@ is sent. The ``--start``/``--end`` window of flight seconds is checked here for 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -58,10 +58,11 @@ class LogStream:
         if not checked:
             check_run_metadata(self.path, self.metadata)
 
-    def messages_from(self, topic: str, start_ns: int) -> Iterator[tuple[str, Message]]:
-        """The messages of ``topic`` from ``start_ns`` on, in file order, read through the chunk index of a
-        finished log: the chunks that end before ``start_ns`` are never read (``--start`` late in a long
-        flight starts at once). A damaged chunk ends the stream and sets ``truncated``, as in :meth:`messages`."""
+    def messages_from(self, topic: str | Collection[str], start_ns: int) -> Iterator[tuple[str, Message]]:
+        """The messages of ``topic`` (one topic, or a collection) from ``start_ns`` on, in file order, read
+        through the chunk index of a finished log: the chunks that end before ``start_ns`` are never read
+        (``--start`` late in a long flight starts at once). A damaged chunk ends the stream and sets
+        ``truncated``, as in :meth:`messages`."""
         from mcap.reader import SeekingReader
         from mcap.records import Chunk
         from mcap.stream_reader import StreamReader
@@ -71,7 +72,8 @@ class LogStream:
                 summary = SeekingReader(fh, record_size_limit=MAX_RECORD_BYTES).get_summary()
                 if summary is None:
                     return
-                ids = {cid for cid, c in summary.channels.items() if c.topic == topic}
+                topics = {topic} if isinstance(topic, str) else set(topic)
+                ids = {cid: c.topic for cid, c in summary.channels.items() if c.topic in topics}
                 for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
                     if index.message_end_time < start_ns:
                         continue
@@ -82,7 +84,7 @@ class LogStream:
                         raise ValueError(f"no chunk at offset {index.chunk_start_offset}")
                     for record in chunk_records(chunk):
                         if isinstance(record, Message) and record.channel_id in ids and record.log_time >= start_ns:
-                            yield topic, record
+                            yield ids[record.channel_id], record
             except _CUT:
                 self.truncated = True
 

@@ -25,28 +25,15 @@ from pathlib import Path
 from typing import TextIO
 
 from sr_mav.errors import UsageError
-from sr_mav.logs.log_reader import LogInfo, LogStream, check_window, scan_log
+from sr_mav.logs.log_reader import LogStream, check_window, logged_config, scan_log
+from sr_mav.logs.replay_telemetry import EVENTS_TOPIC, choose_source
 from sr_mav.mavlink import protocol  # noqa: F401  (sets MAVLINK20 before pymavlink is imported)
 from sr_mav.mavlink.endpoint import parse_endpoint
 
 DEFAULT_TO = "udpout:127.0.0.1:14550"
 """Where MAVProxy (``--master udpin:0.0.0.0:14550``) and QGroundControl listen by default."""
-LINK_PREFERENCE = ("gcs", "companion")
-"""Without ``--link``: the ground-station link if the FC had one (its telemetry is what a GCS saw)."""
 _URL = re.compile(r"^(udpout|udpbcast):([^:\s]+):(\d{1,5})$")
 _KEYS_STEP = (b"s", b".")
-
-
-def tx_topic(info: LogInfo, link: str | None) -> str:
-    """The raw channel of what the FC sent on ``link`` (default: gcs if there, else companion)."""
-    links = sorted(t.split("/")[2] for t in info.topics if re.fullmatch(r"/mavlink/[^/]+/tx", t))
-    if not links:
-        raise UsageError("the log has no transmitted MAVLink frames (no /mavlink/<link>/tx channel)")
-    if link is None:
-        link = next((name for name in LINK_PREFERENCE if name in links), links[0])
-    if link not in links:
-        raise UsageError(f"the log has no frames sent on link {link!r} (links: {', '.join(links)})")
-    return f"/mavlink/{link}/tx"
 
 
 def parse_speed(text: str) -> float:
@@ -298,15 +285,18 @@ def open_connection(url: str):
 def replay(path: str | Path, to: str = DEFAULT_TO, speed: float = 1.0, start_s: float = 0.0,
            end_s: float | None = None, link: str | None = None, quiet: bool = False,
            keys: Keyboard | NoKeys | None = None, err: TextIO = sys.stderr) -> dict:
-    """Stream the FC's recorded telemetry of one link to ``to``; returns the summary.
+    """Stream to ``to`` the telemetry a ground station would have had (:func:`.replay_telemetry.choose_source`);
+    returns the summary.
 
     :param start_s: flight seconds (from the FC's boot, the log's first record) to begin at
     :param end_s: flight seconds after which to stop (None: the end of the log)
+    :param link: ``--link``: that link's frames as recorded
     :param keys: the keyboard (default: the terminal on stdin if there is one)
     """
     check_window(start_s, end_s)
     info = scan_log(path)
-    topic = tx_topic(info, link)
+    config = logged_config(info.metadata) if "config" in info.metadata else {}
+    source = choose_source(info.metadata, info.topics, link, config)
     if info.end_ns is not None and start_s > (info.end_ns - info.t0_ns) / 1e9:
         raise UsageError(f"--start {start_s:g} s is past the end of the flight "
                          f"({(info.end_ns - info.t0_ns) / 1e9:.2f} s)")
@@ -316,37 +306,42 @@ def replay(path: str | Path, to: str = DEFAULT_TO, speed: float = 1.0, start_s: 
     start_ns = t0 + round(start_s * 1e9)
     end_ns = None if end_s is None else t0 + round(end_s * 1e9)
     span = {"first": None, "last": None}
+    topics = set(source.topics)
 
     # a finished log has a chunk index: from --start on, only the chunks from there are read
     seek = start_ns > t0 and info.end_ns is not None
 
+    def messages() -> Iterator[tuple[str, object]]:
+        for name, msg in stream.messages_from(topics, start_ns) if seek else stream.messages():
+            if name in topics and (msg.log_time >= start_ns or name == EVENTS_TOPIC):
+                yield name, msg  # (the events before --start, where read, count the rollbacks)
+
     def frames() -> Iterator[tuple[int, bytes]]:
-        for name, msg in stream.messages_from(topic, start_ns) if seek else stream.messages():
-            if name != topic:
+        for t_ns, data in source.frames(messages()):
+            span["first"] = t_ns if span["first"] is None else span["first"]
+            span["last"] = t_ns
+            if t_ns < start_ns:
                 continue
-            span["first"] = msg.log_time if span["first"] is None else span["first"]
-            span["last"] = msg.log_time
-            if msg.log_time < start_ns:
-                continue  # before --start: skipped without pacing
-            if end_ns is not None and msg.log_time > end_ns:
+            if end_ns is not None and t_ns > end_ns:
                 return
-            yield msg.log_time, msg.data
+            yield t_ns, data
 
     total_s = None if info.end_ns is None else (info.end_ns - t0) / 1e9
-    progress = Progress(err, t0, total_s, info.counts.get(topic), speed) if not quiet else None
-    link_name = topic.split("/")[2]
+    total_frames = info.counts.get(source.topic) if source.topic else None
+    progress = Progress(err, t0, total_s, total_frames, speed) if not quiet else None
     interrupted = False
     keys = keys if keys is not None else open_keys()  # the terminal is restored in the finally below
     player = Player(conn.write, speed, keys, progress)
     try:
         if progress is not None:
             hint = "; keys: space pause/resume, s step, q quit" if keys.interactive else ""
-            print(f"replaying {path} ({link_name} link{f', {_mmss(total_s)}' if total_s else ''}) to {to} at "
-                  f"{progress.speed}{hint}", file=err, flush=True)
-            if link_name == "companion" and info.metadata.get("run", {}).get("clock") == "lockstep":
+            print(f"replaying {path}{f' ({_mmss(total_s)})' if total_s else ''} to {to} at {progress.speed}{hint}",
+                  file=err, flush=True)
+            print(source.line, file=err, flush=True)
+            if source.link == "companion" and info.metadata.get("run", {}).get("clock") == "lockstep":
                 print("note: in lockstep the companion link carried the estimate only at the ticks the FC waited "
-                      "at (quiet grants, docs/protocol.md); every tick's state is in the log's /fc/ topics, and "
-                      "`sr-mav fly --gcs URL` records every tick's telemetry on the GCS link", file=err, flush=True)
+                      "at (quiet grants, docs/protocol.md); without --link, replay rebuilds every tick's telemetry "
+                      "from the log's rows", file=err, flush=True)
         player.play(frames())
     except KeyboardInterrupt:
         interrupted = True
@@ -356,18 +351,20 @@ def replay(path: str | Path, to: str = DEFAULT_TO, speed: float = 1.0, start_s: 
             progress(player)
             progress.done()
         conn.close()
+    what = source.topic or "the per-tick rows"
     if player.frames == 0 and not (interrupted or player.quit):
         if span["first"] is None and seek:
-            raise UsageError(f"no frames on {topic} after --start {start_s:g} s")
+            raise UsageError(f"nothing to send from {what} after --start {start_s:g} s")
         if span["first"] is None:
-            raise UsageError(f"{path} has no frames on {topic}" + (" before its cut" if stream.truncated else ""))
+            cut = " before its cut" if stream.truncated else ""
+            raise UsageError(f"{path} has nothing to send from {what}{cut}")
         window = f"after --start {start_s:g} s" + ("" if end_s is None else f" up to --end {end_s:g} s")
-        raise UsageError(f"no frames {window} (the {topic} frames span {(span['first'] - t0) / 1e9:.2f} to "
+        raise UsageError(f"no frames {window} (the frames from {what} span {(span['first'] - t0) / 1e9:.2f} to "
                          f"{(span['last'] - t0) / 1e9:.2f} s{' before the cut' if stream.truncated else ''})")
     first = None if player.first_ns is None else round((player.first_ns - t0) / 1e9, 6)
     last = None if player.last_ns is None else round((player.last_ns - t0) / 1e9, 6)
-    return {"log": str(path), "link": link_name, "to": to, "speed": speed, "frames_sent": player.frames,
-            "first_s": first, "last_s": last,
+    return {"log": str(path), "mode": source.mode, "link": source.link, "to": to, "speed": speed,
+            "frames_sent": player.frames, "first_s": first, "last_s": last,
             "flight_s": 0.0 if first is None else round(last - first, 6), "wall_s": round(player.wall_s, 3),
             "truncated": stream.truncated, "interrupted": interrupted, "quit": player.quit}
 
@@ -375,7 +372,9 @@ def replay(path: str | Path, to: str = DEFAULT_TO, speed: float = 1.0, start_s: 
 def format_replay(result: dict) -> str:
     speed = "max" if result["speed"] <= 0 else f"x{result['speed']:g}"
     window = "" if result["first_s"] is None else f", {result['first_s']:.2f} to {result['last_s']:.2f} s of flight"
-    lines = [(f"sent {result['frames_sent']} frames of the {result['link']} link{window} to {result['to']} "
+    what = ("rebuilt GCS telemetry" if result["mode"] == "rebuilt" else
+            f"the {result['link']} link ({result['mode']})")
+    lines = [(f"sent {result['frames_sent']} frames of {what}{window} to {result['to']} "
               f"in {result['wall_s']:.2f} s (speed {speed})")]
     if result["interrupted"]:
         lines.append("interrupted (Ctrl-C)")
