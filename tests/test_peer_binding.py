@@ -4,13 +4,12 @@ who finds the port out (with a key, signing does; docs/security.md)."""
 
 from __future__ import annotations
 
-import json
 import select
 import socket
 import time
 
 from pymavlink import mavutil
-from sitl import free_port, listener, process, read_json, run_sr_mav, wait_for
+from sitl import free_port, listener, mission_summary, process, read_json, wait_for
 
 from sr_mav.mavlink.link import MavLink
 from sr_mav.mavlink.protocol import SR_EVENT_CODES, mavlink
@@ -63,7 +62,7 @@ def test_the_companion_ignores_a_stranger_that_speaks_as_the_autopilot(tmp_path)
     summary = read_json(comp_json)
     assert heard == 0, "the companion answered a stranger"
     assert summary["foreign_address"] >= 150 and summary["reached_goal"]
-    mission = json.loads(run_sr_mav("mission", "--governor", "baseline", "--seed", "0", "--json").stdout)
+    mission = mission_summary("--governor", "baseline", "--seed", "0")  # (once a session: test_lossy_links's too)
     assert (summary["cycles"], summary["mission_time_s"]) == (mission["cycles"], mission["mission_time_s"])
 
 

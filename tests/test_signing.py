@@ -102,7 +102,7 @@ def _fly(*args) -> dict:
 def test_fly_signs_both_links_by_default_and_keeps_lockstep_parity(tmp_path):
     log = tmp_path / "signed.mcap"
     fly = _fly("--log", str(log))
-    mission = json.loads(run_sr_mav("mission", "--governor", "baseline", "--seed", "3", "--json").stdout)
+    mission = mission_summary("--governor", "baseline", "--seed", "3")  # (once a session: tests/test_sitl.py's too)
     assert fly["signing"] == "per-flight key" and fly["reached_goal"]
     assert fly["cycles"] == mission["cycles"]
     assert abs(fly["mission_time_s"] - mission["mission_time_s"]) <= 0.01 + 1e-9
@@ -118,7 +118,7 @@ def test_fly_signs_both_links_by_default_and_keeps_lockstep_parity(tmp_path):
 
 def test_fly_insecure_flies_unsigned(tmp_path):
     log = tmp_path / "insecure.mcap"
-    fly = _fly("--insecure", "--log", str(log))
+    fly = _fly("--insecure", "--log", str(log), "--config", short_mission())  # every frame of a flight: any length
     assert fly["signing"] == "insecure" and fly["reached_goal"]
     assert "unsigned_refused" not in fly["fc"]["counters"]
     assert not any(signed for _, _, signed in _raw_frames(log))
@@ -311,7 +311,7 @@ def test_a_keyed_sim_refuses_unsigned_wrong_key_and_replayed_commands(keyed_sim)
         station.pump(1.0)
         assert station.pnorm < 0.1, how
     away = station.setpoint("signed", 4.0, 1.0, -1.0)
-    station.pump(0.5)
+    station.pump(5.0, until=lambda: station.pnorm > 1.0)  # the next SIM_PNORM (late on a loaded machine)
     assert station.pnorm > 1.0
     station.setpoint("signed", 1.0, 1.0, -1.0)  # back home, then the captured "go away" again
     station.pump(4.0)
