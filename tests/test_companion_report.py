@@ -9,6 +9,7 @@ must pass the SC test it was taken on. A real ArduCopter flies the same check wh
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -84,6 +85,14 @@ def test_the_text_report_says_it_has_no_ground_truth(companion_log):
     assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
     assert "governor-only audit on the companion's estimate: no ground truth" in out.stdout
     assert "CLEAN on the estimate" in out.stdout
+    from sr_mav.logs.companion_report import companion_report
+    from sr_mav.logs.companion_report_output import format_companion_audit
+    from sr_mav.logs.report_output import format_summary
+
+    summary, audit, _ = companion_report(str(log))
+    text = format_summary(summary) + "\n" + format_companion_audit(audit)
+    numbers = re.findall(r"\d*\.\d+(?:e[-+]?\d+)?", text)  # none with more than 6 significant digits
+    assert numbers and not [n for n in numbers if len(n.split("e")[0].replace(".", "").lstrip("0")) > 6]
 
 
 @pytest.mark.parametrize("fraction", [0.3, 0.7])
@@ -411,7 +420,8 @@ def test_the_text_report_of_an_applet_flight_says_where_its_windows_and_truth_co
     assert "1 ended by the rollback command, 1 by the protected timer; 1 OPEN" in text
     assert "length min/median/max 200/230/260 ms" in text
     assert "MC windows above rho_m: 1 on truth, 0 on the estimate" in text
-    assert "1 with an unknown code, 2 malformed" in text and "FINDINGS on truth and the estimate (see above)" in text
+    assert "1 with an unknown code, 2 malformed" in text
+    assert "FINDINGS on truth and the estimate (see above): protocol violations and safety violations" in text
     out_dir = tmp_path / "out"
     again = run_sr_mav("report", str(path), "--json", "--out", str(out_dir))
     assert again.returncode == 0, again.stderr[-2000:]
@@ -487,3 +497,24 @@ def test_the_verdict_says_when_only_truth_has_findings():
     assert _autopilot_verdict(clean | {"open_windows": 1, "mc_above_rho_m_truth": 3}).startswith(
         "FINDINGS on truth and the estimate")
     assert _autopilot_verdict(clean | {"ground_truth": False, "failsafe": 1}).startswith("FINDINGS on the estimate")
+    assert _autopilot_verdict(clean | {"failsafe": 1}).endswith(": protocol violations")
+    assert _autopilot_verdict(clean | {"outside_e1_ticks": 4}).endswith(": safety violations")
+
+
+def test_under_attack_a_window_above_rho_m_is_the_attacks_effect_and_e1_the_criterion():
+    """An attacked MC window above rho_m (on truth and the estimate) is what the attack is expected to do: the
+    verdict stays CLEAN while the state is in E(1), and says so; one outside E(1) is a safety violation."""
+    from sr_mav.logs.companion_report_output import _autopilot_verdict, attack_effect
+
+    keys = ("sc_test_failed", "no_estimate", "not_taken", "outside_e1_ticks", "open_windows", "unknown_events",
+            "malformed_events", "rollback_without_checkpoint", "failsafe", "outside_e1_truth_samples")
+    rows = [{"attack": "attack", "mc_ok": False, "mc_truth_ok": False}, {"attack": None, "mc_ok": True}]
+    attacked = dict.fromkeys(keys, 0) | {"ground_truth": True, "truncated": False, "rows": rows,
+                                         "mc_above_rho_m": 1, "mc_above_rho_m_truth": 1}
+    assert attack_effect(attacked) == (1, 1)
+    verdict = _autopilot_verdict(attacked)
+    assert verdict.startswith("CLEAN on truth and the estimate") and verdict.endswith(
+        "the state in E(1) under attack (1 attacked MC windows above rho_m, the attack's expected effect)")
+    assert _autopilot_verdict(attacked | {"outside_e1_truth_samples": 3}).endswith(": safety violations")
+    unattacked = attacked | {"rows": [{"attack": None, "mc_ok": False, "mc_truth_ok": False}]}
+    assert _autopilot_verdict(unattacked).endswith(": safety violations")

@@ -56,10 +56,12 @@ def format_companion_audit(audit: dict, max_rows: int = 12) -> str:
                  f"above rho_m: {audit['mc_above_rho_m']}; cycles above rho_m after T_MC: "
                  f"{audit['cycles_above_rho_m']} (notice); time outside E(1): {audit['outside_e1_s']:g} s "
                  f"({audit['estimates']} estimates)")
-    clean = not (audit["sc_test_failed"] or audit["no_estimate"] or audit["mc_above_rho_m"]
-                 or audit["outside_e1_ticks"])
+    protocol = audit["sc_test_failed"] or audit["no_estimate"]
+    safety = audit["mc_above_rho_m"] or audit["outside_e1_ticks"]
+    clean = not (protocol or safety)
+    kinds = " and ".join(k for k, bad in (("protocol violations", protocol), ("safety violations", safety)) if bad)
     verdict = ("CLEAN on the estimate: every step after T_est with the SC condition held, every MC window within "
-               "rho_m" if clean else "FINDINGS on the estimate (see above)")
+               "rho_m" if clean else f"FINDINGS on the estimate (see above): {kinds}")
     if clean and audit["cycles_above_rho_m"]:
         verdict += f" ({audit['cycles_above_rho_m']} cycles above rho_m after T_MC, with no rollback to end them)"
     if audit["truncated"]:
@@ -120,6 +122,12 @@ def _autopilot_totals(audit: dict) -> list[str]:
     closed = ("every checkpoint followed by a rollback" if a["all_rolled_back"] else
               f"{a['open_windows']} OPEN (a checkpoint without its rollback)")
     above = f"{a['mc_above_rho_m_truth']} on truth, " if a["ground_truth"] else ""
+    effect, effect_truth = attack_effect(a)
+    if effect or effect_truth:
+        above_note = (f" (of them attacked, the attack's expected effect: {effect_truth} on truth, {effect} on the "
+                      f"estimate; under attack the criterion is E(1))")
+    else:
+        above_note = ""
     outside = (f"on truth {a['outside_e1_truth_s']:g} s ({a['truth_samples']} samples, every "
                f"{a['truth_period_ms']:g} ms), " if a["ground_truth"] else "")
     after = (f"; on truth, above rho_s just before the checkpoint (point A): {a['sc_above_rho_s_truth']}, above "
@@ -131,7 +139,8 @@ def _autopilot_totals(audit: dict) -> list[str]:
         f"MC windows on the autopilot's clock: {a['mc_windows']} ({a['rollbacks_by_command']} ended by the rollback "
         f"command, {a['protected_timer_firings']} by the protected timer; {closed}); length min/median/max "
         f"{lengths} (T_MC {t['n_mc'] * t['dt_control_s'] * 1000:g} ms; {a['mc_longer_than_t_mc']} longer)",
-        f"MC windows above rho_m: {above}{a['mc_above_rho_m']} on the estimate; time outside E(1): {outside}on the "
+        f"MC windows above rho_m: {above}{a['mc_above_rho_m']} on the estimate{above_note}; time outside E(1): "
+        f"{outside}on the "
         f"estimate {a['outside_e1_s']:g} s ({a['estimates']} estimates){after}",
         f"SR events: {a['events']} ({a['unknown_events']} with an unknown code, {a['malformed_events']} malformed, "
         f"{a['out_of_order_events']} out of order; rollbacks without a checkpoint "
@@ -140,22 +149,41 @@ def _autopilot_totals(audit: dict) -> list[str]:
     ]
 
 
+PROTOCOL_KEYS = ("sc_test_failed", "no_estimate", "not_taken", "open_windows", "unknown_events", "malformed_events",
+                 "rollback_without_checkpoint", "failsafe")
+"""The autopilot audit's counts that are protocol violations (the SR steps), not safety (the state)."""
+
+
+def attack_effect(audit: dict) -> tuple[int, int]:
+    """(attacked MC windows above rho_m on the estimate, on truth): the attack's expected effect, not violations
+    (under attack the criterion is E(1): ``docs/sr.md``, "Safety vocabulary")."""
+    rows = [r for r in audit.get("rows", ()) if r.get("attack")]
+    return sum(r.get("mc_ok") is False for r in rows), sum(r.get("mc_truth_ok") is False for r in rows)
+
+
 def _autopilot_verdict(audit: dict) -> str:
     """CLEAN or FINDINGS, and where: findings on truth alone (the estimate the supervisor sees was clean) are
-    the autopilot's estimation error, not a step the supervisor got wrong."""
+    the autopilot's estimation error, not a step the supervisor got wrong. Protocol violations and safety
+    violations are named apart; an attacked window above rho_m is the attack's effect, not a violation."""
     a = audit
     on = "on truth and the estimate" if a["ground_truth"] else "on the estimate"
-    on_estimate = any(a[k] for k in ("sc_test_failed", "no_estimate", "not_taken", "mc_above_rho_m",
-                                     "outside_e1_ticks", "open_windows", "unknown_events", "malformed_events",
-                                     "rollback_without_checkpoint", "failsafe"))
-    on_truth = any(a[k] for k in ("mc_above_rho_m_truth", "outside_e1_truth_samples"))
-    if on_truth and not on_estimate:
-        verdict = "FINDINGS on truth only, the estimate the supervisor sees is clean (see above)"
-    elif on_estimate or on_truth:
-        verdict = f"FINDINGS {on} (see above)"
+    effect, effect_truth = attack_effect(a)
+    protocol = any(a[k] for k in PROTOCOL_KEYS)
+    safety = a["mc_above_rho_m"] > effect or a["outside_e1_ticks"]
+    safety_truth = a["mc_above_rho_m_truth"] > effect_truth or a["outside_e1_truth_samples"]
+    on_estimate = protocol or safety
+    kinds = " and ".join(k for k, bad in (("protocol violations", protocol),
+                                          ("safety violations", safety or safety_truth)) if bad)
+    if safety_truth and not on_estimate:
+        verdict = "FINDINGS on truth only, the estimate the supervisor sees is clean (see above): safety violations"
+    elif on_estimate or safety_truth:
+        verdict = f"FINDINGS {on} (see above): {kinds}"
     else:
         verdict = (f"CLEAN {on}: every step after T_est with the SC condition held, every MC window of the "
-                   f"autopilot within rho_m and closed by a rollback")
+                   f"autopilot closed by a rollback and " +
+                   ("within rho_m" if not max(effect, effect_truth) else
+                    f"the state in E(1) under attack ({max(effect, effect_truth)} attacked MC windows above rho_m, "
+                    f"the attack's expected effect)"))
     if a["truncated"]:
         verdict += "; the log is TRUNCATED"
     return verdict
