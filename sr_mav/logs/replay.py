@@ -1,13 +1,14 @@
-"""``sr-mav replay LOG``: a recorded flight streamed back out over MAVLink.
+"""``sr-mav replay LOG``: a recorded flight streamed back out over MAVLink to a ground station.
 
-The raw frames the FC sent on one link (``/mavlink/<link>/tx``) are read from disk in file order
-(:class:`~sr_mav.logs.log_reader.LogStream`: memory stays flat however long the log) and go out
-through a pymavlink connection byte for byte, one frame per datagram, paced by their log time (the
-simulated clock) divided by the speed. A ground station listening on UDP 14550 sees the recorded
-vehicle: system id, sequence numbers and CRCs are those of the flight. :class:`Player` holds the
-timing, pause and step logic and knows nothing of sockets or terminals; :func:`replay` wires it to a
-log, a connection and the keyboard. ``sr-mav replay LOG --governor NAME`` is the what-if instead
-(:mod:`sr_mav.logs.what_if`), which sends nothing.
+It sends the telemetry a live GCS link would have had (:func:`~sr_mav.logs.replay_telemetry.choose_source`
+picks and names the mode): the FC's recorded GCS stream byte for byte if the log has one (system id,
+sequence numbers and CRCs those of the flight); in a companion's log the autopilot's frames as received;
+otherwise every tick's telemetry rebuilt from the log's state rows. The messages are read from disk in file
+order (:class:`~sr_mav.logs.log_reader.LogStream`: memory stays flat however long the log) and go out through
+a pymavlink connection, one frame per datagram, paced by their log time (the simulated clock) divided by the
+speed. :class:`Player` holds the timing, pause and step logic and knows nothing of sockets or terminals;
+:func:`replay` wires it to a log, a connection and the keyboard. ``sr-mav replay LOG --governor NAME`` is the
+what-if instead (:mod:`sr_mav.logs.what_if`), which sends nothing.
 """
 
 from __future__ import annotations
