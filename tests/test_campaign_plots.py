@@ -76,7 +76,7 @@ def test_the_violation_rate_is_one_line_per_group_with_its_interval(campaign):
     bars = ax.containers
     assert len(bars) == 2  # none, hijack: one line each over T_MC
     assert [c.get_label() for c in bars] == [f"none (had a window above {RHO_M})", "hijack (left E(1))"]
-    assert ax.get_ylabel() == f"violating missions (no attack: a window above {RHO_M}; attack: left E(1))"
+    assert ax.get_ylabel() == "share of violating missions"  # the criterion is on each line's label
     for container, attack in zip(bars, ["none", "hijack"]):
         mine = [r for r in rows if r["cell"]["attack"] == attack]
         line, _, (segments,) = container.lines

@@ -159,11 +159,11 @@ def violation_rate_figure(rows: list[dict]) -> Figure:
     ax.set_ylim(-0.03, 1.03)  # 0 to 1, a little over so that a rate of 0 or 1 is not drawn on the frame
     ax.set_yticks(np.linspace(0.0, 1.0, 6))
     ax.set_xlabel("T_MC (s)")
-    ylabel = (f"missions that {_VIOLATION[criteria.pop()]}" if len(criteria) == 1 else
-              f"violating missions (no attack: a window above {RHO_M}; attack: left E(1))")
-    ax.set_ylabel(ylabel)
+    # one criterion: the axis names it; both: each line's label does (no attack: a window above rho_m)
+    ax.set_ylabel(f"share of missions that {_VIOLATION[criteria.pop()]}" if len(criteria) == 1 else
+                  "share of violating missions")
     n = sorted({r["missions"] for r in rows})
-    ax.set_title(f"Violating missions over T_MC, 95% Clopper-Pearson interval"
+    ax.set_title(f"Violating missions over T_MC (95% Clopper-Pearson)"
                  f"{': ' + common if common else ''} ({'/'.join(map(str, n))} missions per cell)", fontsize=10)
     ax.grid(alpha=0.3)
     longest = max(map(len, groups), default=0)

@@ -108,13 +108,15 @@ def build_parser() -> argparse.ArgumentParser:
     flown.add_argument("--noise", type=noise_arg, default=None, metavar="SIGMA",
                        help="position measurement std in metres (attitude and gyro scale with it; default 0.005)")
     flown.add_argument("--attack", default=None, metavar="NAME",
-                       help="attack during every MC window: none, hijack, freeze, spoof (default: none)")
+                       help="attack during every MC window: none, hijack, freeze, spoof (default: none); under "
+                            "attack the safety criterion is E(1), not rho_m (docs/sr.md, Safety vocabulary)")
 
     p = sub.add_parser("design", parents=[common], help="model, gains K and L, safe set P, SR timing and bounds",
                        description="Print the linear model, the LQR gain K, the observer gain L, the safe set P, "
                                    "the input bounds, the SR timing, and the bounds that follow: the best mission "
-                                   "time any safe governor could reach, the longest safe T_MC and the observer "
-                                   "time T_est.")
+                                   "time any safe governor could reach, what T_MC is certified for (the state "
+                                   "stays in E(1) against an attacker of a stated authority; the longest T_MC "
+                                   "against full actuator authority) and the observer time T_est.")
     p.set_defaults(func=_cmd_design)
 
     p = sub.add_parser("mission", parents=[common, governed, seeded, flown, ruled],
@@ -273,7 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", parents=[common, flown, ruled, parallel], help="Monte-Carlo comparison of governors",
                        description="Fly every governor on the same seeds (in parallel on all cores) and compare "
-                                   "mission time, cycles, B points and safety; --plots writes the paper's figures.")
+                                   "mission time, cycles, B points and safety: MC windows above rho_m, missions "
+                                   "above rho_m, missions that left E(1) (under --attack the criterion is E(1)); "
+                                   "--plots writes the paper's figures.")
     p.add_argument("--governors", default="conservative,baseline,analytic,rl,early-exit,rl-early-exit",
                    metavar="LIST",
                    help="comma-separated governors, each NAME or NAME@RULE (paper, governed): the rule they fly "
@@ -290,11 +294,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("campaign", parents=[parallel], help="a grid of missions, streamed to a results file, resumable",
                        description="Fly every mission of a campaign spec (TOML: governors x attacks x noise x [sr] "
                                    "timings x seeds, docs/campaign.md) on all cores or on Ray, append each result "
-                                   "to DIR/results.jsonl as it finishes, and report per cell: mission time, missions "
-                                   "with a window above rho_m (95 % Clopper-Pearson interval), E(1) exits, B points "
-                                   "and what an attack costs, with figures. The same spec gives the same results on "
-                                   "either backend and any number of workers; --resume finishes a killed campaign "
-                                   "without flying a mission twice.")
+                                   "to DIR/results.jsonl as it finishes, and report per cell: mission time, the "
+                                   "missions that violated the cell's criterion (without attack: a window above "
+                                   "rho_m; under attack: left E(1)) with a 95 % Clopper-Pearson interval, MC "
+                                   "windows above rho_m, B points and what an attack costs, with figures. The "
+                                   "same spec gives the same results on either backend and any number of "
+                                   "workers; --resume finishes a killed campaign without flying a mission twice.")
     p.add_argument("spec", help="the campaign spec (TOML)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="results folder (default campaigns/<spec file name>); results.jsonl there is never "
@@ -308,9 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", parents=[common], help="summary, SR audit and figures from a flight log",
                        description="Recompute the mission summary (the keys of sr-mav fly) from an MCAP flight log "
                                    "alone, and audit every SR cycle: SC, MC and RB durations, T_est and the SC "
-                                   "condition at each setpoint update, B points and MC maxima against rho_m, "
-                                   "protected-timer firings and protocol breaks. Works on a truncated log and "
-                                   "says so.")
+                                   "condition at each setpoint update, B points and MC maxima against rho_m (under "
+                                   "attack: the state against E(1)), protected-timer firings and protocol "
+                                   "violations. Works on a truncated log and says so.")
     p.add_argument("log", help="the MCAP flight log")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="also write the paper's figures (PNG), audit.csv and summary.json here (created if needed; "
