@@ -59,7 +59,8 @@ class Governor(ABC):
 
 
 class ConservativeGovernor(Governor):
-    """Eq. ``update_formula``: ``alpha = sqrt(rho_m) - sqrt(rho_s)``, safe for any state in E(rho_s)."""
+    """Eq. ``update_formula``: ``alpha = sqrt(rho_m) - sqrt(rho_s)``: from any estimate in E(rho_s) the step
+    keeps it in E(rho_m) around the new setpoint (triangle inequality)."""
 
     name = "conservative"
 

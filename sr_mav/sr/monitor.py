@@ -9,7 +9,9 @@ class SafetyMonitor:
     """Measures what the summary reports, on ground truth against the legitimate setpoint.
 
     The B point of a cycle is the value right after CP (new setpoint, state not yet moved); an MC
-    window runs from CP until the rollback starts; ``safety_violations`` counts windows above rho_m.
+    window runs from CP until the rollback starts; ``safety_violations`` counts MC windows above rho_m (the
+    violations without an attack; under an attack they are its expected effect and leaving E(1),
+    ``left_safe_set``, is the violation: ``docs/sr.md``, "Safety vocabulary").
     """
 
     def __init__(self, p: np.ndarray, rho_m: float, rho_terminate: float):
