@@ -328,6 +328,41 @@ def test_a_log_with_no_gcs_stream_and_no_rows_replays_the_link_it_has(tmp_path, 
     assert "no GCS stream and no per-tick rows; the FC's frames on the companion link" in out.stderr
 
 
+def _rows_log(path: Path, estimate: dict | None = None, phase: str = "SC") -> None:
+    """A small FC log of 30 ticks of rows (no links); tick 20's estimate row updated with ``estimate``, every
+    /sr/pnorm row's phase ``phase``."""
+    config = {k: json.dumps(v) for k, v in SRMavConfig().to_dict().items()}
+    recorder = FlightRecorder(path, {"run": {"format_version": LOG_FORMAT_VERSION, "boot_epoch_ns": 0,
+                                             "dt_control_s": "0.01"}, "config": config}, clock=lambda: 0)
+    for tick in range(30):
+        t_ns, row = tick * 10_000_000, {"t_s": tick / 100, **dict.fromkeys(STATE_FIELDS, 0.5)}
+        recorder.json("/sim/truth", "sr_mav.State", row, t_ns)
+        recorder.json("/fc/estimate", "sr_mav.State", row | (estimate or {} if tick == 20 else {}), t_ns)
+        recorder.json("/sr/pnorm", "sr_mav.PNorm", {"t_s": tick / 100, "pnorm": 0.1, "phase": phase, "sp_x": 0.0,
+                                                     "sp_y": 0.0, "sp_z": 0.0}, t_ns)
+    recorder.close()
+
+
+@pytest.mark.parametrize("estimate, phase, fragment", [
+    (None, "SC", None),
+    ({"x": 1e300}, "SC", "at log time 200000000 ns does not fit LOCAL_POSITION_NED's fields"),
+    ({"z": "up"}, "SC", "has z = 'up', not a finite number"),
+    (None, "ZZ", "has phase = 'ZZ'"),
+])
+def test_rows_no_flight_has_are_one_line(tmp_path, receiver, estimate, phase, fragment):
+    """The rebuild reads rows anyone could have written: one that no flight writes is one line, exit 2."""
+    path = tmp_path / "rows.mcap"
+    _rows_log(path, estimate, phase)
+    out = replay(str(path), "--to", receiver.url, "--speed", "0", "--json", "--quiet")
+    if fragment is None:  # the same log, unharmed: 30 ticks, each LOCAL_POSITION_NED then ATTITUDE first
+        assert out.returncode == 0 and json.loads(out.stdout)["mode"] == "rebuilt", out.stderr
+        kinds = [FlightRecorder.decoder()(d).get_type() for d in receiver.settle(0.2)]
+        assert kinds.count("LOCAL_POSITION_NED") == 30 and kinds[:2] == ["LOCAL_POSITION_NED", "ATTITUDE"]
+        return
+    assert out.returncode == 2 and fragment in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+
+
 @pytest.fixture(scope="module")
 def bad_logs(tmp_path_factory):
     d = tmp_path_factory.mktemp("bad")
