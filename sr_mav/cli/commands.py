@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -142,7 +143,9 @@ REALTIME_BEHIND = 0.95
 
 def realtime_warnings(result: dict, speedup: float) -> list[str]:
     """What a real-time flight could not keep: its speed-up, or the SR schedule (a checkpoint refused as
-    decided too long ago, a rollback the FC's protected timer had to take); empty when it kept both."""
+    decided too long ago: a cycle lost); empty when it kept both. Rollbacks the FC's protected timer took are
+    no slip on their own (the summary counts them): the timer ends the window in the tick the late command
+    would have, T_MC after the checkpoint, so the flight is the same; a busy machine makes a few even at 1x."""
     out = []
     factor = (result.get("timing") or {}).get("flight_loop_realtime_factor")
     late = result["fc"]["tick_lateness_ms"]
@@ -150,14 +153,14 @@ def realtime_warnings(result: dict, speedup: float) -> list[str]:
         out.append(f"real time asked {speedup:g}x and achieved {factor:.1f}x: the schedule fell behind (FC tick "
                    f"lateness p99 {late['p99']:.1f} ms)")
     refused, protected = result["fc"]["counters"]["late_checkpoints"], result.get("protected_timer_rollbacks", 0)
-    if refused or protected:
+    if refused:
         out.append(f"the SR schedule slipped at {speedup:g}x: {refused} checkpoint(s) refused as decided too long "
                    f"ago, {protected} rollback(s) left to the FC's protected timer; FC tick lateness p99 "
                    f"{late['p99']:.1f} ms. The flight is not what real time gives (a slow or lossy link does "
                    "this too)")
     if out:
-        out.append("a lower --speedup keeps real time; --clock lockstep gives the exact flight as fast as the "
-                   "machine can")
+        out.append(("a lower --speedup keeps real time; " if speedup > 1 else "the machine is too busy for real "
+                    "time; ") + "--clock lockstep gives the exact flight as fast as the machine can")
     return out
 
 
@@ -190,8 +193,6 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     result["min_mission_time_s"] = min_mission_time_s(build_design(config))
     result.update(extra)
     if args.clock == "realtime":
-        import sys
-
         for line in realtime_warnings(result, args.speedup):
             print(f"sr-mav: warning: {line}", file=sys.stderr)
     _print_summary(result, args.json)
@@ -360,10 +361,9 @@ def _print_report(args: argparse.Namespace, summary: dict, result: dict, audit_t
     if args.json:
         print(json.dumps(result))
         return
-    width = max(len(k) for k in summary)
-    print("\n".join(f"{k:<{width}}  {v}" for k, v in summary.items()))
-    print()
-    print(audit_text)
+    from sr_mav.logs.report_output import format_summary as format_log_summary
+
+    print(f"{format_log_summary(summary)}\n\n{audit_text}")
     if summary["truncated"]:
         print("note: the log is truncated; the summary and the audit cover what was recorded before the cut")
     if wrote:
