@@ -112,3 +112,20 @@ def test_a_value_that_starts_with_a_minus_reaches_its_own_check():
     out = sr_mav("eval", "--seeds", "-3-2")
     assert out.returncode == 2 and "--seeds wants A-B or N with non-negative integers, got '-3-2'" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_realtime_warns_of_a_lost_cycle_not_of_a_protected_timer_rollback():
+    """A rollback the FC's protected timer took ends the window in the tick the late command would have: the
+    flight is the same, the summary counts it, no warning (a busy 2-core machine makes one even at 1x). A
+    checkpoint refused as late costs a cycle: a warning, whose advice at 1x is not a lower --speedup."""
+    from sr_mav.cli.commands import realtime_warnings
+
+    def result(factor: float, refused: int, protected: int) -> dict:
+        return {"timing": {"flight_loop_realtime_factor": factor}, "protected_timer_rollbacks": protected,
+                "fc": {"tick_lateness_ms": {"p99": 7.6}, "counters": {"late_checkpoints": refused}}}
+
+    assert realtime_warnings(result(1.0, 0, 1), 1.0) == []
+    lost = realtime_warnings(result(1.0, 2, 1), 1.0)
+    assert len(lost) == 2 and "2 checkpoint(s) refused" in lost[0] and "1 rollback(s)" in lost[0]
+    assert lost[1].startswith("the machine is too busy for real time; --clock lockstep") and "lower" not in lost[1]
+    assert realtime_warnings(result(8.0, 0, 0), 10.0)[-1].startswith("a lower --speedup keeps real time")
