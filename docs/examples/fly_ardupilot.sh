@@ -89,7 +89,7 @@ def free(port, host):
             return None
         return s.getsockname()[1]
 print(free(0, "127.0.0.1"), next(i for i in range(10) if free(5501 + 10 * i, "0.0.0.0")))')
-# setsid: SITL leads a process group of its own (a Ctrl-C reaches the companion, the trap stops SITL)
+# setsid: SITL leads a process group of its own, which the traps stop whichever signal reaches this script
 (cd "$work" && SPEEDUP=10 INSTANCE=$instance EXTRA_DEFAULTS=$work/sr_fc.parm exec setsid "$ardupilot" "$port" -w) \
   >"$work/arducopter.out" 2>&1 </dev/null &
 sitl=$!
