@@ -25,11 +25,27 @@ def square(shared: int, item: int) -> int:
     return shared + item * item
 
 
-def sr_mav(*args: str, block_ray: bool = False) -> subprocess.CompletedProcess:
-    """The real command line; ``block_ray`` runs it as on a machine without Ray."""
+def start(*args: str, block_ray: bool = False) -> subprocess.Popen:
+    """The real command line, started; ``block_ray`` runs it as on a machine without Ray."""
     block = "import sys; sys.modules['ray'] = None; " if block_ray else ""
     code = f"{block}from sr_mav.cli import main; raise SystemExit(main({list(args)!r}))"
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def side_by_side(*procs: subprocess.Popen) -> list[subprocess.CompletedProcess]:
+    """Commands started together and waited for (independent runs: each its own folder, seeded results):
+    most of a Ray run is its start-up, waiting, so the pool's run beside it costs little wall time."""
+    done = []
+    try:
+        for proc in procs:
+            out, err = proc.communicate(timeout=300)
+            done.append(subprocess.CompletedProcess(proc.args, proc.returncode, out, err))
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    return done
 
 
 def one_line_error(done: subprocess.CompletedProcess, text: str) -> None:
@@ -95,8 +111,9 @@ def test_ray_runs_jobs_in_any_order_and_returns_a_job_error_as_raised():
 def test_a_campaign_on_ray_equals_the_pool(tmp_path):
     spec = tmp_path / "c.toml"
     spec.write_text(SPEC)
-    pool = sr_mav("campaign", str(spec), "--out", str(tmp_path / "pool"), "--workers", "2", "--json")
-    ray = sr_mav("campaign", str(spec), "--out", str(tmp_path / "ray"), "--backend", "ray", "--json")
+    pool, ray = side_by_side(
+        start("campaign", str(spec), "--out", str(tmp_path / "pool"), "--workers", "2", "--json"),
+        start("campaign", str(spec), "--out", str(tmp_path / "ray"), "--backend", "ray", "--json"))
     assert pool.returncode == 0 and ray.returncode == 0, pool.stderr + ray.stderr
     assert len(results(tmp_path / "pool")) == 8
     assert results(tmp_path / "pool") == results(tmp_path / "ray")
@@ -105,7 +122,7 @@ def test_a_campaign_on_ray_equals_the_pool(tmp_path):
 
 def test_eval_on_ray_equals_the_pool():
     args = ("eval", "--governors", "baseline,analytic", "--seeds", "0-2", "--attack", "hijack", "--json")
-    pool, ray = sr_mav(*args), sr_mav(*args, "--backend", "ray")
+    pool, ray = side_by_side(start(*args), start(*args, "--backend", "ray"))
     assert pool.returncode == 0 and ray.returncode == 0, pool.stderr + ray.stderr
     a, b = json.loads(pool.stdout), json.loads(ray.stdout)
     strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in a["runs"]]
@@ -117,14 +134,17 @@ def test_ray_missing_unreachable_or_absent_is_one_line_and_writes_nothing(tmp_pa
     spec = tmp_path / "c.toml"
     spec.write_text(SPEC)
     out = tmp_path / "o"
-    one_line_error(sr_mav("campaign", str(spec), "--out", str(out), "--backend", "ray", block_ray=True),
-                   "pip install 'sr-mav[ray]'")
-    one_line_error(sr_mav("eval", "--seeds", "0", "--backend", "ray", block_ray=True), "pip install 'sr-mav[ray]'")
-    one_line_error(sr_mav("campaign", str(spec), "--out", str(out), "--backend", "ray", "--address", "127.0.0.1:1"),
-                   "no Ray cluster answers at 127.0.0.1:1")
-    one_line_error(sr_mav("campaign", str(spec), "--out", str(out), "--address", "127.0.0.1:1"),
-                   "needs --backend ray")
-    one_line_error(sr_mav("campaign", str(spec), "--out", str(out), "--workers", "0"), "whole number >= 1")
+    cases = [  # five independent refusals, run side by side
+        (start("campaign", str(spec), "--out", str(out), "--backend", "ray", block_ray=True),
+         "pip install 'sr-mav[ray]'"),
+        (start("eval", "--seeds", "0", "--backend", "ray", block_ray=True), "pip install 'sr-mav[ray]'"),
+        (start("campaign", str(spec), "--out", str(out), "--backend", "ray", "--address", "127.0.0.1:1"),
+         "no Ray cluster answers at 127.0.0.1:1"),
+        (start("campaign", str(spec), "--out", str(out), "--address", "127.0.0.1:1"), "needs --backend ray"),
+        (start("campaign", str(spec), "--out", str(out), "--workers", "0"), "whole number >= 1"),
+    ]
+    for done, (_, text) in zip(side_by_side(*(proc for proc, _ in cases)), cases):
+        one_line_error(done, text)
     assert not out.exists()
 
 
