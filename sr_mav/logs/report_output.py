@@ -43,26 +43,30 @@ def short_number(value, key: str = "") -> str:
     return f"{value:.4g}"
 
 
-_SUMMARY_UNITS = {
-    "safety_violations": lambda v: f"MC windows above rho_m: {v}",
-    "safety_violations_truth": lambda v: f"MC windows above rho_m on truth: {v}",
-    "left_safe_set": lambda v: "left E(1)" if v else "never left E(1)",
-}
-"""Summary keys whose text says what they count (``docs/sr.md``, "Safety vocabulary"); the key stays the
-JSON contract's."""
+def _summary_note(key: str, value, attacked: bool) -> str | None:
+    """What a safety key of the summary counts (``docs/sr.md``, "Safety vocabulary"); the key stays the JSON
+    contract's."""
+    if isinstance(value, bool) and key == "left_safe_set":
+        return "LEFT E(1): a safety violation" if value else "never left E(1)"
+    if isinstance(value, bool) or not isinstance(value, int) or not key.startswith("safety_violations"):
+        return None
+    where = " on truth" if key.endswith("_truth") else ""
+    if attacked:
+        return f"MC windows above rho_m{where}: the attack's expected effect; under attack the criterion is E(1)"
+    return f"MC windows above rho_m{where}"
 
 
 def format_summary(summary: dict) -> str:
     """The mission summary as ``key  value`` lines, every number short (:func:`short_number`), the safety
     keys with what they count."""
     width = max((len(k) for k in summary), default=0)
+    attacked = summary.get("attack", "none") not in ("none", None)
     lines = []
     for k, v in summary.items():
         text = ("{" + ", ".join(f"{kk}: {short_number(vv, kk)}" for kk, vv in v.items()) + "}"
                 if isinstance(v, dict) else short_number(v, k))
-        if k in _SUMMARY_UNITS and isinstance(v, (bool, int)):
-            text = f"{text}  ({_SUMMARY_UNITS[k](v)})"
-        lines.append(f"{k:<{width}}  {text}")
+        note = _summary_note(k, v, attacked)
+        lines.append(f"{k:<{width}}  {text}" + (f"  ({note})" if note else ""))
     return "\n".join(lines)
 
 
