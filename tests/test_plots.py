@@ -8,6 +8,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.text import Text
 
 from sr_mav.config import SRMavConfig
+from sr_mav.logs.plot_eval import eval_times_figure
 from sr_mav.logs.plot_pnorm import (
     CALLOUT_GID,
     place_callouts,
@@ -18,6 +19,7 @@ from sr_mav.logs.plot_pnorm import (
 from sr_mav.logs.plot_style import Run, new_figure
 from sr_mav.logs.plot_traces import event_ticks, mc_windows, pnorm_with_b_points, sr_cycle_points
 from sr_mav.logs.plots import FIGURES, paper_figures
+from sr_mav.rl.evaluate import aggregate
 from sr_mav.sr.mission import run_mission
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -196,3 +198,23 @@ def test_callouts_of_points_on_one_spot_stay_apart():
     boxes = [t.get_bbox_patch().get_window_extent(renderer) for t in callouts(fig)]
     assert len(boxes) == 5
     assert not any(a.overlaps(b) for a, b in itertools.combinations(boxes, 2))
+
+
+@pytest.mark.parametrize("attacked", [False, True])
+def test_eval_figure_names_the_criterion_and_its_unit(run, hijacked, attacked):
+    mission = hijacked if attacked else run
+    runs = [mission.summary.to_dict() | {"label": label} for label in ("baseline", "analytic@governed")]
+    result = {"governors": {label: aggregate([r for r in runs if r["label"] == label]) | {"sc_exit": rule}
+                            for label, rule in (("baseline", "paper"), ("analytic@governed", "governed"))},
+              "attack": "hijack" if attacked else "none", "criterion": "E(1)" if attacked else "rho_m",
+              "noise_sigma": 0.005, "seeds": [0, 0], "runs": runs}
+    fig = eval_times_figure(result)
+    ticks = [t.get_text() for t in fig.axes[0].get_xticklabels()]
+    s = mission.summary
+    unit = f"{int(s.left_safe_set)} of 1 missions\nleft E(1)" if attacked else \
+        f"{s.safety_violations} MC windows\nabove ρₘ"
+    assert ticks == [f"baseline\n{unit}", f"analytic@governed\n{unit}"]
+    texts = assert_no_text_overlaps(fig)
+    frame = fig.bbox
+    for _, box in texts:  # nothing cut off at the figure's edges
+        assert frame.x0 <= box.x0 and box.x1 <= frame.x1 and frame.y0 <= box.y0 and box.y1 <= frame.y1

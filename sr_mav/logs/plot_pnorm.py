@@ -83,8 +83,9 @@ def _levels(ax, sr, e1: bool, labels: bool) -> None:
                         textcoords="offset points", va="center", fontsize=8, color="red", annotation_clip=False)
 
 
-def _curve(ax, run: Run, dt: float, colour: str, dot: str, t0: float, t1: float, label: bool) -> None:
-    t, v, t_b, b = pnorm_with_b_points(run.trace, dt)
+def _curve(ax, run: Run, curve: tuple, colour: str, dot: str, t0: float, t1: float, label: bool) -> None:
+    """The curve and its B points between ``t0`` and ``t1``; ``curve`` is ``pnorm_with_b_points``'s result."""
+    t, v, t_b, b = curve
     sel = (t >= t0) & (t <= t1)
     ax.plot(t[sel], v[sel], color=colour, lw=1.0,
             label=f"{run.name}: {PNORM} (ground truth)" if label else None)
@@ -223,8 +224,8 @@ def zoomed_cycles(run: Run, dt: float) -> list[tuple[str, int, float, float]]:
     return [(f"[{i + 1}] {title}", c, *spans[c]) for i, (title, c) in enumerate(chosen)]
 
 
-def _values(run: Run, dt: float, t0: float = -1.0, t1: float = np.inf) -> np.ndarray:
-    t, v, _, _ = pnorm_with_b_points(run.trace, dt)
+def _values(curve: tuple, t0: float = -1.0, t1: float = np.inf) -> np.ndarray:
+    t, v, _, _ = curve
     return v[(t >= t0) & (t <= t1)]
 
 
@@ -251,13 +252,14 @@ def pnorm_time_figure(runs: list[Run], config: SRMavConfig, seed: int, attack: s
     for i, (run, (line_c, dot_c), zoom) in enumerate(zip(runs, styles(runs), zooms)):
         end = float(run.trace.t_s[-1])
         ax = axes(_LEFT, y + _TITLE, width)
-        scale, lo, hi = _limits(_values(run, dt), sr, e1)
+        curve = pnorm_with_b_points(run.trace, dt)
+        scale, lo, hi = _limits(_values(curve), sr, e1)
         _mc_shading(ax, mc_windows(run.trace, dt), strip=True)
         for k, (_, _, t0, t1) in enumerate(zoom):
             ax.axvspan(t0, t1, color=ZOOM_COLOUR, alpha=0.22, lw=0, label="zoomed below" if k == 0 else None)
             ax.text((t0 + t1) / 2, 0.985, str(k + 1), transform=ax.get_xaxis_transform(), ha="center", va="top",
                     fontsize=8, fontweight="bold")
-        _curve(ax, run, dt, line_c, dot_c, 0.0, end, label=True)
+        _curve(ax, run, curve, line_c, dot_c, 0.0, end, label=True)
         _levels(ax, sr, e1, labels=True)
         ax.set_yscale(scale)
         ax.set_ylim(lo, hi)
@@ -265,20 +267,20 @@ def pnorm_time_figure(runs: list[Run], config: SRMavConfig, seed: int, attack: s
         ax.set_ylabel(PNORM)
         ax.set_xlabel("time (s)", labelpad=1)
         ax.grid(alpha=0.3)
-        ax.set_title(f"{legend_name(run)}: the whole mission", fontsize=10, loc="left")
+        ax.set_title(f"{legend_name(run)}: the whole mission", fontsize=10, loc="left", y=1.0, pad=4)
         ax.legend(fontsize=7.5, loc="upper left", bbox_to_anchor=(0.015, 0.93), ncol=4, framealpha=0.9,
                   borderaxespad=0.2)
         y += _TITLE + _PANEL + _XAXIS + _TITLE
         if zoom:
             panel_w = (width - _GAP * (len(zoom) - 1)) / len(zoom)
-            values = np.concatenate([_values(run, dt, t0, t1) for _, _, t0, t1 in zoom])
+            values = np.concatenate([_values(curve, t0, t1) for _, _, t0, t1 in zoom])
             zscale, zlo, zhi = _limits(values, sr, e1 and scale == "log")
             first = None
             for k, (title, cycle, t0, t1) in enumerate(zoom):
                 zax = axes(_LEFT + k * (panel_w + _GAP), y, panel_w, sharey=first)
                 first = first or zax
                 _mc_shading(zax, [w for w in mc_windows(run.trace, dt) if w[1] > t0 and w[0] < t1], strip=False)
-                _curve(zax, run, dt, line_c, dot_c, t0, t1, label=False)
+                _curve(zax, run, curve, line_c, dot_c, t0, t1, label=False)
                 _levels(zax, sr, e1 and scale == "log", labels=k == len(zoom) - 1)
                 zax.set_yscale(zscale)
                 zax.set_ylim(zlo, zhi)
@@ -286,7 +288,7 @@ def pnorm_time_figure(runs: list[Run], config: SRMavConfig, seed: int, attack: s
                 zax.set_xticks(_inner_ticks(t0, t1))
                 zax.set_xlabel("time (s)", labelpad=1)
                 zax.grid(alpha=0.3)
-                zax.set_title(title, fontsize=9, loc="left")
+                zax.set_title(title, fontsize=9, loc="left", y=1.0, pad=4)  # y: no search for a free spot
                 if k:
                     zax.tick_params(labelleft=False)
                 else:
@@ -340,10 +342,11 @@ def pnorm_cycle_figure(run: Run, config: SRMavConfig, seed: int, attack: str | N
     fig = new_figure(figsize=(_W, height), dpi=100)
     ax = fig.add_axes([_LEFT / _W, 1.05 / height, (_W - _LEFT - _RIGHT) / _W, (height - 1.05 - 0.45) / height])
     line_c, dot_c = styles([run])[0]
-    scale, lo, hi = _limits(_values(run, dt, 0.0, t_max), sr, e1)
+    curve = pnorm_with_b_points(run.trace, dt)
+    scale, lo, hi = _limits(_values(curve, 0.0, t_max), sr, e1)
     _mc_shading(ax, [w for w in mc_windows(run.trace, dt) if w[0] < t_max], strip=False)
     ax.axvspan(0, 0, color=MC_COLOUR, alpha=0.35, lw=0, label="MC window")
-    _curve(ax, run, dt, line_c, dot_c, 0.0, t_max, label=True)
+    _curve(ax, run, curve, line_c, dot_c, 0.0, t_max, label=True)
     _levels(ax, sr, e1 and scale == "log", labels=True)
     ax.set_yscale(scale)
     ax.set_ylim(lo, hi)
@@ -358,7 +361,7 @@ def pnorm_cycle_figure(run: Run, config: SRMavConfig, seed: int, attack: str | N
         note = (f"SR cycle {pts.cycle + 1}: A (t = {pts.a_t:.2f} s, {pts.a_v:.4f}) -> B ({pts.b_v:.4f}) -> "
                 f"C (t = {pts.c_t:.2f} s, {pts.c_v:.4f}) -> D (t = {pts.d_t:.2f} s, {pts.d_v:.4f}) -> A.\n{A_TO_D}")
     fig.text(_LEFT / _W, 0.5 / height, note, fontsize=8, va="top", ha="left")
-    ax.set_title(f"{run.name}, first {t_max:.1f} s: {caption(config, seed, attack)}", fontsize=11)
+    ax.set_title(f"{run.name}, first {t_max:.1f} s: {caption(config, seed, attack)}", fontsize=11, y=1.0, pad=6)
     return fig
 
 
