@@ -272,9 +272,9 @@ def test_report_text_has_no_long_float(tmp_path):
     assert not long, long
     assert any(significant_digits(repr(v)) > 6 for v in summary.values() if isinstance(v, float))  # JSON: full
     assert "safety_violations  " in text and "(MC windows above rho_m: " in text and "(never left E(1))" in text
-    cli = run_sr_mav("report", str(path)).stdout
-    audit_text = cli[cli.index("SR audit:"):]
-    assert not [n for n in LONG_FLOAT.findall(audit_text) if significant_digits(n) > 6]
+    cli = run_sr_mav("report", str(path)).stdout  # what the command prints: the same summary and audit
+    assert "SR audit:" in cli and "safety_violations  " in cli
+    assert not [n for n in LONG_FLOAT.findall(cli) if significant_digits(n) > 6]
 
 
 # --- hand-built streams ------------------------------------------------------------------------------
