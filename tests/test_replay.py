@@ -477,7 +477,8 @@ def test_mavproxy_sees_the_replayed_vehicle(flight, tmp_path):
         deadline = time.monotonic() + 30
         while not any("Waiting for heartbeat" in line for line in lines) and time.monotonic() < deadline:
             time.sleep(0.05)
-        out = replay(str(path), "--to", f"udpout:127.0.0.1:{port}", "--speed", "4", "--end", "6", "--quiet")
+        # at flight speed, as a live GCS link: every tick's telemetry, a heartbeat each second (GUIDED, armed from 1 s)
+        out = replay(str(path), "--to", f"udpout:127.0.0.1:{port}", "--end", "3.5", "--quiet")
         assert out.returncode == 0, out.stderr
         deadline = time.monotonic() + 10
         while not any("ARMED" in line for line in lines) and time.monotonic() < deadline:

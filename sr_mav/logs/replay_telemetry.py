@@ -22,8 +22,6 @@ from mcap.records import Message
 from sr_mav.errors import UsageError
 from sr_mav.logs.hostile_log import LogRejected, check_event, check_record, load_record
 from sr_mav.logs.recorder import STATE_FIELDS, FlightRecorder
-from sr_mav.mavlink.fc_endpoint import DEFAULT_PERIODS
-from sr_mav.mavlink.fc_telemetry import TELEMETRY
 from sr_mav.mavlink.protocol import FC_COMPONENT_ID, FC_SYSTEM_ID, SR_EVENT_NAME, SR_MODE_CODES, mavlink
 
 ROW_TOPICS = ("/fc/estimate", "/sim/truth", "/sr/pnorm")
@@ -33,8 +31,6 @@ STANDARD_GRAVITY_M_S2 = 9.81
 """SIM_STATE's z acceleration for a log whose airframe is not a bundled one (its file is not read)."""
 
 _FIRST = ("LOCAL_POSITION_NED", "ATTITUDE")  # the estimate first, as publish() sends it
-_STREAMS = tuple((name, period) for name, period in DEFAULT_PERIODS.items()
-                 if period > 0 and name not in (*_FIRST, "HEARTBEAT"))
 _BROADCAST_IDS = {mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_STATUSTEXT,
                   mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT}
 _PNORM_FIELDS = ("t_s", "pnorm", "sp_x", "sp_y", "sp_z")
@@ -43,7 +39,12 @@ _ROLLBACK_EVENTS = ("rollback", "protected_timer")  # each begins a rollback (Fl
 
 def rebuild_periods() -> dict[str, int]:
     """Message name -> period in ticks of the streams a rebuild sends every tick's schedule for."""
-    return {name: DEFAULT_PERIODS[name] for name in _FIRST} | dict(_STREAMS)
+    # imported here: the FC's endpoint and builders take a second to import, which only a rebuild needs
+    from sr_mav.mavlink.fc_endpoint import DEFAULT_PERIODS
+
+    rest = {name: period for name, period in DEFAULT_PERIODS.items()
+            if period > 0 and name not in (*_FIRST, "HEARTBEAT")}
+    return {name: DEFAULT_PERIODS[name] for name in _FIRST} | rest
 
 
 def gravity_of(config: dict) -> float:
@@ -84,6 +85,10 @@ class TelemetryRebuilder:
         # what the builders read of the FC's endpoint: its core, the airframe, and no links (no bad frames)
         self.ep = SimpleNamespace(core=self.core, design=SimpleNamespace(airframe=SimpleNamespace(
             gravity_m_s2=gravity_m_s2)), links=())
+        from sr_mav.mavlink.fc_telemetry import TELEMETRY
+
+        self.builders = TELEMETRY
+        self.streams = tuple((name, period) for name, period in rebuild_periods().items() if name not in _FIRST)
         self.decode = FlightRecorder.decoder()
         self.ticks = 0
         self._rows: dict[str, tuple[int, dict]] = {}
@@ -135,7 +140,7 @@ class TelemetryRebuilder:
         t_ns = msg.log_time
         for name in _FIRST:
             yield t_ns, self._build(name, t_ns)
-        for name, period in _STREAMS:
+        for name, period in self.streams:
             if tick % period == 0:
                 yield t_ns, self._build(name, t_ns)
         if core.sr_mode != self._last_mode:  # publish_events: the SR mode whenever it has changed
@@ -143,7 +148,7 @@ class TelemetryRebuilder:
             yield t_ns, self._build("NAMED_VALUE_INT", t_ns)
 
     def _build(self, name: str, t_ns: int) -> bytes:
-        return self._pack(TELEMETRY[name](self.ep), t_ns)
+        return self._pack(self.builders[name](self.ep), t_ns)
 
     def _pack(self, msg, t_ns: int) -> bytes:
         try:
