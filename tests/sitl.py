@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import functools
+import atexit
 import json
 import os
 import socket
@@ -54,11 +54,41 @@ def run_sr_mav(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     return subprocess.run(sr_mav_cmd(*args), capture_output=True, text=True, timeout=timeout, cwd=WORKDIR)
 
 
-@functools.cache
+_MISSIONS: dict[tuple[str, ...], str] = {}
+_STARTED: dict[tuple[str, ...], subprocess.Popen] = {}
+
+
 def _mission_stdout(args: tuple[str, ...]) -> str:
-    out = run_sr_mav("mission", *args, "--json")
-    assert out.returncode == 0, out.stderr[-2000:]
-    return out.stdout
+    if args not in _MISSIONS:
+        proc = _STARTED.pop(args, None)
+        if proc is None:
+            out = run_sr_mav("mission", *args, "--json")
+        else:
+            try:
+                stdout, stderr = proc.communicate(timeout=240)
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.communicate()
+            out = subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
+        assert out.returncode == 0, out.stderr[-2000:]
+        _MISSIONS[args] = out.stdout
+    return _MISSIONS[args]
+
+
+def start_mission(*args: str) -> None:
+    """Start ``sr-mav mission ARGS --json`` in the background unless this session has it already, so that it
+    runs beside a flight (a lockstep flight keeps about one core busy); :func:`mission_summary` reads it."""
+    if args not in _MISSIONS and args not in _STARTED:
+        _STARTED[args] = subprocess.Popen(sr_mav_cmd("mission", *args, "--json"), stdout=subprocess.PIPE,
+                                          stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True, cwd=WORKDIR)
+
+
+@atexit.register
+def _stop_started_missions() -> None:  # started by a test that failed before it read them
+    for proc in _STARTED.values():
+        if proc.poll() is None:
+            proc.kill()
 
 
 def mission_summary(*args: str) -> dict:

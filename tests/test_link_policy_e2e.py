@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable
 
 import pytest
-from sitl import WORKDIR, free_port, mission_summary, run_sr_mav, short_mission, sr_mav_cmd
+from sitl import WORKDIR, free_port, mission_summary, run_sr_mav, short_mission, sr_mav_cmd, start_mission
 
 from sr_mav.mavlink.protocol import (
     CMD_SR_CHECKPOINT,
@@ -139,8 +139,11 @@ def _json(out: str | subprocess.CompletedProcess) -> dict:
 
 
 @pytest.fixture(scope="module")
-def reference() -> dict:
-    return mission_summary("--governor", "baseline", "--seed", SEED, "--config", short_mission())
+def reference() -> Callable[[], dict]:
+    """The in-process mission both flights must equal: started here, it runs beside the first flight."""
+    args = ("--governor", "baseline", "--seed", SEED, "--config", short_mission())
+    start_mission(*args)
+    return lambda: mission_summary(*args)
 
 
 def fly_with_a_stranger(*fly_args: str, before_mission: Callable[[Station, subprocess.Popen], None],
@@ -203,7 +206,7 @@ def test_a_stranger_on_the_gcs_port_cannot_take_over_an_insecure_sr_mission(refe
     assert any(t.startswith("policy: ") for t in station.texts), station.texts
 
     assert fly["signing"] == "insecure"
-    assert_flies_as_the_mission(fly, reference)
+    assert_flies_as_the_mission(fly, reference())
     counters = fly["fc"]["counters"]
     # disarm, DO_SET_MODE, SET_MODE, rollback, checkpoint, SR_COMP_TMO while armed, setpoint: 7 refusals
     # (SR_PROT_MARGIN is read-only, refused as such); the setpoint is also a refused setpoint
@@ -251,7 +254,7 @@ def test_unsigned_wrongly_keyed_and_replayed_frames_cannot_take_over_a_signed_sr
     assert any(t.startswith("refused ") for t in station.texts), station.texts
 
     assert fly["signing"] == "key file"
-    assert_flies_as_the_mission(fly, reference)
+    assert_flies_as_the_mission(fly, reference())
     counters = fly["fc"]["counters"]
     # a replay is a stale timestamp: counted with the wrong key's frames (SigningGate)
     assert counters["unsigned_refused"] == TAKEOVER_FRAMES, counters

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from sitl import WORKDIR, mission_summary, run_sr_mav, short_mission  # noqa: E402
+from sitl import WORKDIR, mission_summary, run_sr_mav, short_mission, start_mission  # noqa: E402
 
 from sr_mav.cli.launch import Flight, FlyOptions  # noqa: E402
 from sr_mav.cli.parser import build_parser  # noqa: E402
@@ -104,6 +104,7 @@ def _json(*args: str) -> dict:
 
 
 def test_lockstep_under_5_percent_loss_equals_the_in_process_mission():
+    start_mission("--governor", "baseline", "--seed", "0")  # beside the flight
     fly = _json("fly", "--seed", "0", "--link-loss", "0.05", "--log", "none")
     mission = mission_summary("--governor", "baseline", "--seed", "0")
     assert fly["reached_goal"] and fly["fc"]["counters"]["lockstep_fallbacks"] == 0

@@ -9,7 +9,7 @@ import socket
 import time
 
 from pymavlink import mavutil
-from sitl import free_port, listener, mission_summary, process, read_json, wait_for
+from sitl import free_port, listener, mission_summary, process, read_json, start_mission, wait_for
 
 from sr_mav.mavlink.link import MavLink
 from sr_mav.mavlink.protocol import SR_EVENT_CODES, mavlink
@@ -42,6 +42,7 @@ def test_the_companion_ignores_a_stranger_that_speaks_as_the_autopilot(tmp_path)
     comp_port, gcs_port = free_port(), free_port()
     gcs = listener(gcs_port)
     comp_json = tmp_path / "companion.json"
+    start_mission("--governor", "baseline", "--seed", "0")  # beside the flight
     with process("sim", "--clock", "lockstep", "--companion", f"udpout:127.0.0.1:{comp_port}",
                  "--gcs", f"udpout:127.0.0.1:{gcs_port}"):
         with process("companion", "--clock", "lockstep", "--connect", f"udpin:127.0.0.1:{comp_port}",

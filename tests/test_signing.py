@@ -16,7 +16,17 @@ import time
 import pytest
 from key_holder import KeyHolder
 from mcap.reader import make_reader
-from sitl import WORKDIR, free_port, mission_summary, process, read_json, run_sr_mav, short_mission, sr_mav_cmd
+from sitl import (
+    WORKDIR,
+    free_port,
+    mission_summary,
+    process,
+    read_json,
+    run_sr_mav,
+    short_mission,
+    sr_mav_cmd,
+    start_mission,
+)
 
 from sr_mav.mavlink.protocol import mavlink
 from sr_mav.mavlink.signing import (
@@ -101,6 +111,7 @@ def _fly(*args) -> dict:
 
 def test_fly_signs_both_links_by_default_and_keeps_lockstep_parity(tmp_path):
     log = tmp_path / "signed.mcap"
+    start_mission("--governor", "baseline", "--seed", "3")  # beside the flight
     fly = _fly("--log", str(log))
     mission = mission_summary("--governor", "baseline", "--seed", "3")  # (once a session: tests/test_sitl.py's too)
     assert fly["signing"] == "per-flight key" and fly["reached_goal"]
@@ -368,6 +379,7 @@ def test_a_key_holder_on_the_gcs_link_cannot_silence_the_companion(tmp_path):
     the GCS link; the flight equals the baseline and a new, correctly signed GCS stream is still heard."""
     key_path = tmp_path / "flight.key"
     keygen(key_path)
+    start_mission("--governor", "baseline", "--seed", "3", "--config", short_mission())  # beside the flight
     station = KeyHolder(load_key_file(key_path))
     station.start()
     try:
