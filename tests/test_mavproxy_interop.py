@@ -296,14 +296,12 @@ def test_mavproxy_with_the_key_commands_a_keyed_sim_and_without_it_only_watches(
     mavproxy.expect(r"Mode STABILIZE", 10)
     mavproxy.expect(r"Received (\d+) parameters", 20)
     # ... but a command is dropped unanswered, and the FC says so (a STATUSTEXT every 10 s at most)
-    at = mavproxy.send("mode GUIDED")
+    at_mode = mavproxy.send("mode GUIDED")
     mavproxy.expect(r"refused \d+ unsigned, last \w+", 10)
-    time.sleep(3)
-    mavproxy._collect()
-    assert "DO_SET_MODE: ACCEPTED" not in mavproxy.text[at:] and "Mode GUIDED" not in mavproxy.text[at:]
     at = mavproxy.send("arm throttle")
-    time.sleep(3)
+    time.sleep(3)  # the same 3 s (at least) without an answer for each command: waited once for both
     mavproxy._collect()
+    assert "DO_SET_MODE: ACCEPTED" not in mavproxy.text[at_mode:] and "Mode GUIDED" not in mavproxy.text[at_mode:]
     assert "COMPONENT_ARM_DISARM: ACCEPTED" not in mavproxy.text[at:] and "ARMED" not in mavproxy.text[at:]
 
     # with the key file's line as its passphrase (MAVProxy's signing module, loaded by default) it commands
