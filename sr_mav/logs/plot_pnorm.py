@@ -71,6 +71,15 @@ def _limits(values: np.ndarray, sr, e1: bool) -> tuple[str, float, float]:
     return "log", 10 ** lo, 10 ** (lo + (hi - lo) / _HEADROOM)
 
 
+def _scale(ax, scale: str) -> None:
+    """The y scale, with four or five labelled ticks on a linear one (each tick costs its own lines and text)."""
+    ax.set_yscale(scale)
+    if scale == "linear":
+        from matplotlib.ticker import MaxNLocator
+
+        ax.yaxis.set_major_locator(MaxNLocator(nbins=4))
+
+
 def _levels(ax, sr, e1: bool, labels: bool) -> None:
     """rho_s, rho_m (and the edge of E(1)) as lines, named at the right edge of the panel."""
     levels = [(sr.rho_m, "--", f"{RHO_M} = {sr.rho_m:g}"), (sr.rho_s, ":", f"{RHO_S} = {sr.rho_s:g}")]
@@ -261,7 +270,7 @@ def pnorm_time_figure(runs: list[Run], config: SRMavConfig, seed: int, attack: s
                     fontsize=8, fontweight="bold")
         _curve(ax, run, curve, line_c, dot_c, 0.0, end, label=True)
         _levels(ax, sr, e1, labels=True)
-        ax.set_yscale(scale)
+        _scale(ax, scale)
         ax.set_ylim(lo, hi)
         ax.set_xlim(0.0, end)
         ax.set_ylabel(PNORM)
@@ -282,7 +291,8 @@ def pnorm_time_figure(runs: list[Run], config: SRMavConfig, seed: int, attack: s
                 _mc_shading(zax, [w for w in mc_windows(run.trace, dt) if w[1] > t0 and w[0] < t1], strip=False)
                 _curve(zax, run, curve, line_c, dot_c, t0, t1, label=False)
                 _levels(zax, sr, e1 and scale == "log", labels=k == len(zoom) - 1)
-                zax.set_yscale(zscale)
+                if k == 0:  # shared by the row
+                    _scale(zax, zscale)
                 zax.set_ylim(zlo, zhi)
                 zax.set_xlim(t0, t1)
                 zax.set_xticks(_inner_ticks(t0, t1))
