@@ -11,7 +11,7 @@ INSTALL_LOG := $(VENV)/install.log
 .PHONY: run test lint bench clean
 
 $(STAMP): pyproject.toml
-	@echo "installing sr-mav and its dependencies into $(VENV) (first run only, about 3 min)..."
+	@echo "installing sr-mav and its dependencies into $(VENV) (first run only, a few minutes)..."
 	@echo "(pip's output goes to $(INSTALL_LOG))"
 	@python3 -m venv $(VENV)
 	@{ $(PY) -m pip install --upgrade pip \
