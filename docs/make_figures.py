@@ -180,7 +180,7 @@ def sr_cycle_figure(trace, config: SRMavConfig):
     ax.set_title(f"cycle {pts.cycle + 1} of a mission", fontsize=10)
     c = path[rb]
     d = path[pts.d_tick - pts.cp_tick]
-    place_callouts(ax, [("A", *a), ("B", *b), ("C", *c), ("D", *d)], fontsize=8)
+    place_callouts(ax, [("A", *a), ("B", *b), ("C", *c), ("D", *d)], fontsize=8, avoid=((0.0, 0.0),))
     handles, labels = ax.get_legend_handles_labels()
     fig.legend(handles, labels, fontsize=7.5, loc="lower left", bbox_to_anchor=(0.8, 0.02), framealpha=0.9)
 

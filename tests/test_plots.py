@@ -218,3 +218,31 @@ def test_eval_figure_names_the_criterion_and_its_unit(run, hijacked, attacked):
     frame = fig.bbox
     for _, box in texts:  # nothing cut off at the figure's edges
         assert frame.x0 <= box.x0 and box.x1 <= frame.x1 and frame.y0 <= box.y0 and box.y1 <= frame.y1
+
+
+def _make_figures():
+    import importlib.util
+
+    path = Path(__file__).parents[1] / "docs" / "make_figures.py"
+    spec = importlib.util.spec_from_file_location("make_figures", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_readme_sr_cycle_figure_projects_the_cycle_inside_its_shadows(trace):
+    make_figures = _make_figures()
+    m, sigma = make_figures._projection(CONFIG)
+    pts = sr_cycle_points(trace, DT, 1)
+    ticks = np.arange(pts.cp_tick, pts.next_a_tick + 1)
+    e = np.array(trace.state)[ticks] - np.array(trace.setpoint)[ticks]
+    y = e @ m.T
+    # a state's projection is inside the shadow of every E(r) that holds the state
+    shadow = np.einsum("ij,jk,ik->i", y, np.linalg.inv(sigma), y)
+    assert np.all(shadow <= np.array(trace.pnorm)[ticks] * (1 + 1e-9))
+    boundary = make_figures._shadow(sigma, CONFIG.sr.rho_m)
+    assert np.allclose(np.einsum("ij,jk,ik->i", boundary, np.linalg.inv(sigma), boundary), CONFIG.sr.rho_m)
+    fig = make_figures.sr_cycle_figure(trace, CONFIG)
+    assert_no_text_overlaps(fig)
+    boxes = [t.get_bbox_patch().get_window_extent(drawn(fig)) for t in callouts(fig)]
+    assert len(boxes) == 4 and not any(a.overlaps(b) for a, b in itertools.combinations(boxes, 2))

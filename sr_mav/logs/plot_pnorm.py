@@ -147,10 +147,12 @@ def _curve_pixels(ax) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros((0, 2))
 
 
-def place_callouts(ax, points: list[tuple[str, float, float]], fontsize: float = 10.0) -> list:
+def place_callouts(ax, points: list[tuple[str, float, float]], fontsize: float = 10.0,
+                   avoid: tuple[tuple[float, float], ...] = ()) -> list:
     """Boxed letters for ``(label, x, y)`` data points, each on the free spot nearest its point: no box
-    over another box, over a marked point or outside the axes, and the fewest curve pixels under it.
-    Call it after the panel's limits and position are final (it works in pixels)."""
+    over another box, over a marked point (or one of ``avoid``, data coordinates) or outside the axes,
+    and the fewest curve pixels under it. Call it after the panel's limits and position are final (it
+    works in pixels)."""
     fig = ax.figure
     pt = fig.dpi / 72.0
     hw, hh, gap = 0.62 * fontsize * pt, 0.78 * fontsize * pt, 2.0 * pt
@@ -159,6 +161,7 @@ def place_callouts(ax, points: list[tuple[str, float, float]], fontsize: float =
     marks = [ax.transData.transform((x, y)) for _, x, y in points]
     ax.plot([p[1] for p in points], [p[2] for p in points], "o", ms=7, mfc="none", mec="black", mew=1.5,
             zorder=5)
+    extra = [ax.transData.transform(p) for p in avoid]
     curve = _curve_pixels(ax)
     dirs = [(np.cos(a), np.sin(a)) for a in np.radians([45, 135, -45, -135, 90, -90, 0, 180, 22, 158, -22, -158])]
     placed, leaders, out = [], [], []
@@ -171,7 +174,7 @@ def place_callouts(ax, points: list[tuple[str, float, float]], fontsize: float =
                 if any(_hits(b, o) for o in placed):
                     continue
                 cost = 10.0 * ri + 0.1 * di
-                cost += 1000.0 * any(_hits(b, _box(m[0], m[1], 5 * pt, 5 * pt)) for m in marks)
+                cost += 1000.0 * any(_hits(b, _box(m[0], m[1], 5 * pt, 5 * pt)) for m in marks + extra)
                 own = np.hypot(px - mx, py - my)  # nearer another point than its own: it would name that one
                 cost += 500.0 * any(np.hypot(px - m[0], py - m[1]) < own for m in marks if (m[0], m[1]) != (mx, my))
                 cost += 200.0 * sum(_crosses((mx, my), (px, py), *seg) for seg in leaders)
