@@ -7,6 +7,7 @@ import inspect
 import json
 import os
 import re
+import resource
 import signal
 import time
 
@@ -148,13 +149,18 @@ def test_a_truncated_log_audits_up_to_the_cut_with_an_incomplete_last_cycle(flig
 
 
 def test_report_time_on_a_full_mission_log(flight, tmp_path):
-    """The benchmark figure itself is measured in docs/logs.md; this bound only catches a regression."""
+    """The benchmark figure itself is measured in docs/logs.md; this bound only catches a regression (a read gone
+    quadratic, a decode per record). It bounds the CPU time the report's processes use, not the wall time, so a
+    loaded machine (another job on both cores) makes it slow, not failed: about 4 s of CPU here, loaded or not."""
     path, _, _ = flight
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     out = run_sr_mav("report", str(path), "--json")
     elapsed = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     assert out.returncode == 0
-    assert elapsed < 5.0, f"sr-mav report took {elapsed:.2f} s"
+    assert cpu < 12.0, f"sr-mav report used {cpu:.2f} s of CPU ({elapsed:.2f} s wall)"
 
 
 # --- a real flight that breaks the protocol ------------------------------------------------------------
@@ -227,8 +233,11 @@ def test_an_attacked_flight_shows_the_attack_in_every_window(tmp_path):
     assert all(r["attack"] == "hijack" for r in audit["rows"])
     assert audit["protected_timer_firings"] == live["protected_timer_rollbacks"]
     assert audit["mc_max"] == live["max_pnorm_mc"]
-    # the protocol is followed to the tick; what the attacker does in MC shows in the window maxima
-    assert audit["protocol_ok"] and audit["violations"] == ({"mc_max": n} if (n := live["safety_violations"]) else {})
+    # the protocol is followed to the tick; what the attacker does in MC shows in the window maxima, as the attack's
+    # expected effect (a notice): under attack the criterion is E(1), so the audit is ok and safe
+    n = live["safety_violations"]
+    assert n > 0 and audit["ok"] and audit["safety_ok"] and audit["violations"] == {}
+    assert audit["notices"].get("mc_max_attacked") == n
     assert all(r["mc_max"] >= r["b_point"] and r["mc_ticks"] == 20 and r["b_ok"] for r in audit["rows"])
     assert sum(not r["mc_ok"] for r in audit["rows"]) == live["safety_violations"]
     # the text: under attack the criterion is E(1); a window above rho_m is the attack's effect, not a violation
@@ -239,7 +248,7 @@ def test_an_attacked_flight_shows_the_attack_in_every_window(tmp_path):
     assert text.rstrip().endswith("OK: the SR protocol followed, the state in E(1) under attack")
     assert "protocol violations: none;" in text and "safety violation " not in text
     if live["safety_violations"]:
-        assert "  attack's effect    tick " in text and "mc_max (attack's effect)" in text
+        assert "  attack's effect    tick " in text and "mc_max_attacked" in text
 
 
 LONG_FLOAT = re.compile(r"\d*\.\d+(?:e[-+]?\d+)?")

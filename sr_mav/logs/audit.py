@@ -51,8 +51,7 @@ class SRAudit:
 
     :param timing: SR timing and levels
     :param p: the design's P (12 x 12); without it the SC condition on the estimate is not checked
-    :param setpoint_yaw_rad: yaw of the setpoint (the samples carry its position only; sr-mav missions
-        fly at yaw 0)
+    :param setpoint_yaw_rad: yaw of the setpoint (samples carry its position only; sr-mav flies at yaw 0)
     """
 
     def __init__(self, timing: AuditTiming, p: np.ndarray | None = None, setpoint_yaw_rad: float = 0.0):
@@ -300,8 +299,9 @@ class SRAudit:
 
     def _check_mc_max(self, row: CycleRow) -> None:
         if row.cp_tick is not None and row.mc_max is not None and row.mc_max > self.timing.rho_m:
-            self._find(row.rb_tick if row.rb_tick is not None else row.cp_tick, "mc_max",
-                       f"{row.mc_max:.6g} > rho_m {self.timing.rho_m:g}", row)
+            effect = row.attack and (row.b_point is None or row.b_point <= self.timing.rho_m)  # criterion E(1)
+            self._find(row.rb_tick if row.rb_tick is not None else row.cp_tick, "mc_max_attacked" if effect else
+                       "mc_max", f"{row.mc_max:.6g} > rho_m {self.timing.rho_m:g}", row)
 
     # --- result -----------------------------------------------------------------------------
     def finish(self, truncated: bool = False, mission_start_tick: int | None = None,

@@ -38,8 +38,9 @@ VIOLATIONS = {
 SAFETY_KINDS = frozenset({"b_point", "mc_max", "left_safe_set"})
 """The findings about the state (safety), not about the protocol's steps. Which of them is a violation depends
 on the criterion that applies (``docs/sr.md``, "Safety vocabulary"): without attack an MC window above rho_m
-is; in an attacked window (``CycleRow.attack``) it is the attack's expected effect, and only leaving E(1) is
-a violation. The text report (:mod:`sr_mav.logs.report_output`) names them so; the JSON keeps the kinds."""
+is; in an attacked window (``CycleRow.attack``) from a B point within rho_m it is the attack's expected effect,
+recorded as the notice ``mc_max_attacked``, and only leaving E(1) is a violation, so ``ok`` and ``safety_ok``
+follow the criterion that applies."""
 
 NOTICES = {
     "protected_timer": "the FC's protected timer rolled back: no rollback command within T_MC + margin",
@@ -53,6 +54,8 @@ NOTICES = {
     "no_estimate": "no estimate recorded for the CP tick: the SC condition could not be checked",
     "cycle_incomplete": "the log ends inside a cycle although it is not truncated",
     "cp_delayed": "the CP came later than the first tick at which T_est had elapsed and the SC condition held",
+    "mc_max_attacked": "an attacked MC window above rho_m: the attack's expected effect (under attack the criterion "
+                       "is E(1))",
 }
 """Finding kinds worth a look that do not break the protocol."""
 

@@ -70,16 +70,16 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def _label(finding: dict, effect_cycles: set) -> str:
+def _label(finding: dict) -> str:
     """A finding as the text names it: a protocol violation (the SR steps), a safety violation (the state
     against the criterion that applies), the attack's expected effect (an attacked MC window above rho_m),
     or a notice."""
+    if finding["kind"] == "mc_max_attacked":
+        return "attack's effect"
     if finding["severity"] != "violation":
         return "notice"
     if finding["kind"] not in SAFETY_KINDS:
         return "protocol violation"
-    if finding["kind"] == "mc_max" and finding["cycle"] in effect_cycles:
-        return "attack's effect"
     return "safety violation"
 
 
@@ -136,9 +136,7 @@ def format_audit(audit: dict, max_rows: int = 12) -> str:
         more(skipped)
         skipped = 0
         safe = None if r["b_ok"] is None and r["mc_ok"] is None else bool(r["b_ok"] is not False and r["mc_ok"])
-        kinds = [k + " (attack's effect)" if k == "mc_max" and r["cycle"] in figures["effect_cycles"] else k
-                 for k in r["findings"]]
-        extra = ",".join(kinds) or "-"
+        extra = ",".join(r["findings"]) or "-"
         if not r["complete"]:
             cut = "" if r["cut_at_tick"] is None else f" (log cut at tick {r['cut_at_tick']})"
             extra = "incomplete" + cut + ("" if extra == "-" else ", " + extra)
@@ -152,7 +150,7 @@ def format_audit(audit: dict, max_rows: int = 12) -> str:
         lines.append(f"finish at tick {f['tick']}: SC {f['sc_ticks']} ticks ({_flag(f['t_est_ok'])}), "
                      f"SC test {_num(f['sc_test_pnorm'])} ({_flag(f['sc_condition_ok'])})")
     for f in audit["findings"]:
-        lines.append(f"  {_label(f, figures['effect_cycles']):<18} tick {f['tick']} (t {f['t_s']:.2f} s)"
+        lines.append(f"  {_label(f):<18} tick {f['tick']} (t {f['t_s']:.2f} s)"
                      + (f", cycle {f['cycle']}" if f["cycle"] is not None else "") + f": {f['kind']}"
                      + (f" ({f['detail']})" if f["detail"] else ""))
     if audit["findings_total"] > len(audit["findings"]):
@@ -162,7 +160,8 @@ def format_audit(audit: dict, max_rows: int = 12) -> str:
         return ", ".join(f"{k} x{v}" for k, v in sorted(d.items())) or "none"
 
     protocol = {k: v for k, v in audit["violations"].items() if k not in SAFETY_KINDS}
-    lines.append(f"protocol violations: {counts(protocol)}; notices: {counts(audit['notices'])}; "
+    notices = {k: v for k, v in audit["notices"].items() if k != "mc_max_attacked"}  # the safety line counts those
+    lines.append(f"protocol violations: {counts(protocol)}; notices: {counts(notices)}; "
                  f"protected-timer firings: {audit['protected_timer_firings']}")
     lines.append(_safety_line(figures))
     safe = not (figures["above"] or figures["left"])
@@ -170,7 +169,7 @@ def format_audit(audit: dict, max_rows: int = 12) -> str:
         verdict = "CLEAN: every cycle followed the SR protocol, no MC window above rho_m"
     elif not protocol and safe:
         verdict = ("OK: the SR protocol followed, the state in E(1) under attack" if figures["effect"] else
-                   "OK: no violation") + (" (notices only)" if audit["notices"] else "")
+                   "OK: no violation") + (" (notices only)" if notices else "")
     else:
         broken = [what for what, bad in (("PROTOCOL VIOLATIONS", protocol), ("SAFETY VIOLATIONS", not safe)) if bad]
         verdict = " and ".join(broken) + " (see above)"
