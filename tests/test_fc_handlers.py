@@ -15,7 +15,7 @@ from sr_mav.mavlink.fc_commands import COMMAND_HANDLERS
 from sr_mav.mavlink.fc_endpoint import DEFAULT_PERIODS, FlightControllerEndpoint
 from sr_mav.mavlink.fc_messages import MESSAGE_HANDLERS, handle
 from sr_mav.mavlink.fc_params import make_params
-from sr_mav.mavlink.fc_telemetry import heartbeat, publish_events
+from sr_mav.mavlink.fc_telemetry import TELEMETRY, heartbeat, publish_events
 from sr_mav.mavlink.protocol import (
     CMD_SR_CHECKPOINT,
     CMD_SR_ROLLBACK,
@@ -101,6 +101,13 @@ def test_the_tables_cover_what_the_fc_answers():
     assert {CMD_SR_CHECKPOINT, CMD_SR_ROLLBACK, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_DO_SET_MODE,
             mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, mavlink.MAV_CMD_GET_HOME_POSITION} == set(COMMAND_HANDLERS)
+
+
+def test_odometry_reset_counter_wraps_as_its_uint8_field_after_255_rollbacks(ep):
+    """A long flight rolls back hundreds of times (about 55 per mission): the counter wraps instead of raising."""
+    ep.core.fsw.rollbacks = 300
+    frame = received(TELEMETRY["ODOMETRY"](ep))
+    assert frame.get_type() == "ODOMETRY" and frame.reset_counter == 300 % 256
 
 
 def test_arm_is_acked_to_the_sender_and_a_disarm_in_flight_needs_force(ep):

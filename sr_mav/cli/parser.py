@@ -332,10 +332,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_export_tlog)
 
     p = sub.add_parser(
-        "replay", help="stream a flight log's FC telemetry over UDP to a ground station, or a governor what-if",
+        "replay", help="stream a flight log's telemetry over UDP to a ground station, or a governor what-if",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Send the MAVLink frames the FC sent during a recorded flight (the gcs link if it had one,\n"
-                    "else the companion link) to a ground station, byte for byte, paced by the flight's clock.\n"
+        description="Send a recorded flight's telemetry to a ground station, paced by the flight's clock: the FC's\n"
+                    "GCS stream byte for byte if the log has one; in a companion's log the autopilot's frames it\n"
+                    "received; otherwise every tick's telemetry rebuilt from the log's state rows at the GCS link's\n"
+                    "rates. One line on stderr names the mode. --link NAME sends that link's recorded frames instead.\n"
                     "On a terminal: space pauses and resumes, s (or .) steps one frame while paused, q quits.\n"
                     "Streams from disk; a truncated log replays up to its cut. Ctrl-C stops with a summary.\n\n"
                     "With --governor NAME nothing is sent: at each recorded decision NAME is asked what it would\n"
@@ -354,7 +356,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                              "possible (default 1)")
     p.add_argument("--start", default=None, metavar="S", help="begin S seconds into the flight (default 0)")
     p.add_argument("--end", default=None, metavar="S", help="stop S seconds into the flight (default: the end)")
-    p.add_argument("--link", default=None, metavar="NAME", help="the FC link to replay: gcs or companion")
+    p.add_argument("--link", default=None, metavar="NAME",
+                   help="send the frames recorded on link NAME byte for byte (gcs, companion; fc in a companion's log)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--governor", default=None, metavar="NAME",
                    help=f"what-if instead of replay: {', '.join(GOVERNORS)}")

@@ -82,7 +82,7 @@ def _odometry(ep: FlightControllerEndpoint):
     nan_cov = [float("nan")] + [0.0] * 20
     return mavlink.MAVLink_odometry_message(
         core.time_boot_ms * 1000, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED, *est[0:3],
-        euler_to_quaternion(*est[6:9]), *est[3:6], *est[9:12], nan_cov, nan_cov, core.fsw.rollbacks,
+        euler_to_quaternion(*est[6:9]), *est[3:6], *est[9:12], nan_cov, nan_cov, core.fsw.rollbacks % 256,
         mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
 
 
