@@ -9,7 +9,7 @@ writing off the lockstep path (``feed``); the Foxglove 3D view and its schemas (
 per-cycle SR audit (``audit``, its data model in ``audit_rows``), the companion log's governor-only audit
 on its estimate (``companion_report``, ``companion_audit``, ``companion_report_output``), replay over UDP
 (``replay``), the governor what-if (``what_if``), the ``.tlog`` export (``tlog``), and the paper's
-figures (``plots``, on ``plot_traces``).
+figures (``plots``, on ``plot_traces``, ``plot_pnorm``, ``plot_style``; ``plot_eval`` for ``eval --plots``).
 
 May import: ``sr_mav.mavlink``, ``sr_mav.sr``, ``sr_mav.control``, ``sr_mav.vehicle``, ``sr_mav.config``,
 ``sr_mav.errors``. Not ``sr_mav.rl``: a trained governor is made through the governor registry.
