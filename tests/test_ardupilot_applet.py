@@ -305,12 +305,16 @@ def test_full_sr_from_boot_every_mc_window_closed_on_the_applets_clock(tmp_path,
     assert all(Path(f).is_file() for f in report["files"]) and len(report["files"]) >= 3, report["files"]
     audit = report["audit"]
     assert audit["sr_events"] and audit["sr_applet"] == summary["sr_applet"] and audit["ground_truth"]
-    assert audit["mc_windows"] == len(cycles) and audit["all_rolled_back"] and audit["not_taken"] == 0
+    # a checkpoint the applet refused as decided too long ago (its age limit is 5 ms of wall time at speed-up 10)
+    # is a lost cycle the companion counted, not a window
+    assert audit["mc_windows"] == len(cycles) and audit["all_rolled_back"]
+    assert audit["not_taken"] == summary["lost_cycles"], (audit["not_taken"], summary["lost_cycles"])
     assert audit["unknown_events"] == audit["malformed_events"] == 0 and audit["mc_above_rho_m"] == 0
     assert audit["mc_ms_min"] >= audit["timing"]["n_mc"] * audit["timing"]["dt_control_s"] * 1000
     assert [row["mc_ms"] for row in audit["rows"] if row["complete"]] == [length for length, _ in windows]
     for row in audit["rows"]:
-        assert row["rollback_by"] in ("command", "protected_timer") and row["mc_samples"] >= 15, row
+        if "not_taken" not in row["findings"]:  # a refused checkpoint has no window to close
+            assert row["rollback_by"] in ("command", "protected_timer") and row["mc_samples"] >= 15, row
 
 
 def _sigint_as_at_a_terminal() -> None:
@@ -324,7 +328,8 @@ def _sigint_as_at_a_terminal() -> None:
 def test_the_script_stops_sitl_when_interrupted(tmp_path, how):
     """A Ctrl-C (SIGINT to the terminal's process group: the script and its companion) or a kill of the script
     alone, once SITL runs: SITL, in a process group of its own, is stopped and gone, the exit code 130 or 143."""
-    proc = _run_script(tmp_path, start_new_session=True, preexec_fn=_sigint_as_at_a_terminal)
+    proc = _run_script(tmp_path, "baseline", str(find_ardupilot()), start_new_session=True,
+                       preexec_fn=_sigint_as_at_a_terminal)
     try:
         deadline = time.monotonic() + 60
         sitl: list[str] = []

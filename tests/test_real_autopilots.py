@@ -76,7 +76,8 @@ def test_the_companion_flies_a_short_mission_on_arducopter_and_lands(tmp_path, s
     assert summary["reached_goal"] and summary["sr_commands"] is False  # governor-only: ArduCopter has no SR
     assert summary["sr_applet"] is None  # no sr_fc applet booted (tests/test_ardupilot_applet.py flies with it)
     assert summary["cycles"] >= 5 and 0 < summary["mission_time_s"] < 120
-    assert "ODOMETRY off (MAV_RESULT_DENIED)" in err  # one line, and the estimate from LOCAL_POSITION_NED
+    # ArduCopter refuses to turn off the ODOMETRY it does not send, every flight: said only with --verbose
+    assert "ODOMETRY off" not in err and "refused telemetry" not in err
     assert "governor-only" in err and "landed and disarmed" in err
     assert wall_s < 90  # speed-up 10: the EKF's ~40 s, take-off, mission and landing are ~10 s of wall time
 

@@ -186,9 +186,9 @@ def _cmd_fly(args: argparse.Namespace) -> int:
                          log_path=args.log, signed=not args.insecure,
                          key_path=str(Path(args.key).resolve()) if args.key else None,
                          link_loss=args.link_loss, link_delay=args.link_delay, link_seed=_link_seed(args))
-    if not args.json:
-        print(fly_start_line(args.governor, args.seed, args.clock, args.speedup, config.mission), flush=True)
-    summary, extra = fly(options, config.mission.max_time_s)
+    start_line = fly_start_line(args.governor, args.seed, args.clock, args.speedup, config.mission)
+    summary, extra = fly(options, config.mission.max_time_s,
+                         on_bound=None if args.json else lambda: print(start_line, flush=True))
     result = summary.to_dict()
     result["min_mission_time_s"] = min_mission_time_s(build_design(config))
     result.update(extra)

@@ -16,6 +16,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -357,9 +358,13 @@ class Flight:
         self.tmp.rmdir()
 
 
-def fly(options: FlyOptions, mission_time_hint_s: float = 300.0) -> tuple[MissionSummary, dict]:
-    """Run the two-process mission; returns the merged summary and the transport figures."""
+def fly(options: FlyOptions, mission_time_hint_s: float = 300.0,
+        on_bound: Callable[[], None] | None = None) -> tuple[MissionSummary, dict]:
+    """Run the two-process mission; returns the merged summary and the transport figures. ``on_bound`` runs once
+    the ports are this flight's, before any child starts (a port in use is an error before anything is said)."""
     flight = Flight(options, mission_time_hint_s)
+    if on_bound is not None:
+        on_bound()
 
     def terminate(signum, frame):
         raise KeyboardInterrupt  # a `kill` ends the flight like Ctrl-C: children stopped, the log finished
