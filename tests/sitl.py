@@ -58,18 +58,23 @@ _MISSIONS: dict[tuple[str, ...], str] = {}
 _STARTED: dict[tuple[str, ...], subprocess.Popen] = {}
 
 
+def communicate_or_kill(proc: subprocess.Popen, timeout: float) -> tuple[str, str]:
+    """``proc.communicate(timeout)``; a process still running after it (a timeout, a failed assert) is killed."""
+    try:
+        return proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
 def _mission_stdout(args: tuple[str, ...]) -> str:
     if args not in _MISSIONS:
         proc = _STARTED.pop(args, None)
         if proc is None:
             out = run_sr_mav("mission", *args, "--json")
         else:
-            try:
-                stdout, stderr = proc.communicate(timeout=240)
-            finally:
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.communicate()
+            stdout, stderr = communicate_or_kill(proc, timeout=240)
             out = subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
         assert out.returncode == 0, out.stderr[-2000:]
         _MISSIONS[args] = out.stdout

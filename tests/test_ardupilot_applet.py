@@ -31,7 +31,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from autopilots import SKIP_ARDUPILOT, arducopter, find_ardupilot, finish_companion, start_companion  # noqa: E402
 from hostile import WIRE_FLOATS  # noqa: E402
-from sitl import WORKDIR, sr_mav_cmd  # noqa: E402
+from sitl import WORKDIR, communicate_or_kill, sr_mav_cmd  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
 from mcap.reader import make_reader  # noqa: E402
@@ -273,12 +273,7 @@ def test_full_sr_from_boot_every_mc_window_closed_on_the_applets_clock(tmp_path,
     summary_path = tmp_path / "summary.json"
     proc = _run_script(tmp_path, "baseline", str(find_ardupilot()), "--config", str(short_mission),
                        "--summary-out", str(summary_path))
-    try:
-        out, err = proc.communicate(timeout=240)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+    out, err = communicate_or_kill(proc, timeout=240)
     assert proc.returncode == 0 and "Traceback" not in err, f"{out[-3000:]}\n{err[-3000:]}"
     work = Path(re.search(r"everything in (\S+)", out).group(1))
     assert work.parent == tmp_path and _processes_naming(str(work)) == []  # SITL's --defaults name the folder
