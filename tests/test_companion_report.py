@@ -52,14 +52,15 @@ def _report(*args: str) -> dict:
     return json.loads(out.stdout)
 
 
-def _check_against_live(report: dict, live: dict) -> None:
-    assert report["source"] == "companion" and report["ground_truth"] is False
+def _check_against_live(report: dict, live: dict, truth: bool = False) -> None:
+    """``truth``: the autopilot sent SIM_STATE (a SITL in real time), so the safety figures are on truth."""
+    assert report["source"] == "companion" and report["ground_truth"] is truth
     assert report["sr_commands"] is False and live["sr_commands"] is False
     for key in ("cycles", "reached_goal", "mission_time_s", "governor"):
         assert report[key] == live[key], key
     assert report["alpha_mean"] == pytest.approx(live["alpha_mean"], rel=1e-6)  # SR_ALPHA travels as float32
     audit = report["audit"]
-    assert audit["ground_truth"] is False and audit["mission_start_from"] == "companion report"
+    assert audit["ground_truth"] is truth and audit["mission_start_from"] == "companion report"
     assert audit["cycles"] == live["cycles"] == len(audit["rows"])
     assert audit["steps_from_wire"] == 0  # every governor-only step is on /companion/sr_commands
     assert [r["kind"] for r in audit["rows"]] == ["checkpoint"] + ["step"] * (live["cycles"] - 1)
@@ -143,8 +144,15 @@ def _fly_arducopter(tmp_path: Path, name: str, applet=None) -> tuple[dict, dict]
 @pytest.mark.skipif(find_ardupilot() is None, reason=SKIP_ARDUPILOT)
 def test_the_report_of_a_companion_log_on_arducopter(tmp_path):
     live, report = _fly_arducopter(tmp_path, "ap")
-    _check_against_live(report, live)
+    _check_against_live(report, live, truth=True)
     assert report["profile"] == "ardupilot" and report["companion_report"]
+    audit = report["audit"]  # governor-only, and every step's T_MC window and cycle also on SIM_STATE's truth
+    assert audit["source"] == "estimate and truth" and audit["truth_samples"] > 100
+    for row in audit["rows"]:
+        assert row["mc_truth_samples"] >= 5 and row["mc_max_truth"] <= row["cycle_max_truth"], row
+    assert report["max_pnorm_mc"] == max(r["mc_max_truth"] for r in audit["rows"])
+    assert report["safety_violations"] == sum(r["mc_max_truth"] > audit["timing"]["rho_m"] for r in audit["rows"])
+    assert report["max_pnorm_mc_estimate"] == max(r["mc_max"] for r in audit["rows"])
 
 
 def test_a_companion_log_without_its_design_is_one_line(tmp_path):

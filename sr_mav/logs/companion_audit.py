@@ -297,7 +297,45 @@ def build_audit(state, truncated: bool) -> dict:
     }
     if state.autopilot.counts["events"]:
         _autopilot_audit(state, audit, steps)
+    elif len(state.autopilot.truth_t):
+        _governor_only_truth(state, audit, steps)
     return audit
+
+
+def _governor_only_truth(state, audit: dict, steps: list[dict]) -> None:
+    """Governor-only (no SR_EVENT: a stock autopilot) with a simulator's truth (SIM_STATE): each step's T_MC
+    window (``tick .. tick + T_MC``) and cycle (to the next step) on truth, against the setpoint held then.
+    Only when every window has truth in it (ArduCopter SITL sends SIM_STATE every 20 ms when asked; a lockstep
+    ``sr-mav sim``, asked for none, a few in a whole flight): else the audit stays on the estimate alone."""
+    ap, t = state.autopilot, state.timing
+    if not steps:
+        return
+    cp_t = np.array([s["tick"] * t.dt_ms for s in steps], dtype=np.int64)
+    sps = np.array([steps[0]["old_sp"]] + [s["sp"] for s in steps]).reshape(-1, 12)
+    tr_t, tr_pn, tr_x = ap._pnorms(ap.truth_t, ap.truth_x, cp_t, sps)
+    start, end = audit["mission_start_tick"], audit["mission_end_tick"]
+    end_ms = None if end is None else (end + 1) * t.dt_ms - 1
+    columns = []
+    for i in range(len(audit["rows"])):
+        lo = int(cp_t[i])
+        last = int(cp_t[i + 1]) - 1 if i + 1 < len(cp_t) else end_ms
+        mc_max, samples = _max_in(tr_t, tr_pn, lo, lo + t.n_mc * t.dt_ms)
+        if not samples:
+            return
+        columns.append((mc_max, samples, _max_in(tr_t, tr_pn, lo, last)[0]))
+    ap.truth_trace = (tr_t, tr_pn, tr_x[:, :3].astype(np.float64))
+    for row, (mc_max, samples, cycle_max) in zip(audit["rows"], columns):
+        row.update(mc_max_truth=mc_max, mc_truth_samples=samples, cycle_max_truth=cycle_max,
+                   mc_truth_ok=mc_max <= t.rho_m)
+        if not row["mc_truth_ok"]:
+            row["findings"].append("mc_max_truth")
+    audit.update(_truth_totals(state, start, end))
+    audit.update({
+        "source": "estimate and truth" if audit["ground_truth"] else "estimate",
+        "mc_above_rho_m_truth": sum(r["mc_truth_ok"] is False for r in audit["rows"]),
+        "cycles_above_rho_m_truth": sum(r["cycle_max_truth"] is not None and r["cycle_max_truth"] > t.rho_m
+                                        for r in audit["rows"]),
+    })
 
 
 def _autopilot_audit(state, audit: dict, steps: list[dict]) -> None:

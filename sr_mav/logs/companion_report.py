@@ -338,6 +338,11 @@ def build_summary(state, audit: dict, path: Path, truncated: bool) -> dict:
     }
     if audit.get("sr_events"):
         _autopilot_summary(summary, audit, state, goal, rho_terminate)
+    elif audit["ground_truth"]:
+        rows = audit["rows"]
+        summary.update(max_pnorm_mc_estimate=summary["max_pnorm_mc"], max_pnorm_estimate=summary["max_pnorm"])
+        _truth_summary(summary, audit, [r["mc_max_truth"] for r in rows if r.get("mc_max_truth") is not None],
+                       goal, rho_terminate)
     return summary
 
 
@@ -352,11 +357,17 @@ def _autopilot_summary(s: dict, audit: dict, state, goal, rho_terminate: float) 
              sr_applet=audit["sr_applet"])
     s["max_pnorm"] = s["max_pnorm_estimate"]
     if audit["ground_truth"]:
-        on_truth = [w["mc_max_truth"] for w in windows if w["mc_max_truth"] is not None]
-        final = np.array(audit["final_position_ned_truth"])
-        s.update(max_pnorm_mc=max(on_truth, default=0.0), max_pnorm=max([audit["max_pnorm_truth"], *on_truth]),
-                 safety_violations=audit["mc_above_rho_m_truth"],
-                 final_error_m=None if goal is None else float(np.linalg.norm(final - goal)))
+        _truth_summary(s, audit, [w["mc_max_truth"] for w in windows if w["mc_max_truth"] is not None], goal,
+                       rho_terminate)
+    s.update(left_safe_set=s["max_pnorm"] > 1.0, terminated=s["max_pnorm"] > rho_terminate)
+
+
+def _truth_summary(s: dict, audit: dict, on_truth: list[float], goal, rho_terminate: float) -> None:
+    """The FC report's safety keys on truth (the estimate's stay in the ``*_estimate`` keys)."""
+    final = np.array(audit["final_position_ned_truth"])
+    s.update(ground_truth=True, max_pnorm_mc=max(on_truth, default=0.0),
+             max_pnorm=max([audit["max_pnorm_truth"], *on_truth]), safety_violations=audit["mc_above_rho_m_truth"],
+             final_error_m=None if goal is None else float(np.linalg.norm(final - goal)))
     s.update(left_safe_set=s["max_pnorm"] > 1.0, terminated=s["max_pnorm"] > rho_terminate)
 
 

@@ -18,6 +18,8 @@ FIGURES = ("pnorm_estimate.png", "xyz_estimate.png")
 OUTPUT_NAMES = (*FIGURES, AUDIT_CSV, SUMMARY_JSON)
 """The files ``report --out`` writes for a companion log."""
 NO_TRUTH = "governor-only audit on the companion's estimate: no ground truth (the autopilot's estimate is trusted)"
+WITH_TRUTH = ("governor-only audit on the companion's estimate, the MC windows and cycles also on the simulator's "
+              "truth (SIM_STATE)")
 FULL_SR = "full SR with the autopilot's sr_fc applet: MC windows from its SR_EVENTs"
 FULL_SR_NO_APPLET = "full SR on the autopilot (SR_EVENTs, no sr_fc applet heard): MC windows from its SR_EVENTs"
 
@@ -28,7 +30,7 @@ def format_companion_audit(audit: dict, max_rows: int = 12) -> str:
     if audit.get("sr_events"):
         return format_autopilot_audit(audit, max_rows)
     t = audit["timing"]
-    lines = [NO_TRUTH,
+    lines = [WITH_TRUTH if audit["ground_truth"] else NO_TRUTH,
              (f"{audit['cycles']} steps; checked against T_est {t['n_est']}, T_MC {t['n_mc']}, T_RB {t['n_rb']} "
               f"ticks of {t['dt_control_s'] * 1000:g} ms, rho_s {t['rho_s']:g}, rho_m {t['rho_m']:g}; mission from "
               f"tick {audit['mission_start_tick']} to {audit['mission_end_tick']} ({audit['mission_start_from']})")]
@@ -56,6 +58,12 @@ def format_companion_audit(audit: dict, max_rows: int = 12) -> str:
                  f"above rho_m: {audit['mc_above_rho_m']}; cycles above rho_m after T_MC: "
                  f"{audit['cycles_above_rho_m']} (notice); time outside E(1): {audit['outside_e1_s']:g} s "
                  f"({audit['estimates']} estimates)")
+    if audit["ground_truth"]:
+        lines.append(f"on truth (SIM_STATE, EKF origin: {audit['truth_origin']}): MC windows above rho_m: "
+                     f"{audit['mc_above_rho_m_truth']}; cycles above rho_m after T_MC: "
+                     f"{audit['cycles_above_rho_m_truth']}; largest {_num(audit['max_pnorm_truth'])}; time outside "
+                     f"E(1): {audit['outside_e1_truth_s']:g} s ({audit['truth_samples']} samples, every "
+                     f"{audit['truth_period_ms']:g} ms)")
     protocol = audit["sc_test_failed"] or audit["no_estimate"]
     safety = audit["mc_above_rho_m"] or audit["outside_e1_ticks"]
     clean = not (protocol or safety)
@@ -64,6 +72,10 @@ def format_companion_audit(audit: dict, max_rows: int = 12) -> str:
                "rho_m" if clean else f"FINDINGS on the estimate (see above): {kinds}")
     if clean and audit["cycles_above_rho_m"]:
         verdict += f" ({audit['cycles_above_rho_m']} cycles above rho_m after T_MC, with no rollback to end them)"
+    if audit["ground_truth"]:
+        bad = audit["mc_above_rho_m_truth"] or audit["outside_e1_truth_samples"]
+        verdict += ("; on truth: FINDINGS (safety violations, see above)" if bad else
+                    "; on truth: every MC window within rho_m, never outside E(1)")
     if audit["truncated"]:
         verdict += "; the log is TRUNCATED"
     lines.append(verdict)
