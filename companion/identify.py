@@ -3,8 +3,10 @@
 The companion's take-over (:mod:`companion.phases`: ready, mode, arm, take-off), then a hover point and
 the step plan of :func:`sr_mav.control.identify.step_plan` (north, east, down and yaw steps, each held on the
 autopilot's clock), every estimate kept as a :class:`~sr_mav.control.identify.TelemetrySample` with the
-setpoint then in force. The fit, P and the SR levels are :mod:`sr_mav.control.identify`'s; the file is
-:mod:`sr_mav.control.design_file`'s, read back by ``sr-mav companion --design FILE``. docs/identify.md.
+setpoint then in force. The fit, P and the SR levels are :mod:`sr_mav.control.identify`'s. Before the landing,
+the validation flights (:mod:`companion.validation_flight`) fly the mission with the derived design and narrow
+its levels until they hold. The file is :mod:`sr_mav.control.design_file`'s, read back by ``sr-mav companion
+--design FILE``. docs/identify.md.
 """
 
 from __future__ import annotations
@@ -12,16 +14,27 @@ from __future__ import annotations
 import json
 import math
 import sys
+from contextlib import suppress
 from pathlib import Path
 
 import numpy as np
 
 from companion.options import CompanionOptions
 from companion.process import CompanionProcess
+from companion.validation_flight import ValidationFlights
 from sr_mav.config import SRMavConfig
 from sr_mav.control.design_file import design_document, write_design
-from sr_mav.control.identify import IdentifyConfig, TelemetrySample, fit_closed_loop, identified_p, step_plan
-from sr_mav.errors import UsageError
+from sr_mav.control.identify import (
+    ClosedLoopFit,
+    IdentifiedDesign,
+    IdentifyConfig,
+    TelemetrySample,
+    fit_closed_loop,
+    identified_p,
+    step_plan,
+)
+from sr_mav.control.validation import FAMILIES, ValidationConfig, initial_margin
+from sr_mav.errors import SRMavError, UsageError
 from sr_mav.mavlink.companion_handlers import checked_estimate
 from sr_mav.mavlink.companion_link import CompanionError
 from sr_mav.mavlink.protocol import paired
@@ -30,13 +43,22 @@ from sr_mav.sr.governors import make_governor
 from sr_mav.vehicle.frames import paper_to_ned
 
 
-class IdentifyProcess(CompanionProcess):
-    """The companion process, with the step plan flown instead of the SR mission."""
+class IdentifyProcess(ValidationFlights, CompanionProcess):
+    """The companion process, with the step plan flown instead of the SR mission, then the validation flights.
+
+    :param validation: how much the validation flies (None: no validation, the design is written unvalidated)
+    :param log_dir: where the validation flights' companion logs go
+    """
 
     def __init__(self, config: SRMavConfig, options: CompanionOptions, hover: tuple[float, float, float],
-                 ident: IdentifyConfig):
-        super().__init__(config, make_governor("baseline"), options)  # the supervisor is not used
+                 ident: IdentifyConfig, validation: ValidationConfig | None = None, log_dir: Path | None = None):
+        super().__init__(config, make_governor("baseline"), options)  # replaced by each validation flight's
+        self.validating = False
+        """True once the steps are flown: :meth:`fly` is then the SR mission of a validation flight."""
+        self.config = config
         self.ident = ident
+        self.validation = validation
+        self.log_dir = log_dir
         self.next_job = "identifying"
         self.plan = step_plan(paper_to_ned(hover), 0.0, ident)
         self.samples: list[TelemetrySample] = []
@@ -70,7 +92,7 @@ class IdentifyProcess(CompanionProcess):
             self._stream_setpoint(always=True)
         return msgs
 
-    def fly(self) -> None:
+    def fly_steps(self) -> None:
         """The hover point, settled, then each hold of the plan for its time on the autopilot's clock."""
         hover = self.plan[0][1]
         self.go_to_start(hover, "flying to the hover point")
@@ -87,17 +109,53 @@ class IdentifyProcess(CompanionProcess):
             self._x_sp = None
         self.hold_target = hover
 
-    def run(self) -> list[TelemetrySample]:
+    def fly(self) -> None:
+        """The step plan, or (once a validation flight has set its supervisor) the SR mission."""
+        if self.validating:
+            super().fly()
+        else:
+            self.fly_steps()
+
+    def run(self) -> tuple[ClosedLoopFit, IdentifiedDesign, dict[str, float], dict | None]:
+        """Take-over, the steps, the fit and the validation flights, then the landing (or the hold)."""
         try:
             self.wait_for_autopilot()
             self.prepare()
             self.fly()
+            try:
+                result = self.derive()
+            except SRMavError:
+                with suppress(SRMavError):
+                    self.land_or_hold()
+                raise
             self.land_or_hold()
         finally:
             self.link.close()
             if self.recorder is not None:
                 self.recorder.close()
-        return self.samples
+        return result
+
+    def derive(self) -> tuple[ClosedLoopFit, IdentifiedDesign, dict[str, float], dict | None]:
+        """The fit, P and levels from the samples; then, with valid levels, the validation flights."""
+        if len(self.samples) < 100:
+            raise CompanionError(f"only {len(self.samples)} estimates were received during the step flight: "
+                                 "nothing to fit")
+        fit = fit_closed_loop(self.samples, self.ident)
+        identified = identified_p(fit, self.config, self.ident)
+        sr = identified.levels.overrides()
+        if self.validation is None:
+            return fit, identified, sr, None
+        if not sr:
+            why = f"nothing to validate: {identified.levels.reason}"
+            return fit, identified, sr, {"passed": False, "governors": {f: {"passed": False, "reason": why}
+                                                                        for f in FAMILIES}}
+        sr["step_margin"] = initial_margin(fit.sim_fit_pct, self.config.sr.step_margin)
+        self.log(f"validating the design: the mission with {', '.join(FAMILIES)} (at least "
+                 f"{self.validation.cycles} cycles each), step margin {sr['step_margin']:.3g} from the fit")
+        self.validating = True
+        self.hold_target = None
+        record, sr = self.validate(self.config, identified.p, sr, self.validation, self.log_dir)
+        return fit, identified, sr, record
 
 
 def _describe(offset: np.ndarray) -> str:
@@ -111,32 +169,45 @@ def _describe(offset: np.ndarray) -> str:
     return "the hover point"
 
 
+def validation_log_dir(out: str | Path) -> Path:
+    """Where the validation flights' logs go: beside the design file, ``NAME-validation/``."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}-validation")
+
+
 def run_identify(config: SRMavConfig, options: CompanionOptions, out: str, force: bool = False,
                  hover: tuple[float, float, float] | None = None, ident: IdentifyConfig | None = None,
-                 as_json: bool = False) -> int:
-    """Entry point of ``sr-mav identify``: fly, fit, write the design file, print the fit's quality."""
+                 as_json: bool = False, validation: ValidationConfig | None = None) -> int:
+    """Entry point of ``sr-mav identify``: fly, fit, validate, write the design file, print the figures.
+
+    ``validation`` None writes the design unvalidated (``sr-mav companion`` then flies it only with
+    ``--allow-unvalidated``)."""
     ident = ident or IdentifyConfig()
     if Path(out).exists() and not force:
         raise UsageError(f"{out} exists: not overwritten (--force to replace it)")
+    log_dir = validation_log_dir(out)
+    old_logs = sorted(log_dir.glob("round*.mcap")) if log_dir.is_dir() else []
+    if old_logs and validation is not None:
+        if not force:
+            raise UsageError(f"{log_dir} holds validation logs of an earlier run: not overwritten (--force to "
+                             "replace them)")
+        for old in old_logs:
+            old.unlink()
     if hover is None:  # the mission's midpoint: room for the +/- steps on every axis
         hover = tuple(float(v) for v in (np.array(config.mission.start) + np.array(config.mission.goal)) / 2)
     if hover[2] - ident.step_m < 1.0:
         raise UsageError(f"the hover point's altitude {hover[2]:g} m leaves less than 1 m under the "
                          f"{ident.step_m:g} m down step (--at X,Y,Z)")
-    process = IdentifyProcess(config, options, hover, ident)
-    samples = process.run()
-    if len(samples) < 100:
-        raise CompanionError(f"only {len(samples)} estimates were received during the step flight: nothing to fit")
-    fit = fit_closed_loop(samples, ident)
-    identified = identified_p(fit, config, ident)
-    levels = identified.levels
+    process = IdentifyProcess(config, options, hover, ident, validation, log_dir)
+    fit, identified, sr, record = process.run()
     source = {"url": options.url, "profile": options.profile, "hover": json.dumps(list(hover)),
-              "samples": str(len(samples))}
-    doc = design_document(fit, identified, source, sr=levels.overrides(),
-                          box=list(config.control.box.half_widths()))
+              "samples": str(len(process.samples))}
+    doc = design_document(fit, identified, source, sr=sr, box=list(config.control.box.half_widths()),
+                          validation=record)
     path = write_design(out, doc, force=force)
-    result = {"design_file": str(path), "samples": len(samples), "fit": doc["fit"], "noise_floor": doc["noise_floor"],
-              "recommended": doc["recommended"], "sr": doc["sr"]}
+    result = {"design_file": str(path), "samples": len(process.samples), "fit": doc["fit"],
+              "noise_floor": doc["noise_floor"], "recommended": doc["recommended"], "sr": doc["sr"],
+              "validation": doc["validation"]}
     if as_json:
         print(json.dumps(result))
     else:
@@ -154,7 +225,17 @@ def _print_fit(result: dict) -> None:
     print("  poles (1/s): " + ", ".join(f"{re:.3g}{'+' if im >= 0 else '-'}{abs(im):.3g}j" if im else f"{re:.3g}"
                                        for re, im in fit["poles_c"]))
     print(f"  hover ||e||_P^2: q50 {floor['q50']:.3g}, q90 {floor['q90']:.3g}, max {floor['max']:.3g}")
-    levels = "kept" if not result["sr"] else ", ".join(f"{k} = {v:.4g}" for k, v in result["sr"].items())
+    levels = "none" if not result["sr"] else ", ".join(f"{k} = {v:.4g}" for k, v in result["sr"].items())
     print(f"  SR levels: {levels} ({rec['reason']})" if rec.get("reason") else f"  SR levels: {levels}")
+    validation = result["validation"]
+    if validation is None:
+        print("  validation: not flown (--no-validate): sr-mav companion flies this design only with "
+              "--allow-unvalidated")
+    else:
+        for family, g in validation["governors"].items():
+            figures = (f"{g['cycles']} cycles on {g['on']}, MC windows up to {g['mc_max']:.4g}, cycles up to "
+                       f"{g['cycle_max']:.4g}" if "cycles" in g else "")
+            verdict = "passed" if g["passed"] else f"REFUSED ({g['reason']})"
+            print(f"  validation, {family}: {verdict}" + (f"; {figures}" if figures else ""))
     print(f"wrote {result['design_file']}; fly with: sr-mav companion --design {result['design_file']}",
           file=sys.stderr)

@@ -25,6 +25,8 @@ class CompanionOptions:
     """At the goal, land and wait for the autopilot to disarm; else hold there."""
     design_path: str | None = None
     """An SR design file (``sr-mav identify``): its P and SR levels replace the reference design's."""
+    allow_unvalidated: bool = False
+    """Fly a design file whose validation flights do not cover the governor (else one line, exit 2)."""
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Where the mission's (0, 0, 0) is in the autopilot's local frame, in mission coordinates (x, y, altitude)."""
     log_feed_fd: int | None = None

@@ -23,7 +23,7 @@ from companion.options import CompanionOptions
 from companion.phases import AutopilotPhases
 from sr_mav.config import SRMavConfig
 from sr_mav.control.design import build_design
-from sr_mav.control.design_file import load_design
+from sr_mav.control.design_file import UnvalidatedDesign, load_design
 from sr_mav.errors import SRMavError
 from sr_mav.mavlink.autopilot_profiles import PROFILES
 from sr_mav.mavlink.companion_handlers import (
@@ -62,7 +62,7 @@ class CompanionProcess(AutopilotPhases):
         o = self.options = options
         if o.profile not in PROFILES:
             raise SRMavError(f"unknown profile {o.profile!r} (choose from: {', '.join(PROFILES)})")
-        self.design = load_design(o.design_path, config) if o.design_path else build_design(config)
+        self.design = self._design(config, governor)
         self.supervisor = Supervisor(self.design, governor)
         self.link = MavLink(o.url, COMPANION_SYSTEM_ID, COMPANION_COMPONENT_ID, "fc",
                             LinkSigning(o.key) if o.key is not None else None, fd=o.connect_fd,
@@ -103,6 +103,16 @@ class CompanionProcess(AutopilotPhases):
                                        pair_tolerance_ms=0 if o.clock == "lockstep" else PAIR_TOLERANCE_MS,
                                        grant_ticks=_grant_ticks() if o.clock == "lockstep" else 0,
                                        grant_mode=_grant_mode(own_log=self.recorder is not None))
+
+    def _design(self, config: SRMavConfig, governor: Governor):
+        """The reference design, or ``--design``'s, refused in one line unless validated for the governor."""
+        o = self.options
+        if not o.design_path:
+            return build_design(config)
+        try:
+            return load_design(o.design_path, config, None if o.allow_unvalidated else governor.name)
+        except UnvalidatedDesign as exc:
+            raise UnvalidatedDesign(f"{exc}; --allow-unvalidated flies it anyway") from None
 
     def _idle_work(self) -> bool:
         """One piece of log writing while nothing has arrived; False when there is none."""

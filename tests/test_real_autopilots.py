@@ -149,7 +149,7 @@ def test_the_companion_flies_a_short_mission_on_px4_with_its_identified_design_a
     for attempt in range(2):
         with px4(tmp_path / f"px4-{attempt}") as ap:
             t0 = time.monotonic()
-            proc = start_companion(ap.url, "px4", config, "--land", "--design", str(PX4_DESIGN))
+            proc = start_companion(ap.url, "px4", config, "--land", "--design", str(PX4_DESIGN), "--allow-unvalidated")
             rc, summary, err = finish_companion(proc, 300)
             wall_s = time.monotonic() - t0
         # PX4's own quirk, about 1 boot in 25 (docs/autopilots.md): it takes off but hovers 1.5-2.4 m from the
@@ -198,19 +198,32 @@ def test_an_arducopter_never_ready_in_time_is_one_line_with_its_reason(shared_bo
 
 @needs_ardupilot
 def test_identify_on_arducopter_writes_a_design_the_companion_flies(tmp_path, shared_boot, short_mission):
-    """Short holds (3 s, 51 s of autopilot time in all): the fit, the file, and, once identify has landed, the
+    """Short holds (3 s, 51 s of autopilot time in all), the fit, the validation flights (the short mission, at
+    least 5 cycles per governor family, judged on SIM_STATE's truth), the file, and, once identify has landed, the
     short mission with it on the same boot (a landed, disarmed ArduCopter takes off again); the boot the
     never-ready companion had (defined right above; both last in the file, so the boot stops right after)."""
     design = tmp_path / "ap-design.json"
     ap, _ = shared_boot
     out = subprocess.run(sr_mav_cmd("identify", "--connect", ap.url, "--out", str(design), "--hold", "3",
-                                    "--json", "--config", str(short_mission), "--at", "1.5,1.5,2.5", "--land"),
-                         capture_output=True, text=True, cwd=WORKDIR, timeout=240)
+                                    "--validation-cycles", "5", "--json", "--config", str(short_mission),
+                                    "--at", "1.5,1.5,2.5", "--land"),
+                         capture_output=True, text=True, cwd=WORKDIR, timeout=400)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "landed and disarmed" in out.stderr, out.stderr[-3000:]
-    proc = start_companion(ap.url, "ardupilot", short_mission, "--design", str(design))
-    rc, summary, err = finish_companion(proc, 180)
     result = json.loads(out.stdout)
+    validation, sr = result["validation"], result["sr"]
+    passed = [family for family, g in validation["governors"].items() if g["passed"]]
+    assert validation["passed"] and passed and validation["on"] == "truth", validation
+    for family in passed:  # what passed was flown at the written levels, within them, on truth
+        g = validation["governors"][family]
+        assert g["cycles"] >= 5 and g["on"] == "truth" and g["mc_max"] <= sr["rho_m"] and g["cycle_max"] < 1, g
+    flown = [m for round_ in validation["rounds"] for m in round_]
+    logs = sorted((tmp_path / "ap-design-validation").glob("round*.mcap"))
+    assert len(logs) == sum(len(m["logs"]) for m in flown) >= len(passed)
+    assert sr["step_margin"] >= 0.15 and validation["initial"]["step_margin"] >= 0.15  # from the fit, >= the floor
+    governor = "analytic" if "analytic" in passed else "baseline"
+    proc = start_companion(ap.url, "ardupilot", short_mission, "--design", str(design), "--governor", governor)
+    rc, summary, err = finish_companion(proc, 180)
     assert result["samples"] > 3000 and result["fit"]["n_segments"] == 17
     assert min(result["fit"]["sim_fit_pct"][axis] for axis in ("north", "east")) > 80  # ArduCopter tracks cleanly
     assert all(re < 0 for re, _ in result["fit"]["poles_c"])

@@ -112,7 +112,8 @@ def _cmd_companion(args: argparse.Namespace) -> int:
 
     governor = make_governor(args.governor, args.policy)  # fails before connecting
     options = _companion_options(
-        args, clock=args.clock, design_path=args.design, log_feed_fd=args.log_feed, log_path=args.log,
+        args, clock=args.clock, design_path=args.design, allow_unvalidated=args.allow_unvalidated,
+        log_feed_fd=args.log_feed, log_path=args.log,
         link_loss=args.link_loss, link_delay=args.link_delay, link_seed=_link_seed(args), connect_fd=args.connect_fd,
         flight_id=args.flight_id, progress_out=args.progress_out)
     return run_companion(_load(args), governor, options, args.summary_out, args.json,
@@ -132,9 +133,12 @@ def _companion_options(args: argparse.Namespace, **extra) -> CompanionOptions:
 def _cmd_identify(args: argparse.Namespace) -> int:
     from companion.identify import run_identify
     from sr_mav.control.identify import IdentifyConfig
+    from sr_mav.control.validation import ValidationConfig
 
     ident = IdentifyConfig(step_m=args.step, hold_s=args.hold, hover_s=args.hold)
-    return run_identify(_load(args), _companion_options(args), args.out, args.force, args.at, ident, args.json)
+    validation = None if args.no_validate else ValidationConfig(cycles=args.validation_cycles)
+    return run_identify(_load(args), _companion_options(args), args.out, args.force, args.at, ident, args.json,
+                        validation)
 
 
 REALTIME_BEHIND = 0.95

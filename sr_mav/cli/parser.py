@@ -37,6 +37,7 @@ from sr_mav.cli.commands import (
     _cmd_sim,
     _cmd_train,
 )
+from sr_mav.control.validation import ValidationConfig
 from sr_mav.errors import UsageError
 
 
@@ -190,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--design", default=None, metavar="FILE",
                    help="an SR design file from `sr-mav identify`: its P (and SR levels) fit the autopilot's own "
                         "closed loop (default: the reference LQR design)")
+    p.add_argument("--allow-unvalidated", action="store_true",
+                   help="fly a --design whose validation flights do not cover --governor (or that has none): "
+                        "for experiments on the design itself")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
                    help="the autopilot's clock; with lockstep the companion polls instead of sleeping between "
                         "ticks (faster, uses a core)")
@@ -220,6 +224,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step", type=positive_arg, default=1.0, metavar="M", help="position step amplitude (default 1 m)")
     p.add_argument("--hold", type=positive_arg, default=10.0, metavar="S",
                    help="how long each step is held, autopilot seconds (default 10; 17 holds)")
+    p.add_argument("--validation-cycles", type=count_arg, default=ValidationConfig.cycles, metavar="N",
+                   help="after the fit, fly the mission with the derived design until baseline and analytic have "
+                        "each flown N SR cycles, and narrow rho_m and the step margin until every MC window stays "
+                        f"within rho_m and every cycle within E(1) (default {ValidationConfig.cycles}; "
+                        "docs/identify.md, Validation)")
+    p.add_argument("--no-validate", action="store_true",
+                   help="write the design without validation flights (sr-mav companion then flies it only with "
+                        "--allow-unvalidated)")
     _add_key_options(p)
     p.set_defaults(func=_cmd_identify)
 

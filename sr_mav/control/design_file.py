@@ -20,13 +20,20 @@ from sr_mav.config import SRConfig, SRMavConfig, checked_number, show
 from sr_mav.config.files import read_document
 from sr_mav.control.design import Design, build_design
 from sr_mav.control.identify import ClosedLoopFit, IdentifiedDesign
+from sr_mav.control.validation import FAMILIES, validated_for
 from sr_mav.errors import ConfigError
 from sr_mav.vehicle.dynamics import N_STATES, STATE_NAMES
 
 FORMAT = "sr-mav-design"
 VERSION = 1
-SR_KEYS = ("rho_s", "rho_m", "t_est_s")
+SR_KEYS = ("rho_s", "rho_m", "t_est_s", "step_margin")
 """The ``sr`` settings a design file may override."""
+MAX_REASON_CHARS = 1000
+"""Longest text a validation record's reason may have (it is printed in a one-line refusal)."""
+
+
+class UnvalidatedDesign(ConfigError):
+    """A design file whose validation does not cover the governor asked for."""
 REQUIRED = ("format", "version", "source", "state_order", "dt_s", "a_d", "a_c", "p")
 P_EIGENVALUE_RANGE = (1e-6, 1e6)
 """P's eigenvalues (SI units): E(1)'s semi-axes 1/sqrt(lambda) between 1 mm and 1 km. The reference, identified
@@ -40,7 +47,8 @@ DT_RANGE_S = (1e-4, 1.0)
 
 
 def design_document(fit: ClosedLoopFit, identified: IdentifiedDesign, source: dict[str, str],
-                    sr: dict[str, float] | None = None, box: list[float] | None = None) -> dict[str, Any]:
+                    sr: dict[str, float] | None = None, box: list[float] | None = None,
+                    validation: dict[str, Any] | None = None) -> dict[str, Any]:
     """The JSON object of a design file.
 
     :param fit: the fitted closed loop
@@ -48,6 +56,8 @@ def design_document(fit: ClosedLoopFit, identified: IdentifiedDesign, source: di
     :param source: where the data came from, e.g. ``{"url": ..., "profile": ..., "autopilot": ...}``
     :param sr: overrides the companion applies (a subset of :data:`SR_KEYS`), e.g. ``levels.overrides()``
     :param box: the safety box half-widths P was derived in (recorded for the reader)
+    :param validation: the record of the validation flights (:mod:`sr_mav.control.validation`), or None: a
+        design the companion flies only with ``--allow-unvalidated``
     """
     if not all(isinstance(k, str) and isinstance(v, str) for k, v in source.items()):
         raise ConfigError("design file: source must map strings to strings")
@@ -68,6 +78,7 @@ def design_document(fit: ClosedLoopFit, identified: IdentifiedDesign, source: di
         "recommended": _finite_or_none({"rho_s": levels.rho_s, "rho_m": levels.rho_m, "t_est_s": levels.t_est_s,
                                         "valid": levels.valid, "reason": levels.reason}),
         "sr": dict(sr or {}),
+        "validation": _finite_or_none(validation),
     }
 
 
@@ -113,17 +124,24 @@ def read_design(path: str | Path) -> dict[str, Any]:
     if np.max(np.linalg.eigvals(out["a_c"]).real) >= 0:
         raise ConfigError(f"design file {path}: a_c is not Hurwitz (the identified loop is not stable)")
     out["sr"] = _check_sr(doc.get("sr", {}), path)
+    out["validation"] = _check_validation(doc.get("validation"), path)
     return out
 
 
-def load_design(path: str | Path, config: SRMavConfig | None = None) -> Design:
+def load_design(path: str | Path, config: SRMavConfig | None = None, governor: str | None = None) -> Design:
     """The config's :class:`Design` with the file's ``sr`` overrides applied and P replaced by the file's.
+
+    ``governor``: refuse (:class:`UnvalidatedDesign`) a file whose validation flights do not cover it.
 
     ``p_box_only`` is replaced too (the identified P is box-only: the autopilot's gains are not known), so
     anything comparing the two sees no actuator constraint. ``a``, ``b``, ``k`` and ``l`` stay the reference
     model's: on a foreign autopilot they describe our own FC, not the vehicle governed.
     """
     doc = read_design(path)
+    if governor is not None:
+        ok, why = validated_for(doc["validation"], governor)
+        if not ok:
+            raise UnvalidatedDesign(f"design file {path} is not validated for {governor}: {why}")
     config = config or SRMavConfig()
     box = doc.get("box")
     if box is not None:  # P is the largest invariant ellipsoid in that box: in another box it means nothing
@@ -135,13 +153,16 @@ def load_design(path: str | Path, config: SRMavConfig | None = None) -> Design:
         if not same:
             raise ConfigError(f"design file {path}: its P was derived in the safety box {show(box)}, the "
                               f"configuration's is {ours}: fly with the --config it was identified with")
-    if doc["sr"]:
-        config = config.replace(sr=doc["sr"])
     try:
-        design = build_design(config)  # checks 0 < rho_s < rho_m < 1 and T_est on the tick grid
+        return design_with_p(config, doc["p"], doc["sr"])
     except ConfigError as exc:
         raise ConfigError(f"design file {path}: its sr settings do not fit the configuration: {exc}") from None
-    p = 0.5 * (doc["p"] + doc["p"].T)
+
+
+def design_with_p(config: SRMavConfig, p: np.ndarray, sr: dict[str, float]) -> Design:
+    """The config's design with the ``sr`` overrides and an identified P (the file's, or one being validated)."""
+    design = build_design(config.replace(sr=sr) if sr else config)  # checks 0 < rho_s < rho_m < 1, T_est's grid
+    p = 0.5 * (p + p.T)
     return dataclasses.replace(design, p=p, p_box_only=p)
 
 
@@ -198,8 +219,11 @@ def _check_sr(sr: Any, path: Path) -> dict[str, float]:
                           f"{', '.join(k if k.isidentifier() else show(k) for k in unknown[:5])} "
                           f"(known: {', '.join(SR_KEYS)})")
     for key, value in sr.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-            raise ConfigError(f"design file {path}: sr.{key} must be a positive number, got {show(value)}")
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        margin = key == "step_margin"  # the one setting that may be 0 (NaN fails both comparisons)
+        if not (number and (value >= 0 if margin else value > 0)):
+            kind = "a number >= 0" if margin else "a positive number"
+            raise ConfigError(f"design file {path}: sr.{key} must be {kind}, got {show(value)}")
     rho_s, rho_m = sr.get("rho_s"), sr.get("rho_m")
     if rho_s is not None and rho_m is not None and not rho_s < rho_m < 1:
         raise ConfigError(f"design file {path}: need 0 < rho_s < rho_m < 1, got rho_s={show(rho_s)}, "
@@ -211,3 +235,25 @@ def _check_sr(sr: Any, path: Path) -> dict[str, float]:
         except ConfigError as exc:
             raise ConfigError(f"design file {path}: {exc}") from None
     return out
+
+
+def _check_validation(validation: Any, path: Path) -> dict[str, Any] | None:
+    """None, or a record whose ``governors`` entries (what the companion's gate reads) are well formed."""
+    if validation is None:
+        return None
+    if not isinstance(validation, dict) or not isinstance(validation.get("governors"), dict):
+        raise ConfigError(f"design file {path}: validation must be an object with a governors object")
+    governors = validation["governors"]
+    unknown = sorted(str(k)[:40] for k in governors if k not in FAMILIES)
+    if unknown:
+        raise ConfigError(f"design file {path}: validation.governors: unknown {', '.join(map(show, unknown[:5]))} "
+                          f"(known: {', '.join(FAMILIES)})")
+    for name, entry in governors.items():
+        if not isinstance(entry, dict) or not isinstance(entry.get("passed"), bool):
+            raise ConfigError(f"design file {path}: validation.governors.{name} must be an object with a "
+                              "true/false passed")
+        reason = entry.get("reason", "")
+        if not isinstance(reason, str) or len(reason) > MAX_REASON_CHARS or not reason.isprintable():
+            raise ConfigError(f"design file {path}: validation.governors.{name}.reason must be printable text of "
+                              f"at most {MAX_REASON_CHARS} characters")
+    return validation

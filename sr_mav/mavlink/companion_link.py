@@ -169,6 +169,17 @@ class CompanionLink:
         """The version (``major.minor.patch``) an autopilot running sr-mav's onboard SR applet sends as ``SR_APPLET``
         (None: none heard)."""
 
+    def new_mission(self, supervisor: Supervisor) -> None:
+        """Another mission on the same link (``sr-mav identify``'s validation flights): a fresh supervisor and the
+        mission's own state; what the autopilot said about itself, and the link's counters, stay. A stock autopilot
+        found governor-only stays so (its first checkpoint is not asked again)."""
+        supervisor.sr_commands = supervisor.sr_commands and self.supervisor.sr_commands
+        self.supervisor = supervisor
+        self.held_setpoint = supervisor.setpoint
+        self.time_limit_reached = self.checkpoint_queued = False
+        self.in_doubt = self.refused_cycle = self.answer_level = None
+        self.granted_through = self.answer_ms = -1
+
     # --- commands -----------------------------------------------------------------------------
     def command(self, command: int, params: list[float], queue: bool = False) -> None:
         """Send a COMMAND_LONG (or queue it for the next datagram) and remember it until its ACK."""

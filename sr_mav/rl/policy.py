@@ -112,7 +112,7 @@ class RLGovernor(Governor):
             raise UsageError(f"policy {path or self.shipped} was trained for {self.actor.obs_dim} observations; "
                              f"--governor {self.name} observes {self.observations}")
         margin = meta.get("shield_margin")
-        self.shield = Shield(None if margin is None else float(margin))
+        self.shield = Shield(None if margin is None else float(margin), widen_to_design=True)
         self.path_p = float(meta.get("path_p", 1.0))
 
     def _action(self, inp: GovernorInput) -> np.ndarray:

@@ -134,16 +134,22 @@ class Shield:
     SR safety condition allows on the estimate; ``interventions`` counts the clipped requests.
     """
 
-    def __init__(self, margin: float | None = None):
+    def __init__(self, margin: float | None = None, widen_to_design: bool = False):
         self._bound = AnalyticGovernor(margin)
+        self._design_bound = AnalyticGovernor() if widen_to_design and margin is not None else None
         self.margin = margin
         """None: ``[sr] step_margin`` (from the input)."""
+        self.widen_to_design = widen_to_design
+        """A trained policy's shield: the input's ``[sr] step_margin`` where it is wider than ``margin`` (a design
+        validated on a foreign autopilot, ``sr-mav identify``), so the policy never steps past what it allows."""
         self.interventions = 0
         self.decisions = 0
 
     def __call__(self, alpha: float, inp: GovernorInput) -> float:
         self.decisions += 1
         limit = self._bound.alpha(inp)
+        if self._design_bound is not None and inp.margin > self.margin:
+            limit = min(limit, self._design_bound.alpha(inp))
         if alpha > limit:
             self.interventions += 1
             return limit

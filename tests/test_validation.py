@@ -1,0 +1,196 @@
+"""The validation of an identified design (sr_mav/control/validation.py): its judgement, its narrowing, its
+record in the design file, the companion's gate, and the policy's shield following a validated margin."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sr_mav.config import SRMavConfig
+from sr_mav.control.design_file import UnvalidatedDesign, design_document, load_design, read_design, write_design
+from sr_mav.control.validation import (
+    VALIDATED_BY,
+    FlightMeasure,
+    ValidationConfig,
+    initial_margin,
+    measure_from_audit,
+    narrow,
+    pooled,
+    validated_for,
+)
+from sr_mav.errors import ConfigError
+from sr_mav.sr.governors import Shield, governor_input, governor_names
+from tests.sitl import free_port, run_sr_mav
+
+CFG = ValidationConfig(cycles=20)
+RHO_S, RHO_M = 0.0012, 0.01
+
+
+def measure(governor: str, mc: float, cycle: float, cycles: int = 40, margin: float = 0.2,
+            rho_m: float = RHO_M) -> FlightMeasure:
+    return FlightMeasure(governor, rho_m, margin, cycles, mc, cycle, int(mc > rho_m), int(cycle > 1), "truth",
+                         ["x.mcap"])
+
+
+def test_every_registered_governor_is_covered_by_a_validation_flight():
+    assert set(VALIDATED_BY) == set(governor_names())
+
+
+def test_a_flight_passes_only_within_its_bounds_and_with_enough_cycles():
+    assert measure("analytic", 0.0090, 0.5).passed(CFG)
+    assert not measure("analytic", 0.0092, 0.5).passed(CFG)  # above rho_m / 1.1
+    assert not measure("analytic", 0.0050, 0.95).passed(CFG)  # a cycle above 1 / 1.1
+    assert not measure("analytic", 0.0050, 0.5, cycles=19).passed(CFG)
+    # baseline steps to the edge of E(rho_m) on the estimate: its MC bound is rho_m itself
+    assert measure("baseline", 0.0099, 0.5).passed(CFG) and not measure("baseline", 0.0101, 0.5).passed(CFG)
+
+
+def test_narrowing_widens_analytics_margin_in_proportion_to_its_overshoot():
+    step = narrow(RHO_S, RHO_M, 0.2, {"analytic": measure("analytic", 0.0098, 0.011)}, CFG)
+    level = 0.8 * RHO_M * RHO_M / (1.21 * 0.0098)  # the level that puts 0.0098 at rho_m / 1.1^2
+    assert step.step_margin == pytest.approx(1 - level / RHO_M) and step.rho_m == RHO_M and not step.refused
+    # a cycle far above rho_m (E(1) is the bound after MC) narrows it too
+    step = narrow(RHO_S, RHO_M, 0.2, {"analytic": measure("analytic", 0.005, 1.3)}, CFG)
+    assert step.step_margin == pytest.approx(1 - 0.8 / (1.21 * 1.3))
+    # more than max_margin: refused
+    step = narrow(RHO_S, RHO_M, 0.2, {"analytic": measure("analytic", 0.05, 0.5)}, CFG)
+    assert "analytic" in step.refused and "step margin above 0.8" in step.refused["analytic"]
+
+
+def test_narrowing_lowers_baselines_rho_m_for_a_cycle_and_refuses_an_mc_overshoot():
+    step = narrow(0.04, 0.6, 0.2, {"baseline": measure("baseline", 0.5, 1.3, rho_m=0.6)}, CFG)
+    assert step.rho_m == pytest.approx(0.6 / (1.21 * 1.3)) and not step.refused
+    step = narrow(RHO_S, RHO_M, 0.2, {"baseline": measure("baseline", 0.0105, 0.5)}, CFG)
+    assert "no rho_m changes" in step.refused["baseline"] and step.rho_m == RHO_M
+    step = narrow(0.2, 0.6, 0.2, {"baseline": measure("baseline", 0.5, 1.3, rho_m=0.6)}, CFG)
+    assert "below 2 rho_s" in step.refused["baseline"]  # 0.38 < 2 x 0.2
+    # enough cycles missing, within bounds: refused as too short a test, nothing narrowed
+    step = narrow(RHO_S, RHO_M, 0.2, {"baseline": measure("baseline", 0.005, 0.5, cycles=3)}, CFG)
+    assert "only 3 cycles" in step.refused["baseline"] and not step.notes
+
+
+def test_pooled_flights_keep_the_worst_and_sum_the_counts():
+    a, b = measure("analytic", 0.008, 0.3, cycles=12), measure("analytic", 0.011, 0.2, cycles=9)
+    p = pooled([a, b])
+    assert (p.cycles, p.mc_max, p.cycle_max, p.mc_above_rho_m, len(p.logs)) == (21, 0.011, 0.3, 1, 2)
+
+
+def test_the_measure_of_an_audit_is_on_truth_when_every_step_has_it():
+    rows = [{"mc_max": 0.004, "cycle_max": 0.006, "mc_max_truth": 0.005, "cycle_max_truth": 0.007},
+            {"mc_max": 0.011, "cycle_max": 0.012, "mc_max_truth": 0.009, "cycle_max_truth": 1.2}]
+    m = measure_from_audit("baseline", RHO_M, 0.2, {"rows": rows}, "l.mcap")
+    assert (m.on, m.cycles, m.mc_max, m.cycle_max, m.mc_above_rho_m, m.cycles_outside_e1) == \
+        ("truth", 2, 0.009, 1.2, 0, 1)
+    rows[1]["mc_max_truth"] = None
+    m = measure_from_audit("baseline", RHO_M, 0.2, {"rows": rows}, "l.mcap")
+    assert (m.on, m.mc_max, m.mc_above_rho_m) == ("estimate", 0.011, 1)
+
+
+def test_the_first_margin_is_what_the_position_fit_leaves_out():
+    assert initial_margin({"north": 96.8, "east": 96.1, "down": 78.3, "yaw": 10.0}, 0.15) == 0.217
+    assert initial_margin({"north": 99.0, "east": 99.5, "down": 98.0}, 0.15) == 0.15  # our own loop: the floor
+    assert initial_margin({"north": 27.0, "east": None, "down": float("nan")}, 0.15) == 0.6  # capped
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    """One fit of our own simulated loop (as tests/test_identify.py flies it)."""
+    from sr_mav.control.design import build_design
+    from sr_mav.control.identify import fit_closed_loop, identified_p, step_plan
+    from sr_mav.sr.identify_flight import fly_step_plan
+    from tests.test_identify import IDENT
+
+    config = SRMavConfig()
+    design = build_design(config)
+    fit = fit_closed_loop(fly_step_plan(design, step_plan(design.start_ned, 0.0, IDENT), seed=0, keep=0.6), IDENT)
+    return fit, identified_p(fit, config, IDENT)
+
+
+@pytest.fixture()
+def design_path(tmp_path, fitted):
+    """A function writing a design file of that fit with the given validation record."""
+    return lambda validation: _design(tmp_path, fitted, validation)
+
+
+def _design(tmp_path, fitted, validation):
+    fit, ident = fitted
+    doc = design_document(fit, ident, {"url": "udpin:0.0.0.0:14550", "autopilot": "sr-mav sim"},
+                          sr={"rho_s": RHO_S, "rho_m": RHO_M, "step_margin": 0.3}, validation=validation)
+    return write_design(tmp_path / "d.json", doc)
+
+
+def _record(baseline: bool, analytic: bool) -> dict:
+    return {"passed": baseline or analytic, "governors": {
+        "baseline": {"passed": baseline, "reason": "" if baseline else "its MC windows reach 0.0105"},
+        "analytic": {"passed": analytic, "reason": ""}}}
+
+
+def test_the_companion_gate_follows_the_record(design_path):
+    path = design_path(_record(baseline=False, analytic=True))
+    for name in ("analytic", "rl", "early-exit", "rl-early-exit"):
+        assert load_design(path, governor=name).p.shape == (12, 12)
+    for name in ("baseline", "conservative"):
+        with pytest.raises(UnvalidatedDesign, match=f"not validated for {name}: .*0.0105"):
+            load_design(path, governor=name)
+    assert load_design(path).config.sr.step_margin == 0.3  # no governor named, no gate (the validation flights)
+    assert validated_for(None, "analytic")[0] is False
+
+
+def test_the_companion_refuses_an_unvalidated_design_in_one_line(design_path):
+    path = design_path(None)
+    out = run_sr_mav("companion", "--design", str(path), "--governor", "analytic", "--connect-timeout", "1")
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    line = out.stderr.strip()
+    assert "\n" not in line and "has no validation record" in line and "--allow-unvalidated" in line
+    out = run_sr_mav("companion", "--design", str(path), "--allow-unvalidated", "--connect-timeout", "1",
+                     "--connect", f"udpin:127.0.0.1:{free_port()}")
+    assert out.returncode == 2 and "no autopilot heartbeat" in out.stderr  # past the gate, to the link
+
+
+@pytest.mark.parametrize("validation, fragment", [
+    ([], "validation must be an object"),
+    ({"governors": []}, "validation must be an object"),
+    ({"governors": {"warp": {"passed": True}}}, "unknown 'warp'"),
+    ({"governors": {"baseline": {"passed": 1}}}, "true/false passed"),
+    ({"governors": {"baseline": {"passed": False, "reason": "x" * 2000}}}, "at most 1000"),
+    ({"governors": {"baseline": {"passed": False, "reason": "a\x1b[2Jb"}}}, "printable"),
+])
+def test_a_crafted_validation_record_is_one_clear_error(design_path, validation, fragment):
+    path = design_path(_record(True, True))
+    doc = json.loads(path.read_text())
+    doc["validation"] = validation
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ConfigError, match=fragment):
+        read_design(path)
+
+
+@pytest.mark.parametrize("value, ok", [(0.0, True), (0.4, True), (-0.1, False), (1.0, False),
+                                       (float("nan"), False), (True, False), ("0.2", False)])
+def test_the_design_files_step_margin_is_checked(design_path, value, ok):
+    path = design_path(_record(True, True))
+    doc = json.loads(path.read_text())
+    doc["sr"]["step_margin"] = value
+    path.write_text(json.dumps(doc))  # (NaN as Python's json writes it: the reader must refuse it)
+    if ok:
+        assert read_design(path)["sr"]["step_margin"] == value
+    else:
+        with pytest.raises(ConfigError, match="step_margin|NaN is not a number"):
+            read_design(path)
+
+
+def test_a_policys_shield_follows_a_validated_margin_wider_than_its_own():
+    config = SRMavConfig()
+    p = np.eye(12)
+    goal, sp = np.zeros(12), np.zeros(12)
+    goal[0] = 10.0
+    est = sp.copy()
+    est[0] = 0.01
+    trained = Shield(0.15, widen_to_design=True)
+    plain = Shield(0.15)
+    at_default = governor_input(est, sp, goal, p, config.sr)
+    assert trained(1.0, at_default) == plain(1.0, at_default)  # the default margin: the same bits
+    wide = governor_input(est, sp, goal, p, config.replace(sr={"step_margin": 0.4}).sr)
+    assert trained(1.0, wide) < plain(1.0, wide)
+    assert trained(1.0, wide) == Shield(0.4)(1.0, wide)
