@@ -1,12 +1,15 @@
 """The full mission on the real autopilots: ArduCopter SITL and PX4 SITL, reference design vs identified design.
 
-For each autopilot: `sr-mav identify` once (a fresh autopilot, the step plan, a design file), then for every
-governor and both designs a fresh autopilot from boot and `sr-mav companion --land --log`; each companion log
-goes through `sr-mav report --json` (the governor-only audit on the companion's estimate). Both autopilots
-answer the SR commands UNSUPPORTED: this is governor-only SR (docs/autopilots.md).
+For each autopilot: `sr-mav identify` once (a fresh autopilot, the step plan, the fit, the validation
+flights, a design file), then for every governor, design and boot a fresh autopilot and `sr-mav companion
+--land --log`; each companion log goes through `sr-mav report --json` (the governor-only audit, on SIM_STATE
+truth where the autopilot sends it, else on the companion's estimate). A governor the design's validation
+does not cover is refused by the companion in one line: its row says so. Both autopilots answer the SR
+commands UNSUPPORTED: this is governor-only SR (docs/autopilots.md).
 
     PYTHONPATH=. python bench/bench_real_autopilots.py [--autopilots ardupilot,px4] [--governors baseline,analytic,rl]
-        [--px4-config docs/examples/px4_sih.toml] [--max-time S] [--json OUT]
+        [--designs reference,identified] [--boots N] [--design FILE] [--px4-config docs/examples/px4_sih.toml]
+        [--json OUT]
 
 ArduCopter runs at speed-up 10, PX4 at speed factor 3 (its README: stable there). The wall time of a run is
 from the companion's start (the autopilot's boot and EKF wait included) to its exit.
@@ -37,14 +40,16 @@ def _config_args(config: Path | None) -> list[str]:
     return ["--config", str(config)] if config is not None else []
 
 
-def identify(autopilot: str, workdir: Path, config: Path | None, step_m: float) -> tuple[Path, dict]:
+def identify(autopilot: str, workdir: Path, config: Path | None, step_m: float,
+             extra: list[str]) -> tuple[Path, dict]:
     out = workdir / f"{autopilot}-design.json"
     with _start(autopilot, workdir / "identify") as ap:
         t0 = time.monotonic()
         r = subprocess.run([*SR_MAV, "identify", "--connect", ap.url, "--profile", autopilot, "--out", str(out),
-                            "--land", "--json", "--step", str(step_m), *_config_args(config)],
+                            "--land", "--json", "--step", str(step_m), *_config_args(config), *extra],
                            capture_output=True, text=True, cwd=ROOT)
         wall = time.monotonic() - t0
+    (workdir / f"{autopilot}-identify.log").write_text(r.stderr)
     if r.returncode != 0:
         raise SystemExit(f"identify on {autopilot} failed: {r.stderr.strip().splitlines()[-1]}")
     result = json.loads(r.stdout)
@@ -53,28 +58,34 @@ def identify(autopilot: str, workdir: Path, config: Path | None, step_m: float) 
 
 
 def mission(autopilot: str, governor: str, design: Path | None, workdir: Path, config: Path | None,
-            tag: str) -> dict:
-    log = workdir / f"{autopilot}-{tag}-{governor}.mcap"
+            tag: str, boot: int = 0) -> dict:
+    log = workdir / f"{autopilot}-{tag}-{governor}-{boot}.mcap"
     args = ["--design", str(design)] if design is not None else []
-    with _start(autopilot, workdir / f"{tag}-{governor}") as ap:
+    with _start(autopilot, workdir / f"{tag}-{governor}-{boot}") as ap:
         t0 = time.monotonic()
         r = subprocess.run([*SR_MAV, "companion", "--connect", ap.url, "--profile", autopilot, "--governor", governor,
                             "--land", "--json", "--log", str(log), *args, *_config_args(config)],
                            capture_output=True, text=True, cwd=ROOT)
         wall = time.monotonic() - t0
-    row = {"autopilot": autopilot, "design": tag, "governor": governor, "exit": r.returncode, "wall_s": round(wall, 1)}
+    row = {"autopilot": autopilot, "design": tag, "governor": governor, "boot": boot, "exit": r.returncode,
+           "wall_s": round(wall, 1)}
     if r.stdout.strip():
         s = json.loads(r.stdout)
         row.update(reached=s["reached_goal"], mission_time_s=s["mission_time_s"], cycles=s["cycles"])
     else:
         row["error"] = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else "no output"
     rep = subprocess.run([*SR_MAV, "report", str(log), "--json"], capture_output=True, text=True, cwd=ROOT)
+    if not log.exists():
+        return row
     if rep.returncode == 0:
         report = json.loads(rep.stdout)
         summary = report.get("summary", report)
-        for key in ("b_point_mean", "b_point_max", "max_pnorm", "max_pnorm_mc", "safety_violations"):
+        for key in ("b_point_mean", "b_point_max", "max_pnorm", "max_pnorm_mc", "safety_violations",
+                    "ground_truth", "left_safe_set", "max_pnorm_mc_estimate", "max_pnorm_estimate"):
             if key in summary:
                 row[key] = summary[key]
+        audit = report.get("audit", {})
+        row["mc_above_rho_m_estimate"] = audit.get("mc_above_rho_m")
     else:
         row["report_error"] = rep.stderr.strip().splitlines()[-1] if rep.stderr.strip() else "failed"
     return row
@@ -96,6 +107,11 @@ def main() -> int:
     ap.add_argument("--reference-max-time", type=float, default=120.0, metavar="S",
                     help="PX4 with the reference design: the mission's time limit (autopilot s; its SC condition "
                          "never holds there, so the paper's 600 s would only take longer to say so)")
+    ap.add_argument("--designs", default="reference,identified", help="which designs to fly (default both)")
+    ap.add_argument("--boots", type=int, default=1, help="fresh boots per governor and design (default 1)")
+    ap.add_argument("--design", type=Path, default=None, metavar="FILE",
+                    help="fly this design file instead of identifying one (a single autopilot)")
+    ap.add_argument("--identify-args", default="", help="more arguments for sr-mav identify (one string)")
     ap.add_argument("--json", default=None, metavar="OUT")
     args = ap.parse_args()
     workdir = Path(tempfile.mkdtemp(prefix="bench-real-"))
@@ -108,18 +124,27 @@ def main() -> int:
             print(f"{autopilot}: binary absent, skipped", file=sys.stderr)
             continue
         config = Path(args.px4_config) if autopilot == "px4" and args.px4_config else None
-        design, result = identify(autopilot, workdir, config, args.px4_step if autopilot == "px4" else 1.0)
-        identified[autopilot] = result
-        print(f"{autopilot}: identified {json.dumps(result['fit']['sim_fit_pct'])}, noise floor q90 "
-              f"{result['noise_floor']['q90']:.3g}, sr {result['sr']}", file=sys.stderr)
+        designs = args.designs.split(",")
+        design = args.design
+        if "identified" in designs and design is None:
+            design, result = identify(autopilot, workdir, config, args.px4_step if autopilot == "px4" else 1.0,
+                                      args.identify_args.split())
+            identified[autopilot] = result
+            print(f"{autopilot}: identified in {result['wall_s']} s: {json.dumps(result['fit']['sim_fit_pct'])}, "
+                  f"noise floor q90 {result['noise_floor']['q90']:.3g}, sr {result['sr']}, validation "
+                  f"{json.dumps(result['validation'])}", file=sys.stderr)
         for governor in args.governors.split(","):
             reference_cfg = px4_reference if autopilot == "px4" else None
             for tag, d, cfg in (("reference", None, reference_cfg), ("identified", design, config)):
-                row = mission(autopilot, governor, d, workdir, cfg, tag)
-                rows.append(row)
-                print(json.dumps(row), file=sys.stderr)
-    keys = ("autopilot", "design", "governor", "reached", "mission_time_s", "cycles", "b_point_mean", "max_pnorm",
-            "safety_violations", "wall_s")
+                if tag not in designs:
+                    continue
+                for boot in range(args.boots):
+                    row = mission(autopilot, governor, d, workdir, cfg, tag, boot)
+                    rows.append(row)
+                    print(json.dumps(row), file=sys.stderr)
+    keys = ("autopilot", "design", "governor", "boot", "reached", "mission_time_s", "cycles", "ground_truth",
+            "max_pnorm_mc", "safety_violations", "mc_above_rho_m_estimate", "max_pnorm", "left_safe_set", "wall_s",
+            "error")
     print("| " + " | ".join(keys) + " |")
     print("|" + " --- |" * len(keys))
     for row in rows:

@@ -190,7 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "See docs/autopilots.md.")
     p.add_argument("--design", default=None, metavar="FILE",
                    help="an SR design file from `sr-mav identify`: its P (and SR levels) fit the autopilot's own "
-                        "closed loop (default: the reference LQR design)")
+                        "closed loop; flown only with a governor its validation flights cover (default: the "
+                        "reference LQR design)")
     p.add_argument("--allow-unvalidated", action="store_true",
                    help="fly a --design whose validation flights do not cover --governor (or that has none): "
                         "for experiments on the design itself")
@@ -214,8 +215,11 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Take over the autopilot as `sr-mav companion` does, fly north, east, down and "
                                    "yaw steps around a hover point on its clock, fit a linear model of the tracking "
                                    "error (least squares with instrumental variables), derive P (the invariant-"
-                                   "ellipsoid SDP in the safety box) and SR levels above the hover noise, and write "
-                                   "a design file for `sr-mav companion --design FILE`. See docs/identify.md.")
+                                   "ellipsoid SDP in the safety box) and SR levels above the hover noise, validate them by "
+                                   "flying the mission with baseline and analytic (narrowing the levels until every "
+                                   "MC window stays within rho_m and every cycle within E(1), on the simulator's "
+                                   "truth where the autopilot sends it), and write a design file for `sr-mav "
+                                   "companion --design FILE`. See docs/identify.md.")
     p.add_argument("--out", required=True, metavar="FILE", help="the design file to write (never overwritten)")
     p.add_argument("--force", action="store_true", help="overwrite --out")
     p.add_argument("--at", type=point_arg, default=None, metavar="X,Y,Z",
