@@ -140,8 +140,11 @@ class IdentifyProcess(ValidationFlights, CompanionProcess):
         if len(self.samples) < 100:
             raise CompanionError(f"only {len(self.samples)} estimates were received during the step flight: "
                                  "nothing to fit")
-        fit = fit_closed_loop(self.samples, self.ident)
-        identified = identified_p(fit, self.config, self.ident)
+        def work():
+            fit = fit_closed_loop(self.samples, self.ident)
+            return fit, identified_p(fit, self.config, self.ident)
+
+        fit, identified = self.in_background(work, "fitting the closed loop")
         sr = identified.levels.overrides()
         if self.validation is None:
             return fit, identified, sr, None
@@ -150,8 +153,10 @@ class IdentifyProcess(ValidationFlights, CompanionProcess):
             return fit, identified, sr, {"passed": False, "governors": {f: {"passed": False, "reason": why}
                                                                         for f in FAMILIES}}
         sr["step_margin"] = initial_margin(fit.sim_fit_pct, self.config.sr.step_margin)
+        sr["paper_rule_margin"] = self.config.sr.paper_rule_margin
         self.log(f"validating the design: the mission with {', '.join(FAMILIES)} (at least "
-                 f"{self.validation.cycles} cycles each), step margin {sr['step_margin']:.3g} from the fit")
+                 f"{self.validation.cycles} cycles each), analytic's step margin {sr['step_margin']:.3g} from the "
+                 f"fit, baseline's {sr['paper_rule_margin']:.3g} (the paper's rule)")
         self.validating = True
         self.hold_target = None
         record, sr = self.validate(self.config, identified.p, sr, self.validation, self.log_dir)

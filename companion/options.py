@@ -45,6 +45,9 @@ class CompanionOptions:
     """``sr-mav fly``: the link's UDP socket, already bound by the launcher (which holds the port)."""
     flight_id: str | None = None
     """``sr-mav fly``'s nonce for this flight, written into the summary."""
+    mocap: tuple[float, int] | None = None
+    """``--mocap NOISE_M,LATENCY_MS``: feed PX4 SIH its truth as an external-vision position
+    (:mod:`sr_mav.mavlink.mocap`); None: no feed."""
     progress_out: str | None = None
     """``sr-mav fly``: the autopilot clock heard, for the launcher's ``--timeout`` (:mod:`sr_mav.progress_file`)."""
 

@@ -127,10 +127,14 @@ class AutopilotPhases:
         """Telemetry rates, readiness, flight mode, arming, take-off, the flight to the start."""
         a, profile = self.autopilot, self.profile
         a.heartbeat()
-        for msg_id, interval_us in streams(truth=self.options.clock != "lockstep"):
+        for msg_id, interval_us in streams(self.options.clock != "lockstep", profile.truth_message):
             a.request_stream(msg_id, interval_us)
             self._await_acks("the telemetry rate")
         self._report_refused_streams(a.refused_streams)
+        if self.recorder is not None:
+            a.request_message(mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)  # the log's truth frame (PX4 sends it once)
+        if getattr(self, "mocap", None) is not None:
+            self.wait_for_origin()
         self.wait_until_ready()
         if profile.setpoints_before_mode_s > 0:  # PX4: the stream must run before OFFBOARD
             self._pass_time(profile.setpoints_before_mode_s, "streaming setpoints before the mode change")
@@ -144,9 +148,10 @@ class AutopilotPhases:
         self.log(f"{profile.mode}, armed and at the start; {self.next_job}")
 
     def _report_refused_streams(self, refused: list[str]) -> None:
-        """A refused "on" in one line (SIM_STATE: a real vehicle has no simulator truth); a refused "off" only
-        with ``--verbose``: ArduCopter has no ODOMETRY to turn off, every flight, and nothing is lost."""
-        truth = [r for r in refused if r.startswith("SIM_STATE on ")]
+        """A refused "on" in one line (the truth message: a real vehicle has no simulator truth); a refused "off"
+        only with ``--verbose``: ArduCopter has no ODOMETRY to turn off, every flight, and nothing is lost."""
+        name = mavlink.mavlink_map[self.profile.truth_message].msgname
+        truth = [r for r in refused if r.startswith(f"{name} on ")]
         wanted = [r for r in refused if " on " in r and r not in truth]
         if truth:
             self.log(f"no simulator ground truth in the log: the autopilot refused {truth[0]}")
@@ -155,6 +160,25 @@ class AutopilotPhases:
         off = [r for r in refused if " off " in r]
         if off and self.options.verbose:
             self.log(f"the autopilot refused to turn off what it does not send: {', '.join(off)}")
+
+    def wait_for_origin(self) -> None:
+        """``--mocap``: the EKF's origin (GPS_GLOBAL_ORIGIN, asked for every 2 autopilot s), the frame of the poses
+        the feed sends, before the EKF is asked to be ready."""
+        a, mocap = self.autopilot, self.mocap
+        asked = {"at": None}
+
+        def origin_known() -> bool:
+            if mocap.origin is None and (asked["at"] is None or a.autopilot_ms - asked["at"] >= 2000):
+                asked["at"] = a.autopilot_ms
+                a.request_message(mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+            return mocap.origin is not None
+
+        self._wait_for(origin_known, self.options.ready_timeout_s,
+                       "waiting for the EKF origin (GPS_GLOBAL_ORIGIN), the mocap feed's frame")
+        lat, lon, alt = mocap.origin
+        self.log(f"mocap feed: VISION_POSITION_ESTIMATE from the simulator's truth, noise {mocap.cfg.noise_m:g} m, "
+                 f"latency {mocap.cfg.latency_ms} ms, in the frame of the EKF origin {lat * 1e-7:.7f}, "
+                 f"{lon * 1e-7:.7f}, {alt:.2f} m")
 
     def wait_until_ready(self) -> None:
         """A position estimate, and the pre-arm checks passing where SYS_STATUS reports them."""

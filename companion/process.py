@@ -95,6 +95,14 @@ class CompanionProcess(AutopilotPhases):
                                                o.profile, paper_to_ned(o.origin))
         self.link.recorder = self.recorder
         self._idle = self._idle_work if self.sink is not None or self.recorder is not None else None
+        self.mocap = None
+        if o.mocap is not None:
+            from sr_mav.mavlink.mocap import MocapConfig, MocapFeed
+
+            if o.profile != "px4":
+                raise SRMavError("--mocap feeds PX4 SIH its own truth (HIL_STATE_QUATERNION): it needs --profile px4")
+
+            self.mocap = MocapFeed(MocapConfig(noise_m=o.mocap[0], latency_ms=o.mocap[1], seed=o.link_seed))
         dt_s = self.design.ticks.dt_control_s
         self.autopilot = CompanionLink(self.link, self.supervisor, int(round(dt_s * 1000)),
                                        int(round(config.mission.max_time_s / dt_s)), self.log, o.verbose,
@@ -103,6 +111,7 @@ class CompanionProcess(AutopilotPhases):
                                        pair_tolerance_ms=0 if o.clock == "lockstep" else PAIR_TOLERANCE_MS,
                                        grant_ticks=_grant_ticks() if o.clock == "lockstep" else 0,
                                        grant_mode=_grant_mode(own_log=self.recorder is not None))
+        self.autopilot.mocap = self.mocap
 
     def _design(self, config: SRMavConfig, governor: Governor):
         """The reference design, or ``--design``'s, refused in one line unless validated for the governor."""
@@ -139,6 +148,9 @@ class CompanionProcess(AutopilotPhases):
             ready, _, _ = select.select(fds, [], [], self.link.wait_s(timeout_s))  # new log records wake us too
             msgs = self.link.receive() if self.link.fileno() in ready else []
         dispatch(self.autopilot, msgs, MESSAGE_HANDLERS)
+        if self.mocap is not None:  # the poses whose latency has passed on the autopilot's clock
+            for pose in self.mocap.due(self.autopilot.autopilot_ms):
+                self.link.send(pose)
         self.progress.tick(self.autopilot.autopilot_ms)
         return msgs
     # --- phases -------------------------------------------------------------------------------

@@ -8,7 +8,10 @@ What is flown, and how the levels narrow after a failure, is :mod:`sr_mav.contro
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -16,19 +19,34 @@ from sr_mav.config import SRMavConfig
 from sr_mav.control.design_file import design_with_p
 from sr_mav.control.validation import (
     FAMILIES,
+    MARGIN_KEY,
     FlightMeasure,
     ValidationConfig,
     measure_from_audit,
-    narrow,
     pooled,
+    widened,
 )
+from sr_mav.mavlink.protocol import mavlink
 from sr_mav.sr.governors import make_governor
 from sr_mav.sr.supervisor import Supervisor
 from sr_mav.vehicle.frames import paper_to_ned
 
+T = TypeVar("T")
+BACKGROUND_TIMEOUT_S = 600.0
+"""Autopilot seconds a background computation may take before the wait gives up."""
+
 
 class ValidationFlights:
     """A mixin of :class:`companion.identify.IdentifyProcess` (it needs the process's link, phases and ``fly``)."""
+
+    def in_background(self, work: Callable[[], T], what: str) -> T:
+        """``work()`` on a worker thread while this one keeps the link alive and the hold setpoint streaming: a
+        fit or a log's audit takes seconds on a loaded machine, and PX4 leaves OFFBOARD after one without
+        setpoints (COM_OF_LOSS_T)."""
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            future = pool.submit(work)
+            self._wait_for(future.done, BACKGROUND_TIMEOUT_S, what, progress=False)
+            return future.result()
 
     def _validation_flight(self, config: SRMavConfig, p: np.ndarray, sr: dict[str, float], family: str,
                            log: Path) -> FlightMeasure:
@@ -36,53 +54,65 @@ class ValidationFlights:
         from sr_mav.logs.companion_log import open_companion_log
         from sr_mav.logs.companion_report import companion_report
 
-        design = design_with_p(config, p, sr)
-        governor = make_governor(family)
-        self.design, self.supervisor = design, Supervisor(design, governor)
+        def prepare():
+            design = design_with_p(config, p, sr)
+            return design, open_companion_log(str(log), config.replace(sr=sr), design, family, self.link.url,
+                                              self.options.profile, paper_to_ned(self.options.origin))
+
+        design, recorder = self.in_background(prepare, "preparing a validation flight")
+        self.design, self.supervisor = design, Supervisor(design, make_governor(family))
         self.autopilot.new_mission(self.supervisor)
-        self.recorder = open_companion_log(str(log), config.replace(sr=sr), design, family, self.link.url,
-                                           self.options.profile, paper_to_ned(self.options.origin))
+        self.recorder = recorder
         self.link.recorder = self.autopilot.recorder = self.recorder
         self._idle = self._idle_work
+        self.autopilot.request_message(mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)  # this log's truth frame
         try:
             self.go_to_start()
             self.fly()
             self.autopilot.report_mission()
         finally:
+            self.hold_target = self.supervisor.setpoint.copy()  # held while the log is closed and audited
             self.recorder.close()
             self.recorder = self.link.recorder = self.autopilot.recorder = None
             self._idle = None
-        _, audit, _ = companion_report(log)
-        return measure_from_audit(family, sr["rho_m"], sr.get("step_margin", config.sr.step_margin), audit, str(log))
+        _, audit, _ = self.in_background(lambda: companion_report(log), "auditing a validation flight")
+        return measure_from_audit(family, sr["rho_m"], sr[MARGIN_KEY[family]], audit, str(log))
 
     def validate(self, config: SRMavConfig, p: np.ndarray, sr: dict[str, float], cfg: ValidationConfig,
                  log_dir: Path) -> tuple[dict, dict[str, float]]:
-        """Rounds of flights until every family passes or is refused; the record and the final ``sr`` levels."""
+        """Rounds of flights until every family passes or is refused; the record and the final ``sr`` levels
+        (``sr`` holds rho_s, rho_m and each family's margin of :data:`MARGIN_KEY`)."""
         log_dir.mkdir(parents=True, exist_ok=True)
-        sr = dict(sr)
-        initial = dict(sr)
+        sr, initial = dict(sr), dict(sr)
         refused: dict[str, str] = {}
         rounds: list[list[dict]] = []
         notes: list[str] = []
         results: dict[str, FlightMeasure] = {}
         for rnd in range(1, cfg.max_rounds + 1):
-            last, results = results, {}
-            for family in (f for f in FAMILIES if f not in refused):
-                kept = last.get(family)
-                if kept is not None and kept.passed(cfg) and _levels(kept) == _levels_of(family, sr):
-                    results[family] = kept  # passed at the levels it flies with now: not flown again
+            flown = []
+            for family in FAMILIES:
+                if family in refused:
                     continue
+                kept = results.get(family)
+                if kept is not None and kept.passed(cfg):
+                    continue  # passed at the margin it flies with (the families' steps do not depend on each other)
                 results[family] = self._fly_family(config, p, sr, family, cfg, log_dir, rnd)
-            rounds.append([m.record() for m in results.values() if m is not last.get(m.governor)])
-            if all(m.passed(cfg) for m in results.values()) or rnd == cfg.max_rounds:
+                flown.append(results[family].record())
+            rounds.append(flown)
+            failing = [f for f, m in results.items() if f not in refused and not m.passed(cfg)]
+            if not failing or rnd == cfg.max_rounds:
                 break
-            step = narrow(sr["rho_s"], sr["rho_m"], sr["step_margin"], results, cfg, refused)
-            refused, notes = step.refused, notes + step.notes
-            for line in step.notes + [f"{f}: refused, {why}" for f, why in step.refused.items()]:
-                self.log(f"validation: {line}")
-            if not step.notes:  # nothing left to narrow: what failed is refused
+            for family in failing:
+                margin, note = widened(results[family], cfg)
+                if margin is None:
+                    refused[family] = note
+                    self.log(f"validation: {family} refused: {note}")
+                else:
+                    sr[MARGIN_KEY[family]] = margin
+                    notes.append(note)
+                    self.log(f"validation: {note}")
+            if all(f in refused for f in failing):
                 break
-            sr.update(rho_m=round(step.rho_m, 9), step_margin=round(step.step_margin, 6))
         governors = {}
         for family in FAMILIES:
             m = results.get(family)
@@ -94,9 +124,10 @@ class ValidationFlights:
         on = {m.on for m in results.values()}
         record = {"passed": any(g["passed"] for g in governors.values()), "governors": governors,
                   "on": "truth" if on == {"truth"} else "estimate", "rho_s": sr["rho_s"], "rho_m": sr["rho_m"],
-                  "step_margin": sr["step_margin"], "initial": initial, "rounds": rounds, "notes": notes,
+                  **{key: sr[key] for key in MARGIN_KEY.values()}, "initial": initial, "rounds": rounds,
+                  "notes": notes,
                   "criteria": {"cycles_per_governor": cfg.cycles, "headroom": cfg.headroom,
-                               "mc_max_at_most": f"rho_m / {cfg.headroom:g}",
+                               "mc_max_at_most": f"rho_m / {cfg.headroom:g} (the paper's baseline: rho_m)",
                                "cycle_max_at_most": f"1 / {cfg.headroom:g}"}}
         return record, sr
 
@@ -104,10 +135,10 @@ class ValidationFlights:
                     cfg: ValidationConfig, log_dir: Path, rnd: int) -> FlightMeasure:
         """The mission again and again until ``cfg.cycles`` cycles, or a flight already fails."""
         measures: list[FlightMeasure] = []
+        key = MARGIN_KEY[family]
         while sum(m.cycles for m in measures) < cfg.cycles:
             n = len(measures) + 1
-            self.log(f"validation round {rnd}: {family}, flight {n} (rho_m {sr['rho_m']:.4g}, step margin "
-                     f"{sr['step_margin']:.3g})")
+            self.log(f"validation round {rnd}: {family}, flight {n} (rho_m {sr['rho_m']:.4g}, {key} {sr[key]:.3g})")
             m = self._validation_flight(config, p, sr, family, log_dir / f"round{rnd}-{family}-{n}.mcap")
             measures.append(m)
             if m.cycles == 0 or not m.within_bounds(cfg):
@@ -117,15 +148,6 @@ class ValidationFlights:
         self.log(f"validation round {rnd}: {family} {verdict}: {total.cycles} cycles on {total.on}, MC windows up "
                  f"to {total.mc_max:.4g} (rho_m {total.rho_m:.4g}), cycles up to {total.cycle_max:.4g} (E(1): 1)")
         return total
-
-
-def _levels(m: FlightMeasure) -> tuple[float, ...]:
-    """What a family's steps depend on: rho_m, and for analytic the step margin."""
-    return (m.rho_m, m.step_margin) if m.governor == "analytic" else (m.rho_m,)
-
-
-def _levels_of(family: str, sr: dict[str, float]) -> tuple[float, ...]:
-    return (sr["rho_m"], sr["step_margin"]) if family == "analytic" else (sr["rho_m"],)
 
 
 def _figures(m: FlightMeasure) -> dict:

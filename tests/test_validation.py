@@ -16,9 +16,9 @@ from sr_mav.control.validation import (
     ValidationConfig,
     initial_margin,
     measure_from_audit,
-    narrow,
     pooled,
     validated_for,
+    widened,
 )
 from sr_mav.errors import ConfigError
 from sr_mav.sr.governors import Shield, governor_input, governor_names
@@ -43,32 +43,27 @@ def test_a_flight_passes_only_within_its_bounds_and_with_enough_cycles():
     assert not measure("analytic", 0.0092, 0.5).passed(CFG)  # above rho_m / 1.1
     assert not measure("analytic", 0.0050, 0.95).passed(CFG)  # a cycle above 1 / 1.1
     assert not measure("analytic", 0.0050, 0.5, cycles=19).passed(CFG)
-    # baseline steps to the edge of E(rho_m) on the estimate: its MC bound is rho_m itself
-    assert measure("baseline", 0.0099, 0.5).passed(CFG) and not measure("baseline", 0.0101, 0.5).passed(CFG)
+    # the paper's baseline steps to the edge of E(rho_m) on the estimate: its MC bound is rho_m itself
+    assert measure("baseline", 0.0099, 0.5, margin=0.0).passed(CFG)
+    assert not measure("baseline", 0.0101, 0.5, margin=0.0).passed(CFG)
+    assert not measure("baseline", 0.0095, 0.5, margin=0.1).passed(CFG)  # a widened one: with the headroom
 
 
-def test_narrowing_widens_analytics_margin_in_proportion_to_its_overshoot():
-    step = narrow(RHO_S, RHO_M, 0.2, {"analytic": measure("analytic", 0.0098, 0.011)}, CFG)
+def test_a_failure_widens_the_familys_margin_in_proportion_to_its_overshoot():
+    margin, note = widened(measure("analytic", 0.0098, 0.011), CFG)
     level = 0.8 * RHO_M * RHO_M / (1.21 * 0.0098)  # the level that puts 0.0098 at rho_m / 1.1^2
-    assert step.step_margin == pytest.approx(1 - level / RHO_M) and step.rho_m == RHO_M and not step.refused
-    # a cycle far above rho_m (E(1) is the bound after MC) narrows it too
-    step = narrow(RHO_S, RHO_M, 0.2, {"analytic": measure("analytic", 0.005, 1.3)}, CFG)
-    assert step.step_margin == pytest.approx(1 - 0.8 / (1.21 * 1.3))
+    assert margin == round(1 - level / RHO_M, 4) and "step_margin 0.2 -> " in note
+    # a cycle far above rho_m (E(1) is the bound after MC) widens it too
+    assert widened(measure("analytic", 0.005, 1.3), CFG)[0] == round(1 - 0.8 / (1.21 * 1.3), 4)
+    # the paper's baseline (margin 0) overshooting its MC windows gets a paper_rule_margin
+    margin, note = widened(measure("baseline", 0.0105, 0.5, margin=0.0), CFG)
+    assert margin == round(1 - RHO_M / (1.21 * 0.0105), 4) and "paper_rule_margin 0 -> " in note
     # more than max_margin: refused
-    step = narrow(RHO_S, RHO_M, 0.2, {"analytic": measure("analytic", 0.05, 0.5)}, CFG)
-    assert "analytic" in step.refused and "step margin above 0.8" in step.refused["analytic"]
-
-
-def test_narrowing_lowers_baselines_rho_m_for_a_cycle_and_refuses_an_mc_overshoot():
-    step = narrow(0.04, 0.6, 0.2, {"baseline": measure("baseline", 0.5, 1.3, rho_m=0.6)}, CFG)
-    assert step.rho_m == pytest.approx(0.6 / (1.21 * 1.3)) and not step.refused
-    step = narrow(RHO_S, RHO_M, 0.2, {"baseline": measure("baseline", 0.0105, 0.5)}, CFG)
-    assert "no rho_m changes" in step.refused["baseline"] and step.rho_m == RHO_M
-    step = narrow(0.2, 0.6, 0.2, {"baseline": measure("baseline", 0.5, 1.3, rho_m=0.6)}, CFG)
-    assert "below 2 rho_s" in step.refused["baseline"]  # 0.38 < 2 x 0.2
-    # enough cycles missing, within bounds: refused as too short a test, nothing narrowed
-    step = narrow(RHO_S, RHO_M, 0.2, {"baseline": measure("baseline", 0.005, 0.5, cycles=3)}, CFG)
-    assert "only 3 cycles" in step.refused["baseline"] and not step.notes
+    margin, why = widened(measure("analytic", 0.05, 0.5), CFG)
+    assert margin is None and "margin above 0.8" in why
+    # within bounds but too few cycles: refused as too short a test
+    margin, why = widened(measure("baseline", 0.005, 0.5, cycles=3), CFG)
+    assert margin is None and "only 3 cycles" in why
 
 
 def test_pooled_flights_keep_the_worst_and_sum_the_counts():
@@ -194,3 +189,26 @@ def test_a_policys_shield_follows_a_validated_margin_wider_than_its_own():
     wide = governor_input(est, sp, goal, p, config.replace(sr={"step_margin": 0.4}).sr)
     assert trained(1.0, wide) < plain(1.0, wide)
     assert trained(1.0, wide) == Shield(0.4)(1.0, wide)
+
+
+def test_the_paper_rule_margin_shrinks_baseline_and_conservative_and_is_zero_by_default():
+    from sr_mav.sr.governors import BaselineGovernor, ConservativeGovernor
+
+    config = SRMavConfig()
+    assert config.sr.paper_rule_margin == 0.0
+    p, goal, sp, est = np.eye(12), np.zeros(12), np.zeros(12), np.zeros(12)
+    goal[0], est[1] = 10.0, 0.02
+    inp = governor_input(est, sp, goal, p, config.sr)
+    assert BaselineGovernor().alpha(inp) == np.sqrt(config.sr.rho_m) - np.linalg.norm(est)  # the paper's, bit for bit
+    assert ConservativeGovernor().alpha(inp) == np.sqrt(config.sr.rho_m) - np.sqrt(config.sr.rho_s)
+    wide = governor_input(est, sp, goal, p, config.replace(sr={"paper_rule_margin": 0.36}).sr)
+    assert BaselineGovernor().alpha(wide) == pytest.approx(np.sqrt(0.64 * config.sr.rho_m) - 0.02)
+    assert ConservativeGovernor().alpha(wide) == pytest.approx(np.sqrt(0.64 * config.sr.rho_m) - np.sqrt(0.0012))
+
+
+def test_a_design_files_paper_rule_margin_reaches_the_governors(design_path):
+    path = design_path(_record(True, True))
+    doc = json.loads(path.read_text())
+    doc["sr"]["paper_rule_margin"] = 0.25
+    path.write_text(json.dumps(doc))
+    assert load_design(path, governor="baseline").config.sr.paper_rule_margin == 0.25

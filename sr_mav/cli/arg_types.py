@@ -57,6 +57,19 @@ def point_arg(text: str) -> tuple[float, float, float]:
     return values
 
 
+def mocap_arg(text: str) -> tuple[float, int]:
+    """``NOISE_M,LATENCY_MS``: the mocap feed's position noise (0-1 m) and latency (0-500 ms, whole)."""
+    parts = text.split(",")
+    try:
+        noise, latency = float(parts[0]), int(parts[1]) if len(parts) == 2 else None
+    except (ValueError, IndexError):
+        noise, latency = math.nan, None
+    if latency is None or not (math.isfinite(noise) and 0 <= noise <= 1 and 0 <= latency <= 500):
+        raise argparse.ArgumentTypeError(f"expected NOISE_M,LATENCY_MS (noise 0-1 m, latency 0-500 whole ms, e.g. "
+                                         f"0.005,20), got {text!r}")
+    return noise, latency
+
+
 def _checked(check, text: str, errors: type[Exception] | tuple[type[Exception], ...]):
     """``check(text)``, its error as argparse's (``argument --x: MESSAGE``, exit 2)."""
     try:

@@ -127,7 +127,7 @@ def _companion_options(args: argparse.Namespace, **extra) -> CompanionOptions:
     return CompanionOptions(
         url=args.connect, profile=args.profile, connect_timeout_s=args.connect_timeout,
         ready_timeout_s=args.ready_timeout, verbose=args.verbose, land=args.land, origin=args.origin,
-        key=_signing_key(args), autopilot_address=args.autopilot_address, **extra)
+        key=_signing_key(args), autopilot_address=args.autopilot_address, mocap=args.mocap, **extra)
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:

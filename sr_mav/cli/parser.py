@@ -15,6 +15,7 @@ from sr_mav.cli.arg_types import (
     delay_arg,
     flight_id_arg,
     loss_arg,
+    mocap_arg,
     noise_arg,
     point_arg,
     port_arg,
@@ -179,6 +180,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where the mission's (0,0,0) is in the autopilot's local frame, in mission coordinates "
                         "(x north, y east, altitude up, m; default 0,0,0: the autopilot's local origin, its home)")
     autopilot.add_argument("--verbose", action="store_true", help="print the autopilot's status texts")
+    autopilot.add_argument("--mocap", type=mocap_arg, default=None, metavar="NOISE_M,LATENCY_MS",
+                   help="PX4 SIH: send its ground truth back as VISION_POSITION_ESTIMATE with this noise (m, per axis) "
+                        "and latency (ms of its clock), as an indoor motion-capture system feeds PX4; boot PX4 "
+                        "with the EKF2 parameters of docs/autopilots.md (e.g. 0.005,20)")
 
     p = sub.add_parser("companion", parents=[common, governed, faulted, autopilot, ruled],
                        help="the companion computer alone (SR supervisor)",
@@ -215,11 +220,11 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Take over the autopilot as `sr-mav companion` does, fly north, east, down and "
                                    "yaw steps around a hover point on its clock, fit a linear model of the tracking "
                                    "error (least squares with instrumental variables), derive P (the invariant-"
-                                   "ellipsoid SDP in the safety box) and SR levels above the hover noise, validate them by "
-                                   "flying the mission with baseline and analytic (narrowing the levels until every "
-                                   "MC window stays within rho_m and every cycle within E(1), on the simulator's "
-                                   "truth where the autopilot sends it), and write a design file for `sr-mav "
-                                   "companion --design FILE`. See docs/identify.md.")
+                                   "ellipsoid SDP in the safety box) and SR levels above the hover noise, validate "
+                                   "them by flying the mission with baseline and analytic (narrowing the levels "
+                                   "until every MC window stays within rho_m and every cycle within E(1), on the "
+                                   "simulator's truth where the autopilot sends it), and write a design file for "
+                                   "`sr-mav companion --design FILE`. See docs/identify.md.")
     p.add_argument("--out", required=True, metavar="FILE", help="the design file to write (never overwritten)")
     p.add_argument("--force", action="store_true", help="overwrite --out")
     p.add_argument("--at", type=point_arg, default=None, metavar="X,Y,Z",

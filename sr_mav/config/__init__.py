@@ -86,6 +86,10 @@ class SRConfig:
     step_margin: float = _bounded(0.15, 0.0, 1.0, open_hi=True)
     """The analytic governor's and the shield's margin: a step keeps the estimate in E((1 - margin) rho_m)
     around the new setpoint, the margin absorbing the estimation error (docs/sr.md, governors)."""
+    paper_rule_margin: float = _bounded(0.0, 0.0, 1.0, open_hi=True)
+    """The paper's rules' margin (baseline, conservative): they step to E((1 - margin) rho_m) instead of E(rho_m).
+    0, the paper's rule, on our own loop; ``sr-mav identify``'s validation sets it in a design file for a foreign
+    autopilot whose loop overshoots a baseline step inside the MC window (docs/identify.md, Validation)."""
     sc_exit: str = "paper"
     """When SC may end (docs/sr.md, the SC exit rules): ``"paper"``, after T_est once
     ``||x_hat - x_sp||_P^2 <= rho_s`` (eq. ``setpoint_condition``); ``"governed"``, after T_est whenever a

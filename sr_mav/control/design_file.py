@@ -26,7 +26,7 @@ from sr_mav.vehicle.dynamics import N_STATES, STATE_NAMES
 
 FORMAT = "sr-mav-design"
 VERSION = 1
-SR_KEYS = ("rho_s", "rho_m", "t_est_s", "step_margin")
+SR_KEYS = ("rho_s", "rho_m", "t_est_s", "step_margin", "paper_rule_margin")
 """The ``sr`` settings a design file may override."""
 MAX_REASON_CHARS = 1000
 """Longest text a validation record's reason may have (it is printed in a one-line refusal)."""
@@ -220,7 +220,7 @@ def _check_sr(sr: Any, path: Path) -> dict[str, float]:
                           f"(known: {', '.join(SR_KEYS)})")
     for key, value in sr.items():
         number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        margin = key == "step_margin"  # the one setting that may be 0 (NaN fails both comparisons)
+        margin = key.endswith("margin")  # the settings that may be 0 (NaN fails both comparisons)
         if not (number and (value >= 0 if margin else value > 0)):
             kind = "a number >= 0" if margin else "a positive number"
             raise ConfigError(f"design file {path}: sr.{key} must be {kind}, got {show(value)}")

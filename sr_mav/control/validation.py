@@ -4,14 +4,13 @@ An identified P describes the fitted model, not the autopilot: what the fit leav
 78 %, a horizontal wander) shows as overshoot after a governor's step. So ``sr-mav identify`` flies the
 mission with the derived design before it writes it, one flight per validating governor, and judges every
 cycle: the largest ``||x - x_sp||_P^2`` in the T_MC window after the step must stay within rho_m, and the
-largest until the next step within 1 (E(1)), on ground truth where the autopilot gives it. A failure
-narrows what the governor steps to, and the flights are flown again with it:
+largest until the next step within 1 (E(1)), on ground truth where the autopilot gives it. A failure widens
+the margin of what failed, and the flights are flown again with it:
 
 - the governors clipped to ``E((1 - step_margin) rho_m)`` (analytic, and through the shield rl and the
-  early-exit rules) get a larger ``step_margin``;
-- the paper's rules (baseline, conservative), which step to ``E(rho_m)`` and take no margin, get a lower
-  rho_m (down to :attr:`ValidationConfig.min_rho_ratio` times rho_s). A loop that overshoots rho_m inside
-  the MC window after a baseline step overshoots by the same ratio at any rho_m: that family is refused.
+  early-exit rules): ``[sr] step_margin``;
+- the paper's rules (baseline, conservative), which step to ``E(rho_m)``: ``[sr] paper_rule_margin`` (0, the
+  paper's own rule, on our loop), so that they step to ``E((1 - margin) rho_m)``.
 
 Pure: the flights are :mod:`companion.validation_flight`'s; the record goes into the design file
 (:mod:`sr_mav.control.design_file`). docs/identify.md, Validation.
@@ -32,6 +31,8 @@ alpha is baseline's worst case); rl and the early-exit rules are clipped to anal
 
 FAMILIES = ("baseline", "analytic")
 """The governors that are flown: one per entry of :data:`VALIDATED_BY`'s values."""
+MARGIN_KEY = {"baseline": "paper_rule_margin", "analytic": "step_margin"}
+"""The ``[sr]`` margin each family's steps follow, the one its validation widens."""
 
 
 @dataclass(frozen=True)
@@ -44,12 +45,11 @@ class ValidationConfig:
     """Rounds of flights (each narrows what failed in the one before); a family still failing is refused."""
     headroom: float = 1.1
     """A flight passes with its worst value at most bound / headroom (the worst of the next flight is the
-    worst of other noise); a narrowed level aims at bound / headroom^2. Not for baseline's MC windows: it
-    steps to the edge of E(rho_m) on the estimate by construction, so its bound there is rho_m itself."""
+    worst of other noise); a widened margin aims at bound / headroom^2. Not for the paper's own baseline
+    (margin 0) in its MC windows: it steps to the edge of E(rho_m) on the estimate by construction, so its
+    bound there is rho_m itself."""
     max_margin: float = 0.8
-    """The widest step margin: a loop that needs more is refused (its steps would be a fifth of rho_m)."""
-    min_rho_ratio: float = 2.0
-    """rho_m is never narrowed below this times rho_s (baseline's step sqrt(rho_m) - sqrt(rho_s) shrinks to 0)."""
+    """The widest margin: a loop that needs more is refused (its steps would reach a fifth of rho_m)."""
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,8 @@ class FlightMeasure:
 
     governor: str
     rho_m: float
-    step_margin: float
+    margin: float
+    """The family's margin (:data:`MARGIN_KEY`) it was flown with."""
     cycles: int
     mc_max: float
     """Largest ``||x - x_sp||_P^2`` in any T_MC window after a step."""
@@ -72,12 +73,12 @@ class FlightMeasure:
 
     @property
     def step_level(self) -> float:
-        """The level the governor steps to: analytic's ``(1 - margin) rho_m``, baseline's rho_m."""
-        return (1.0 - self.step_margin) * self.rho_m if self.governor == "analytic" else self.rho_m
+        """The level the governor steps to on the estimate: ``(1 - margin) rho_m``."""
+        return (1.0 - self.margin) * self.rho_m
 
     def mc_bound(self, cfg: ValidationConfig) -> float:
-        """What its MC windows must stay within: rho_m / headroom, baseline's rho_m (see ``headroom``)."""
-        return self.rho_m if self.governor == "baseline" else self.rho_m / cfg.headroom
+        """What its MC windows must stay within: rho_m / headroom; the paper's baseline's, rho_m (``headroom``)."""
+        return self.rho_m if self.governor == "baseline" and self.margin == 0 else self.rho_m / cfg.headroom
 
     def within_bounds(self, cfg: ValidationConfig) -> bool:
         """Every MC window within :meth:`mc_bound` and every cycle within 1 / headroom."""
@@ -94,14 +95,14 @@ class FlightMeasure:
 def pooled(measures: list[FlightMeasure]) -> FlightMeasure:
     """The flights of one governor in one round as one measure: the worst values, the counts summed."""
     first = measures[0]
-    return FlightMeasure(first.governor, first.rho_m, first.step_margin, sum(m.cycles for m in measures),
+    return FlightMeasure(first.governor, first.rho_m, first.margin, sum(m.cycles for m in measures),
                          max(m.mc_max for m in measures), max(m.cycle_max for m in measures),
                          sum(m.mc_above_rho_m for m in measures), sum(m.cycles_outside_e1 for m in measures),
                          "truth" if all(m.on == "truth" for m in measures) else "estimate",
                          [log for m in measures for log in m.logs])
 
 
-def measure_from_audit(governor: str, rho_m: float, step_margin: float, audit: dict, log: str) -> FlightMeasure:
+def measure_from_audit(governor: str, rho_m: float, margin: float, audit: dict, log: str) -> FlightMeasure:
     """The figures of one flight from ``sr-mav report``'s audit of its companion log: on truth where every
     step has truth in its window, else on the estimate."""
     rows = [r for r in audit["rows"] if r.get("mc_max") is not None]
@@ -110,64 +111,30 @@ def measure_from_audit(governor: str, rho_m: float, step_margin: float, audit: d
     mc_key, cycle_key = ("mc_max_truth", "cycle_max_truth") if truth else ("mc_max", "cycle_max")
     mc = [float(r[mc_key]) for r in rows]
     cyc = [float(r[cycle_key]) for r in rows]
-    return FlightMeasure(governor, rho_m, step_margin, len(rows), max(mc, default=0.0), max(cyc, default=0.0),
+    return FlightMeasure(governor, rho_m, margin, len(rows), max(mc, default=0.0), max(cyc, default=0.0),
                          sum(v > rho_m for v in mc), sum(v > 1.0 for v in cyc), "truth" if truth else "estimate",
                          [log])
 
 
-@dataclass
-class Narrowing:
-    """The levels of the next round, or why a family is refused."""
-
-    rho_m: float
-    step_margin: float
-    refused: dict[str, str] = field(default_factory=dict)
-    notes: list[str] = field(default_factory=list)
-
-
-def narrow(rho_s: float, rho_m: float, step_margin: float, results: dict[str, FlightMeasure],
-           cfg: ValidationConfig, refused: dict[str, str] | None = None) -> Narrowing:
-    """rho_m and the step margin for the next round from this round's failures (see the module's docstring).
+def widened(m: FlightMeasure, cfg: ValidationConfig) -> tuple[float | None, str]:
+    """The next margin of a family that failed, or None and why it is refused.
 
     The overshoot is taken as proportional to the step level (a linear loop's is): a worst value ``w`` at
-    level ``L`` moves the level to ``L * bound / (headroom^2 w)``. Baseline's rho_m first: analytic's bound
-    in its MC windows is that new rho_m.
+    level ``L`` moves the level to ``L * bound / (headroom^2 w)``, for the MC windows (bound rho_m) and the
+    cycles (bound 1), whichever is lower.
     """
-    out = Narrowing(rho_m, step_margin, dict(refused or {}))
+    if m.within_bounds(cfg):
+        return None, f"only {m.cycles} cycles flown (fewer than {cfg.cycles})"
     target = cfg.headroom ** 2
-    b = results.get("baseline")
-    if b is not None and "baseline" not in out.refused and not b.passed(cfg):
-        if b.within_bounds(cfg):
-            out.refused["baseline"] = f"only {b.cycles} cycles flown (fewer than {cfg.cycles})"
-        elif b.mc_max > b.mc_bound(cfg):
-            out.refused["baseline"] = (f"its MC windows reach {b.mc_max:.4g} against rho_m = {rho_m:.4g}: the "
-                                       "loop overshoots baseline's step by a ratio no rho_m changes")
-        else:
-            new = rho_m / (target * b.cycle_max)
-            if new < cfg.min_rho_ratio * rho_s:
-                out.refused["baseline"] = (f"its cycles reach {b.cycle_max:.4g} (E(1) is 1): rho_m would go "
-                                           f"below {cfg.min_rho_ratio:g} rho_s")
-            else:
-                out.rho_m = new
-                out.notes.append(f"baseline's cycles reached {b.cycle_max:.4g}: rho_m {rho_m:.4g} -> {new:.4g}")
-    a = results.get("analytic")
-    if a is not None and "analytic" not in out.refused and not a.passed(cfg):
-        if a.within_bounds(cfg):
-            out.refused["analytic"] = f"only {a.cycles} cycles flown (fewer than {cfg.cycles})"
-        else:
-            level = a.step_level
-            new_level = min(level * out.rho_m / (target * a.mc_max) if a.mc_max > 0 else level,
-                            level / (target * a.cycle_max) if a.cycle_max > 0 else level, level)
-            margin = max(step_margin, 1.0 - new_level / out.rho_m)
-            if margin > cfg.max_margin:
-                out.refused["analytic"] = (f"its MC windows reach {a.mc_max:.4g} (rho_m {rho_m:.4g}) and its "
-                                           f"cycles {a.cycle_max:.4g}: a step margin above {cfg.max_margin:g} "
-                                           "would be needed")
-            else:
-                out.notes.append(f"analytic's MC windows reached {a.mc_max:.4g}, its cycles {a.cycle_max:.4g}: "
-                                 f"step margin {step_margin:.3g} -> {margin:.3g}")
-                out.step_margin = margin
-    return out
+    level = m.step_level
+    new_level = min(level * m.rho_m / (target * m.mc_max) if m.mc_max > 0 else level,
+                    level / (target * m.cycle_max) if m.cycle_max > 0 else level, level)
+    margin = round(max(m.margin, 1.0 - new_level / m.rho_m), 4)
+    if margin > cfg.max_margin:
+        return None, (f"its MC windows reach {m.mc_max:.4g} (rho_m {m.rho_m:.4g}) and its cycles {m.cycle_max:.4g}: "
+                      f"a margin above {cfg.max_margin:g} would be needed")
+    return margin, (f"{m.governor}'s MC windows reached {m.mc_max:.4g}, its cycles {m.cycle_max:.4g}: "
+                    f"{MARGIN_KEY[m.governor]} {m.margin:.3g} -> {margin:.3g}")
 
 
 def initial_margin(sim_fit_pct: dict[str, float | None], floor: float) -> float:

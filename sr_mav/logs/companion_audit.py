@@ -400,7 +400,7 @@ def _truth_totals(state, start: int | None, end: int | None) -> dict:
     t_in, pn_in = t_ms[inside], pn[inside]
     period_ms = float(np.median(np.diff(t_in))) if len(t_in) > 1 else 0.0
     outside = int(np.sum(pn_in > 1.0))
-    return {"ground_truth": bool(len(pn_in)), "truth": "SIM_STATE" if len(t_ms) else None,
+    return {"ground_truth": bool(len(pn_in)), "truth": (state.truth.message or "SIM_STATE") if len(t_ms) else None,
             "truth_origin": state.truth.source, "truth_samples": int(len(pn_in)),
             "truth_period_ms": period_ms, "max_pnorm_truth": float(pn_in.max()) if len(pn_in) else None,
             "outside_e1_truth_samples": outside, "outside_e1_truth_s": round(outside * period_ms / 1000, 9),

@@ -19,7 +19,7 @@ OUTPUT_NAMES = (*FIGURES, AUDIT_CSV, SUMMARY_JSON)
 """The files ``report --out`` writes for a companion log."""
 NO_TRUTH = "governor-only audit on the companion's estimate: no ground truth (the autopilot's estimate is trusted)"
 WITH_TRUTH = ("governor-only audit on the companion's estimate, the MC windows and cycles also on the simulator's "
-              "truth (SIM_STATE)")
+              "truth ({})")
 FULL_SR = "full SR with the autopilot's sr_fc applet: MC windows from its SR_EVENTs"
 FULL_SR_NO_APPLET = "full SR on the autopilot (SR_EVENTs, no sr_fc applet heard): MC windows from its SR_EVENTs"
 
@@ -30,7 +30,7 @@ def format_companion_audit(audit: dict, max_rows: int = 12) -> str:
     if audit.get("sr_events"):
         return format_autopilot_audit(audit, max_rows)
     t = audit["timing"]
-    lines = [WITH_TRUTH if audit["ground_truth"] else NO_TRUTH,
+    lines = [WITH_TRUTH.format(audit.get("truth")) if audit["ground_truth"] else NO_TRUTH,
              (f"{audit['cycles']} steps; checked against T_est {t['n_est']}, T_MC {t['n_mc']}, T_RB {t['n_rb']} "
               f"ticks of {t['dt_control_s'] * 1000:g} ms, rho_s {t['rho_s']:g}, rho_m {t['rho_m']:g}; mission from "
               f"tick {audit['mission_start_tick']} to {audit['mission_end_tick']} ({audit['mission_start_from']})")]
@@ -59,7 +59,7 @@ def format_companion_audit(audit: dict, max_rows: int = 12) -> str:
                  f"{audit['cycles_above_rho_m']} (notice); time outside E(1): {audit['outside_e1_s']:g} s "
                  f"({audit['estimates']} estimates)")
     if audit["ground_truth"]:
-        lines.append(f"on truth (SIM_STATE, EKF origin: {audit['truth_origin']}): MC windows above rho_m: "
+        lines.append(f"on truth ({audit['truth']}, EKF origin: {audit['truth_origin']}): MC windows above rho_m: "
                      f"{audit['mc_above_rho_m_truth']}; cycles above rho_m after T_MC: "
                      f"{audit['cycles_above_rho_m_truth']}; largest {_num(audit['max_pnorm_truth'])}; time outside "
                      f"E(1): {audit['outside_e1_truth_s']:g} s ({audit['truth_samples']} samples, every "
@@ -89,10 +89,10 @@ _ENDED_BY = {"command": "rollback", "protected_timer": "protected_timer"}
 def _autopilot_header(audit: dict) -> str:
     head = FULL_SR if audit["sr_applet"] else FULL_SR_NO_APPLET
     if audit["ground_truth"]:
-        return head + f"; truth from SIM_STATE (EKF origin: {audit['truth_origin']})"
+        return head + f"; truth from {audit['truth']} (EKF origin: {audit['truth_origin']})"
     if audit["truth"]:
-        return head + "; SIM_STATE logged, none in the mission window: every maximum on the estimate"
-    return head + "; no ground truth (no SIM_STATE in the log): every maximum on the estimate"
+        return head + f"; {audit['truth']} logged, none in the mission window: every maximum on the estimate"
+    return head + "; no ground truth (no SIM_STATE or HIL_STATE_QUATERNION in the log): every maximum on the estimate"
 
 
 def format_autopilot_audit(audit: dict, max_rows: int = 12) -> str:
@@ -242,14 +242,14 @@ def write_companion_figures(out_dir: Path, summary: dict, audit: dict, state) ->
     pn = np.frombuffer(state.pnorms, dtype=np.float64)[sel]
     rows = audit["rows"]
     truth = _truth_trace(audit, state, t0, dt, float(time_s[-1]))
-    on = "on the estimate and truth (SIM_STATE)" if truth is not None else "on the estimate (no ground truth)"
+    on = f"on the estimate and truth ({audit['truth']})" if truth is not None else "on the estimate (no ground truth)"
     title = (f"{summary['governor']} on {summary['profile']} ({summary['autopilot_url']}): "
              f"{summary['cycles']} cycles, {on}")
     fig = new_figure(figsize=(10.0, 4.5), dpi=DPI)
     ax = fig.subplots()
     ax.plot(time_s, pn, color="tab:blue", lw=1.0, label=f"{PNORM_ESTIMATE} (estimate)")
     if truth is not None:
-        ax.plot(*truth, color="black", lw=0.8, label="‖x − xₛₚ‖²ₚ (truth, SIM_STATE)")
+        ax.plot(*truth, color="black", lw=0.8, label=f"‖x − xₛₚ‖²ₚ (truth, {audit['truth']})")
     steps_t = [(r["tick"] - t0) * dt for r in rows]
     ax.plot(steps_t, [r["b_point"] if r["b_point"] is not None else np.nan for r in rows], "o", color="tab:orange",
             ms=4, label=f"steps: B points (mean {summary['b_point_mean']:.4f})")

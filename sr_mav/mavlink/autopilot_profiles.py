@@ -34,6 +34,9 @@ class AutopilotProfile:
     hold_mode_params: tuple[float, ...] | None = None
     """DO_SET_MODE to a mode that holds position without the companion, sent at the goal (PX4: AUTO.LOITER,
     else the offboard-loss failsafe fires once the stream stops); None: the mode holds by itself (GUIDED)."""
+    truth_message: int = mavlink.MAVLINK_MSG_ID_SIM_STATE
+    """Where its simulator's ground truth comes from: ArduCopter SITL's SIM_STATE; PX4 SIH answers SIM_STATE
+    FAILED and sends HIL_STATE_QUATERNION (its simulated vehicle's state) instead."""
 
     def main_mode_of(self, custom_mode: int) -> int:
         return (custom_mode >> self.main_mode_shift) & 0xFF if self.main_mode_shift else custom_mode
@@ -45,7 +48,8 @@ PROFILES = {
     "px4": AutopilotProfile("OFFBOARD", (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_OFFBOARD_CUSTOM_MODE >> 16, 0),
                             PX4_OFFBOARD_CUSTOM_MODE >> 16, main_mode_shift=16, setpoints_before_mode_s=1.2,
                             stream_setpoints=True, takeoff_command=False,
-                            hold_mode_params=(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3)),
+                            hold_mode_params=(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3),
+                            truth_message=mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION),
 }
 
 #: Message intervals the companion asks for on its link (0 = one per autopilot tick, -1 = off): the
@@ -56,13 +60,15 @@ STREAMS = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0), (mavlink.MAVLINK_MSG_
            (mavlink.MAVLINK_MSG_ID_SIM_STATE, -1),
            (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, -1))
 TRUTH_INTERVAL_US = 20_000
-"""SIM_STATE, a simulator's ground truth (ArduCopter SITL's, sr-mav sim's), every 20 ms: in the companion's log
-``sr-mav report`` audits on it. Only outside lockstep: there each would be one more datagram per two ticks
-(measured: ``sr-mav fly``'s flight loop 1.3-1.7x as long)."""
+"""A simulator's ground truth (SIM_STATE: ArduCopter SITL's, sr-mav sim's; HIL_STATE_QUATERNION: PX4 SIH's)
+every 20 ms: in the companion's log ``sr-mav report`` audits on it. Only outside lockstep: there each would be
+one more datagram per two ticks (measured: ``sr-mav fly``'s flight loop 1.3-1.7x as long)."""
 
 
-def streams(truth: bool) -> tuple[tuple[int, int], ...]:
-    """:data:`STREAMS`, with SIM_STATE at :data:`TRUTH_INTERVAL_US` when ``truth`` (a refusal, as a real
-    autopilot's, costs one line)."""
-    sim_state = mavlink.MAVLINK_MSG_ID_SIM_STATE
-    return tuple((m, TRUTH_INTERVAL_US if truth and m == sim_state else us) for m, us in STREAMS)
+def streams(truth: bool, truth_message: int = mavlink.MAVLINK_MSG_ID_SIM_STATE) -> tuple[tuple[int, int], ...]:
+    """:data:`STREAMS`, with ``truth_message`` at :data:`TRUTH_INTERVAL_US` when ``truth`` (a refusal, as a
+    real autopilot's, costs one line)."""
+    out = [(m, TRUTH_INTERVAL_US if truth and m == truth_message else us) for m, us in STREAMS]
+    if truth and truth_message not in (m for m, _ in STREAMS):
+        out.append((truth_message, TRUTH_INTERVAL_US))
+    return tuple(out)

@@ -39,6 +39,7 @@ from sr_mav.mavlink.protocol import (
     estimate_from_messages,
     mavlink,
     paired,
+    quaternion_to_euler,
     version_text,
 )
 
@@ -343,6 +344,30 @@ def on_autopilot_clock(c: CompanionLink, msg) -> None:
         c.fc_tick = max(c.fc_tick, tick)
 
 
+def on_gps_global_origin(c: CompanionLink, msg) -> None:
+    """The EKF's origin: the frame the mocap feed's poses are in (as LOCAL_POSITION_NED and the log's truth)."""
+    if c.mocap is None or not _from_autopilot(c, msg):
+        return
+    lat = v.integer(msg.latitude, "latitude", (-900_000_000, 900_000_000))
+    lon = v.integer(msg.longitude, "longitude", (-1_800_000_000, 1_800_000_000))
+    alt_mm = v.integer(msg.altitude, "altitude", (-1_000_000, 100_000_000))  # -1 km to 100 km AMSL
+    if c.mocap.origin is None:
+        c.mocap.set_origin(lat, lon, alt_mm / 1000.0)
+
+
+def on_hil_state_quaternion(c: CompanionLink, msg) -> None:
+    """PX4 SIH's simulated vehicle: with ``--mocap``, the pose the mocap feed sends back, ``latency_ms`` later."""
+    if c.mocap is None or not _from_autopilot(c, msg) or c.autopilot_ms < 0:
+        return
+    lat = v.integer(msg.lat, "lat", (-900_000_000, 900_000_000))
+    lon = v.integer(msg.lon, "lon", (-1_800_000_000, 1_800_000_000))
+    alt_mm = v.integer(msg.alt, "alt", (-1_000_000, 100_000_000))
+    q = [v.finite(x, "attitude_quaternion", -1.5, 1.5) for x in msg.attitude_quaternion]
+    if not 0.5 <= sum(x * x for x in q) <= 2.0:
+        raise v.Refused(v.OUT_OF_RANGE, "attitude_quaternion", q)
+    c.mocap.truth(c.autopilot_ms, lat, lon, alt_mm / 1000.0, quaternion_to_euler(q))
+
+
 STATE_HANDLERS: dict[str, Handler] = {
     "HEARTBEAT": on_autopilot_heartbeat,
     "SYS_STATUS": on_sys_status,
@@ -356,6 +381,8 @@ MESSAGE_HANDLERS: dict[str, Handler] = {
     "TIMESYNC": on_timesync,
     "STATUSTEXT": on_statustext,
     "NAMED_VALUE_INT": on_named_value_int,
+    "GPS_GLOBAL_ORIGIN": on_gps_global_origin,
+    "HIL_STATE_QUATERNION": on_hil_state_quaternion,
     **STATE_HANDLERS,
 }
 CONNECT_HANDLERS: dict[str, Handler] = {"HEARTBEAT": on_heartbeat}

@@ -165,6 +165,9 @@ class CompanionLink:
         self.retry_refused: set[int] = set()
         """Commands whose refusal is kept in :attr:`refused_commands` for the process to try again (not the end)."""
         self.refused_commands: dict[int, str] = {}
+        self.mocap = None
+        """A :class:`~sr_mav.mavlink.mocap.MocapFeed` (``--mocap``): the truth it is fed goes back as a vision
+        position; None: no feed."""
         self.applet_version: str | None = None
         """The version (``major.minor.patch``) an autopilot running sr-mav's onboard SR applet sends as ``SR_APPLET``
         (None: none heard)."""
@@ -226,6 +229,12 @@ class CompanionLink:
         """One of :data:`STREAMS`: 0 asks for the message every autopilot tick."""
         self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
                      [msg_id, self.dt_ms * 1000 if interval_us == 0 else interval_us])
+
+    def request_message(self, msg_id: int) -> None:
+        """MAV_CMD_REQUEST_MESSAGE, not waited for (GPS_GLOBAL_ORIGIN, which PX4 sends once at boot, for the log's
+        truth frame); an autopilot that has none answers, and nothing else happens."""
+        self.link.send(mavlink.MAVLink_command_long_message(*self.target, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                            msg_id, 0, 0, 0, 0, 0, 0))
 
     def set_mode(self, profile: AutopilotProfile) -> None:
         self.command(mavlink.MAV_CMD_DO_SET_MODE, list(profile.set_mode_params))

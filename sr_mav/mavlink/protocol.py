@@ -7,6 +7,7 @@ too, so a lockstep flight over UDP and an in-process mission see bit-identical n
 
 from __future__ import annotations
 
+import math
 import os
 
 os.environ.setdefault("MAVLINK20", "1")  # must precede the first pymavlink import
@@ -122,6 +123,15 @@ def estimate_from_messages(lpos, att) -> np.ndarray:
     """x_hat from a LOCAL_POSITION_NED and an ATTITUDE of the same ``time_boot_ms``."""
     return np.array([lpos.x, lpos.y, lpos.z, lpos.vx, lpos.vy, lpos.vz,
                      att.roll, att.pitch, att.yaw, att.rollspeed, att.pitchspeed, att.yawspeed], dtype=np.float64)
+
+
+def quaternion_to_euler(q) -> tuple[float, float, float]:
+    """A MAVLink quaternion [w, x, y, z] (normalized here) to ZYX Euler angles (roll, pitch, yaw)."""
+    norm = math.sqrt(sum(float(v) * float(v) for v in q))
+    w, x, y, z = (float(v) / norm for v in q)
+    return (math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+            math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x)))),
+            math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
 
 
 def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> list[float]:

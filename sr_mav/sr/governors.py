@@ -35,6 +35,8 @@ class GovernorInput:
     rho_m: float
     margin: float
     """``[sr] step_margin``: the analytic step and the shield keep the estimate in E((1 - margin) rho_m)."""
+    paper_margin: float
+    """``[sr] paper_rule_margin``: baseline and conservative step to E((1 - paper_margin) rho_m) (0: the paper)."""
     min_step: float
     """``sc_exit = "governed"``: the shortest step the rule admits (0 under ``paper``)."""
 
@@ -60,12 +62,13 @@ class Governor(ABC):
 
 class ConservativeGovernor(Governor):
     """Eq. ``update_formula``: ``alpha = sqrt(rho_m) - sqrt(rho_s)``: from any estimate in E(rho_s) the step
-    keeps it in E(rho_m) around the new setpoint (triangle inequality)."""
+    keeps it in E(rho_m) around the new setpoint (triangle inequality). With ``[sr] paper_rule_margin`` m,
+    rho_m is ``(1 - m) rho_m`` (a validated design of a foreign autopilot; 0 by default)."""
 
     name = "conservative"
 
     def alpha(self, inp: GovernorInput) -> float:
-        return math.sqrt(inp.rho_m) - math.sqrt(inp.rho_s)
+        return max(math.sqrt((1.0 - inp.paper_margin) * inp.rho_m) - math.sqrt(inp.rho_s), 0.0)
 
 
 class BaselineGovernor(Governor):
@@ -79,7 +82,7 @@ class BaselineGovernor(Governor):
     name = "baseline"
 
     def alpha(self, inp: GovernorInput) -> float:
-        return max(math.sqrt(inp.rho_m) - pnorm(inp.error, inp.p), 0.0)
+        return max(math.sqrt((1.0 - inp.paper_margin) * inp.rho_m) - pnorm(inp.error, inp.p), 0.0)
 
 
 class AnalyticGovernor(Governor):
@@ -255,7 +258,7 @@ def governor_input(estimate: np.ndarray, setpoint: np.ndarray, goal: np.ndarray,
     to_goal = goal - setpoint
     min_step = min_governed_step_p(sr.rho_s, sr.rho_m, sr.min_step_fraction) if sr.sc_exit == "governed" else 0.0
     return GovernorInput(estimate - setpoint, p_unit(to_goal, p), pnorm(to_goal, p), p, sr.rho_s, sr.rho_m,
-                         sr.step_margin, min_step)
+                         sr.step_margin, sr.paper_rule_margin, min_step)
 
 
 def next_setpoint(setpoint: np.ndarray, goal: np.ndarray, alpha: float, p: np.ndarray) -> tuple[np.ndarray, float]:
