@@ -21,6 +21,7 @@ from sr_mav.mavlink.autopilot_profiles import PROFILES
 from sr_mav.mavlink.companion_handlers import FLIGHT_HANDLERS, MESSAGE_HANDLERS, dispatch
 from sr_mav.mavlink.companion_link import CompanionError, CompanionLink
 from sr_mav.mavlink.fc_messages import handle
+from sr_mav.mavlink.mocap import MocapConfig, MocapFeed
 from sr_mav.mavlink.protocol import CMD_SR_CHECKPOINT, SR_PROTOCOL_TAG, mavlink
 from sr_mav.sr.governors import make_governor
 from sr_mav.sr.supervisor import Supervisor
@@ -108,7 +109,14 @@ COMPANION_MESSAGES = {
                                                    mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 4, 4, 3),
     "SYS_STATUS": mavlink.MAVLink_sys_status_message(0, 0, 0x10000000, 0, 0, -1, -1, 0, 0, 0, 0, 0, 0),
     "NAMED_VALUE_INT": mavlink.MAVLink_named_value_int_message(10, b"SR_APPLET", 10000),
+    "GPS_GLOBAL_ORIGIN": mavlink.MAVLink_gps_global_origin_message(454671136, -737578368, 32799, 644000),
+    "HIL_STATE_QUATERNION": mavlink.MAVLink_hil_state_quaternion_message(
+        0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 454671160, -737578370, 32339, 0, 0, 0, 0, 0, 0, 0, 0),
 }
+
+
+def test_every_message_the_companion_handles_is_fuzzed():
+    assert set(COMPANION_MESSAGES) == set(MESSAGE_HANDLERS) | set(FLIGHT_HANDLERS)
 
 
 @pytest.mark.parametrize("in_flight", [False, True])
@@ -125,6 +133,9 @@ def test_any_values_from_the_autopilot_never_stop_the_companion_nor_reach_the_su
         c, sup = _companion(design)
         c.autopilot_found = True
         c.flight_mode = PROFILES["ardupilot"] if in_flight else None
+        c.mocap = MocapFeed(MocapConfig())  # --mocap: its handlers run too
+        c.mocap.set_origin(454671136, -737578368, 32.8)
+        c.autopilot_ms = 10
         before = _sup_state(sup)
         msg = from_autopilot(base)
         for field, value in changes.items():
@@ -139,6 +150,8 @@ def test_any_values_from_the_autopilot_never_stop_the_companion_nor_reach_the_su
         assert set(c.refusals) <= set(validate.REASONS)
         if c.position_ned is not None:
             assert np.all(np.isfinite(c.position_ned)) and np.all(np.isfinite(c.velocity_ned))
+        for pose in c.mocap.due(10**9):  # a pose the feed would send is a finite one
+            assert all(np.isfinite([pose.x, pose.y, pose.z, pose.roll, pose.pitch, pose.yaw])), pose
         if name == "ATTITUDE" and _sup_state(sup) != before:  # an accepted estimate: a sane one
             assert all(np.isfinite(sup.setpoint))
 

@@ -362,7 +362,10 @@ def on_hil_state_quaternion(c: CompanionLink, msg) -> None:
     lat = v.integer(msg.lat, "lat", (-900_000_000, 900_000_000))
     lon = v.integer(msg.lon, "lon", (-1_800_000_000, 1_800_000_000))
     alt_mm = v.integer(msg.alt, "alt", (-1_000_000, 100_000_000))
-    q = [v.finite(x, "attitude_quaternion", -1.5, 1.5) for x in msg.attitude_quaternion]
+    q = msg.attitude_quaternion
+    if not isinstance(q, (list, tuple)) or len(q) != 4:
+        raise v.Refused(v.WRONG_TYPE, "attitude_quaternion", q)
+    q = [v.finite(x, "attitude_quaternion", -1.5, 1.5) for x in q]
     if not 0.5 <= sum(x * x for x in q) <= 2.0:
         raise v.Refused(v.OUT_OF_RANGE, "attitude_quaternion", q)
     c.mocap.truth(c.autopilot_ms, lat, lon, alt_mm / 1000.0, quaternion_to_euler(q))
