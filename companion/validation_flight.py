@@ -22,6 +22,7 @@ from sr_mav.control.validation import (
     MARGIN_KEY,
     FlightMeasure,
     ValidationConfig,
+    estimation_error,
     measure_from_audit,
     pooled,
     widened,
@@ -75,8 +76,17 @@ class ValidationFlights:
             self.recorder.close()
             self.recorder = self.link.recorder = self.autopilot.recorder = None
             self._idle = None
-        _, audit, _ = self.in_background(lambda: companion_report(log), "auditing a validation flight")
-        return measure_from_audit(family, sr["rho_m"], sr[MARGIN_KEY[family]], audit, str(log))
+        def audit_log():
+            _, audit, state = companion_report(log)
+            ap = state.autopilot
+            error = estimation_error(np.frombuffer(ap.truth_t, dtype=np.int64),
+                                     np.frombuffer(ap.truth_x, dtype=np.float32).reshape(-1, 12).astype(float),
+                                     np.frombuffer(ap.est_t, dtype=np.int64),
+                                     np.frombuffer(ap.est_x, dtype=np.float32).reshape(-1, 12).astype(float),
+                                     state.p)
+            return measure_from_audit(family, sr["rho_m"], sr[MARGIN_KEY[family]], audit, str(log), error)
+
+        return self.in_background(audit_log, "auditing a validation flight")
 
     def validate(self, config: SRMavConfig, p: np.ndarray, sr: dict[str, float], cfg: ValidationConfig,
                  log_dir: Path) -> tuple[dict, dict[str, float]]:
@@ -95,7 +105,7 @@ class ValidationFlights:
                     continue
                 kept = results.get(family)
                 if kept is not None and kept.passed(cfg):
-                    continue  # passed at the margin it flies with (the families' steps do not depend on each other)
+                    continue  # passed at the levels it flies with (the families' margins do not touch each other)
                 results[family] = self._fly_family(config, p, sr, family, cfg, log_dir, rnd)
                 flown.append(results[family].record())
             rounds.append(flown)
@@ -103,24 +113,27 @@ class ValidationFlights:
             if not failing or rnd == cfg.max_rounds:
                 break
             for family in failing:
-                margin, note = widened(results[family], cfg)
-                if margin is None:
+                levels, note = widened(results[family], cfg)
+                if levels is None:
                     refused[family] = note
                     self.log(f"validation: {family} refused: {note}")
-                else:
-                    sr[MARGIN_KEY[family]] = margin
-                    notes.append(note)
-                    self.log(f"validation: {note}")
+                    continue
+                sr[MARGIN_KEY[family]] = levels[0]
+                if levels[1] > sr["rho_m"]:  # a wider rho_m moves every family's steps: all fly again
+                    sr["rho_m"] = levels[1]
+                    results = {}
+                notes.append(note)
+                self.log(f"validation: {note}")
             if all(f in refused for f in failing):
                 break
         governors = {}
         for family in FAMILIES:
             m = results.get(family)
             if m is not None and m.passed(cfg):
-                governors[family] = {"passed": True, "reason": "", **_figures(m)}
+                governors[family] = {"passed": True, "reason": "", **_figures(m, cfg)}
             else:
                 why = refused.get(family) or (_failure(m, cfg) if m is not None else "not flown")
-                governors[family] = {"passed": False, "reason": why, **(_figures(m) if m is not None else {})}
+                governors[family] = {"passed": False, "reason": why, **(_figures(m, cfg) if m is not None else {})}
         on = {m.on for m in results.values()}
         record = {"passed": any(g["passed"] for g in governors.values()), "governors": governors,
                   "on": "truth" if on == {"truth"} else "estimate", "rho_s": sr["rho_s"], "rho_m": sr["rho_m"],
@@ -141,22 +154,29 @@ class ValidationFlights:
             self.log(f"validation round {rnd}: {family}, flight {n} (rho_m {sr['rho_m']:.4g}, {key} {sr[key]:.3g})")
             m = self._validation_flight(config, p, sr, family, log_dir / f"round{rnd}-{family}-{n}.mcap")
             measures.append(m)
-            if m.cycles == 0 or not m.within_bounds(cfg):
+            if m.cycles == 0 or not (m.within_bounds(cfg) and m.predicted_ok(cfg)):
                 break
         total = pooled(measures)
         verdict = "passed" if total.passed(cfg) else "FAILED"
+        mc, cycle = total.predicted(cfg)
         self.log(f"validation round {rnd}: {family} {verdict}: {total.cycles} cycles on {total.on}, MC windows up "
-                 f"to {total.mc_max:.4g} (rho_m {total.rho_m:.4g}), cycles up to {total.cycle_max:.4g} (E(1): 1)")
+                 f"to {total.mc_max:.4g} (rho_m {total.rho_m:.4g}), cycles up to {total.cycle_max:.4g} (E(1): 1); "
+                 f"estimation error {total.estimation_error:.3g}, another boot's worst predicted {mc:.4g} / "
+                 f"{cycle:.4g}")
         return total
 
 
-def _figures(m: FlightMeasure) -> dict:
-    return {k: v for k, v in m.record().items() if k in ("cycles", "mc_max", "cycle_max", "mc_above_rho_m",
-                                                          "cycles_outside_e1", "on")}
+def _figures(m: FlightMeasure, cfg: ValidationConfig) -> dict:
+    mc, cycle = m.predicted(cfg)
+    return {**{k: v for k, v in m.record().items() if k in ("cycles", "mc_max", "cycle_max", "mc_above_rho_m",
+                                                             "cycles_outside_e1", "on", "mc_max_estimate",
+                                                             "estimation_error")},
+            "predicted_mc_max": round(mc, 9), "predicted_cycle_max": round(cycle, 9)}
 
 
 def _failure(m: FlightMeasure, cfg: ValidationConfig) -> str:
-    if m.within_bounds(cfg):
+    if m.within_bounds(cfg) and m.predicted_ok(cfg):
         return f"only {m.cycles} cycles flown (fewer than {cfg.cycles})"
+    mc, cycle = m.predicted(cfg)
     return (f"after the last round its MC windows reach {m.mc_max:.4g} (rho_m {m.rho_m:.4g}) and its cycles "
-            f"{m.cycle_max:.4g} (headroom {cfg.headroom:g})")
+            f"{m.cycle_max:.4g}, another boot's predicted {mc:.4g} / {cycle:.4g} (headroom {cfg.headroom:g})")

@@ -14,6 +14,7 @@ from sr_mav.control.validation import (
     VALIDATED_BY,
     FlightMeasure,
     ValidationConfig,
+    estimation_error,
     initial_margin,
     measure_from_audit,
     pooled,
@@ -29,9 +30,10 @@ RHO_S, RHO_M = 0.0012, 0.01
 
 
 def measure(governor: str, mc: float, cycle: float, cycles: int = 40, margin: float = 0.2,
-            rho_m: float = RHO_M) -> FlightMeasure:
+            rho_m: float = RHO_M, est: tuple[float, float] = (0.0, 0.0), error: float = 0.0) -> FlightMeasure:
+    """A flight's figures: on truth ``mc``, ``cycle``; on the estimate ``est``; the estimation error."""
     return FlightMeasure(governor, rho_m, margin, cycles, mc, cycle, int(mc > rho_m), int(cycle > 1), "truth",
-                         ["x.mcap"])
+                         ["x.mcap"], est[0], est[1], error)
 
 
 def test_every_registered_governor_is_covered_by_a_validation_flight():
@@ -50,20 +52,40 @@ def test_a_flight_passes_only_within_its_bounds_and_with_enough_cycles():
 
 
 def test_a_failure_widens_the_familys_margin_in_proportion_to_its_overshoot():
-    margin, note = widened(measure("analytic", 0.0098, 0.011), CFG)
-    level = 0.8 * RHO_M * RHO_M / (1.21 * 0.0098)  # the level that puts 0.0098 at rho_m / 1.1^2
-    assert margin == round(1 - level / RHO_M, 4) and "step_margin 0.2 -> " in note
-    # a cycle far above rho_m (E(1) is the bound after MC) widens it too
-    assert widened(measure("analytic", 0.005, 1.3), CFG)[0] == round(1 - 0.8 / (1.21 * 1.3), 4)
+    m = measure("analytic", 0.0098, 0.011, est=(0.0098, 0.011))
+    (margin, rho_m), note = widened(m, CFG)
+    assert rho_m == RHO_M and "step_margin 0.2 -> " in note
+    mc, _ = m.predicted(CFG, margin, rho_m)  # the smallest margin on the 0.01 grid that puts it at rho_m / 1.21
+    assert mc <= RHO_M / 1.21 < m.predicted(CFG, margin - 0.01, rho_m)[0]
     # the paper's baseline (margin 0) overshooting its MC windows gets a paper_rule_margin
-    margin, note = widened(measure("baseline", 0.0105, 0.5, margin=0.0), CFG)
-    assert margin == round(1 - RHO_M / (1.21 * 0.0105), 4) and "paper_rule_margin 0 -> " in note
-    # more than max_margin: refused
-    margin, why = widened(measure("analytic", 0.05, 0.5), CFG)
-    assert margin is None and "margin above 0.8" in why
-    # within bounds but too few cycles: refused as too short a test
-    margin, why = widened(measure("baseline", 0.005, 0.5, cycles=3), CFG)
-    assert margin is None and "only 3 cycles" in why
+    (margin, _), note = widened(measure("baseline", 0.0105, 0.5, margin=0.0, est=(0.0105, 0.011)), CFG)
+    assert margin > 0 and "paper_rule_margin 0 -> " in note
+
+
+def test_an_estimation_error_that_leaves_no_room_under_rho_m_widens_rho_m():
+    """The yaw of a fresh ArduCopter boot's EKF: 0.089 in the P-norm, against sqrt(rho_m) = 0.1."""
+    m = measure("analytic", 0.0095, 0.011, est=(0.0085, 0.009), error=0.04)
+    assert not m.predicted_ok(CFG)  # (sqrt(0.0085) + 2 x 0.04)^2 = 0.0296 > rho_m
+    (margin, rho_m), note = widened(m, CFG)
+    assert rho_m > RHO_M and "rho_m 0.01 -> " in note and margin <= CFG.max_margin
+    mc, cycle = m.predicted(CFG, margin, rho_m)
+    assert mc <= rho_m / 1.21 and cycle <= 1 / 1.21
+    # an error that fills even the widest rho_m: refused
+    levels, why = widened(measure("analytic", 0.0095, 0.011, est=(0.0085, 0.009), error=0.4), CFG)
+    assert levels is None and "no margin up to 0.8 with rho_m up to 0.5" in why
+    # within bounds and predicted so, but too few cycles: refused as too short a test
+    levels, why = widened(measure("baseline", 0.005, 0.5, cycles=3), CFG)
+    assert levels is None and "only 3 cycles" in why
+
+
+def test_the_estimation_error_is_the_largest_gap_to_the_latest_estimate():
+    t_truth, t_est = np.array([5, 10, 20, 30]), np.array([0, 10, 25])
+    x_est = np.zeros((3, 12))
+    x_est[1, 0], x_est[2, 0] = 0.1, 0.3
+    x_truth = np.zeros((4, 12))
+    x_truth[:, 0] = [0.0, 0.1, 0.5, 0.3]
+    assert estimation_error(t_truth, x_truth, t_est, x_est, 4 * np.eye(12)) == pytest.approx(2 * 0.4)  # t=20
+    assert estimation_error(t_truth[:0], x_truth[:0], t_est, x_est, np.eye(12)) == 0.0
 
 
 def test_pooled_flights_keep_the_worst_and_sum_the_counts():

@@ -21,6 +21,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
+
 VALIDATED_BY: dict[str, str] = {
     "conservative": "baseline", "baseline": "baseline",
     "analytic": "analytic", "rl": "analytic", "early-exit": "analytic", "rl-early-exit": "analytic",
@@ -50,6 +52,13 @@ class ValidationConfig:
     bound there is rho_m itself."""
     max_margin: float = 0.8
     """The widest margin: a loop that needs more is refused (its steps would reach a fifth of rho_m)."""
+    error_factor: float = 2.0
+    """The estimation error another boot may have, in multiples of the largest seen in the flights:
+    ``||x_hat - x||_P`` (the autopilot's estimate against the simulator's truth). ArduCopter SITL, identified
+    design: at most 0.035-0.047 in the validation flights, 0.084-0.089 on fresh boots (an EKF yaw 1.5 deg
+    off in its first minutes)."""
+    max_rho_m: float = 0.5
+    """rho_m is widened for the estimation error at most to this (E(rho_m) well inside E(1))."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +79,12 @@ class FlightMeasure:
     on: str
     """``truth`` (SIM_STATE) or ``estimate`` (the autopilot's own: no ground truth)."""
     logs: list[str] = field(default_factory=list)
+    mc_max_estimate: float = 0.0
+    """The same maxima on the estimate the governor steps on: ``mc_max_estimate / step_level`` is the
+    loop's own overshoot, squared."""
+    cycle_max_estimate: float = 0.0
+    estimation_error: float = 0.0
+    """Largest ``||x_hat - x||_P`` (estimate against truth) in the flights; 0 without truth."""
 
     @property
     def step_level(self) -> float:
@@ -84,9 +99,25 @@ class FlightMeasure:
         """Every MC window within :meth:`mc_bound` and every cycle within 1 / headroom."""
         return self.mc_max <= self.mc_bound(cfg) and self.cycle_max <= 1.0 / cfg.headroom
 
+    def predicted(self, cfg: ValidationConfig, margin: float | None = None,
+                  rho_m: float | None = None) -> tuple[float, float]:
+        """The worst MC window and cycle another boot may see (at ``margin`` and ``rho_m``, default these):
+        the loop's overshoot on the estimate, scaled with the step level, plus ``error_factor`` times the
+        estimation error, in the P-norm (``(sqrt(overshoot^2 L) + k e)^2``)."""
+        margin = self.margin if margin is None else margin
+        rho_m = self.rho_m if rho_m is None else rho_m
+        level, new_level = self.step_level, (1.0 - margin) * rho_m
+        k_e = cfg.error_factor * self.estimation_error
+        return tuple((math.sqrt(max(w, 0.0) * new_level / level) + k_e) ** 2
+                     for w in (self.mc_max_estimate, self.cycle_max_estimate))
+
+    def predicted_ok(self, cfg: ValidationConfig) -> bool:
+        mc, cycle = self.predicted(cfg)
+        return mc <= self.mc_bound(cfg) and cycle <= 1.0 / cfg.headroom
+
     def passed(self, cfg: ValidationConfig) -> bool:
-        """Within bounds over at least ``cfg.cycles`` cycles."""
-        return self.cycles >= cfg.cycles and self.within_bounds(cfg)
+        """Within bounds over at least ``cfg.cycles`` cycles, and so predicted for another boot's estimate."""
+        return self.cycles >= cfg.cycles and self.within_bounds(cfg) and self.predicted_ok(cfg)
 
     def record(self) -> dict:
         return {k: (round(v, 9) if isinstance(v, float) else v) for k, v in asdict(self).items()}
@@ -99,12 +130,14 @@ def pooled(measures: list[FlightMeasure]) -> FlightMeasure:
                          max(m.mc_max for m in measures), max(m.cycle_max for m in measures),
                          sum(m.mc_above_rho_m for m in measures), sum(m.cycles_outside_e1 for m in measures),
                          "truth" if all(m.on == "truth" for m in measures) else "estimate",
-                         [log for m in measures for log in m.logs])
+                         [log for m in measures for log in m.logs], max(m.mc_max_estimate for m in measures),
+                         max(m.cycle_max_estimate for m in measures), max(m.estimation_error for m in measures))
 
 
-def measure_from_audit(governor: str, rho_m: float, margin: float, audit: dict, log: str) -> FlightMeasure:
+def measure_from_audit(governor: str, rho_m: float, margin: float, audit: dict, log: str,
+                       estimation_error: float = 0.0) -> FlightMeasure:
     """The figures of one flight from ``sr-mav report``'s audit of its companion log: on truth where every
-    step has truth in its window, else on the estimate."""
+    step has truth in its window, else on the estimate (and the estimate's beside them)."""
     rows = [r for r in audit["rows"] if r.get("mc_max") is not None]
     truth = bool(rows) and all(r.get("mc_max_truth") is not None and r.get("cycle_max_truth") is not None
                                for r in rows)
@@ -113,28 +146,62 @@ def measure_from_audit(governor: str, rho_m: float, margin: float, audit: dict, 
     cyc = [float(r[cycle_key]) for r in rows]
     return FlightMeasure(governor, rho_m, margin, len(rows), max(mc, default=0.0), max(cyc, default=0.0),
                          sum(v > rho_m for v in mc), sum(v > 1.0 for v in cyc), "truth" if truth else "estimate",
-                         [log])
+                         [log], max((float(r["mc_max"]) for r in rows), default=0.0),
+                         max((float(r["cycle_max"]) for r in rows), default=0.0), estimation_error if truth else 0.0)
 
 
-def widened(m: FlightMeasure, cfg: ValidationConfig) -> tuple[float | None, str]:
-    """The next margin of a family that failed, or None and why it is refused.
+def estimation_error(truth_t: np.ndarray, truth_x: np.ndarray, est_t: np.ndarray, est_x: np.ndarray,
+                     p: np.ndarray) -> float:
+    """Largest ``||x_hat - x||_P`` over the truth samples, each against the latest estimate at or before it
+    (0 without both)."""
+    if not len(truth_t) or not len(est_t):
+        return 0.0
+    i = np.searchsorted(est_t, truth_t, side="right") - 1
+    ok = i >= 0
+    d = truth_x[ok] - est_x[i[ok]]
+    return float(np.sqrt(np.einsum("ij,jk,ik->i", d, p, d).max())) if len(d) else 0.0
 
-    The overshoot is taken as proportional to the step level (a linear loop's is): a worst value ``w`` at
-    level ``L`` moves the level to ``L * bound / (headroom^2 w)``, for the MC windows (bound rho_m) and the
-    cycles (bound 1), whichever is lower.
+
+def widened(m: FlightMeasure, cfg: ValidationConfig) -> tuple[tuple[float, float] | None, str]:
+    """The next (margin, rho_m) of a family that failed, or None and why it is refused.
+
+    The narrowest change that brings :meth:`FlightMeasure.predicted` within bound / headroom (the worst of
+    the next flight is other noise): the margin first (the loop's overshoot scales with the step level),
+    and rho_m wider where the estimation error alone leaves no room under rho_m, up to ``max_rho_m``. A
+    flight over bounds on truth that the prediction does not explain gets the margin that puts its worst
+    value there too.
     """
-    if m.within_bounds(cfg):
+    if m.within_bounds(cfg) and m.predicted_ok(cfg):
         return None, f"only {m.cycles} cycles flown (fewer than {cfg.cycles})"
-    target = cfg.headroom ** 2
-    level = m.step_level
-    new_level = min(level * m.rho_m / (target * m.mc_max) if m.mc_max > 0 else level,
-                    level / (target * m.cycle_max) if m.cycle_max > 0 else level, level)
-    margin = round(max(m.margin, 1.0 - new_level / m.rho_m), 4)
-    if margin > cfg.max_margin:
-        return None, (f"its MC windows reach {m.mc_max:.4g} (rho_m {m.rho_m:.4g}) and its cycles {m.cycle_max:.4g}: "
-                      f"a margin above {cfg.max_margin:g} would be needed")
-    return margin, (f"{m.governor}'s MC windows reached {m.mc_max:.4g}, its cycles {m.cycle_max:.4g}: "
-                    f"{MARGIN_KEY[m.governor]} {m.margin:.3g} -> {margin:.3g}")
+    h = cfg.headroom
+    shrink = min(m.mc_bound(cfg) / (h * m.mc_max) if m.mc_max > 0 else 1.0,  # what truth itself asks for
+                 1.0 / (h ** 2 * m.cycle_max) if m.cycle_max > 0 else 1.0, 1.0)
+    floor = 1.0 - shrink * m.step_level / m.rho_m
+    for step in range(0, 101):
+        margin = round(max(m.margin, floor) + step * 0.01, 4)
+        if margin > cfg.max_margin:
+            break
+        for rho_m in _rho_grid(m.rho_m, cfg.max_rho_m):
+            mc, cycle = m.predicted(cfg, margin, rho_m)
+            bound = rho_m if m.governor == "baseline" and margin == 0 else rho_m / h
+            if mc <= bound / h and cycle <= 1.0 / h ** 2:
+                what = f"{MARGIN_KEY[m.governor]} {m.margin:.3g} -> {margin:.3g}"
+                if rho_m != m.rho_m:
+                    what += f", rho_m {m.rho_m:.4g} -> {rho_m:.4g}"
+                return (margin, rho_m), (f"{m.governor}: MC windows {m.mc_max:.4g} on {m.on} ({m.mc_max_estimate:.4g} "
+                                         f"estimate), cycles {m.cycle_max:.4g}, estimation error "
+                                         f"{m.estimation_error:.3g}: {what}")
+    return None, (f"its MC windows reach {m.mc_max:.4g} (rho_m {m.rho_m:.4g}), its cycles {m.cycle_max:.4g}, the "
+                  f"estimation error {m.estimation_error:.3g} (x {cfg.error_factor:g} for another boot): no margin "
+                  f"up to {cfg.max_margin:g} with rho_m up to {cfg.max_rho_m:g} keeps them within bounds")
+
+
+def _rho_grid(rho_m: float, top: float) -> list[float]:
+    """rho_m itself, then wider by factors of 1.25 up to ``top``."""
+    out = [rho_m]
+    while out[-1] * 1.25 <= top:
+        out.append(round(out[-1] * 1.25, 9))
+    return out
 
 
 def initial_margin(sim_fit_pct: dict[str, float | None], floor: float) -> float:
