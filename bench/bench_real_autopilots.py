@@ -32,8 +32,19 @@ from autopilots import arducopter, find_ardupilot, find_px4, px4  # noqa: E402 -
 SR_MAV = [sys.executable, "-m", "sr_mav.cli"]
 
 
+PX4_PARAMS = "COM_RCL_EXCEPT=4 NAV_DLL_ACT=0 NAV_RCL_ACT=0"  # run-px4's default: no RC, no GCS
+STIFF_GAINS = "MPC_XY_P=1.8 MPC_XY_VEL_P_ACC=2.4 MPC_XY_VEL_I_ACC=2.0"
+MOCAP: list[str] = []
+"""``--mocap`` for identify and the companion when PX4 flies on the mocap feed (set by ``--px4-mocap``)."""
+PX4_BOOT = {"params": None}
+
+
 def _start(autopilot: str, workdir: Path):
-    return arducopter(workdir) if autopilot == "ardupilot" else px4(workdir)
+    return arducopter(workdir) if autopilot == "ardupilot" else px4(workdir, params=PX4_BOOT["params"])
+
+
+def _mocap(autopilot: str) -> list[str]:
+    return MOCAP if autopilot == "px4" else []
 
 
 def _config_args(config: Path | None) -> list[str]:
@@ -46,7 +57,8 @@ def identify(autopilot: str, workdir: Path, config: Path | None, step_m: float,
     with _start(autopilot, workdir / "identify") as ap:
         t0 = time.monotonic()
         r = subprocess.run([*SR_MAV, "identify", "--connect", ap.url, "--profile", autopilot, "--out", str(out),
-                            "--land", "--json", "--step", str(step_m), *_config_args(config), *extra],
+                            "--land", "--json", "--step", str(step_m), *_config_args(config), *extra,
+                            *_mocap(autopilot)],
                            capture_output=True, text=True, cwd=ROOT)
         wall = time.monotonic() - t0
     (workdir / f"{autopilot}-identify.log").write_text(r.stderr)
@@ -64,7 +76,7 @@ def mission(autopilot: str, governor: str, design: Path | None, workdir: Path, c
     with _start(autopilot, workdir / f"{tag}-{governor}-{boot}") as ap:
         t0 = time.monotonic()
         r = subprocess.run([*SR_MAV, "companion", "--connect", ap.url, "--profile", autopilot, "--governor", governor,
-                            "--land", "--json", "--log", str(log), *args, *_config_args(config)],
+                            "--land", "--json", "--log", str(log), *args, *_config_args(config), *_mocap(autopilot)],
                            capture_output=True, text=True, cwd=ROOT)
         wall = time.monotonic() - t0
     row = {"autopilot": autopilot, "design": tag, "governor": governor, "boot": boot, "exit": r.returncode,
@@ -112,8 +124,22 @@ def main() -> int:
     ap.add_argument("--design", type=Path, default=None, metavar="FILE",
                     help="fly this design file instead of identifying one (a single autopilot)")
     ap.add_argument("--identify-args", default="", help="more arguments for sr-mav identify (one string)")
+    ap.add_argument("--px4-mocap", default=None, metavar="NOISE_M,LATENCY_MS",
+                    help="PX4 on the mocap feed: booted with its EKF2 parameters, --mocap to identify and companion")
+    ap.add_argument("--px4-stiff", action="store_true", help=f"PX4 booted with stiffer gains ({STIFF_GAINS})")
     ap.add_argument("--json", default=None, metavar="OUT")
     args = ap.parse_args()
+    params = PX4_PARAMS
+    if args.px4_mocap:
+        from sr_mav.mavlink.mocap import MocapConfig, ekf2_params
+
+        noise, latency = args.px4_mocap.split(",")
+        cfg = MocapConfig(noise_m=float(noise), latency_ms=int(latency))
+        params += " " + " ".join(f"{k}={v:g}" for k, v in ekf2_params(cfg).items())
+        MOCAP[:] = ["--mocap", args.px4_mocap]
+    if args.px4_stiff:
+        params += " " + STIFF_GAINS
+    PX4_BOOT["params"] = params
     workdir = Path(tempfile.mkdtemp(prefix="bench-real-"))
     print(f"logs and design files in {workdir}", file=sys.stderr)
     px4_reference = workdir / "px4-reference.toml"

@@ -26,6 +26,12 @@ from sr_mav.mavlink.companion_handlers import awaiting_echoes
 from sr_mav.mavlink.companion_link import CommandRefused, CompanionError
 from sr_mav.mavlink.protocol import mavlink
 
+KNOWN_QUIRKS = {
+    "High Accelerometer Bias": "a PX4 SIH boot whose accelerometer bias never settles, about 1 boot in 25 "
+                               "(docs/autopilots.md): restart PX4",
+}
+"""An autopilot's complaint that names a known quirk of its own, and what to do: added to a timeout's line."""
+
 
 class AutopilotPhases:
     """The phases around the mission; needs ``autopilot``, ``profile``, ``design``, ``options``, ``supervisor``,
@@ -90,8 +96,10 @@ class AutopilotPhases:
 
     def _reasons(self, status) -> str:
         parts = [status()] if status is not None and status() else []
-        if self.autopilot.last_refusal_text:
-            parts.append(f"autopilot: {self.autopilot.last_refusal_text!r}")
+        said = self.autopilot.last_refusal_text
+        if said:
+            parts.append(f"autopilot: {said!r}")
+            parts += [hint for text, hint in KNOWN_QUIRKS.items() if text in said]
         return f" ({'; '.join(parts)})" if parts else ""
 
     def _keepalive(self, now: float) -> None:

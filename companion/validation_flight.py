@@ -8,8 +8,9 @@ What is flown, and how the levels narrow after a failure, is :mod:`sr_mav.contro
 
 from __future__ import annotations
 
+import multiprocessing
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
 from typing import TypeVar
 
@@ -53,7 +54,6 @@ class ValidationFlights:
                            log: Path) -> FlightMeasure:
         """One mission with ``family``'s governor: to the start, the SR loop, the audit of its log."""
         from sr_mav.logs.companion_log import open_companion_log
-        from sr_mav.logs.companion_report import companion_report
 
         def prepare():
             design = design_with_p(config, p, sr)
@@ -76,17 +76,10 @@ class ValidationFlights:
             self.recorder.close()
             self.recorder = self.link.recorder = self.autopilot.recorder = None
             self._idle = None
-        def audit_log():
-            _, audit, state = companion_report(log)
-            ap = state.autopilot
-            error = estimation_error(np.frombuffer(ap.truth_t, dtype=np.int64),
-                                     np.frombuffer(ap.truth_x, dtype=np.float32).reshape(-1, 12).astype(float),
-                                     np.frombuffer(ap.est_t, dtype=np.int64),
-                                     np.frombuffer(ap.est_x, dtype=np.float32).reshape(-1, 12).astype(float),
-                                     state.p)
-            return measure_from_audit(family, sr["rho_m"], sr[MARGIN_KEY[family]], audit, str(log), error)
-
-        return self.in_background(audit_log, "auditing a validation flight")
+        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            future = pool.submit(audit_flight, str(log), family, sr["rho_m"], sr[MARGIN_KEY[family]])
+            self._wait_for(future.done, BACKGROUND_TIMEOUT_S, "auditing a validation flight", progress=False)
+            return future.result()
 
     def validate(self, config: SRMavConfig, p: np.ndarray, sr: dict[str, float], cfg: ValidationConfig,
                  log_dir: Path) -> tuple[dict, dict[str, float]]:
@@ -112,18 +105,19 @@ class ValidationFlights:
             failing = [f for f, m in results.items() if f not in refused and not m.passed(cfg)]
             if not failing or rnd == cfg.max_rounds:
                 break
-            for family in failing:
-                levels, note = widened(results[family], cfg)
+            rho_m = sr["rho_m"]
+            for family, (levels, note) in {f: widened(results[f], cfg) for f in failing}.items():
                 if levels is None:
                     refused[family] = note
                     self.log(f"validation: {family} refused: {note}")
                     continue
                 sr[MARGIN_KEY[family]] = levels[0]
-                if levels[1] > sr["rho_m"]:  # a wider rho_m moves every family's steps: all fly again
-                    sr["rho_m"] = levels[1]
-                    results = {}
+                rho_m = max(rho_m, levels[1])
                 notes.append(note)
                 self.log(f"validation: {note}")
+            if rho_m > sr["rho_m"]:  # a wider rho_m moves every family's steps: all fly again
+                sr["rho_m"] = rho_m
+                results = {f: m for f, m in results.items() if f in refused}
             if all(f in refused for f in failing):
                 break
         governors = {}
@@ -164,6 +158,21 @@ class ValidationFlights:
                  f"estimation error {total.estimation_error:.3g}, another boot's worst predicted {mc:.4g} / "
                  f"{cycle:.4g}")
         return total
+
+
+def audit_flight(log: str, family: str, rho_m: float, margin: float) -> FlightMeasure:
+    """A validation flight's figures from its log: ``sr-mav report``'s audit and the estimation error. Run in
+    a process of its own: reading a log holds the interpreter for seconds, which a thread of the companion's
+    would take from the loop that keeps the autopilot's link alive."""
+    from sr_mav.logs.companion_report import companion_report
+
+    _, audit, state = companion_report(log)
+    ap = state.autopilot
+    error = estimation_error(np.frombuffer(ap.truth_t, dtype=np.int64),
+                             np.frombuffer(ap.truth_x, dtype=np.float32).reshape(-1, 12).astype(float),
+                             np.frombuffer(ap.est_t, dtype=np.int64),
+                             np.frombuffer(ap.est_x, dtype=np.float32).reshape(-1, 12).astype(float), state.p)
+    return measure_from_audit(family, rho_m, margin, audit, log, error)
 
 
 def _figures(m: FlightMeasure, cfg: ValidationConfig) -> dict:
