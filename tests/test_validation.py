@@ -78,13 +78,16 @@ def test_an_estimation_error_that_leaves_no_room_under_rho_m_widens_rho_m():
     assert levels is None and "only 3 cycles" in why
 
 
-def test_the_estimation_error_is_the_largest_gap_to_the_latest_estimate():
-    t_truth, t_est = np.array([5, 10, 20, 30]), np.array([0, 10, 25])
-    x_est = np.zeros((3, 12))
-    x_est[1, 0], x_est[2, 0] = 0.1, 0.3
-    x_truth = np.zeros((4, 12))
-    x_truth[:, 0] = [0.0, 0.1, 0.5, 0.3]
-    assert estimation_error(t_truth, x_truth, t_est, x_est, 4 * np.eye(12)) == pytest.approx(2 * 0.4)  # t=20
+def test_the_estimation_error_is_the_q99_gap_to_the_latest_estimate():
+    t_truth, t_est = np.arange(200) * 10 + 5, np.arange(200) * 10
+    x_est, x_truth = np.zeros((200, 12)), np.zeros((200, 12))
+    x_truth[:, 0] = 0.01 * np.arange(200) / 199  # 0 to 1 cm off, evenly
+    x_truth[77, 0] = 0.5  # one truth sample against a stale estimate
+    got = estimation_error(t_truth, x_truth, t_est, x_est, 4 * np.eye(12))
+    gaps = np.sort(np.abs(x_truth[:, 0]))
+    assert got == pytest.approx(2 * np.sqrt(np.quantile(gaps ** 2, 0.99))) and got < 2 * 0.02  # not the 0.5
+    x_est[1:, 0] = 9.0  # stamped after: a truth sample is paired with the estimate at or before it
+    assert estimation_error(t_truth[:1], x_truth[:1], t_est, x_est, np.eye(12)) == pytest.approx(0.0)
     assert estimation_error(t_truth[:0], x_truth[:0], t_est, x_est, np.eye(12)) == 0.0
 
 

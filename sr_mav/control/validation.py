@@ -84,7 +84,7 @@ class FlightMeasure:
     loop's own overshoot, squared."""
     cycle_max_estimate: float = 0.0
     estimation_error: float = 0.0
-    """Largest ``||x_hat - x||_P`` (estimate against truth) in the flights; 0 without truth."""
+    """``||x_hat - x||_P`` (estimate against truth) in the flights, its :data:`ERROR_QUANTILE`; 0 without truth."""
 
     @property
     def step_level(self) -> float:
@@ -150,16 +150,22 @@ def measure_from_audit(governor: str, rho_m: float, margin: float, audit: dict, 
                          max((float(r["cycle_max"]) for r in rows), default=0.0), estimation_error if truth else 0.0)
 
 
+ERROR_QUANTILE = 0.99
+"""The estimation error of a flight is this quantile of ``||x_hat - x||_P`` over its truth samples, not the
+largest: one truth sample paired with a stale estimate (the companion behind a burst of telemetry) is no
+property of the estimator (PX4 SIH, one flight: q99 0.22, max 0.57)."""
+
+
 def estimation_error(truth_t: np.ndarray, truth_x: np.ndarray, est_t: np.ndarray, est_x: np.ndarray,
                      p: np.ndarray) -> float:
-    """Largest ``||x_hat - x||_P`` over the truth samples, each against the latest estimate at or before it
-    (0 without both)."""
+    """:data:`ERROR_QUANTILE` of ``||x_hat - x||_P`` over the truth samples, each against the latest estimate
+    at or before it (0 without both)."""
     if not len(truth_t) or not len(est_t):
         return 0.0
     i = np.searchsorted(est_t, truth_t, side="right") - 1
     ok = i >= 0
     d = truth_x[ok] - est_x[i[ok]]
-    return float(np.sqrt(np.einsum("ij,jk,ik->i", d, p, d).max())) if len(d) else 0.0
+    return float(np.sqrt(np.quantile(np.einsum("ij,jk,ik->i", d, p, d), ERROR_QUANTILE))) if len(d) else 0.0
 
 
 def widened(m: FlightMeasure, cfg: ValidationConfig) -> tuple[tuple[float, float] | None, str]:
@@ -197,11 +203,11 @@ def widened(m: FlightMeasure, cfg: ValidationConfig) -> tuple[tuple[float, float
 
 
 def _rho_grid(rho_m: float, top: float) -> list[float]:
-    """rho_m itself, then wider by factors of 1.25 up to ``top``."""
+    """rho_m itself, then wider by factors of 1.25, then ``top``."""
     out = [rho_m]
-    while out[-1] * 1.25 <= top:
+    while out[-1] * 1.25 < top:
         out.append(round(out[-1] * 1.25, 9))
-    return out
+    return out + [top] if out[-1] < top else out
 
 
 def initial_margin(sim_fit_pct: dict[str, float | None], floor: float) -> float:
