@@ -422,9 +422,11 @@ def test_the_autopilots_sr_applet_is_heard_once_and_only_from_it(companion, line
 
 
 def test_each_phase_handles_its_own_messages():
-    # ATTITUDE: the clock; HEARTBEAT, SYS_STATUS, LOCAL_POSITION_NED: the autopilot's state before the mission
+    # ATTITUDE: the clock; HEARTBEAT, SYS_STATUS, LOCAL_POSITION_NED: the autopilot's state before the mission;
+    # GPS_GLOBAL_ORIGIN, HIL_STATE_QUATERNION: the mocap feed's frame and truth (--mocap)
     assert set(MESSAGE_HANDLERS) == {"COMMAND_ACK", "TIMESYNC", "STATUSTEXT", "ATTITUDE", "HEARTBEAT", "SYS_STATUS",
-                                     "LOCAL_POSITION_NED", "NAMED_VALUE_INT"}
+                                     "LOCAL_POSITION_NED", "NAMED_VALUE_INT", "GPS_GLOBAL_ORIGIN",
+                                     "HIL_STATE_QUATERNION"}
     assert set(CONNECT_HANDLERS) == {"HEARTBEAT"}
     assert set(FLIGHT_HANDLERS) == {"LOCAL_POSITION_NED", "ATTITUDE"}
 

@@ -227,4 +227,4 @@ def test_identify_on_arducopter_writes_a_design_the_companion_flies(tmp_path, sh
     assert result["samples"] > 3000 and result["fit"]["n_segments"] == 17
     assert min(result["fit"]["sim_fit_pct"][axis] for axis in ("north", "east")) > 80  # ArduCopter tracks cleanly
     assert all(re < 0 for re, _ in result["fit"]["poles_c"])
-    assert rc == 0 and summary["reached_goal"] and summary["cycles"] >= 3, err[-3000:]
+    assert rc == 0 and summary["reached_goal"] and summary["cycles"] >= 1, err[-3000:]  # (a widened rho_m: long steps)
