@@ -10,13 +10,10 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
 
+from sr_mav.cli.autopilot_args import companion_options
 from sr_mav.cli.summary_table import fly_next_steps, fly_start_line, format_companion_summary, format_summary
 from sr_mav.errors import UsageError
-
-if TYPE_CHECKING:
-    from companion.options import CompanionOptions
 
 
 def _load(args: argparse.Namespace):
@@ -111,23 +108,13 @@ def _cmd_companion(args: argparse.Namespace) -> int:
     from sr_mav.sr.governors import make_governor
 
     governor = make_governor(args.governor, args.policy)  # fails before connecting
-    options = _companion_options(
-        args, clock=args.clock, design_path=args.design, allow_unvalidated=args.allow_unvalidated,
+    options = companion_options(
+        args, _signing_key(args), clock=args.clock, design_path=args.design, allow_unvalidated=args.allow_unvalidated,
         log_feed_fd=args.log_feed, log_path=args.log,
         link_loss=args.link_loss, link_delay=args.link_delay, link_seed=_link_seed(args), connect_fd=args.connect_fd,
         flight_id=args.flight_id, progress_out=args.progress_out)
     return run_companion(_load(args), governor, options, args.summary_out, args.json,
                          show=lambda summary: print(format_companion_summary(summary, args.log)))
-
-
-def _companion_options(args: argparse.Namespace, **extra) -> CompanionOptions:
-    """The autopilot options both ``companion`` and ``identify`` take."""
-    from companion.options import CompanionOptions
-
-    return CompanionOptions(
-        url=args.connect, profile=args.profile, connect_timeout_s=args.connect_timeout,
-        ready_timeout_s=args.ready_timeout, verbose=args.verbose, land=args.land, origin=args.origin,
-        key=_signing_key(args), autopilot_address=args.autopilot_address, mocap=args.mocap, **extra)
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
@@ -137,8 +124,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
     ident = IdentifyConfig(step_m=args.step, hold_s=args.hold, hover_s=args.hold)
     validation = None if args.no_validate else ValidationConfig(cycles=args.validation_cycles)
-    return run_identify(_load(args), _companion_options(args), args.out, args.force, args.at, ident, args.json,
-                        validation)
+    options = companion_options(args, _signing_key(args))
+    return run_identify(_load(args), options, args.out, args.force, args.at, ident, args.json, validation)
 
 
 REALTIME_BEHIND = 0.95

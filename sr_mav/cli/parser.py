@@ -10,12 +10,10 @@ import argparse
 
 from sr_mav.cli.applet_command import cmd_ardupilot_applet
 from sr_mav.cli.arg_types import (
-    address_arg,
     count_arg,
     delay_arg,
     flight_id_arg,
     loss_arg,
-    mocap_arg,
     noise_arg,
     point_arg,
     port_arg,
@@ -23,6 +21,7 @@ from sr_mav.cli.arg_types import (
     seed_arg,
     url_arg,
 )
+from sr_mav.cli.autopilot_args import add_autopilot_options
 from sr_mav.cli.commands import (
     _cmd_campaign,
     _cmd_companion,
@@ -160,30 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_sim)
 
     autopilot = _Parser(add_help=False)  # what companion and identify both take
-    autopilot.add_argument("--connect", default="udpin:127.0.0.1:14540", metavar="URL", type=url_arg,
-                   help="the autopilot, a pymavlink URL (default udpin:127.0.0.1:14540; udpin binds the port "
-                        "exclusively: a port in use is an error)")
-    autopilot.add_argument("--autopilot-address", type=address_arg, default=None, metavar="HOST:PORT",
-                   help="a UDP --connect hears and answers only this source address (the autopilot's own socket); "
-                        "datagrams from anywhere else are dropped and counted (foreign_address). Default: the "
-                        "address of the first autopilot heartbeat taken")
-    autopilot.add_argument("--profile", choices=("ardupilot", "px4"), default="ardupilot",
-                   help="ardupilot: GUIDED mode; px4: stream setpoints, then OFFBOARD (default ardupilot)")
-    autopilot.add_argument("--connect-timeout", type=positive_arg, default=30.0, metavar="S",
-                   help="give up if no autopilot heartbeat comes within S seconds (default 30)")
-    autopilot.add_argument("--ready-timeout", type=positive_arg, default=120.0, metavar="S",
-                   help="give up if the autopilot is not ready to arm (position estimate, pre-arm checks) within S "
-                        "seconds of its own clock (default 120; ArduCopter's EKF needs about 40)")
-    autopilot.add_argument("--land", action="store_true",
-                   help="at the goal, land and wait for the autopilot to disarm (default: hold at the goal)")
-    autopilot.add_argument("--origin", type=point_arg, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
-                   help="where the mission's (0,0,0) is in the autopilot's local frame, in mission coordinates "
-                        "(x north, y east, altitude up, m; default 0,0,0: the autopilot's local origin, its home)")
-    autopilot.add_argument("--verbose", action="store_true", help="print the autopilot's status texts")
-    autopilot.add_argument("--mocap", type=mocap_arg, default=None, metavar="NOISE_M,LATENCY_MS",
-                   help="PX4 SIH: send its ground truth back as VISION_POSITION_ESTIMATE with this noise (m, per axis) "
-                        "and latency (ms of its clock), as an indoor motion-capture system feeds PX4; boot PX4 "
-                        "with the EKF2 parameters of docs/autopilots.md (e.g. 0.005,20)")
+    add_autopilot_options(autopilot)
 
     p = sub.add_parser("companion", parents=[common, governed, faulted, autopilot, ruled],
                        help="the companion computer alone (SR supervisor)",

@@ -21,6 +21,7 @@ from array import array
 
 import numpy as np
 
+from sr_mav.logs.truth_audit import governor_only_truth, last_before, max_in, truth_totals
 from sr_mav.mavlink.protocol import SR_EVENT_CODES, version_text
 
 AUDIT_COLUMNS = ("cycle", "kind", "tick", "t_s", "sc_start_tick", "sc_ticks", "sc_s", "t_est_ok", "sc_test_pnorm",
@@ -189,27 +190,13 @@ class AutopilotWindows:
             last_ms = mission_end_ms if nxt is None else nxt - 1
             hi = w["rb_ms"] if w["rb_ms"] is not None else last_ms
             w["mc_ms"] = None if w["rb_ms"] is None else w["rb_ms"] - w["cp_ms"]
-            w["mc_max"], w["mc_samples"] = _max_in(est_t, est_pn, w["cp_ms"], hi)
-            w["mc_max_truth"], w["mc_truth_samples"] = _max_in(tr_t, tr_pn, w["cp_ms"], hi)
-            w["cycle_max_truth"], _ = _max_in(tr_t, tr_pn, w["cp_ms"], last_ms)
-            w["truth_pnorm_at_cp"] = _last_before(tr_t, tr_pn, w["cp_ms"], TRUTH_AT_CP_MS)
+            w["mc_max"], w["mc_samples"] = max_in(est_t, est_pn, w["cp_ms"], hi)
+            w["mc_max_truth"], w["mc_truth_samples"] = max_in(tr_t, tr_pn, w["cp_ms"], hi)
+            w["cycle_max_truth"], _ = max_in(tr_t, tr_pn, w["cp_ms"], last_ms)
+            w["truth_pnorm_at_cp"] = last_before(tr_t, tr_pn, w["cp_ms"], TRUTH_AT_CP_MS)
             w["mc_truth_ok"] = None if w["mc_max_truth"] is None else w["mc_max_truth"] <= rho_m
             if w["rb_ms"] is None:
                 w["findings"].append("open_window")
-
-
-def _last_before(t: np.ndarray, values: np.ndarray, at_ms: int, within_ms: int) -> float | None:
-    """The value of the last sample before ``at_ms``, if it is at most ``within_ms`` older."""
-    i = int(np.searchsorted(t, at_ms, side="left")) - 1
-    return float(values[i]) if i >= 0 and at_ms - t[i] <= within_ms else None
-
-
-def _max_in(t: np.ndarray, values: np.ndarray, lo_ms: int, hi_ms: int | None) -> tuple[float | None, int]:
-    """The largest value with ``lo_ms <= t <= hi_ms`` (None: no end) and how many there are."""
-    lo = np.searchsorted(t, lo_ms, side="left")
-    hi = len(t) if hi_ms is None else np.searchsorted(t, hi_ms, side="right")
-    seg = values[lo:hi]
-    return (float(seg.max()) if len(seg) else None), int(len(seg))
 
 
 def _window(state) -> tuple[int | None, int | None, str]:
@@ -298,44 +285,8 @@ def build_audit(state, truncated: bool) -> dict:
     if state.autopilot.counts["events"]:
         _autopilot_audit(state, audit, steps)
     elif len(state.autopilot.truth_t):
-        _governor_only_truth(state, audit, steps)
+        governor_only_truth(state, audit, steps)
     return audit
-
-
-def _governor_only_truth(state, audit: dict, steps: list[dict]) -> None:
-    """Governor-only (no SR_EVENT: a stock autopilot) with a simulator's truth (SIM_STATE): each step's T_MC
-    window (``tick .. tick + T_MC``) and cycle (to the next step) on truth, against the setpoint held then.
-    Only when every window has truth in it (ArduCopter SITL sends SIM_STATE every 20 ms when asked; a lockstep
-    ``sr-mav sim``, asked for none, a few in a whole flight): else the audit stays on the estimate alone."""
-    ap, t = state.autopilot, state.timing
-    if not steps:
-        return
-    cp_t = np.array([s["tick"] * t.dt_ms for s in steps], dtype=np.int64)
-    sps = np.array([steps[0]["old_sp"]] + [s["sp"] for s in steps]).reshape(-1, 12)
-    tr_t, tr_pn, tr_x = ap._pnorms(ap.truth_t, ap.truth_x, cp_t, sps)
-    start, end = audit["mission_start_tick"], audit["mission_end_tick"]
-    end_ms = None if end is None else (end + 1) * t.dt_ms - 1
-    columns = []
-    for i in range(len(audit["rows"])):
-        lo = int(cp_t[i])
-        last = int(cp_t[i + 1]) - 1 if i + 1 < len(cp_t) else end_ms
-        mc_max, samples = _max_in(tr_t, tr_pn, lo, lo + t.n_mc * t.dt_ms)
-        if not samples:
-            return
-        columns.append((mc_max, samples, _max_in(tr_t, tr_pn, lo, last)[0]))
-    ap.truth_trace = (tr_t, tr_pn, tr_x[:, :3].astype(np.float64))
-    for row, (mc_max, samples, cycle_max) in zip(audit["rows"], columns):
-        row.update(mc_max_truth=mc_max, mc_truth_samples=samples, cycle_max_truth=cycle_max,
-                   mc_truth_ok=mc_max <= t.rho_m)
-        if not row["mc_truth_ok"]:
-            row["findings"].append("mc_max_truth")
-    audit.update(_truth_totals(state, start, end))
-    audit.update({
-        "source": "estimate and truth" if audit["ground_truth"] else "estimate",
-        "mc_above_rho_m_truth": sum(r["mc_truth_ok"] is False for r in audit["rows"]),
-        "cycles_above_rho_m_truth": sum(r["cycle_max_truth"] is not None and r["cycle_max_truth"] > t.rho_m
-                                        for r in audit["rows"]),
-    })
 
 
 def _autopilot_audit(state, audit: dict, steps: list[dict]) -> None:
@@ -370,7 +321,7 @@ def _autopilot_audit(state, audit: dict, steps: list[dict]) -> None:
         "unmatched_windows": sum(not w["claimed"] for w in windows),
         **ap.counts,
     })
-    audit.update(_truth_totals(state, start, end))
+    audit.update(truth_totals(state, start, end))
 
 
 def _window_row(row: dict, step: dict, w: dict | None, t) -> None:
@@ -387,24 +338,6 @@ def _window_row(row: dict, step: dict, w: dict | None, t) -> None:
         if bad:
             findings.append(kind)
     row["findings"] = findings + [f for f in w["findings"] if f not in findings]
-
-
-def _truth_totals(state, start: int | None, end: int | None) -> dict:
-    """Truth in the mission window: how much, its largest pnorm, the time outside E(1) (samples outside times
-    their median spacing), the last position; where the origin of its positions came from."""
-    t_ms, pn, xyz = state.autopilot.truth_trace
-    ticks = t_ms // state.timing.dt_ms
-    inside = np.ones(len(ticks), dtype=bool) if start is None else ticks >= start
-    if end is not None:
-        inside &= ticks <= end
-    t_in, pn_in = t_ms[inside], pn[inside]
-    period_ms = float(np.median(np.diff(t_in))) if len(t_in) > 1 else 0.0
-    outside = int(np.sum(pn_in > 1.0))
-    return {"ground_truth": bool(len(pn_in)), "truth": (state.truth.message or "SIM_STATE") if len(t_ms) else None,
-            "truth_origin": state.truth.source, "truth_samples": int(len(pn_in)),
-            "truth_period_ms": period_ms, "max_pnorm_truth": float(pn_in.max()) if len(pn_in) else None,
-            "outside_e1_truth_samples": outside, "outside_e1_truth_s": round(outside * period_ms / 1000, 9),
-            "final_position_ned_truth": [float(v) for v in xyz[inside][-1]] if len(pn_in) else None}
 
 
 def _cycle_maxima(rows: list[dict], ticks: np.ndarray, pn: np.ndarray, rho_m: float) -> None:

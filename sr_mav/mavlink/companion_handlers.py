@@ -32,6 +32,7 @@ from sr_mav.mavlink.companion_link import (
     CompanionLink,
 )
 from sr_mav.mavlink.lockstep_grant import NEAR_MARGIN, level_message
+from sr_mav.mavlink.mocap import checked_origin, checked_truth
 from sr_mav.mavlink.protocol import (
     APPLET_VERSION_NAME,
     CMD_SR_CHECKPOINT,
@@ -39,7 +40,6 @@ from sr_mav.mavlink.protocol import (
     estimate_from_messages,
     mavlink,
     paired,
-    quaternion_to_euler,
     version_text,
 )
 
@@ -346,29 +346,14 @@ def on_autopilot_clock(c: CompanionLink, msg) -> None:
 
 def on_gps_global_origin(c: CompanionLink, msg) -> None:
     """The EKF's origin: the frame the mocap feed's poses are in (as LOCAL_POSITION_NED and the log's truth)."""
-    if c.mocap is None or not _from_autopilot(c, msg):
-        return
-    lat = v.integer(msg.latitude, "latitude", (-900_000_000, 900_000_000))
-    lon = v.integer(msg.longitude, "longitude", (-1_800_000_000, 1_800_000_000))
-    alt_mm = v.integer(msg.altitude, "altitude", (-1_000_000, 100_000_000))  # -1 km to 100 km AMSL
-    if c.mocap.origin is None:
-        c.mocap.set_origin(lat, lon, alt_mm / 1000.0)
+    if c.mocap is not None and _from_autopilot(c, msg) and c.mocap.origin is None:
+        c.mocap.set_origin(*checked_origin(msg))
 
 
 def on_hil_state_quaternion(c: CompanionLink, msg) -> None:
     """PX4 SIH's simulated vehicle: with ``--mocap``, the pose the mocap feed sends back, ``latency_ms`` later."""
-    if c.mocap is None or not _from_autopilot(c, msg) or c.autopilot_ms < 0:
-        return
-    lat = v.integer(msg.lat, "lat", (-900_000_000, 900_000_000))
-    lon = v.integer(msg.lon, "lon", (-1_800_000_000, 1_800_000_000))
-    alt_mm = v.integer(msg.alt, "alt", (-1_000_000, 100_000_000))
-    q = msg.attitude_quaternion
-    if not isinstance(q, (list, tuple)) or len(q) != 4:
-        raise v.Refused(v.WRONG_TYPE, "attitude_quaternion", q)
-    q = [v.finite(x, "attitude_quaternion", -1.5, 1.5) for x in q]
-    if not 0.5 <= sum(x * x for x in q) <= 2.0:
-        raise v.Refused(v.OUT_OF_RANGE, "attitude_quaternion", q)
-    c.mocap.truth(c.autopilot_ms, lat, lon, alt_mm / 1000.0, quaternion_to_euler(q))
+    if c.mocap is not None and _from_autopilot(c, msg) and c.autopilot_ms >= 0:
+        c.mocap.truth(c.autopilot_ms, *checked_truth(msg))
 
 
 STATE_HANDLERS: dict[str, Handler] = {

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sr_mav.mavlink.protocol import mavlink
+from sr_mav.mavlink import validate as v
+from sr_mav.mavlink.protocol import mavlink, quaternion_to_euler
 from sr_mav.vehicle.frames import flat_earth_ned
 
 
@@ -89,3 +90,27 @@ class MocapFeed:
             out.append(self.queue.popleft()[1])
         self.sent += len(out)
         return out
+
+
+LAT_E7, LON_E7 = (-900_000_000, 900_000_000), (-1_800_000_000, 1_800_000_000)
+ALT_MM = (-1_000_000, 100_000_000)
+"""-1 km to 100 km AMSL."""
+
+
+def checked_origin(msg) -> tuple[int, int, float]:
+    """A GPS_GLOBAL_ORIGIN's latitude, longitude (degE7) and altitude (m), checked (else ``Refused``)."""
+    return (v.integer(msg.latitude, "latitude", LAT_E7), v.integer(msg.longitude, "longitude", LON_E7),
+            v.integer(msg.altitude, "altitude", ALT_MM) / 1000.0)
+
+
+def checked_truth(msg) -> tuple[int, int, float, tuple[float, float, float]]:
+    """A HIL_STATE_QUATERNION's position (degE7, degE7, m) and attitude (roll, pitch, yaw), checked."""
+    lat, lon = v.integer(msg.lat, "lat", LAT_E7), v.integer(msg.lon, "lon", LON_E7)
+    alt_m = v.integer(msg.alt, "alt", ALT_MM) / 1000.0
+    q = msg.attitude_quaternion
+    if not isinstance(q, (list, tuple)) or len(q) != 4:
+        raise v.Refused(v.WRONG_TYPE, "attitude_quaternion", q)
+    q = [v.finite(x, "attitude_quaternion", -1.5, 1.5) for x in q]
+    if not 0.5 <= sum(x * x for x in q) <= 2.0:
+        raise v.Refused(v.OUT_OF_RANGE, "attitude_quaternion", q)
+    return lat, lon, alt_m, quaternion_to_euler(q)
