@@ -37,6 +37,8 @@ STIFF_GAINS = "MPC_XY_P=1.8 MPC_XY_VEL_P_ACC=2.4 MPC_XY_VEL_I_ACC=2.0"
 MOCAP: list[str] = []
 """``--mocap`` for identify and the companion when PX4 flies on the mocap feed (set by ``--px4-mocap``)."""
 PX4_BOOT = {"params": None}
+EXTRA_COMPANION: list[str] = []
+"""``--allow-unvalidated`` for the companion with a design file (set by the option of that name)."""
 
 
 def _start(autopilot: str, workdir: Path):
@@ -72,7 +74,7 @@ def identify(autopilot: str, workdir: Path, config: Path | None, step_m: float,
 def mission(autopilot: str, governor: str, design: Path | None, workdir: Path, config: Path | None,
             tag: str, boot: int = 0) -> dict:
     log = workdir / f"{autopilot}-{tag}-{governor}-{boot}.mcap"
-    args = ["--design", str(design)] if design is not None else []
+    args = (["--design", str(design)] + EXTRA_COMPANION) if design is not None else []
     with _start(autopilot, workdir / f"{tag}-{governor}-{boot}") as ap:
         t0 = time.monotonic()
         r = subprocess.run([*SR_MAV, "companion", "--connect", ap.url, "--profile", autopilot, "--governor", governor,
@@ -127,8 +129,12 @@ def main() -> int:
     ap.add_argument("--px4-mocap", default=None, metavar="NOISE_M,LATENCY_MS",
                     help="PX4 on the mocap feed: booted with its EKF2 parameters, --mocap to identify and companion")
     ap.add_argument("--px4-stiff", action="store_true", help=f"PX4 booted with stiffer gains ({STIFF_GAINS})")
+    ap.add_argument("--allow-unvalidated", action="store_true",
+                    help="fly the design even where its validation does not cover the governor (to measure it)")
     ap.add_argument("--json", default=None, metavar="OUT")
     args = ap.parse_args()
+    if args.allow_unvalidated:
+        EXTRA_COMPANION.append("--allow-unvalidated")
     params = PX4_PARAMS
     if args.px4_mocap:
         from sr_mav.mavlink.mocap import MocapConfig, ekf2_params
