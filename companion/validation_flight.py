@@ -23,6 +23,7 @@ from sr_mav.control.validation import (
     MARGIN_KEY,
     FlightMeasure,
     ValidationConfig,
+    error_samples,
     estimation_error,
     measure_from_audit,
     pooled,
@@ -164,15 +165,25 @@ def audit_flight(log: str, family: str, rho_m: float, margin: float) -> FlightMe
     """A validation flight's figures from its log: ``sr-mav report``'s audit and the estimation error. Run in
     a process of its own: reading a log holds the interpreter for seconds, which a thread of the companion's
     would take from the loop that keeps the autopilot's link alive."""
+    from sr_mav.logs.companion_audit import mission_steps
     from sr_mav.logs.companion_report import companion_report
 
     _, audit, state = companion_report(log)
     ap = state.autopilot
-    error = estimation_error(np.frombuffer(ap.truth_t, dtype=np.int64),
-                             np.frombuffer(ap.truth_x, dtype=np.float32).reshape(-1, 12).astype(float),
-                             np.frombuffer(ap.est_t, dtype=np.int64),
-                             np.frombuffer(ap.est_x, dtype=np.float32).reshape(-1, 12).astype(float), state.p)
-    return measure_from_audit(family, rho_m, margin, audit, log, error)
+    truth_t, est_t = np.frombuffer(ap.truth_t, dtype=np.int64), np.frombuffer(ap.est_t, dtype=np.int64)
+    truth_x = np.frombuffer(ap.truth_x, dtype=np.float32).reshape(-1, 12).astype(float)
+    est_x = np.frombuffer(ap.est_x, dtype=np.float32).reshape(-1, 12).astype(float)
+    error = estimation_error(truth_t, truth_x, est_t, est_x, state.p)
+    samples = None
+    steps = mission_steps(state, audit["mission_start_tick"], audit["mission_end_tick"])
+    if steps and not audit.get("sr_events"):  # governor-only: each step's window is T_MC after it
+        t = state.timing
+        end = audit["mission_end_tick"]
+        samples = error_samples(truth_t, truth_x, est_t, est_x, state.p,
+                                np.array([s["tick"] * t.dt_ms for s in steps], dtype=np.int64),
+                                np.array([steps[0]["old_sp"]] + [s["sp"] for s in steps]), t.n_mc * t.dt_ms,
+                                None if end is None else (end + 1) * t.dt_ms - 1)
+    return measure_from_audit(family, rho_m, margin, audit, log, error, samples)
 
 
 def _figures(m: FlightMeasure, cfg: ValidationConfig) -> dict:

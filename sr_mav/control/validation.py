@@ -85,6 +85,8 @@ class FlightMeasure:
     cycle_max_estimate: float = 0.0
     estimation_error: float = 0.0
     """``||x_hat - x||_P`` (estimate against truth) in the flights, its :data:`ERROR_QUANTILE`; 0 without truth."""
+    samples: ErrorSamples | None = field(default=None, compare=False, repr=False)
+    """Per truth sample, what :meth:`predicted` scales (None: a flight without them, the worst-case form)."""
 
     @property
     def step_level(self) -> float:
@@ -107,7 +109,10 @@ class FlightMeasure:
         margin = self.margin if margin is None else margin
         rho_m = self.rho_m if rho_m is None else rho_m
         level, new_level = self.step_level, (1.0 - margin) * rho_m
-        k_e = cfg.error_factor * self.estimation_error
+        k = cfg.error_factor
+        if self.samples is not None and len(self.samples.est):
+            return self.samples.predicted(new_level / level, k)
+        k_e = k * self.estimation_error
         return tuple((math.sqrt(max(w, 0.0) * new_level / level) + k_e) ** 2
                      for w in (self.mc_max_estimate, self.cycle_max_estimate))
 
@@ -120,7 +125,52 @@ class FlightMeasure:
         return self.cycles >= cfg.cycles and self.within_bounds(cfg) and self.predicted_ok(cfg)
 
     def record(self) -> dict:
-        return {k: (round(v, 9) if isinstance(v, float) else v) for k, v in asdict(self).items()}
+        out = {k: (round(v, 9) if isinstance(v, float) else v) for k, v in asdict(self).items() if k != "samples"}
+        return out
+
+
+@dataclass(frozen=True)
+class ErrorSamples:
+    """Each truth sample of a flight split as ``||x - x_sp||_P^2 = est + 2 cross + err``, with ``e = x_hat - x_sp``
+    and ``d = x - x_hat``: ``est = e'Pe``, ``cross = e'Pd``, ``err = d'Pd``; ``in_mc``: in an MC window.
+
+    Another boot with an error ``k d`` at a step level scaled by ``s`` sees ``s est + 2 k sqrt(s) |cross| +
+    k^2 err``: the overshoot scales with the step, the error with ``k``, and their alignment is the measured
+    one, its sign unknown (the triangle inequality would take them as aligned everywhere: PX4's yaw error is
+    not along a position step's overshoot).
+    """
+
+    est: np.ndarray
+    cross: np.ndarray
+    err: np.ndarray
+    in_mc: np.ndarray
+
+    def predicted(self, scale: float, k: float) -> tuple[float, float]:
+        values = scale * self.est + 2 * k * math.sqrt(scale) * np.abs(self.cross) + k * k * self.err
+        mc = values[self.in_mc]
+        return (float(mc.max()) if len(mc) else 0.0), float(values.max())
+
+    @staticmethod
+    def joined(parts: list[ErrorSamples]) -> ErrorSamples | None:
+        if not parts or any(p is None for p in parts):
+            return None
+        return ErrorSamples(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("est", "cross", "err",
+                                                                                        "in_mc")))
+
+
+def error_samples(truth_t: np.ndarray, truth_x: np.ndarray, est_t: np.ndarray, est_x: np.ndarray, p: np.ndarray,
+                  step_ms: np.ndarray, setpoints: np.ndarray, mc_ms: int, end_ms: int | None) -> ErrorSamples:
+    """The split of every truth sample from the first step to ``end_ms`` against the setpoint held then
+    (``setpoints[0]`` before ``step_ms[0]``, ``setpoints[i + 1]`` from ``step_ms[i]``) and the latest estimate
+    at or before it; ``in_mc``: within ``mc_ms`` after a step."""
+    i = np.searchsorted(est_t, truth_t, side="right") - 1
+    held = np.searchsorted(step_ms, truth_t, side="right")
+    keep = (i >= 0) & (held > 0) & (truth_t <= (end_ms if end_ms is not None else truth_t.max(initial=0)))
+    x, x_hat, sp = truth_x[keep], est_x[i[keep]], setpoints[held[keep]]
+    e, d = x_hat - sp, x - x_hat
+    since = truth_t[keep] - step_ms[held[keep] - 1]
+    return ErrorSamples(np.einsum("ij,jk,ik->i", e, p, e), np.einsum("ij,jk,ik->i", e, p, d),
+                        np.einsum("ij,jk,ik->i", d, p, d), since <= mc_ms)
 
 
 def pooled(measures: list[FlightMeasure]) -> FlightMeasure:
@@ -131,11 +181,12 @@ def pooled(measures: list[FlightMeasure]) -> FlightMeasure:
                          sum(m.mc_above_rho_m for m in measures), sum(m.cycles_outside_e1 for m in measures),
                          "truth" if all(m.on == "truth" for m in measures) else "estimate",
                          [log for m in measures for log in m.logs], max(m.mc_max_estimate for m in measures),
-                         max(m.cycle_max_estimate for m in measures), max(m.estimation_error for m in measures))
+                         max(m.cycle_max_estimate for m in measures), max(m.estimation_error for m in measures),
+                         ErrorSamples.joined([m.samples for m in measures]))
 
 
 def measure_from_audit(governor: str, rho_m: float, margin: float, audit: dict, log: str,
-                       estimation_error: float = 0.0) -> FlightMeasure:
+                       estimation_error: float = 0.0, samples: ErrorSamples | None = None) -> FlightMeasure:
     """The figures of one flight from ``sr-mav report``'s audit of its companion log: on truth where every
     step has truth in its window, else on the estimate (and the estimate's beside them)."""
     rows = [r for r in audit["rows"] if r.get("mc_max") is not None]
@@ -147,7 +198,8 @@ def measure_from_audit(governor: str, rho_m: float, margin: float, audit: dict, 
     return FlightMeasure(governor, rho_m, margin, len(rows), max(mc, default=0.0), max(cyc, default=0.0),
                          sum(v > rho_m for v in mc), sum(v > 1.0 for v in cyc), "truth" if truth else "estimate",
                          [log], max((float(r["mc_max"]) for r in rows), default=0.0),
-                         max((float(r["cycle_max"]) for r in rows), default=0.0), estimation_error if truth else 0.0)
+                         max((float(r["cycle_max"]) for r in rows), default=0.0), estimation_error if truth else 0.0,
+                         samples if truth else None)
 
 
 ERROR_QUANTILE = 0.99

@@ -209,7 +209,7 @@ def _window(state) -> tuple[int | None, int | None, str]:
     return first, (ticks[-1] if len(ticks) else None), "first step (no companion report)"
 
 
-def _steps(state, start: int | None, end: int | None) -> list[dict]:
+def mission_steps(state, start: int | None, end: int | None) -> list[dict]:
     """The recorded steps; in a log without ``step`` records (governor-only before they existed), with the
     setpoint changes on the wire that no record covers."""
     steps = list(state.steps)
@@ -229,7 +229,7 @@ def build_audit(state, truncated: bool) -> dict:
     rows = []
     sc_start = start if start_from == "companion report" else None
     last_tick = state.ticks[-1] if len(state.ticks) else -1
-    steps = _steps(state, start, end)
+    steps = mission_steps(state, start, end)
     for i, s in enumerate(steps):
         sc_ticks = None if sc_start is None else s["tick"] - sc_start
         findings = []
