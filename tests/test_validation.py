@@ -237,3 +237,26 @@ def test_a_design_files_paper_rule_margin_reaches_the_governors(design_path):
     doc["sr"]["paper_rule_margin"] = 0.25
     path.write_text(json.dumps(doc))
     assert load_design(path, governor="baseline").config.sr.paper_rule_margin == 0.25
+
+
+def test_another_boot_is_predicted_per_truth_sample_with_the_errors_measured_alignment():
+    """A step along x, an estimation error along yaw: they do not add up as the triangle inequality would."""
+    from sr_mav.control.validation import error_samples
+
+    p = np.eye(12)
+    t = np.arange(0, 1000, 20)
+    sp0, sp1 = np.zeros(12), np.zeros(12)
+    sp1[0] = 1.0
+    est = np.zeros((len(t), 12))
+    est[:, 0] = 1.0 + 0.1 * np.exp(-t / 200.0)  # overshoot along x after the step at t = 0 ms
+    truth = est.copy()
+    truth[:, 8] = 0.05  # the estimator's yaw 0.05 rad off
+    s = error_samples(t, truth, t, est, p, np.array([0]), np.array([sp0, sp1]), 200, None)
+    assert s.in_mc.sum() == 11 and np.allclose(s.cross, 0.0) and np.allclose(s.err, 0.0025)
+    mc, cycle = s.predicted(1.0, 2.0)
+    assert mc == pytest.approx(0.01 + 4 * 0.0025) and cycle == mc  # 0.1^2 + (2 x 0.05)^2: in quadrature
+    mc_scaled, _ = s.predicted(0.25, 2.0)
+    assert mc_scaled == pytest.approx(0.25 * 0.01 + 0.01)
+    truth[:, 0] += 0.05  # an error along the overshoot: the cross term counts, whatever its sign
+    aligned = error_samples(t, truth, t, est, p, np.array([0]), np.array([sp0, sp1]), 200, None)
+    assert aligned.predicted(1.0, 2.0)[0] == pytest.approx((0.1 + 2 * 0.05) ** 2 + 4 * 0.0025, rel=1e-6)
