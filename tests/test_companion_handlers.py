@@ -539,3 +539,18 @@ def test_the_origin_shifts_the_estimate_in_and_the_setpoint_out(companion, updat
     (setpoint,) = companion.link.sent()
     sp = companion.supervisor.setpoint
     assert [setpoint.x, setpoint.y, setpoint.z] == pytest.approx([sp[0] + 10, sp[1] - 20, sp[2] - 30])
+
+
+def test_a_timeout_after_px4s_accelerometer_bias_complaint_names_the_quirk():
+    """PX4 SIH boots about 1 in 25 with an accelerometer bias that never settles: the wait's one line says so."""
+    from types import SimpleNamespace
+
+    from companion.phases import AutopilotPhases
+
+    phases = AutopilotPhases()
+    phases.autopilot = SimpleNamespace(last_refusal_text="Preflight Fail: High Accelerometer Bias")
+    line = phases._reasons(lambda: "1.52 m away")
+    assert line.startswith(" (1.52 m away; autopilot: 'Preflight Fail: High Accelerometer Bias'; ")
+    assert "restart PX4" in line and "\n" not in line
+    phases.autopilot.last_refusal_text = "PreArm: Need Position Estimate"
+    assert "restart PX4" not in phases._reasons(None)
