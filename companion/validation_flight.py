@@ -42,12 +42,15 @@ BACKGROUND_TIMEOUT_S = 600.0
 class ValidationFlights:
     """A mixin of :class:`companion.identify.IdentifyProcess` (it needs the process's link, phases and ``fly``)."""
 
-    def in_background(self, work: Callable[[], T], what: str) -> T:
-        """``work()`` on a worker thread while this one keeps the link alive and the hold setpoint streaming: a
-        fit or a log's audit takes seconds on a loaded machine, and PX4 leaves OFFBOARD after one without
-        setpoints (COM_OF_LOSS_T)."""
-        with ThreadPoolExecutor(max_workers=1) as pool:
-            future = pool.submit(work)
+    def in_background(self, work: Callable[..., T], what: str, *args, process: bool = False) -> T:
+        """``work(*args)`` on a worker thread (``process``: in a process of its own, for work that holds the
+        interpreter) while this one keeps the link alive and the hold setpoint streaming: a fit or a log's
+        audit takes seconds on a loaded machine, and PX4 leaves OFFBOARD after one without setpoints
+        (COM_OF_LOSS_T)."""
+        pool = (ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) if process
+                else ThreadPoolExecutor(max_workers=1))
+        with pool:
+            future = pool.submit(work, *args)
             self._wait_for(future.done, BACKGROUND_TIMEOUT_S, what, progress=False)
             return future.result()
 
@@ -77,10 +80,8 @@ class ValidationFlights:
             self.recorder.close()
             self.recorder = self.link.recorder = self.autopilot.recorder = None
             self._idle = None
-        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            future = pool.submit(audit_flight, str(log), family, sr["rho_m"], sr[MARGIN_KEY[family]])
-            self._wait_for(future.done, BACKGROUND_TIMEOUT_S, "auditing a validation flight", progress=False)
-            return future.result()
+        return self.in_background(audit_flight, "auditing a validation flight", str(log), family, sr["rho_m"],
+                                  sr[MARGIN_KEY[family]], process=True)
 
     def validate(self, config: SRMavConfig, p: np.ndarray, sr: dict[str, float], cfg: ValidationConfig,
                  log_dir: Path) -> tuple[dict, dict[str, float]]:

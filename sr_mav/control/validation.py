@@ -19,7 +19,7 @@ Pure: the flights are :mod:`companion.validation_flight`'s; the record goes into
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -103,9 +103,9 @@ class FlightMeasure:
 
     def predicted(self, cfg: ValidationConfig, margin: float | None = None,
                   rho_m: float | None = None) -> tuple[float, float]:
-        """The worst MC window and cycle another boot may see (at ``margin`` and ``rho_m``, default these):
-        the loop's overshoot on the estimate, scaled with the step level, plus ``error_factor`` times the
-        estimation error, in the P-norm (``(sqrt(overshoot^2 L) + k e)^2``)."""
+        """The worst MC window and cycle another boot may see (at ``margin`` and ``rho_m``, default these),
+        with ``error_factor`` times the estimation error: per truth sample (:class:`ErrorSamples`) where the
+        flight has them, else the worst case ``(sqrt(overshoot^2 L) + k e)^2`` in the P-norm."""
         margin = self.margin if margin is None else margin
         rho_m = self.rho_m if rho_m is None else rho_m
         level, new_level = self.step_level, (1.0 - margin) * rho_m
@@ -125,8 +125,9 @@ class FlightMeasure:
         return self.cycles >= cfg.cycles and self.within_bounds(cfg) and self.predicted_ok(cfg)
 
     def record(self) -> dict:
-        out = {k: (round(v, 9) if isinstance(v, float) else v) for k, v in asdict(self).items() if k != "samples"}
-        return out
+        """The figures for the design file (the samples stay out: no copy of them is made)."""
+        values = ((f.name, getattr(self, f.name)) for f in fields(self) if f.name != "samples")
+        return {k: (round(v, 9) if isinstance(v, float) else list(v) if isinstance(v, list) else v) for k, v in values}
 
 
 @dataclass(frozen=True)
