@@ -23,7 +23,7 @@ from companion.options import CompanionOptions
 from companion.process import CompanionProcess
 from companion.validation_flight import ValidationFlights
 from sr_mav.config import SRMavConfig
-from sr_mav.control.design_file import design_document, write_design
+from sr_mav.control.design_file import check_box, design_document, read_design, write_design
 from sr_mav.control.identify import (
     ClosedLoopFit,
     IdentifiedDesign,
@@ -48,10 +48,13 @@ class IdentifyProcess(ValidationFlights, CompanionProcess):
 
     :param validation: how much the validation flies (None: no validation, the design is written unvalidated)
     :param log_dir: where the validation flights' companion logs go
+    :param given: a design file's checked content (:func:`~sr_mav.control.design_file.read_design`) to validate
+        instead of identifying one: no step flight
     """
 
     def __init__(self, config: SRMavConfig, options: CompanionOptions, hover: tuple[float, float, float],
-                 ident: IdentifyConfig, validation: ValidationConfig | None = None, log_dir: Path | None = None):
+                 ident: IdentifyConfig, validation: ValidationConfig | None = None, log_dir: Path | None = None,
+                 given: dict | None = None):
         super().__init__(config, make_governor("baseline"), options)  # replaced by each validation flight's
         self.validating = False
         """True once the steps are flown: :meth:`fly` is then the SR mission of a validation flight."""
@@ -59,6 +62,7 @@ class IdentifyProcess(ValidationFlights, CompanionProcess):
         self.ident = ident
         self.validation = validation
         self.log_dir = log_dir
+        self.given = given
         self.next_job = "identifying"
         self.plan = step_plan(paper_to_ned(hover), 0.0, ident)
         self.samples: list[TelemetrySample] = []
@@ -116,14 +120,15 @@ class IdentifyProcess(ValidationFlights, CompanionProcess):
         else:
             self.fly_steps()
 
-    def run(self) -> tuple[ClosedLoopFit, IdentifiedDesign, dict[str, float], dict | None]:
+    def run(self) -> tuple[ClosedLoopFit | None, IdentifiedDesign | None, dict[str, float], dict | None]:
         """Take-over, the steps, the fit and the validation flights, then the landing (or the hold)."""
         try:
             self.wait_for_autopilot()
             self.prepare()
-            self.fly()
+            if self.given is None:
+                self.fly()
             try:
-                result = self.derive()
+                result = self.derive() if self.given is None else self.revalidate()
             except SRMavError:
                 with suppress(SRMavError):
                     self.land_or_hold()
@@ -163,6 +168,20 @@ class IdentifyProcess(ValidationFlights, CompanionProcess):
         return fit, identified, sr, record
 
 
+    def revalidate(self) -> tuple[None, None, dict[str, float], dict]:
+        """The validation flights of a given design: its P, its levels (the configuration's where it has none)."""
+        defaults = self.config.sr
+        sr = {key: float(getattr(defaults, key)) for key in ("rho_s", "rho_m", "step_margin", "paper_rule_margin")}
+        sr.update(self.given["sr"])
+        self.log(f"validating the given design: the mission with {', '.join(FAMILIES)} (at least "
+                 f"{self.validation.cycles} cycles each), rho_s {sr['rho_s']:.4g}, rho_m {sr['rho_m']:.4g}, "
+                 f"step margin {sr['step_margin']:.3g}, paper rule margin {sr['paper_rule_margin']:.3g}")
+        self.validating = True
+        self.hold_target = None
+        record, sr = self.validate(self.config, self.given["p"], sr, self.validation, self.log_dir)
+        return None, None, sr, record
+
+
 def _describe(offset: np.ndarray) -> str:
     """A hold's setpoint as the user reads it: the step from the hover point, or the hover point itself."""
     names = {0: "north", 1: "east", 2: "down"}
@@ -182,12 +201,22 @@ def validation_log_dir(out: str | Path) -> Path:
 
 def run_identify(config: SRMavConfig, options: CompanionOptions, out: str, force: bool = False,
                  hover: tuple[float, float, float] | None = None, ident: IdentifyConfig | None = None,
-                 as_json: bool = False, validation: ValidationConfig | None = None) -> int:
+                 as_json: bool = False, validation: ValidationConfig | None = None,
+                 design: str | None = None) -> int:
     """Entry point of ``sr-mav identify``: fly, fit, validate, write the design file, print the figures.
 
     ``validation`` None writes the design unvalidated (``sr-mav companion`` then flies it only with
-    ``--allow-unvalidated``)."""
+    ``--allow-unvalidated``). ``design``: validate that design file instead (no step flight); ``out`` gets it
+    with the validated levels and the new record."""
     ident = ident or IdentifyConfig()
+    given = None
+    if design is not None:
+        if validation is None:
+            raise UsageError("--design validates a design file: it cannot go with --no-validate")
+        given = read_design(design)
+        check_box(given, config, design)
+        if Path(out).resolve() == Path(design).resolve():
+            raise UsageError(f"--out {out} is the --design file: the validated design goes to a new file")
     if Path(out).exists() and not force:
         raise UsageError(f"{out} exists: not overwritten (--force to replace it)")
     log_dir = validation_log_dir(out)
@@ -200,24 +229,40 @@ def run_identify(config: SRMavConfig, options: CompanionOptions, out: str, force
             old.unlink()
     if hover is None:  # the mission's midpoint: room for the +/- steps on every axis
         hover = tuple(float(v) for v in (np.array(config.mission.start) + np.array(config.mission.goal)) / 2)
-    if hover[2] - ident.step_m < 1.0:
+    if given is None and hover[2] - ident.step_m < 1.0:
         raise UsageError(f"the hover point's altitude {hover[2]:g} m leaves less than 1 m under the "
                          f"{ident.step_m:g} m down step (--at X,Y,Z)")
-    process = IdentifyProcess(config, options, hover, ident, validation, log_dir)
+    process = IdentifyProcess(config, options, hover, ident, validation, log_dir, given)
     fit, identified, sr, record = process.run()
-    source = {"url": options.url, "profile": options.profile, "hover": json.dumps(list(hover)),
-              "samples": str(len(process.samples))}
-    doc = design_document(fit, identified, source, sr=sr, box=list(config.control.box.half_widths()),
-                          validation=record)
-    path = write_design(out, doc, force=force)
-    result = {"design_file": str(path), "samples": len(process.samples), "fit": doc["fit"],
-              "noise_floor": doc["noise_floor"], "recommended": doc["recommended"], "sr": doc["sr"],
-              "validation": doc["validation"]}
+    if given is not None:
+        path = write_design(out, revalidated_document(given, design, options, sr, record), force=force)
+        result = {"design_file": str(path), "validated_from": str(design), "sr": sr, "validation": record}
+    else:
+        source = {"url": options.url, "profile": options.profile, "hover": json.dumps(list(hover)),
+                  "samples": str(len(process.samples))}
+        doc = design_document(fit, identified, source, sr=sr, box=list(config.control.box.half_widths()),
+                              validation=record)
+        path = write_design(out, doc, force=force)
+        result = {"design_file": str(path), "samples": len(process.samples), "fit": doc["fit"],
+                  "noise_floor": doc["noise_floor"], "recommended": doc["recommended"], "sr": doc["sr"],
+                  "validation": doc["validation"]}
     if as_json:
         print(json.dumps(result))
     else:
-        _print_fit(result)
+        if given is None:
+            _print_fit(result)
+        _print_validation(result)
     return 0
+
+
+def revalidated_document(given: dict, design: str, options: CompanionOptions, sr: dict[str, float],
+                         record: dict) -> dict:
+    """A given design file's content with the validated levels and the new record; its source says where the
+    validation was flown."""
+    doc = {key: (value.tolist() if isinstance(value, np.ndarray) else value) for key, value in given.items()}
+    source = {**doc["source"], "validated_from": str(design), "validated_on": options.url,
+              "validated_profile": options.profile}
+    return {**doc, "source": source, "sr": sr, "validation": record}
 
 
 def _print_fit(result: dict) -> None:
@@ -232,7 +277,15 @@ def _print_fit(result: dict) -> None:
     print(f"  hover ||e||_P^2: q50 {floor['q50']:.3g}, q90 {floor['q90']:.3g}, max {floor['max']:.3g}")
     levels = "none" if not result["sr"] else ", ".join(f"{k} = {v:.4g}" for k, v in result["sr"].items())
     print(f"  SR levels: {levels} ({rec['reason']})" if rec.get("reason") else f"  SR levels: {levels}")
+
+
+def _print_validation(result: dict) -> None:
     validation = result["validation"]
+    if "validated_from" in result:
+        initial = validation.get("initial", {})
+        print(f"validated {result['validated_from']}")
+        print("  SR levels: " + ", ".join(f"{k} {initial[k]:.4g} -> {v:.4g}" if k in initial and initial[k] != v
+                                          else f"{k} {v:.4g}" for k, v in result["sr"].items()))
     if validation is None:
         print("  validation: not flown (--no-validate): sr-mav companion flies this design only with "
               "--allow-unvalidated")

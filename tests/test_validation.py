@@ -260,3 +260,42 @@ def test_another_boot_is_predicted_per_truth_sample_with_the_errors_measured_ali
     truth[:, 0] += 0.05  # an error along the overshoot: the cross term counts, whatever its sign
     aligned = error_samples(t, truth, t, est, p, np.array([0]), np.array([sp0, sp1]), 200, None)
     assert aligned.predicted(1.0, 2.0)[0] == pytest.approx((0.1 + 2 * 0.05) ** 2 + 4 * 0.0025, rel=1e-6)
+
+
+def test_the_reference_design_file_is_the_configurations_own_design(tmp_path):
+    """``sr-mav design --out``: our loop's P and levels as a design file, unvalidated, that loads back as the
+    same design (what ``identify --design`` validates on another autopilot)."""
+    from sr_mav.control.design import build_design
+
+    path = tmp_path / "reference.json"
+    out = run_sr_mav("design", "--out", str(path), "--json")
+    assert out.returncode == 0 and "identify --design" in out.stderr, out.stderr
+    assert "rho_m" in json.loads(out.stdout)  # the report is still the one JSON object on stdout
+    doc = read_design(path)
+    ours = build_design()
+    assert doc["validation"] is None and doc["sr"]["rho_m"] == ours.config.sr.rho_m
+    assert np.allclose(doc["p"], ours.p, rtol=0, atol=1e-12) and np.allclose(doc["a_c"], ours.a_cl)
+    assert np.allclose(load_design(path).p, ours.p, rtol=0, atol=1e-12)
+    with pytest.raises(UnvalidatedDesign):
+        load_design(path, governor="baseline")
+    again = run_sr_mav("design", "--out", str(path))
+    assert again.returncode == 2 and "exists" in again.stderr.strip().splitlines()[-1]
+
+
+def test_identify_design_refuses_what_it_cannot_validate_before_it_connects(tmp_path):
+    path = tmp_path / "reference.json"
+    assert run_sr_mav("design", "--out", str(path)).returncode == 0
+    port = f"udpin:127.0.0.1:{free_port()}"
+    cases = [
+        (("--design", str(path), "--out", str(tmp_path / "v.json"), "--no-validate"), "cannot go with --no-validate"),
+        (("--design", str(path), "--out", str(path)), "is the --design file"),
+        (("--design", str(tmp_path / "none.json"), "--out", str(tmp_path / "v.json")), "none.json"),
+    ]
+    wide = tmp_path / "wide.toml"
+    wide.write_text("[control.box]\nposition_xy_m = 4.0\n")
+    cases.append((("--design", str(path), "--out", str(tmp_path / "v.json"), "--config", str(wide)), "safety box"))
+    for args, fragment in cases:
+        out = run_sr_mav("identify", "--connect", port, "--connect-timeout", "1", *args)
+        lines = out.stderr.strip().splitlines()
+        assert out.returncode == 2 and "Traceback" not in out.stderr and len(lines) == 1, out.stderr
+        assert fragment in lines[0], lines[0]

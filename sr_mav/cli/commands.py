@@ -31,7 +31,15 @@ def _cmd_design(args: argparse.Namespace) -> int:
     from sr_mav.control.design import build_design
     from sr_mav.control.design_report import design_report, format_design, to_jsonable
 
-    report = design_report(build_design(_load(args)))
+    design = build_design(_load(args))
+    report = design_report(design)
+    if args.out is not None:
+        from sr_mav.control.design_file import reference_document, write_design
+
+        source = {"config": args.config or "the embedded defaults"}
+        path = write_design(args.out, reference_document(design, source), force=args.force)
+        print(f"wrote {path}: this configuration's design, unvalidated; validate it on an autopilot with: "
+              f"sr-mav identify --design {path} --out VALIDATED.json", file=sys.stderr)
     if args.json:
         print(json.dumps(to_jsonable(report)))
     else:
@@ -125,7 +133,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     ident = IdentifyConfig(step_m=args.step, hold_s=args.hold, hover_s=args.hold)
     validation = None if args.no_validate else ValidationConfig(cycles=args.validation_cycles)
     options = companion_options(args, _signing_key(args))
-    return run_identify(_load(args), options, args.out, args.force, args.at, ident, args.json, validation)
+    return run_identify(_load(args), options, args.out, args.force, args.at, ident, args.json, validation,
+                        args.design)
 
 
 REALTIME_BEHIND = 0.95

@@ -118,6 +118,10 @@ def build_parser() -> argparse.ArgumentParser:
                                    "time any safe governor could reach, what T_MC is certified for (the state "
                                    "stays in E(1) against an attacker of a stated authority; the longest T_MC "
                                    "against full actuator authority) and the observer time T_est.")
+    p.add_argument("--out", default=None, metavar="FILE",
+                   help="also write this design as a design file (unvalidated), for `sr-mav identify --design FILE` "
+                        "to validate on an autopilot (never overwritten)")
+    p.add_argument("--force", action="store_true", help="overwrite --out")
     p.set_defaults(func=_cmd_design)
 
     p = sub.add_parser("mission", parents=[common, governed, seeded, flown, ruled],
@@ -217,6 +221,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-validate", action="store_true",
                    help="write the design without validation flights (sr-mav companion then flies it only with "
                         "--allow-unvalidated)")
+    p.add_argument("--design", default=None, metavar="FILE",
+                   help="validate this design file instead of identifying one: no step flight, the validation "
+                        "flights with its P and levels (widened or refused as they need), written to --out "
+                        "(`sr-mav design --out FILE` writes the reference design)")
     _add_key_options(p)
     p.set_defaults(func=_cmd_identify)
 

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 
 from sr_mav.config import SRConfig, SRMavConfig, checked_number, show
 from sr_mav.config.files import read_document
@@ -82,6 +83,31 @@ def design_document(fit: ClosedLoopFit, identified: IdentifiedDesign, source: di
     }
 
 
+def reference_document(design: Design, source: dict[str, str]) -> dict[str, Any]:
+    """A configuration's own design (our FC's closed loop, its P and SR levels) as a design file: what
+    ``sr-mav design --out FILE`` writes, so that ``sr-mav identify --design FILE`` can validate it on another
+    autopilot (where it was never derived: the validation widens or refuses it)."""
+    dt = design.ticks.dt_control_s
+    sr_cfg = design.config.sr
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "source": {"model": "reference (sr-mav design)", **source},
+        "state_order": list(STATE_NAMES),
+        "dt_s": dt,
+        "a_d": scipy.linalg.expm(design.a_cl * dt).tolist(),
+        "a_c": design.a_cl.tolist(),
+        "c": design.c.tolist(),
+        "p": design.p.tolist(),
+        "box": list(design.config.control.box.half_widths()),
+        "fit": None,
+        "noise_floor": None,
+        "recommended": None,
+        "sr": {key: float(getattr(sr_cfg, key)) for key in SR_KEYS},
+        "validation": None,
+    }
+
+
 def write_design(path: str | Path, document: dict[str, Any], force: bool = False) -> Path:
     """Write a design file; an existing file is kept (``ConfigError``) unless ``force``."""
     path = Path(path)
@@ -143,20 +169,26 @@ def load_design(path: str | Path, config: SRMavConfig | None = None, governor: s
         if not ok:
             raise UnvalidatedDesign(f"design file {path} is not validated for {governor}: {why}")
     config = config or SRMavConfig()
-    box = doc.get("box")
-    if box is not None:  # P is the largest invariant ellipsoid in that box: in another box it means nothing
-        ours = config.control.box.half_widths()
-        try:
-            same = np.allclose(np.asarray(box, dtype=float), ours, rtol=1e-9, atol=0.0)
-        except (TypeError, ValueError, OverflowError):
-            raise ConfigError(f"design file {path}: box must be {len(ours)} numbers") from None
-        if not same:
-            raise ConfigError(f"design file {path}: its P was derived in the safety box {show(box)}, the "
-                              f"configuration's is {ours}: fly with the --config it was identified with")
+    check_box(doc, config, path)
     try:
         return design_with_p(config, doc["p"], doc["sr"])
     except ConfigError as exc:
         raise ConfigError(f"design file {path}: its sr settings do not fit the configuration: {exc}") from None
+
+
+def check_box(doc: dict[str, Any], config: SRMavConfig, path: str | Path) -> None:
+    """A design file's P is the largest invariant ellipsoid in its safety box: in another box it means nothing."""
+    box = doc.get("box")
+    if box is None:
+        return
+    ours = config.control.box.half_widths()
+    try:
+        same = np.allclose(np.asarray(box, dtype=float), ours, rtol=1e-9, atol=0.0)
+    except (TypeError, ValueError, OverflowError):
+        raise ConfigError(f"design file {path}: box must be {len(ours)} numbers") from None
+    if not same:
+        raise ConfigError(f"design file {path}: its P was derived in the safety box {show(box)}, the "
+                          f"configuration's is {ours}: fly with the --config it was identified with")
 
 
 def design_with_p(config: SRMavConfig, p: np.ndarray, sr: dict[str, float]) -> Design:
