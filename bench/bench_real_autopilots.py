@@ -9,7 +9,10 @@ commands UNSUPPORTED: this is governor-only SR (docs/autopilots.md).
 
     PYTHONPATH=. python bench/bench_real_autopilots.py [--autopilots ardupilot,px4] [--governors baseline,analytic,rl]
         [--designs reference,identified] [--boots N] [--design FILE] [--px4-config docs/examples/px4_sih.toml]
-        [--json OUT]
+        [--validate-design FILE|reference] [--json OUT]
+
+``--validate-design`` validates a given design file (``reference``: ``sr-mav design --out``'s, the
+configuration's own) with ``sr-mav identify --design`` instead of identifying one, and flies what it wrote.
 
 ArduCopter runs at speed-up 10, PX4 at speed factor 3 (its README: stable there). The wall time of a run is
 from the companion's start (the autopilot's boot and EKF wait included) to its exit.
@@ -125,6 +128,8 @@ def main() -> int:
     ap.add_argument("--boots", type=int, default=1, help="fresh boots per governor and design (default 1)")
     ap.add_argument("--design", type=Path, default=None, metavar="FILE",
                     help="fly this design file instead of identifying one (a single autopilot)")
+    ap.add_argument("--validate-design", default=None, metavar="FILE|reference",
+                    help="validate this design file (reference: the configuration's own) instead of identifying one")
     ap.add_argument("--identify-args", default="", help="more arguments for sr-mav identify (one string)")
     ap.add_argument("--px4-mocap", default=None, metavar="NOISE_M,LATENCY_MS",
                     help="PX4 on the mocap feed: booted with its EKF2 parameters, --mocap to identify and companion")
@@ -158,12 +163,21 @@ def main() -> int:
         config = Path(args.px4_config) if autopilot == "px4" and args.px4_config else None
         designs = args.designs.split(",")
         design = args.design
+        extra = args.identify_args.split()
+        if args.validate_design is not None:
+            given = Path(args.validate_design)
+            if args.validate_design == "reference":
+                given = workdir / f"{autopilot}-reference-design.json"
+                subprocess.run([*SR_MAV, "design", "--out", str(given), *_config_args(config)], check=True,
+                               capture_output=True, cwd=ROOT)
+            extra += ["--design", str(given)]
         if "identified" in designs and design is None:
-            design, result = identify(autopilot, workdir, config, args.px4_step if autopilot == "px4" else 1.0,
-                                      args.identify_args.split())
+            design, result = identify(autopilot, workdir, config, args.px4_step if autopilot == "px4" else 1.0, extra)
             identified[autopilot] = result
-            print(f"{autopilot}: identified in {result['wall_s']} s: {json.dumps(result['fit']['sim_fit_pct'])}, "
-                  f"noise floor q90 {result['noise_floor']['q90']:.3g}, sr {result['sr']}, validation "
+            what = (f"validated {result['validated_from']}" if "validated_from" in result else
+                    f"identified: {json.dumps(result['fit']['sim_fit_pct'])}, noise floor q90 "
+                    f"{result['noise_floor']['q90']:.3g}")
+            print(f"{autopilot}: {what} in {result['wall_s']} s, sr {result['sr']}, validation "
                   f"{json.dumps(result['validation'])}", file=sys.stderr)
         for governor in args.governors.split(","):
             reference_cfg = px4_reference if autopilot == "px4" else None

@@ -83,6 +83,8 @@ class RunningAutopilot:
     """The UDP ports it binds: they must be free again once it is stopped."""
     gcs_url: str | None = None
     """A second MAVLink link a test can talk on as a ground station (ArduCopter: serial1), or None."""
+    instance: int = 0
+    """The SITL instance (its ports are shifted by it; PX4's system id is instance + 1)."""
 
     def tail(self, n: int = 20) -> str:
         try:
@@ -188,7 +190,7 @@ def arducopter(workdir: Path, speedup: int = 10, params: dict[str, float] | None
         proc = subprocess.Popen(args, cwd=workdir, env=env, stdout=out, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, start_new_session=True)
     ap = RunningAutopilot("ArduCopter", f"udpin:127.0.0.1:{port}", proc, workdir, output, (5501 + 10 * instance,),
-                          gcs_url)
+                          gcs_url, instance)
     try:
         yield ap
     finally:
@@ -238,7 +240,7 @@ def px4(workdir: Path, speed_factor: int = 3, params: str | None = None):
         proc = subprocess.Popen([str(run), str(workdir / "work")], cwd=workdir, env=env, stdout=out,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
     ap = RunningAutopilot("PX4", f"udpin:127.0.0.1:{14540 + instance}", proc, workdir, output,
-                          _px4_ports(instance)[:2])
+                          _px4_ports(instance)[:2], instance=instance)
     try:
         yield ap
     finally:

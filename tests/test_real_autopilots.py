@@ -157,6 +157,7 @@ def test_the_companion_flies_a_short_mission_on_px4_with_its_identified_design_a
         if not (rc == 2 and "flying to the mission start: not done" in err):
             break
     assert rc == 0, err[-3000:]
+    assert f"autopilot system {ap.instance + 1} component 1 on" in err  # PX4 instance I is system I + 1
     assert "OFFBOARD, armed and at the start; flying baseline" in err
     assert "landed and disarmed" in err  # (PX4 answers SIM_STATE's interval FAILED on some boots, not on all)
     assert summary["reached_goal"] and summary["sr_commands"] is False and summary["cycles"] >= 1
@@ -164,6 +165,10 @@ def test_the_companion_flies_a_short_mission_on_px4_with_its_identified_design_a
 
 
 # --- ArduCopter, one boot for two tests (last in the file: a module fixture stops with the module) ---------
+AP_SYSID = 7
+"""The shared boot's SYSID_THISMAV: a system id other than 1, as the companion finds it in the HEARTBEAT."""
+
+
 @pytest.fixture(scope="module")
 def shared_boot(tmp_path_factory):
     """One ArduCopter boot for two tests in a row: first a companion with a 5-s ready timeout, listening before
@@ -179,7 +184,7 @@ def shared_boot(tmp_path_factory):
     proc = start_companion(f"udpin:127.0.0.1:{port}", "ardupilot", mission, "--ready-timeout", "5")
     try:
         assert udp_port_bound(port, 60), "the companion never listened"
-        with arducopter(folder / "ap", port=port) as ap:
+        with arducopter(folder / "ap", port=port, params={"SYSID_THISMAV": AP_SYSID}) as ap:
             never_ready = finish_companion(proc, timeout=90)
             yield ap, never_ready
     finally:
@@ -210,6 +215,7 @@ def test_identify_on_arducopter_writes_a_design_the_companion_flies(tmp_path, sh
                          capture_output=True, text=True, cwd=WORKDIR, timeout=400)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "landed and disarmed" in out.stderr, out.stderr[-3000:]
+    assert f"autopilot system {AP_SYSID} component 1 on" in out.stderr  # its system id, from its HEARTBEAT
     result = json.loads(out.stdout)
     validation, sr = result["validation"], result["sr"]
     passed = [family for family, g in validation["governors"].items() if g["passed"]]
