@@ -42,6 +42,9 @@ BACKGROUND_TIMEOUT_S = 600.0
 class ValidationFlights:
     """A mixin of :class:`companion.identify.IdentifyProcess` (it needs the process's link, phases and ``fly``)."""
 
+    stalled = False
+    """The last flight was stopped for want of an SR cycle (``cycle_timeout_s``): its family flies no more."""
+
     def in_background(self, work: Callable[..., T], what: str, *args, process: bool = False) -> T:
         """``work(*args)`` on a worker thread (``process``: in a process of its own, for work that holds the
         interpreter) while this one keeps the link alive and the hold setpoint streaming: a fit or a log's
@@ -67,6 +70,7 @@ class ValidationFlights:
         design, recorder = self.in_background(prepare, "preparing a validation flight")
         self.design, self.supervisor = design, Supervisor(design, make_governor(family))
         self.autopilot.new_mission(self.supervisor)
+        self.stalled = False
         self.recorder = recorder
         self.link.recorder = self.autopilot.recorder = self.recorder
         self._idle = self._idle_work
@@ -150,7 +154,7 @@ class ValidationFlights:
             self.log(f"validation round {rnd}: {family}, flight {n} (rho_m {sr['rho_m']:.4g}, {key} {sr[key]:.3g})")
             m = self._validation_flight(config, p, sr, family, log_dir / f"round{rnd}-{family}-{n}.mcap")
             measures.append(m)
-            if m.cycles == 0 or not (m.within_bounds(cfg) and m.predicted_ok(cfg)):
+            if m.cycles == 0 or self.stalled or not (m.within_bounds(cfg) and m.predicted_ok(cfg)):
                 break
         total = pooled(measures)
         verdict = "passed" if total.passed(cfg) else "FAILED"

@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -32,10 +33,12 @@ from autopilots import (  # noqa: E402
     start_companion,
     udp_port_bound,
 )
-from sitl import WORKDIR, sr_mav_cmd  # noqa: E402
+from sitl import WORKDIR, run_sr_mav, sr_mav_cmd  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
+
+from sr_mav.control.design_file import read_design  # noqa: E402
 
 needs_ardupilot = pytest.mark.skipif(find_ardupilot() is None, reason=SKIP_ARDUPILOT)
 needs_px4 = pytest.mark.skipif(find_px4() is None, reason=SKIP_PX4)
@@ -171,9 +174,10 @@ AP_SYSID = 7
 
 @pytest.fixture(scope="module")
 def shared_boot(tmp_path_factory):
-    """One ArduCopter boot for two tests in a row: first a companion with a 5-s ready timeout, listening before
+    """One ArduCopter boot for three tests in a row: first a companion with a 5-s ready timeout, listening before
     the boot (started after it, on a loaded machine it came up when the EKF was ready, 40 s of autopilot time
-    in, and flew), which gives up touching nothing; then identify, which lands, and the flight with its design.
+    in, and flew), which gives up touching nothing; then identify validating the reference design, which lands;
+    then identify, which lands, and the flight with its design.
     Yields the autopilot and the first companion's (exit code, summary, stderr)."""
     if find_ardupilot() is None:
         pytest.skip(SKIP_ARDUPILOT)
@@ -199,6 +203,36 @@ def test_an_arducopter_never_ready_in_time_is_one_line_with_its_reason(shared_bo
     line = one_error_line(err)
     assert rc == 2 and "not done after 5 s of autopilot time" in line
     assert "no position estimate yet" in line  # what was missing (the EKF had no origin yet)
+
+
+@needs_ardupilot
+def test_identify_validates_the_reference_design_on_arducopter_and_widens_it(tmp_path, shared_boot, short_mission):
+    """``sr-mav design --out``, then ``identify --design``: no step flight, the validation flights with our own
+    loop's P and levels (rho_m 0.01, the paper's), which ArduCopter's loop and EKF do not keep (its estimation
+    error alone is several times rho_m in P units): widened, and within the widened levels on truth, or refused
+    with the reason. Lands, so that the identify below takes off again on the same boot."""
+    ap, _ = shared_boot
+    reference, out = tmp_path / "reference.json", tmp_path / "reference-validated.json"
+    assert run_sr_mav("design", "--out", str(reference), "--config", str(short_mission)).returncode == 0
+    done = subprocess.run(sr_mav_cmd("identify", "--connect", ap.url, "--design", str(reference), "--out", str(out),
+                                     "--validation-cycles", "5", "--json", "--config", str(short_mission), "--land"),
+                          capture_output=True, text=True, cwd=WORKDIR, timeout=400)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "hold 1/" not in done.stderr and "landed and disarmed" in done.stderr  # no step flight
+    result = json.loads(done.stdout)
+    validation, sr = result["validation"], result["sr"]
+    assert validation["initial"]["rho_m"] == 0.01 and validation["on"] == "truth"
+    first = {m["governor"]: m for m in validation["rounds"][0]}
+    assert first["baseline"]["rho_m"] == first["analytic"]["rho_m"] == 0.01
+    assert validation["notes"], validation  # the paper's levels did not hold as they were
+    for g in validation["governors"].values():
+        if g["passed"]:
+            assert sr["rho_m"] > 0.01 and g["mc_max"] <= sr["rho_m"] and g["cycle_max"] < 1 and g["cycles"] >= 5, g
+        else:
+            assert g["reason"], g
+    doc = read_design(out)
+    assert doc["source"]["validated_from"] == str(reference) and doc["source"]["validated_on"] == ap.url
+    assert np.array_equal(doc["p"], read_design(reference)["p"])  # the same P: only the levels moved
 
 
 @needs_ardupilot

@@ -11,6 +11,7 @@ import pytest
 from sr_mav.config import SRMavConfig
 from sr_mav.control.design_file import UnvalidatedDesign, design_document, load_design, read_design, write_design
 from sr_mav.control.validation import (
+    NO_CYCLE,
     VALIDATED_BY,
     FlightMeasure,
     ValidationConfig,
@@ -60,6 +61,14 @@ def test_a_failure_widens_the_familys_margin_in_proportion_to_its_overshoot():
     # the paper's baseline (margin 0) overshooting its MC windows gets a paper_rule_margin
     (margin, _), note = widened(measure("baseline", 0.0105, 0.5, margin=0.0, est=(0.0105, 0.011)), CFG)
     assert margin > 0 and "paper_rule_margin 0 -> " in note
+
+
+def test_a_flight_with_no_cycle_is_refused_with_the_reason_not_widened():
+    """The reference design on PX4 SIH: the SC condition never holds, nothing is measured, nothing to widen."""
+    levels, note = widened(measure("baseline", 0.0, 0.0, cycles=0, margin=0.0), CFG)
+    assert levels is None and note == NO_CYCLE and "rho_s" in note
+    levels, note = widened(measure("analytic", 0.0, 0.0, cycles=3), CFG)
+    assert levels is None and note == "only 3 cycles flown (fewer than 20)"
 
 
 def test_an_estimation_error_that_leaves_no_room_under_rho_m_widens_rho_m():

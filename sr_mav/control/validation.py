@@ -59,6 +59,10 @@ class ValidationConfig:
     off in its first minutes)."""
     max_rho_m: float = 0.5
     """rho_m is widened for the estimation error at most to this (E(rho_m) well inside E(1))."""
+    cycle_timeout_s: float = 120.0
+    """A flight whose next SR cycle has not come after this much of its mission time is stopped: the SC
+    condition (the estimate within rho_s of the setpoint) does not hold on this autopilot, and the rest of the
+    mission's time limit would only say so later (the reference design on PX4 SIH: 0 cycles in 600 s)."""
 
 
 @dataclass(frozen=True)
@@ -221,6 +225,11 @@ def estimation_error(truth_t: np.ndarray, truth_x: np.ndarray, est_t: np.ndarray
     return float(np.sqrt(np.quantile(np.einsum("ij,jk,ik->i", d, p, d), ERROR_QUANTILE))) if len(d) else 0.0
 
 
+NO_CYCLE = ("no SR cycle: the estimate never stayed within rho_s of the setpoint (the SC condition), so no step "
+            "was taken; rho_s is below what this autopilot's hover holds (sr-mav identify derives rho_s from it)")
+"""Why a family whose flight completed no cycle is refused (widening rho_m and the margins cannot help)."""
+
+
 def widened(m: FlightMeasure, cfg: ValidationConfig) -> tuple[tuple[float, float] | None, str]:
     """The next (margin, rho_m) of a family that failed, or None and why it is refused.
 
@@ -230,6 +239,8 @@ def widened(m: FlightMeasure, cfg: ValidationConfig) -> tuple[tuple[float, float
     flight over bounds on truth that the prediction does not explain gets the margin that puts its worst
     value there too.
     """
+    if m.cycles == 0:
+        return None, NO_CYCLE
     if m.within_bounds(cfg) and m.predicted_ok(cfg):
         return None, f"only {m.cycles} cycles flown (fewer than {cfg.cycles})"
     h = cfg.headroom
