@@ -169,7 +169,8 @@ def test_the_companion_flies_a_short_mission_on_px4_with_its_identified_design_a
 
 # --- ArduCopter, one boot for two tests (last in the file: a module fixture stops with the module) ---------
 AP_SYSID = 7
-"""The shared boot's SYSID_THISMAV: a system id other than 1, as the companion finds it in the HEARTBEAT."""
+"""The shared boot's MAV_SYSID (SYSID_THISMAV before ArduCopter 4.7): a system id other than 1, which the
+companion takes from the HEARTBEAT."""
 
 
 @pytest.fixture(scope="module")
@@ -188,7 +189,7 @@ def shared_boot(tmp_path_factory):
     proc = start_companion(f"udpin:127.0.0.1:{port}", "ardupilot", mission, "--ready-timeout", "5")
     try:
         assert udp_port_bound(port, 60), "the companion never listened"
-        with arducopter(folder / "ap", port=port, params={"SYSID_THISMAV": AP_SYSID}) as ap:
+        with arducopter(folder / "ap", port=port, params={"MAV_SYSID": AP_SYSID}) as ap:
             never_ready = finish_companion(proc, timeout=90)
             yield ap, never_ready
     finally:
