@@ -141,6 +141,8 @@ def test_an_arducopter_that_stops_talking_is_one_line(tmp_path, short_mission):
 # --- PX4 -----------------------------------------------------------------------------------------------
 PX4_DESIGN = Path(__file__).resolve().parent.parent / "docs/examples/px4_sih_design.json"
 PX4_BOX = Path(__file__).resolve().parent.parent / "docs/examples/px4_sih.toml"
+PX4_FLY_PARAMS = "COM_RCL_EXCEPT=4 NAV_DLL_ACT=0 NAV_RCL_ACT=0"
+"""run-px4's default PX4_PARAMS (no RC, no GCS), which a test that sets parameters must repeat."""
 
 
 @needs_px4
@@ -165,6 +167,41 @@ def test_the_companion_flies_a_short_mission_on_px4_with_its_identified_design_a
     assert "landed and disarmed" in err  # (PX4 answers SIM_STATE's interval FAILED on some boots, not on all)
     assert summary["reached_goal"] and summary["sr_commands"] is False and summary["cycles"] >= 1
     assert wall_s < 240
+
+
+@needs_px4
+def test_px4_on_the_mocap_feed_alone_flies_the_short_mission(tmp_path):
+    """``--mocap``: SIH's truth goes back as VISION_POSITION_ESTIMATE, and PX4 boots with EKF2 on vision alone
+    (``ekf2_params``: no GPS), so the EKF has no position but the feed's: a mission flown to the goal is the
+    feed fused. The log has SIH's truth; the EKF's horizontal estimate stays within a few centimetres of it
+    (measured p95 5 cm; with its GPS it is 0.1-0.3 m off, docs/autopilots.md; take-off and landing make the
+    vertical gap larger)."""
+    from sr_mav.mavlink.mocap import MocapConfig, ekf2_params
+
+    config = tmp_path / "px4.toml"
+    config.write_text(SHORT_MISSION + PX4_BOX.read_text())
+    params = PX4_FLY_PARAMS + " " + " ".join(f"{k}={v:g}" for k, v in ekf2_params(MocapConfig(0.005, 20)).items())
+    log = tmp_path / "mocap.mcap"
+    with px4(tmp_path / "px4", params=params) as ap:
+        proc = start_companion(ap.url, "px4", config, "--land", "--design", str(PX4_DESIGN), "--allow-unvalidated",
+                               "--mocap", "0.005,20", "--log", str(log))
+        rc, summary, err = finish_companion(proc, 300)
+    assert rc == 0, err[-3000:]
+    assert "mocap feed: VISION_POSITION_ESTIMATE from the simulator's truth" in err
+    assert summary["reached_goal"] and "landed and disarmed" in err
+    report = json.loads(run_sr_mav("report", str(log), "--json").stdout)
+    summary = report.get("summary", report)
+    assert summary["ground_truth"] is True and summary["left_safe_set"] is False, summary
+    from sr_mav.logs.companion_report import companion_report
+
+    state = companion_report(str(log))[2].autopilot
+    truth_t, est_t = np.frombuffer(state.truth_t, dtype=np.int64), np.frombuffer(state.est_t, dtype=np.int64)
+    truth = np.frombuffer(state.truth_x, dtype=np.float32).reshape(-1, 12).astype(float)
+    est = np.frombuffer(state.est_x, dtype=np.float32).reshape(-1, 12).astype(float)
+    at = (est_t >= truth_t[0]) & (est_t <= truth_t[-1])  # truth at each estimate's time (both on PX4's clock)
+    gap = [est[at, i] - np.interp(est_t[at], truth_t, truth[:, i]) for i in (0, 1)]
+    horizontal = np.hypot(*gap)
+    assert at.sum() > 1000 and float(np.quantile(horizontal, 0.95)) < 0.1, np.quantile(horizontal, [0.5, 0.95])
 
 
 # --- ArduCopter, one boot for two tests (last in the file: a module fixture stops with the module) ---------
