@@ -6,7 +6,11 @@
 * ``train``: ``sr_mav.rl.train.train`` (SB3 SAC, 2 x 256, gradient step per decision) for
   ``--train-decisions`` decisions: wall time and decisions/s; 20,000 is the paper's scale.
 
-Usage: ``python bench/bench_rl.py [--env-decisions 300] [--train-decisions 2000] [--json]``
+* ``threads``: ``--threads-pairs N`` trains N interleaved pairs, torch on 1 thread (``sr-mav train``'s
+  default) against torch's own default (every core: what training used before the option), on a quiet
+  machine and then with a busy process per ``--load`` beside it.
+
+Usage: ``python bench/bench_rl.py [--env-decisions 300] [--train-decisions 2000] [--threads-pairs 3] [--json]``
 """
 
 from __future__ import annotations
@@ -47,14 +51,37 @@ def bench_env(decisions: int) -> dict:
             "real_time_factor": ticks * env.design.ticks.dt_control_s / wall}
 
 
-def bench_train(decisions: int) -> dict:
+def bench_train(decisions: int, threads: int = 1) -> dict:
     from sr_mav.rl.train import TrainOptions, train
 
     with tempfile.TemporaryDirectory() as tmp:
         report = train(TrainOptions(decisions=decisions, out_dir=tmp, eval_every=max(decisions, 1),
-                                    eval_episodes=1, checkpoint_every=10**9, progress=False))
+                                    eval_episodes=1, checkpoint_every=10**9, progress=False, threads=threads))
     return {"decisions": decisions, "wall_s": report["wall_s"], "decisions_per_s": report["decisions_per_s"],
             "final_eval_mission_time_s": report["evaluations"][-1]["mission_time_mean_s"]}
+
+
+def bench_threads(decisions: int, pairs: int, load: int) -> dict:
+    """Decisions/s of 1 torch thread against every core, interleaved, quiet and beside ``load`` busy processes."""
+    import subprocess
+    import sys
+
+    cores = os.cpu_count() or 1
+    out: dict = {}
+    for label, busy in (("quiet", 0), (f"{load} busy", load)):
+        hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(busy)]
+        try:
+            rows = {1: [], cores: []}
+            for _ in range(pairs):
+                for threads in (cores, 1):
+                    rows[threads].append(bench_train(decisions, threads)["decisions_per_s"])
+        finally:
+            for hog in hogs:
+                hog.kill()
+                hog.wait()
+        out[label] = {"threads_1": rows[1], f"threads_{cores}": rows[cores],
+                      "ratio_median": float(np.median(rows[1]) / np.median(rows[cores]))}
+    return out
 
 
 def machine() -> dict:
@@ -77,9 +104,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env-decisions", type=int, default=300)
     parser.add_argument("--train-decisions", type=int, default=2000)
+    parser.add_argument("--threads-pairs", type=int, default=0, metavar="N")
+    parser.add_argument("--load", type=int, default=1, metavar="N", help="busy processes beside the loaded pairs")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     result = {"machine": machine(), "env": bench_env(args.env_decisions), "train": bench_train(args.train_decisions)}
+    if args.threads_pairs:
+        result["threads"] = bench_threads(args.train_decisions, args.threads_pairs, args.load)
     if args.json:
         print(json.dumps(result))
         return
@@ -90,6 +121,11 @@ def main() -> None:
           f"{e['plant_steps_per_s'] / 1e6:.3f} M plant steps/s, {e['real_time_factor']:.0f}x real time")
     print(f"train : {t['decisions']} decisions in {t['wall_s']:.1f} s = {t['decisions_per_s']:.1f} decisions/s "
           f"(final evaluation {t['final_eval_mission_time_s']:.2f} s)")
+    for label, row in result.get("threads", {}).items():
+        other = next(k for k in row if k.startswith("threads_") and k != "threads_1")
+        print(f"threads, {label}: 1 thread {', '.join(f'{v:.1f}' for v in row['threads_1'])} decisions/s; "
+              f"{other.split('_')[1]} threads {', '.join(f'{v:.1f}' for v in row[other])}; "
+              f"median ratio {row['ratio_median']:.2f}")
 
 
 if __name__ == "__main__":

@@ -6,8 +6,8 @@ state machine, supervisor, governors, FC core, in-process mission) <- ``mavlink`
 <- ``campaign`` <- ``cli``; ``backends`` (a process pool or Ray, for many missions or trainings) stands
 apart, used by ``rl``, ``campaign`` and ``cli``. ``sim/`` and ``companion/`` wrap the core in processes.
 
-``import sr_mav`` registers the gymnasium env ``SRMav-v0`` (``gym.make("SRMav-v0")``) without importing
-gymnasium: at once if gymnasium is already imported, else as soon as it is.
+``import sr_mav`` registers the gymnasium envs of :data:`GYM_ENVS` (``gym.make("SRMav-v0")``) without
+importing gymnasium: at once if gymnasium is already imported, else as soon as it is.
 """
 
 import sys as _sys
@@ -15,21 +15,30 @@ import sys as _sys
 __version__ = "0.1.0"
 
 
-_GYM_ID = "SRMav-v0"
+GYM_ENVS: dict[str, dict] = {
+    "SRMav-v0": {},
+    "SRMavGoverned-v0": {"sc_exit": "governed"},
+    "SRMavAttacked-v0": {"attack": "none,hijack,freeze,spoof"},
+}
+"""The env ids and the ``SRMavEnv`` kwargs each stands for: the paper's rule (the agent chooses the step), the
+governed SC exit (it also times the exit, rewarded by mission time), and training under attack (one of no
+attack, hijack, freeze and spoof drawn per episode). Any kwarg of ``SRMavEnv`` can be added or overridden in
+``gym.make(id, **kwargs)``; docs/rl.md."""
 _GYM_ENTRY = "sr_mav.rl.env:SRMavEnv"
 _GYM_REGISTRATION = "gymnasium.envs.registration"
 
 
 def _register_gym_env(registration) -> None:
-    """Put ``SRMav-v0`` in gymnasium's registry by its string entry point: nothing of ``sr_mav.rl`` (nor
-    torch) is imported until ``gym.make`` builds the env."""
-    if _GYM_ID not in registration.registry:
-        registration.register(id=_GYM_ID, entry_point=_GYM_ENTRY)
+    """Put :data:`GYM_ENVS` in gymnasium's registry by their string entry point: nothing of ``sr_mav.rl`` (nor
+    torch) is imported until ``gym.make`` builds an env."""
+    for env_id, kwargs in GYM_ENVS.items():
+        if env_id not in registration.registry:
+            registration.register(id=env_id, entry_point=_GYM_ENTRY, kwargs=dict(kwargs))
 
 
 class _GymRegistrationHook:
     """A one-shot import hook: when ``gymnasium.envs.registration`` has been executed (by whoever imports
-    gymnasium, before or after ``sr_mav``), register ``SRMav-v0`` and leave ``sys.meta_path``. Importing
+    gymnasium, before or after ``sr_mav``), register the envs and leave ``sys.meta_path``. Importing
     gymnasium costs about 0.3 s, which the processes of ``sr-mav fly`` (which all import ``sr_mav``) and the
     log tools do not pay."""
 
@@ -55,7 +64,7 @@ class _GymRegistrationHook:
 
 
 def _install_gym_registration() -> None:
-    """``import sr_mav`` registers ``SRMav-v0`` at once if gymnasium is imported, else when it is."""
+    """``import sr_mav`` registers the envs at once if gymnasium is imported, else when it is."""
     registration = _sys.modules.get(_GYM_REGISTRATION)
     if registration is not None and hasattr(registration, "register"):
         _register_gym_env(registration)

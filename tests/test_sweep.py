@@ -78,7 +78,7 @@ def test_a_sweep_trains_each_run_in_its_own_folder_and_picks_the_best(tmp_path):
     assert [r["id"] for r in report["runs"]] == ["run-00", "run-01"]
     for run in report["runs"]:
         folder = tmp_path / "sw" / run["id"]
-        for name in ("model.zip", "policy.npz", "progress.csv", "report.json", "monitor.monitor.csv"):
+        for name in ("model.zip", "policy.npz", "progress.csv", "report.json", "monitor/0.monitor.csv"):
             assert (folder / name).exists(), (run["id"], name)
         assert json.loads((folder / "report.json").read_text())["options"]["seed"] == run["seed"]
         assert run["selection"]["missions"] == 2 and run["train"]["options"]["decisions"] == 30

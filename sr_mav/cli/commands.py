@@ -201,50 +201,6 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     return 0 if summary.reached_goal else 1
 
 
-def _cmd_train(args: argparse.Namespace) -> int:
-    import shutil
-
-    from sr_mav.rl.train import TrainOptions, train
-
-    options = TrainOptions(decisions=args.decisions, seed=args.seed, out_dir=args.out or "runs/sac",
-                           noise=args.noise, attack=args.attack, resume=args.resume, eval_every=args.eval_every,
-                           time_weight=args.time_weight, progress=not args.json)
-    if args.sweep:
-        return _train_sweep(args, options)
-    if args.backend != "local" or args.workers or args.address:
-        raise UsageError("--backend, --address and --workers go with --sweep (one training runs here)")
-    report = train(options, _load(args))
-    if args.export:
-        source = report["best_policy"] or report["policy"]
-        shutil.copyfile(source, args.export)
-        report["exported"] = args.export
-    if args.json:
-        print(json.dumps(report))
-    else:
-        best = report["best"]
-        print(f"trained {args.decisions} decisions in {report['wall_s']:.0f} s "
-              f"({report['decisions_per_s']:.1f}/s); best evaluation "
-              f"{best.get('mission_time_mean_s', float('nan')):.2f} s; policy {report['policy']}"
-              + (f", exported to {args.export}" if args.export else ""))
-    return 0
-
-
-def _train_sweep(args: argparse.Namespace, options) -> int:
-    import shutil
-
-    from sr_mav.rl.sweep import SweepSpec, format_sweep, run_sweep
-
-    if args.resume:
-        raise UsageError("--resume continues one training; a sweep starts its runs afresh")
-    spec = SweepSpec.load(args.sweep, options, _load(args))
-    report = run_sweep(spec, args.out or Path("runs") / Path(args.sweep).stem, _backend(args), progress=not args.json)
-    if args.export and report["best_policy"]:
-        shutil.copyfile(report["best_policy"], args.export)
-        report["exported"] = args.export
-    print(json.dumps(report) if args.json else format_sweep(report))
-    return 0
-
-
 def _backend(args: argparse.Namespace):
     from sr_mav.backends import Backend
 

@@ -35,8 +35,8 @@ from sr_mav.cli.commands import (
     _cmd_replay,
     _cmd_report,
     _cmd_sim,
-    _cmd_train,
 )
+from sr_mav.cli.rl_commands import add_train_parser
 from sr_mav.control.validation import ValidationConfig
 from sr_mav.errors import UsageError
 
@@ -257,26 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "longer outlives the rollback: the same attack without SR)")
     p.set_defaults(func=cmd_ardupilot_applet)
 
-    p = sub.add_parser("train", parents=[common, seeded, flown, ruled, parallel],
-                       help="train the SAC governor (stable-baselines3)",
-                       description="Train Soft Actor-Critic on SRMav-v0 (one decision per SR cycle) with 2 x 256 "
-                                   "networks, as the paper. Logs (CSV, TensorBoard if installed), evaluations, "
-                                   "checkpoints with replay buffer, policy.npz and report.json go to --out. "
-                                   "--sc-exit governed trains the rl-early-exit policy; --attack may be a comma "
-                                   "list (none,hijack,...), one drawn per episode. --sweep SPEC.toml trains several "
-                                   "runs (seeds x hyperparameters, docs/campaign.md) on --backend and picks the best "
-                                   "policy on missions it never trained on.")
-    p.add_argument("--decisions", type=int, default=20_000, help="training decisions (SR cycles; default 20000)")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="output folder (default runs/sac; with --sweep runs/<spec file name>)")
-    p.add_argument("--sweep", default=None, metavar="SPEC",
-                   help="a sweep spec (TOML): every run's folder under --out, sweep.json, best_policy.npz")
-    p.add_argument("--eval-every", type=int, default=2_000, metavar="N", help="evaluate every N decisions")
-    p.add_argument("--time-weight", type=float, default=0.0, metavar="W",
-                   help="extra reward -W * cycle seconds (0 = the paper's reward)")
-    p.add_argument("--resume", default=None, metavar="ZIP", help="continue from a checkpoint or model.zip")
-    p.add_argument("--export", default=None, metavar="NPZ", help="copy the best (else final) policy here")
-    p.set_defaults(func=_cmd_train)
+    add_train_parser(sub, [common, seeded, flown, ruled, parallel])
 
     p = sub.add_parser("eval", parents=[common, flown, ruled, parallel], help="Monte-Carlo comparison of governors",
                        description="Fly every governor on the same seeds (in parallel on all cores) and compare "

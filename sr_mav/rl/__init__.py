@@ -11,13 +11,14 @@ May import: ``sr_mav.sr``, ``sr_mav.control``, ``sr_mav.vehicle``, ``sr_mav.conf
 
 def _register_envs() -> None:
     """``gym.make("SRMav-v0")`` after ``import sr_mav.rl`` (or ``gym.make("sr_mav.rl:SRMav-v0")``), as
-    Gymnasium's own packages register. ``import sr_mav`` has registered it already (by an import hook that
-    keeps gymnasium out of the processes that never use it); the same entry here is then a no-op, and keeps
+    Gymnasium's own packages register. ``import sr_mav`` has registered them already (by an import hook that
+    keeps gymnasium out of the processes that never use it); the same entries here are then a no-op, and keep
     this package's promise true on its own."""
-    from gymnasium.envs.registration import register, registry
+    from gymnasium.envs import registration
 
-    if "SRMav-v0" not in registry:
-        register(id="SRMav-v0", entry_point="sr_mav.rl.env:SRMavEnv")
+    from sr_mav import _register_gym_env
+
+    _register_gym_env(registration)
 
 
 _register_envs()

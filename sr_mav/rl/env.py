@@ -25,13 +25,16 @@ start) while no window leaves E(rho_m) on ground truth.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 
-from sr_mav.config import SRMavConfig
+from sr_mav.config import SRMavConfig, load_config
 from sr_mav.control.design import build_design
 from sr_mav.control.sets import max_step_p, pnorm
+from sr_mav.errors import ConfigError
+from sr_mav.rl.render import RENDER_MODES, MissionRenderer
 from sr_mav.sr.attacks import make_attack
 from sr_mav.sr.governors import Shield, alpha_from_action, exit_level_from_action, step_from_action
 from sr_mav.sr.mission import MissionLoop
@@ -46,6 +49,25 @@ VIOLATION_WEIGHT = 10.0
 GAMMA_SHAPING = 0.99
 
 
+def env_config(config: SRMavConfig | str | dict | None, noise: float | None = None,
+               sc_exit: str | None = None) -> SRMavConfig:
+    """The env's configuration from plain values (a bad one is a :class:`~sr_mav.errors.ConfigError` line)."""
+    if config is None:
+        config = SRMavConfig()
+    elif isinstance(config, (str, Path)):
+        config = load_config(config)
+    elif isinstance(config, dict):
+        config = SRMavConfig().replace(**config)
+    elif not isinstance(config, SRMavConfig):
+        raise ConfigError(f"config must be an SRMavConfig, a file path or a dict of sections, got "
+                          f"{type(config).__name__}")
+    if noise is not None:
+        config = config.replace(noise={"sigma": noise})
+    if sc_exit is not None:
+        config = config.replace(sr={"sc_exit": sc_exit})
+    return config
+
+
 def observation_scale(p: np.ndarray, rho_m: float) -> np.ndarray:
     """Per-component divisor of ``x_hat - x_sp``: its extent ``sqrt(rho_m (P^-1)_ii)`` on E(rho_m)."""
     return np.sqrt(rho_m * np.diag(np.linalg.inv(p)))
@@ -54,24 +76,34 @@ def observation_scale(p: np.ndarray, rho_m: float) -> np.ndarray:
 class SRMavEnv(gym.Env):
     """One episode = one mission (1,1,1) -> (5,5,5); one step = one SR cycle.
 
-    :param config: configuration (reference by default)
+    Every argument is a plain value, so ``gym.make(id, **kwargs)``, an rl-zoo3 ``env_kwargs`` or a YAML file
+    can set it.
+
+    :param config: configuration: an :class:`SRMavConfig`, the path of a TOML or JSON file, or a dict of
+        sections as a file holds them (``{"sr": {"rho_m": 0.02}}``); the reference by default
     :param attack: attack during MC windows (``hijack``, ``freeze``, ``spoof``) or None; a comma-separated list
         (``none,hijack,freeze,spoof``) draws one per episode, uniformly, from the env's seeded generator
     :param noise: position noise std (m), overriding the config
+    :param sc_exit: ``paper`` or ``governed`` (the agent also times the SC exit), overriding the config
     :param max_cycles: truncation limit in decisions
     :param shield: clip unsafe steps (on by default; off only to study the raw policy)
     :param shield_margin: the shield keeps the estimate in E((1 - margin) rho_m)
     :param time_weight: extra reward ``-time_weight * cycle seconds`` (0 = the paper's reward)
+    :param render_mode: None, ``rgb_array`` (the mission so far as an image: :mod:`sr_mav.rl.render`),
+        ``ansi`` (one line of text per decision) or ``human`` (that line printed at every step)
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 4}
 
-    def __init__(self, config: SRMavConfig | None = None, attack: str | None = None, noise: float | None = None,
-                 max_cycles: int = 150, shield: bool = True, shield_margin: float | None = None,
-                 time_weight: float = 0.0):
-        config = config or SRMavConfig()
-        if noise is not None:
-            config = config.replace(noise={"sigma": float(noise)})
+    def __init__(self, config: SRMavConfig | str | dict | None = None, attack: str | None = None,
+                 noise: float | None = None, sc_exit: str | None = None, max_cycles: int = 150,
+                 shield: bool = True, shield_margin: float | None = None, time_weight: float = 0.0,
+                 render_mode: str | None = None):
+        config = env_config(config, noise, sc_exit)
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode {render_mode!r}: choose from None, {', '.join(RENDER_MODES)}")
+        self.render_mode = render_mode
+        self.renderer: MissionRenderer | None = None
         self.design = build_design(config)
         sr = config.sr
         self.attack_names = [name.strip() for name in (attack or "none").split(",")]
@@ -123,6 +155,11 @@ class SRMavEnv(gym.Env):
         self._last_tick = self.loop.fc.tick
         if status != "decision":  # cannot happen with a sane config: the first CP comes after T_est
             raise RuntimeError(f"mission ended before its first decision ({status})")
+        if self.render_mode is not None:
+            self.renderer = MissionRenderer(self.design, name)
+            self.renderer.record(self.loop, None, "decision")
+            if self.render_mode == "human":
+                self.render()
         return self._observation(), {"mission_seed": mission_seed}
 
     def step(self, action):
@@ -163,4 +200,28 @@ class SRMavEnv(gym.Env):
                         left_safe_set=summary.left_safe_set,
                         shield_interventions=self.shield.interventions if self.shield else 0)
         obs = self._observation() if math.isfinite(reward) else np.zeros(self.observation_space.shape, np.float32)
+        if self.renderer is not None:
+            self.renderer.record(loop, alpha, status)
+            if self.render_mode == "human":
+                self.render()
         return obs, float(reward), terminated, truncated, info
+
+    def render(self):
+        """``rgb_array``: the image of the mission so far; ``ansi``: its last line; ``human``: that line printed
+        (headless: a SITL tool is run over SSH as often as at a desk). None before the first ``reset``."""
+        if self.renderer is None:
+            return None
+        if self.render_mode == "rgb_array":
+            return self.renderer.image()
+        line = self.renderer.line()
+        if self.render_mode == "human":
+            if self.renderer.shown < len(self.renderer.t_s):  # each decision once (step() has shown it already)
+                self.renderer.shown = len(self.renderer.t_s)
+                print(line, flush=True)
+            return None
+        return line
+
+    def close(self):
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None

@@ -1,7 +1,8 @@
-"""The trained actor as plain numpy: export from SB3 SAC, load, and run as a :class:`Governor`.
+"""The trained actor as plain numpy: export from SB3 (SAC, TD3, TQC, PPO), load, and run as a :class:`Governor`.
 
 The companion and the CLI fly the policy without SB3 or torch: a SAC actor evaluated deterministically
-is ``tanh(W_mu relu(W_2 relu(W_1 obs + b_1) + b_2) + b_mu)``, computed here in float32 like torch.
+is ``tanh(W_mu relu(W_2 relu(W_1 obs + b_1) + b_2) + b_mu)``, computed here in float32 like torch (PPO's:
+the same stack with its output clipped to [-1, 1] instead of squashed).
 """
 
 from __future__ import annotations
@@ -38,12 +39,15 @@ class NumpyActor:
         self.biases = [np.ascontiguousarray(b, dtype=np.float32) for b in biases]
         self.meta = meta
         self.obs_dim = self.weights[0].shape[1]
+        self.clip = meta.get("output", "tanh") == "clip"
+        """PPO's actor: its mean clipped to [-1, 1] (SAC, TQC and TD3 squash with tanh)."""
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         h = np.asarray(obs, dtype=np.float32)
         for w, b in zip(self.weights[:-1], self.biases[:-1]):
             h = np.maximum(h @ w.T + b, np.float32(0.0))
-        return np.tanh(h @ self.weights[-1].T + self.biases[-1])
+        out = h @ self.weights[-1].T + self.biases[-1]
+        return np.clip(out, np.float32(-1.0), np.float32(1.0)) if self.clip else np.tanh(out)
 
     def save(self, path: str | Path) -> None:
         arrays = {f"w{i}": w for i, w in enumerate(self.weights)} | {f"b{i}": b for i, b in enumerate(self.biases)}
@@ -51,13 +55,26 @@ class NumpyActor:
 
 
 def export_actor(model, meta: dict) -> NumpyActor:
-    """The numpy copy of an SB3 SAC model's actor (``latent_pi`` Linear/ReLU stack, then ``mu``)."""
+    """The numpy copy of an SB3 model's deterministic actor: SAC's and TQC's ``latent_pi`` then ``mu`` (tanh
+    squashed), TD3's ``mu`` stack (ending in tanh), PPO's ``policy_net`` then ``action_net`` (its mean, clipped
+    to the action space: ``"output": "clip"``). The hidden layers are ReLU (:func:`sr_mav.rl.train.build_model`)."""
     import torch
 
-    layers = [m for m in model.actor.latent_pi if isinstance(m, torch.nn.Linear)] + [model.actor.mu]
+    def linear(modules) -> list:
+        return [m for m in modules if isinstance(m, torch.nn.Linear)]
+
+    policy = model.policy
+    output = "tanh"
+    if hasattr(policy, "mlp_extractor"):  # PPO
+        layers = linear(policy.mlp_extractor.policy_net) + [policy.action_net]
+        output = "clip"
+    elif hasattr(model.actor, "latent_pi"):  # SAC, TQC
+        layers = linear(model.actor.latent_pi) + [model.actor.mu]
+    else:  # TD3: mu is the whole Linear/ReLU/.../Tanh stack
+        layers = linear(model.actor.mu)
     weights = [layer.weight.detach().cpu().numpy() for layer in layers]
     biases = [layer.bias.detach().cpu().numpy() for layer in layers]
-    return NumpyActor(weights, biases, {"format": FORMAT, **meta})
+    return NumpyActor(weights, biases, {"format": FORMAT, "output": output, **meta})
 
 
 def load_actor(path: str | Path | None = None, shipped: str = SHIPPED, actions: int = 1) -> NumpyActor:
@@ -82,6 +99,9 @@ def _read(path: Path, actions: int) -> NumpyActor:
         meta = json.loads(str(data["meta"]))
         if meta.get("format") != FORMAT:
             raise UsageError(f"policy file {path} has format {meta.get('format')!r}, expected {FORMAT!r}")
+        if meta.get("output", "tanh") not in ("tanh", "clip"):
+            raise UsageError(f"policy file {path} has output {str(meta.get('output'))[:40]!r}, expected 'tanh' or "
+                             "'clip'")
         n = sum(1 for k in data.files if k.startswith("w"))
         actor = NumpyActor([data[f"w{i}"] for i in range(n)], [data[f"b{i}"] for i in range(n)], meta)
     if actor.weights[-1].shape[0] != actions:

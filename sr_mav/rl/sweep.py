@@ -43,9 +43,9 @@ from sr_mav.rl.evaluate import aggregate, evaluate, seed_list
 from sr_mav.rl.train import TrainOptions, train
 
 NOT_SWEPT = ("out_dir", "resume", "progress", "seed")
+"""Training options a spec does not set: the folder, resuming and the bar are the sweep's; seeds are [sweep]'s."""
 MAX_RUNS = 1_000
 """Training runs (grid combinations x seeds) a sweep may have, counted before any is built."""
-"""Training options a spec does not set: the folder, resuming and the bar are the sweep's; seeds are [sweep]'s."""
 SWEEP_FILE = "sweep.json"
 
 

@@ -1,9 +1,12 @@
-"""``sr-mav train``: Soft Actor-Critic (stable-baselines3) on ``SRMav-v0``.
+"""``sr-mav train``: Soft Actor-Critic (stable-baselines3) on ``SRMav-v0``, or TD3, TQC (sb3-contrib) or PPO.
 
 The paper's set-up: SAC with 2 x 256 actor and critics, 20,000 decisions (one per SR cycle), a
 stochastic policy during training and a deterministic one for evaluation. Everything a run produces
 goes to one folder: CSV (and TensorBoard if installed) logs, checkpoints with the replay buffer for
 ``--resume``, the evaluations, the exported actor ``policy.npz`` and ``report.json``.
+
+Torch's intra-op threads are set (``threads``, default 1): a 2 x 256 network on batches of 256 gains
+nothing from more, and torch's default (every core) stalls when the machine is loaded.
 """
 
 from __future__ import annotations
@@ -20,6 +23,39 @@ import numpy as np
 from sr_mav.config import SRMavConfig
 from sr_mav.errors import UsageError
 
+ALGORITHMS = {"sac": "stable_baselines3:SAC", "td3": "stable_baselines3:TD3", "tqc": "sb3_contrib:TQC",
+              "ppo": "stable_baselines3:PPO"}
+"""The algorithms ``sr-mav train --algo`` trains, and where each lives."""
+OFF_POLICY = ("sac", "td3", "tqc")
+
+
+def algorithm_class(name: str):
+    """The SB3 class of ``name``; sb3-contrib's missing is one line that says how to install it."""
+    import importlib
+
+    module, cls = ALGORITHMS[name].split(":")
+    try:
+        return getattr(importlib.import_module(module), cls)
+    except ModuleNotFoundError:
+        raise UsageError(f"--algo {name} needs {module.replace('_', '-')}: pip install 'sr-mav[train]'") from None
+
+
+def build_model(options: TrainOptions, env):
+    """A fresh model of ``options.algo`` on ``env``: the paper's 2 x 256 networks, ReLU, on the CPU."""
+    import torch
+
+    cls = algorithm_class(options.algo)
+    common = {"learning_rate": options.learning_rate, "gamma": options.gamma, "seed": options.seed,
+              "device": "cpu", "verbose": 0}
+    if options.algo == "ppo":  # the actor must be exportable: ReLU like the others, its mean the action
+        n_steps = min(2048, max(64, options.decisions // options.n_envs))  # a rollout no longer than the training
+        return cls("MlpPolicy", env, n_steps=n_steps, batch_size=min(options.batch_size, n_steps * options.n_envs),
+                   **common,
+                   policy_kwargs={"net_arch": {"pi": [256, 256], "vf": [256, 256]}, "activation_fn": torch.nn.ReLU})
+    return cls("MlpPolicy", env, buffer_size=options.buffer_size, batch_size=options.batch_size,
+               learning_starts=options.learning_starts, train_freq=options.train_freq,
+               gradient_steps=options.gradient_steps, policy_kwargs={"net_arch": [256, 256]}, **common)
+
 
 @dataclass
 class TrainOptions:
@@ -28,6 +64,16 @@ class TrainOptions:
     decisions: int = 20_000
     seed: int = 0
     out_dir: str = "runs/sac"
+    algo: str = "sac"
+    """``sac``, ``td3``, ``tqc`` (sb3-contrib) or ``ppo``: :data:`ALGORITHMS`."""
+    n_envs: int = 1
+    """Envs stepped per decision of the algorithm (more than 1: each in a process of its own)."""
+    threads: int = 1
+    """Torch's intra-op threads (``torch.set_num_threads``)."""
+    train_freq: int = 1
+    """Off-policy: a gradient phase every this many steps of the vectorised env."""
+    gradient_steps: int = 1
+    """Off-policy: gradient steps per phase (-1: as many as env steps were collected)."""
     learning_rate: float = 3e-4
     buffer_size: int = 100_000
     batch_size: int = 256
@@ -44,8 +90,12 @@ class TrainOptions:
 
     def check(self, where: str = "train") -> None:
         """One :class:`UsageError` line for a value SAC or the env cannot take (a sweep spec's or the CLI's)."""
+        if not isinstance(self.algo, str) or self.algo not in ALGORITHMS:
+            raise UsageError(f"{where}: unknown algorithm {str(self.algo)[:40]!r} (choose from: "
+                             f"{', '.join(ALGORITHMS)})")
         counts = {"decisions": 1, "buffer_size": 1, "batch_size": 1, "learning_starts": 0, "eval_every": 1,
-                  "eval_episodes": 1, "checkpoint_every": 1, "seed": 0}
+                  "eval_episodes": 1, "checkpoint_every": 1, "seed": 0, "n_envs": 1, "threads": 1,
+                  "train_freq": 1, "gradient_steps": -1}
         for name, least in counts.items():
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < least:
@@ -59,7 +109,9 @@ class TrainOptions:
                                  f"got {value!r}")
         if self.gamma > 1.0:
             raise UsageError(f"{where}: gamma must be at most 1, got {self.gamma!r}")
-        if self.resume is None and self.decisions <= self.learning_starts:
+        if self.gradient_steps == 0:
+            raise UsageError(f"{where}: gradient_steps must be -1 or at least 1, got 0")
+        if self.resume is None and self.algo != "ppo" and self.decisions <= self.learning_starts:
             # SAC only fills its buffer for the first learning_starts decisions: the "best" policy would be untrained
             raise UsageError(f"{where}: {self.decisions} decisions train nothing: SAC's first gradient step comes "
                              f"after learning_starts = {self.learning_starts} decisions (train for more)")
@@ -99,22 +151,27 @@ def _evaluate(model, env_kwargs: dict, episodes: int, seed0: int = 10_000) -> di
 
 def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
     """Train, evaluate, checkpoint and export; returns the final report."""
-    from stable_baselines3 import SAC
+    import torch
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     from sr_mav.rl.env import SRMavEnv
     from sr_mav.rl.policy import export_actor
 
     options.check()
+    torch.set_num_threads(options.threads)
     out = Path(options.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "checkpoints").mkdir(exist_ok=True)
     config = config or SRMavConfig()
     env_kwargs = {"config": config, "noise": options.noise, "attack": options.attack,
                   "time_weight": options.time_weight}
-    env = Monitor(SRMavEnv(**env_kwargs), str(out / "monitor"), info_keywords=("mission_time_s", "reached_goal"))
+    vec_cls, vec_kwargs = (SubprocVecEnv, {"start_method": "spawn"}) if options.n_envs > 1 else (DummyVecEnv, None)
+    env = make_vec_env(SRMavEnv, n_envs=options.n_envs, seed=options.seed, env_kwargs=env_kwargs,
+                       monitor_dir=str(out / "monitor"), vec_env_cls=vec_cls, vec_env_kwargs=vec_kwargs,
+                       monitor_kwargs={"info_keywords": ("mission_time_s", "reached_goal")})
     formats = ["csv"]
     try:
         import tensorboard  # noqa: F401
@@ -124,20 +181,18 @@ def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
         pass
     if options.resume:
         try:
-            model = SAC.load(options.resume, env=env)
-        except (OSError, ValueError) as exc:
-            raise UsageError(f"cannot resume from {options.resume}: {exc}") from None
+            model = algorithm_class(options.algo).load(options.resume, env=env)
+        except (OSError, ValueError, KeyError) as exc:
+            raise UsageError(f"cannot resume {options.algo} from {options.resume}: {exc}") from None
         buffer = Path(options.resume).with_suffix(".buffer.pkl")
-        if buffer.exists():
+        if buffer.exists() and options.algo in OFF_POLICY:
             model.load_replay_buffer(str(buffer))
     else:
-        model = SAC("MlpPolicy", env, learning_rate=options.learning_rate, buffer_size=options.buffer_size,
-                    batch_size=options.batch_size, gamma=options.gamma, learning_starts=options.learning_starts,
-                    policy_kwargs={"net_arch": [256, 256]}, seed=options.seed, device="cpu", verbose=0)
+        model = build_model(options, env)
     model.set_logger(configure(str(out), formats))
-    inner = env.env
+    inner = SRMavEnv(**env_kwargs)  # the figures the exported actor needs, as every env of the vector has them
     meta = {"obs_scale": inner.obs_scale.tolist(), "alpha_max": inner.alpha_max, "shield_margin": inner.shield_margin,
-            "sc_exit": config.sr.sc_exit, "path_p": inner.path_p,
+            "sc_exit": config.sr.sc_exit, "path_p": inner.path_p, "algo": options.algo,
             "trained_decisions": options.decisions, "seed": options.seed, "time_weight": options.time_weight}
     evaluations: list[dict] = []
     best = {"mission_time_mean_s": float("inf")}
@@ -153,10 +208,11 @@ def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
             self.returns, self.times = [], []
             self.t0 = time.perf_counter()
             self.done = 0
+            self.start = self.num_timesteps  # a resumed model counts on from its own
 
         def _on_step(self) -> bool:
-            self.done += 1
-            self.bar.update(1)
+            before, self.done = self.done, self.num_timesteps - self.start
+            self.bar.update(self.done - before)
             for info in self.locals.get("infos", []):
                 if "episode" in info:
                     self.returns.append(info["episode"]["r"])
@@ -164,7 +220,7 @@ def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
                     self.bar.set_postfix(ret=f"{np.mean(self.returns[-10:]):.1f}",
                                          mission=f"{np.mean(self.times[-10:]):.1f}s")
                     self.logger.record("rollout/mission_time_s", float(np.mean(self.times[-10:])))
-            if self.done % options.eval_every == 0 or self.done == options.decisions:
+            if _crossed(before, self.done, options.eval_every) or before < options.decisions <= self.done:
                 result = _evaluate(self.model, env_kwargs, options.eval_episodes) | {"decisions": self.done}
                 evaluations.append(result)
                 self.logger.record("eval/mission_time_s", result["mission_time_mean_s"])
@@ -176,10 +232,11 @@ def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
                 self.bar.write(file=sys.stderr, s=f"eval @ {self.done}: mission {result['mission_time_mean_s']:.2f} s, "
                                f"reached {result['reached']}/{result['episodes']}, "
                                f"MC windows above rho_m {result['safety_violations']}")
-            if self.done % options.checkpoint_every == 0:
-                path = out / "checkpoints" / f"sac_{self.done}.zip"
+            if _crossed(before, self.done, options.checkpoint_every):
+                path = out / "checkpoints" / f"{options.algo}_{self.done}.zip"
                 self.model.save(path)
-                self.model.save_replay_buffer(path.with_suffix(".buffer.pkl"))
+                if options.algo in OFF_POLICY:
+                    self.model.save_replay_buffer(path.with_suffix(".buffer.pkl"))
             return True
 
         def _on_training_end(self) -> None:
@@ -190,8 +247,10 @@ def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
     model.learn(total_timesteps=options.decisions, callback=callback, reset_num_timesteps=not options.resume,
                 log_interval=10)
     wall = time.perf_counter() - t0
+    env.close()
     model.save(out / "model.zip")
-    model.save_replay_buffer(out / "model.buffer.pkl")
+    if options.algo in OFF_POLICY:
+        model.save_replay_buffer(out / "model.buffer.pkl")
     final = export_actor(model, meta | {"decisions": options.decisions})
     final.save(out / "policy.npz")
     report = {
@@ -206,3 +265,8 @@ def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
     }
     (out / "report.json").write_text(json.dumps(report, indent=2))
     return report
+
+
+def _crossed(before: int, now: int, every: int) -> bool:
+    """Whether a multiple of ``every`` lies in ``(before, now]`` (a vectorised env steps several at once)."""
+    return now // every > before // every

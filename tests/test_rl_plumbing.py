@@ -1,0 +1,118 @@
+"""SRMav as a benchmark an RL researcher uses verbatim: the env ids and their plain kwargs, the render modes,
+every algorithm of ``sr-mav train --algo`` exported to the numpy governor, and rl-zoo3's own train and enjoy
+commands as docs/rl.md gives them (real processes, the real rl-zoo3 from PyPI)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import sr_mav
+from sr_mav.errors import ConfigError
+from sr_mav.rl.env import SRMavEnv
+from sr_mav.rl.policy import RLGovernor, load_actor
+from sr_mav.rl.train import TrainOptions, train
+
+
+@pytest.mark.parametrize("env_id", list(sr_mav.GYM_ENVS))
+def test_every_registered_id_passes_gymnasiums_checker(env_id):
+    env = gym.make(env_id, render_mode="rgb_array")
+    check_env(env.unwrapped, skip_render_check=False)
+    obs, _ = env.reset(seed=0)
+    inner = env.unwrapped
+    assert obs.shape == ((13,) if env_id == "SRMavGoverned-v0" else (12,))
+    assert inner.governed == (env_id == "SRMavGoverned-v0")
+    assert inner.attack_names == (["none", "hijack", "freeze", "spoof"] if env_id == "SRMavAttacked-v0" else ["none"])
+    frame = env.render()
+    assert frame.shape == (320, 480, 3) and frame.dtype == np.uint8 and frame.std() > 0
+
+
+def test_the_kwargs_are_plain_values_a_yaml_file_can_hold(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text("[sr]\nrho_m = 0.012\n")
+    by_path = gym.make("SRMav-v0", config=str(path)).unwrapped
+    by_dict = gym.make("SRMav-v0", config={"sr": {"rho_m": 0.012}}, noise=0.02, sc_exit="governed").unwrapped
+    assert by_path.rho_m == by_dict.rho_m == 0.012
+    assert by_dict.design.config.noise.sigma == 0.02 and by_dict.governed
+    with pytest.raises(ConfigError, match="rho_m"):
+        gym.make("SRMav-v0", config={"sr": {"rho_m": 2.0}})
+    with pytest.raises(ConfigError, match="a file path or a dict"):
+        gym.make("SRMav-v0", config=[1, 2])
+    with pytest.raises(ValueError, match="render_mode 'window'"):
+        SRMavEnv(render_mode="window")
+
+
+def test_ansi_and_human_render_each_decision_once(capsys):
+    env = gym.make("SRMav-v0", render_mode="ansi")
+    env.reset(seed=0)
+    assert env.render().startswith("cycle   0  t    1.70 s")
+    env.step(np.array([0.5], dtype=np.float32))
+    assert env.render().startswith("cycle   1 ") and "alpha" in env.render()
+    human = gym.make("SRMav-v0", render_mode="human")
+    human.reset(seed=0)
+    human.step(np.array([0.5], dtype=np.float32))
+    human.render()  # what rl-zoo3's enjoy calls after every step: the line is out already
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split()[1] for line in lines] == ["0", "1"]
+    plain = gym.make("SRMav-v0")
+    plain.reset(seed=0)
+    assert plain.render() is None  # no render_mode: nothing drawn, nothing printed
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3", "tqc", "ppo"])
+def test_every_algorithm_trains_and_exports_the_actor_it_flies(tmp_path, algo):
+    """The numpy governor's actions are the model's own deterministic ones (float32, as torch computes them)."""
+    from stable_baselines3.common.base_class import BaseAlgorithm
+
+    from sr_mav.rl.train import algorithm_class
+
+    out = tmp_path / algo
+    report = train(TrainOptions(algo=algo, decisions=64, out_dir=str(out), learning_starts=16, batch_size=16,
+                                eval_every=64, eval_episodes=1, checkpoint_every=64, progress=False))
+    assert report["evaluations"][-1]["decisions"] == 64 and (out / f"checkpoints/{algo}_64.zip").exists()
+    model: BaseAlgorithm = algorithm_class(algo).load(out / "model.zip", device="cpu")
+    actor = load_actor(out / "policy.npz")
+    assert actor.meta["algo"] == algo and actor.meta["output"] == ("clip" if algo == "ppo" else "tanh")
+    env = SRMavEnv()
+    obs, _ = env.reset(seed=3)
+    for _ in range(5):
+        want, _ = model.predict(obs, deterministic=True)
+        assert np.allclose(actor(obs), want, atol=1e-5), (actor(obs), want)
+        obs, *_ = env.step(want)
+    RLGovernor(out / "policy.npz")  # flies as --governor rl --policy
+
+
+def test_train_options_refuse_what_the_algorithms_cannot_take():
+    from sr_mav.errors import UsageError
+
+    for bad, fragment in (({"algo": "a2c"}, "unknown algorithm 'a2c'"), ({"algo": ["sac"]}, "unknown algorithm"),
+                          ({"n_envs": 0}, "n_envs"), ({"threads": 0}, "threads"), ({"gradient_steps": 0}, "-1"),
+                          ({"train_freq": 1.5}, "train_freq")):
+        with pytest.raises(UsageError, match=fragment):
+            TrainOptions(**bad).check()
+    TrainOptions(algo="ppo", decisions=100).check()  # on-policy: no learning_starts to wait for
+
+
+ZOO_TRAIN = [sys.executable, "-m", "rl_zoo3.train", "--algo", "sac", "--env", "SRMav-v0", "--gym-packages", "sr_mav",
+             "--conf-file", "sr_mav.rl.zoo.sac"]
+ZOO_ENJOY = [sys.executable, "-m", "rl_zoo3.enjoy", "--algo", "sac", "--env", "SRMav-v0", "--gym-packages", "sr_mav"]
+
+
+def test_rl_zoo3_trains_and_enjoys_with_its_default_rendering(tmp_path):
+    """docs/rl.md's commands with a short budget (``-n``); enjoy renders by default (``human``: one line per
+    decision) and loads what train wrote."""
+    pytest.importorskip("rl_zoo3")
+    train_run = subprocess.run([*ZOO_TRAIN, "-n", "600", "-f", "logs", "--eval-freq", "-1", "--seed", "0"],
+                               capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert train_run.returncode == 0, train_run.stderr[-3000:]
+    assert (tmp_path / "logs/sac/SRMav-v0_1/SRMav-v0.zip").exists()
+    enjoy = subprocess.run([*ZOO_ENJOY, "-f", "logs", "-n", "12"], capture_output=True, text=True, cwd=tmp_path,
+                           timeout=300)
+    assert enjoy.returncode == 0, enjoy.stderr[-3000:]
+    cycles = [line.split()[1] for line in enjoy.stdout.splitlines() if line.startswith("cycle ")]
+    assert cycles[:3] == ["0", "1", "2"] and len(cycles) == len(set(cycles)), enjoy.stdout[-2000:]
