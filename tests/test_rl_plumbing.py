@@ -116,3 +116,66 @@ def test_rl_zoo3_trains_and_enjoys_with_its_default_rendering(tmp_path):
     assert enjoy.returncode == 0, enjoy.stderr[-3000:]
     cycles = [line.split()[1] for line in enjoy.stdout.splitlines() if line.startswith("cycle ")]
     assert cycles[:3] == ["0", "1", "2"] and len(cycles) == len(set(cycles)), enjoy.stdout[-2000:]
+
+
+def test_the_interval_over_training_seeds_is_paired_on_missions():
+    from sr_mav.rl.seed_stats import bootstrap_mean, seed_stats
+
+    rng = np.random.default_rng(0)
+    baseline = rng.uniform(130, 150, size=20)  # missions that differ a lot from each other
+    runs = baseline[None, :] - 2.0 + rng.normal(0, 0.1, size=(5, 20))  # 5 training seeds, each 2 s faster
+    s = seed_stats(runs, baseline)
+    assert s.training_seeds == 5 and s.missions == 20
+    assert s.low_s < s.mean_s < s.high_s and s.high_s - s.low_s > 5  # the missions' own spread
+    assert -2.1 < s.vs_low_s < s.vs_baseline_s < s.vs_high_s < -1.9  # paired: only the 0.1-s noise is left
+    assert bootstrap_mean(np.full((3, 4), 7.0)) == (7.0, 7.0, 7.0)
+    assert seed_stats(runs, baseline) == s  # seeded: the same table twice
+    with pytest.raises(ValueError):
+        bootstrap_mean(np.array([[1.0, np.nan]]))
+
+
+def test_eval_flies_every_training_seeds_policy_and_states_the_interval(tmp_path):
+    from sr_mav.backends import Backend
+    from sr_mav.rl.evaluate import evaluate, format_eval
+
+    paths = []
+    for seed in (0, 1):
+        out = tmp_path / f"run-{seed}"
+        train(TrainOptions(decisions=40, seed=seed, out_dir=str(out), learning_starts=20, batch_size=16,
+                           eval_every=40, eval_episodes=1, progress=False))
+        paths.append(str(out / "policy.npz"))
+    result = evaluate(["baseline", "rl"], [0, 1], policies={"rl": paths}, backend=Backend(workers=1),
+                      progress=False)
+    rl_runs = [r for r in result["runs"] if r["label"] == "rl"]
+    assert sorted((r["run"], r["mission_seed"]) for r in rl_runs) == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    stats = result["over_training_seeds"]
+    assert stats["baseline"]["training_seeds"] == 1 and stats["baseline"]["vs_baseline_s"] is None
+    rl = stats["rl"]  # (the shield keeps even a barely trained policy on its way to the goal)
+    times = [r["mission_time_s"] for r in rl_runs]
+    assert rl["training_seeds"] == 2 and rl["missions"] == 2 and abs(rl["mean_s"] - np.mean(times)) < 1e-3
+    assert rl["low_s"] <= rl["mean_s"] <= rl["high_s"] and rl["vs_baseline_s"] is not None
+    text = format_eval(result)
+    assert "95 % bootstrap interval" in text and "rl                     " in text
+    assert "over 2 training seed(s) x 2 missions; vs baseline" in text
+
+
+def test_train_seeds_then_eval_policies_from_the_command_line(tmp_path):
+    from tests.sitl import run_sr_mav
+
+    out = tmp_path / "seeds"
+    trained = run_sr_mav("train", "--seeds", "0-1", "--decisions", "510", "--out", str(out), timeout=600)
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    assert f"--policies {out}/run-*/best_policy.npz" in trained.stdout
+    policies = sorted(str(p) for p in out.glob("run-*/policy.npz"))
+    assert len(policies) == 2
+    flown = run_sr_mav("eval", "--governors", "baseline,rl", "--seeds", "0-1", "--policies", *policies, "--json",
+                       "--workers", "2")
+    assert flown.returncode == 0, flown.stderr[-3000:]
+    import json
+
+    result = json.loads(flown.stdout)
+    assert result["policies"] == {"rl": policies} and result["over_training_seeds"]["rl"]["training_seeds"] == 2
+    too_many = run_sr_mav("eval", "--governors", "rl", "--seeds", "0", "--policies", *(policies * 51))
+    assert too_many.returncode == 2 and "at most 100" in too_many.stderr
+    both = run_sr_mav("train", "--seeds", "0-1", "--sweep", "x.toml")
+    assert both.returncode == 2 and "--seeds trains one run per seed" in both.stderr

@@ -207,13 +207,22 @@ def _backend(args: argparse.Namespace):
     return Backend(args.backend, args.workers, args.address)
 
 
+MAX_POLICIES = 100
+"""``eval --policies``: training seeds one evaluation may fly (each flies every mission seed)."""
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from sr_mav.rl.evaluate import evaluate, format_eval, parse_seeds
 
     seeds = parse_seeds(args.seeds)
     governors = [g.strip() for g in args.governors.split(",") if g.strip()]
+    policies = {name: paths for name, paths in (("rl", args.policies), ("rl-early-exit", args.early_exit_policies))
+                if paths}
+    for name, paths in policies.items():
+        if len(paths) > MAX_POLICIES:
+            raise UsageError(f"{len(paths)} policies for {name}: at most {MAX_POLICIES}")
     result = evaluate(governors, seeds, _load(args), args.attack, args.policy, _backend(args), progress=not args.json,
-                      early_exit_policy=args.early_exit_policy)
+                      early_exit_policy=args.early_exit_policy, policies=policies)
     if args.plots:
         from sr_mav.logs.plot_eval import EVAL_FIGURE, plot_eval_times
         from sr_mav.logs.plots import paper_figures

@@ -274,6 +274,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", default=None, metavar="NPZ", help="policy for the rl governor (default: shipped)")
     p.add_argument("--early-exit-policy", default=None, metavar="NPZ",
                    help="policy for the rl-early-exit governor (default: shipped)")
+    p.add_argument("--policies", nargs="+", default=None, metavar="NPZ",
+                   help="several rl policies (one per training seed, e.g. runs/X/run-*/best_policy.npz): each "
+                        "flies every seed, and the table adds the mean over them with a 95 %% bootstrap interval, "
+                        "paired against baseline (docs/rl.md)")
+    p.add_argument("--early-exit-policies", nargs="+", default=None, metavar="NPZ",
+                   help="the same for rl-early-exit")
     p.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures (PNG) here")
     p.set_defaults(func=_cmd_eval)
 

@@ -32,6 +32,10 @@ def add_train_parser(sub, parents: list[argparse.ArgumentParser]) -> None:
                    help="output folder (default runs/sac; with --sweep runs/<spec file name>)")
     p.add_argument("--sweep", default=None, metavar="SPEC",
                    help="a sweep spec (TOML): every run's folder under --out, sweep.json, best_policy.npz")
+    p.add_argument("--seeds", default=None, metavar="A-B",
+                   help="train one run per seed (a sweep with no grid, on --backend), each in OUT/run-NN; "
+                        "then sr-mav eval --policies OUT/run-*/best_policy.npz gives the mean over them with its "
+                        "interval (docs/rl.md)")
     p.add_argument("--eval-every", type=int, default=2_000, metavar="N", help="evaluate every N decisions")
     p.add_argument("--time-weight", type=float, default=0.0, metavar="W",
                    help="extra reward -W * cycle seconds (0 = the paper's reward)")
@@ -61,7 +65,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                            time_weight=args.time_weight, progress=not args.json, algo=args.algo,
                            n_envs=args.n_envs, threads=args.threads, train_freq=args.train_freq,
                            gradient_steps=args.gradient_steps)
-    if args.sweep:
+    if args.sweep or args.seeds:
         return _train_sweep(args, options)
     if args.backend != "local" or args.workers or args.address:
         raise UsageError("--backend, --address and --workers go with --sweep (one training runs here)")
@@ -88,10 +92,23 @@ def _train_sweep(args: argparse.Namespace, options) -> int:
 
     if args.resume:
         raise UsageError("--resume continues one training; a sweep starts its runs afresh")
-    spec = SweepSpec.load(args.sweep, options, _load(args))
-    report = run_sweep(spec, args.out or Path("runs") / Path(args.sweep).stem, _backend(args), progress=not args.json)
+    if args.sweep and args.seeds:
+        raise UsageError("--seeds trains one run per seed; a sweep spec has its own [sweep] seeds")
+    if args.seeds:  # one run per training seed: a sweep with no grid
+        spec = SweepSpec.from_dict({"sweep": {"seeds": args.seeds}}, options, _load(args), "--seeds")
+        out = Path(args.out or f"runs/{args.algo}-seeds-{args.seeds}")
+    else:
+        spec = SweepSpec.load(args.sweep, options, _load(args))
+        out = Path(args.out) if args.out else Path("runs") / Path(args.sweep).stem
+    report = run_sweep(spec, out, _backend(args), progress=not args.json)
     if args.export and report["best_policy"]:
         shutil.copyfile(report["best_policy"], args.export)
         report["exported"] = args.export
-    print(json.dumps(report) if args.json else format_sweep(report))
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(format_sweep(report))
+        if args.seeds:
+            print(f"over the training seeds: sr-mav eval --governors baseline,analytic,rl --policies "
+                  f"{out}/run-*/best_policy.npz")
     return 0

@@ -50,9 +50,35 @@ def seed_list(value, where: str) -> list[int]:
 
 
 def _one(_, task: tuple) -> dict:
-    label, governor, policy, seed, config, attack = task
+    label, governor, policy, seed, config, attack, run = task
     summary, _ = run_mission(make_governor(governor, policy), seed, config, attack=attack)
-    return summary.to_dict() | {"label": label, "sc_exit": config.sr.sc_exit}
+    return summary.to_dict() | {"label": label, "sc_exit": config.sr.sc_exit, "mission_seed": seed, "run": run}
+
+
+def over_training_seeds(runs: list[dict], labels: list[str]) -> dict[str, dict | None]:
+    """Each governor's :class:`~sr_mav.rl.seed_stats.SeedStats` over its runs (training seeds; one for a
+    closed-form governor) and the missions, paired against ``baseline`` when it was flown; None where a
+    mission did not reach the goal (no time to average)."""
+    from sr_mav.rl.seed_stats import seed_stats
+
+    def matrix(label: str) -> np.ndarray | None:
+        mine = [r for r in runs if r["label"] == label]
+        if not all(r["reached_goal"] for r in mine):
+            return None
+        n_runs = max(r["run"] for r in mine) + 1
+        seeds = sorted({r["mission_seed"] for r in mine})
+        times = np.full((n_runs, len(seeds)), np.nan)
+        for r in mine:
+            times[r["run"], seeds.index(r["mission_seed"])] = r["mission_time_s"]
+        return times
+
+    base = matrix("baseline") if "baseline" in labels else None
+    out = {}
+    for label in labels:
+        times = matrix(label)
+        out[label] = None if times is None else seed_stats(
+            times, None if base is None or label == "baseline" else base[0]).to_dict()
+    return out
 
 
 def aggregate(runs: list[dict]) -> dict:
@@ -77,22 +103,26 @@ def aggregate(runs: list[dict]) -> dict:
 
 def evaluate(governors: list[str], seeds: list[int], config: SRMavConfig | None = None, attack: str | None = None,
              policy: str | None = None, backend: Backend | None = None, progress: bool = True,
-             early_exit_policy: str | None = None) -> dict:
+             early_exit_policy: str | None = None, policies: dict[str, list[str]] | None = None) -> dict:
     """Every entry of ``governors`` (``NAME`` or ``NAME@RULE``, :func:`parse_entry`) on the same seeds, on
     ``backend`` (default: a process pool on all cores); the runs come back in task order whatever runs them.
 
     :param policy: the ``rl`` governor's policy (default: shipped)
     :param early_exit_policy: the ``rl-early-exit`` governor's policy (default: shipped)
+    :param policies: per trained governor (``rl``, ``rl-early-exit``), several policies (one per training
+        seed) flown on the same missions instead of ``policy``; ``over_training_seeds`` then states the mean
+        and its interval over them (:mod:`sr_mav.rl.seed_stats`)
     """
     config = config or SRMavConfig()
     if not governors:
         raise UsageError("--governors is empty")
-    policies = {"rl": policy, "rl-early-exit": early_exit_policy}
+    chosen = {"rl": [policy], "rl-early-exit": [early_exit_policy]} | (policies or {})
     entries = [parse_entry(g, config) for g in governors]
     for _, name, rule in entries:  # fail fast, before any worker starts
-        check_entry_rule(make_governor(name, policies.get(name)), rule)
-    tasks = [(label, name, policies.get(name), s, config.replace(sr={"sc_exit": rule}), attack)
-             for label, name, rule in entries for s in seeds]
+        for path in chosen.get(name, [None]):
+            check_entry_rule(make_governor(name, path), rule)
+    tasks = [(label, name, path, s, config.replace(sr={"sc_exit": rule}), attack, run)
+             for label, name, rule in entries for run, path in enumerate(chosen.get(name, [None])) for s in seeds]
     runs = in_order(_progress((backend or Backend()).run(_one, None, tasks), len(tasks), progress), len(tasks))
     result = {
         "governors": {label: aggregate([r for r in runs if r["label"] == label]) | {"sc_exit": rule}
@@ -102,6 +132,8 @@ def evaluate(governors: list[str], seeds: list[int], config: SRMavConfig | None 
         "criterion": "E(1)" if attack else "rho_m",
         "noise_sigma": config.noise.sigma,
         "seeds": [seeds[0], seeds[-1]],
+        "over_training_seeds": over_training_seeds(runs, [label for label, _, _ in entries]),
+        "policies": {name: [str(p) for p in paths] for name, paths in (policies or {}).items()},
         "runs": runs,
     }
     return result
@@ -144,4 +176,16 @@ def format_eval(result: dict) -> str:
                      f"{first} {g['safety_violations']:22d} {last} {g['shield_interventions']:12d}"
                      + (f"   {100 * (t - base) / base:+.1f} % vs baseline"
                         if base and t and name != "baseline" else ""))
+    stats = result.get("over_training_seeds") or {}
+    if any(v and v["training_seeds"] > 1 for v in stats.values()):
+        lines += ["", "mission time over training seeds x missions, mean and 95 % bootstrap interval (training "
+                  "seeds and missions resampled, paired on missions):"]
+        for name, v in stats.items():
+            if v is None:
+                lines.append(f"  {name:<22} - (a mission did not reach the goal)")
+                continue
+            vs = ("" if v["vs_baseline_s"] is None else
+                  f"; vs baseline {v['vs_baseline_s']:+.2f} s [{v['vs_low_s']:+.2f}, {v['vs_high_s']:+.2f}]")
+            lines.append(f"  {name:<22} {v['mean_s']:.2f} s [{v['low_s']:.2f}, {v['high_s']:.2f}] over "
+                         f"{v['training_seeds']} training seed(s) x {v['missions']} missions{vs}")
     return "\n".join(lines)
