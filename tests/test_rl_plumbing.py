@@ -47,6 +47,23 @@ def test_the_kwargs_are_plain_values_a_yaml_file_can_hold(tmp_path):
         SRMavEnv(render_mode="window")
 
 
+def test_a_noise_list_draws_a_level_per_episode():
+    env = gym.make("SRMavAttacked-v0", noise="0.005,0.01").unwrapped
+    drawn = set()
+    for seed in range(10):
+        env.reset(seed=seed)
+        drawn.add(env.loop.design.config.noise.sigma)
+    assert drawn == {0.005, 0.01}
+    assert sorted(d.config.noise.sigma for d in env.designs) == [0.005, 0.01]  # each level's sensors
+    for bad in ("0.005,x", "-1", [float("nan")], ",".join(["0.01"] * 17)):
+        with pytest.raises(ConfigError, match="noise"):
+            SRMavEnv(noise=bad)
+    from sr_mav.errors import UsageError
+
+    with pytest.raises(UsageError, match="not a number"):
+        TrainOptions(noise="0.01,abc").check()
+
+
 def test_ansi_and_human_render_each_decision_once(capsys):
     env = gym.make("SRMav-v0", render_mode="ansi")
     env.reset(seed=0)

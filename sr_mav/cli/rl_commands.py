@@ -36,6 +36,9 @@ def add_train_parser(sub, parents: list[argparse.ArgumentParser]) -> None:
                    help="train one run per seed (a sweep with no grid, on --backend), each in OUT/run-NN; "
                         "then sr-mav eval --policies OUT/run-*/best_policy.npz gives the mean over them with its "
                         "interval (docs/rl.md)")
+    p.add_argument("--noise-levels", default=None, metavar="LIST",
+                   help="train under several position noise levels, one drawn per episode (e.g. 0.005,0.01; "
+                        "overrides --noise)")
     p.add_argument("--eval-every", type=int, default=2_000, metavar="N", help="evaluate every N decisions")
     p.add_argument("--time-weight", type=float, default=0.0, metavar="W",
                    help="extra reward -W * cycle seconds (0 = the paper's reward)")
@@ -61,7 +64,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from sr_mav.rl.train import TrainOptions, train
 
     options = TrainOptions(decisions=args.decisions, seed=args.seed, out_dir=args.out or f"runs/{args.algo}",
-                           noise=args.noise, attack=args.attack, resume=args.resume, eval_every=args.eval_every,
+                           noise=args.noise_levels or args.noise, attack=args.attack, resume=args.resume,
+                           eval_every=args.eval_every,
                            time_weight=args.time_weight, progress=not args.json, algo=args.algo,
                            n_envs=args.n_envs, threads=args.threads, train_freq=args.train_freq,
                            gradient_steps=args.gradient_steps)

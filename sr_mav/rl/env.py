@@ -49,6 +49,28 @@ VIOLATION_WEIGHT = 10.0
 GAMMA_SHAPING = 0.99
 
 
+MAX_NOISE_LEVELS = 16
+
+
+def noise_levels(noise: float | str | list | None) -> list[float]:
+    """``noise`` as a list of sigmas (empty: the configuration's); a bad entry is one ConfigError line."""
+    if noise is None:
+        return []
+    values = noise.split(",") if isinstance(noise, str) else noise if isinstance(noise, list) else [noise]
+    if not values or len(values) > MAX_NOISE_LEVELS:
+        raise ConfigError(f"noise: 1 to {MAX_NOISE_LEVELS} levels, got {len(values)}")
+    out = []
+    for value in values:
+        try:
+            sigma = float(value.strip() if isinstance(value, str) else value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"noise: {str(value)[:40]!r} is not a number (metres)") from None
+        if isinstance(value, bool) or not math.isfinite(sigma) or sigma < 0:
+            raise ConfigError(f"noise: {str(value)[:40]!r} must be a finite sigma >= 0 (metres)")
+        out.append(sigma)
+    return out
+
+
 def env_config(config: SRMavConfig | str | dict | None, noise: float | None = None,
                sc_exit: str | None = None) -> SRMavConfig:
     """The env's configuration from plain values (a bad one is a :class:`~sr_mav.errors.ConfigError` line)."""
@@ -83,7 +105,8 @@ class SRMavEnv(gym.Env):
         sections as a file holds them (``{"sr": {"rho_m": 0.02}}``); the reference by default
     :param attack: attack during MC windows (``hijack``, ``freeze``, ``spoof``) or None; a comma-separated list
         (``none,hijack,freeze,spoof``) draws one per episode, uniformly, from the env's seeded generator
-    :param noise: position noise std (m), overriding the config
+    :param noise: position noise std (m), overriding the config; a list (or comma-separated text) of them draws
+        one per episode, like ``attack``
     :param sc_exit: ``paper`` or ``governed`` (the agent also times the SC exit), overriding the config
     :param max_cycles: truncation limit in decisions
     :param shield: clip unsafe steps (on by default; off only to study the raw policy)
@@ -96,10 +119,13 @@ class SRMavEnv(gym.Env):
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 4}
 
     def __init__(self, config: SRMavConfig | str | dict | None = None, attack: str | None = None,
-                 noise: float | None = None, sc_exit: str | None = None, max_cycles: int = 150,
+                 noise: float | str | list | None = None, sc_exit: str | None = None, max_cycles: int = 150,
                  shield: bool = True, shield_margin: float | None = None, time_weight: float = 0.0,
                  render_mode: str | None = None):
-        config = env_config(config, noise, sc_exit)
+        levels = noise_levels(noise)
+        config = env_config(config, levels[0] if levels else None, sc_exit)
+        self.designs = [build_design(config.replace(noise={"sigma": sigma})) for sigma in levels] or None
+        """Per noise level (a drawn noise), its design (the sensors' noise is the design's configuration's)."""
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode {render_mode!r}: choose from None, {', '.join(RENDER_MODES)}")
         self.render_mode = render_mode
@@ -145,8 +171,11 @@ class SRMavEnv(gym.Env):
         mission_seed = int(self.np_random.integers(0, 2**31 - 1))
         name = self.attack_names[int(self.np_random.integers(len(self.attack_names)))] if len(
             self.attack_names) > 1 else self.attack_names[0]
-        attack = make_attack(name, self.design)
-        self.loop = MissionLoop(self.design, mission_seed, attack, "rl-early-exit" if self.governed else "rl",
+        design = self.design
+        if self.designs is not None and len(self.designs) > 1:
+            design = self.designs[int(self.np_random.integers(len(self.designs)))]
+        attack = make_attack(name, design)
+        self.loop = MissionLoop(design, mission_seed, attack, "rl-early-exit" if self.governed else "rl",
                                 times_exit=self.governed)
         self._cycles = 0
         if self.shield is not None:

@@ -83,7 +83,8 @@ class TrainOptions:
     eval_episodes: int = 3
     checkpoint_every: int = 5_000
     time_weight: float = 0.0
-    noise: float | None = None
+    noise: float | str | None = None
+    """The position noise std (m); a comma list draws one per episode (``SRMavEnv``'s ``noise``)."""
     attack: str | None = None
     resume: str | None = None
     progress: bool = True
@@ -115,9 +116,14 @@ class TrainOptions:
             # SAC only fills its buffer for the first learning_starts decisions: the "best" policy would be untrained
             raise UsageError(f"{where}: {self.decisions} decisions train nothing: SAC's first gradient step comes "
                              f"after learning_starts = {self.learning_starts} decisions (train for more)")
-        if self.noise is not None and (not isinstance(self.noise, (int, float)) or isinstance(self.noise, bool)
-                                       or not math.isfinite(self.noise) or self.noise < 0):
-            raise UsageError(f"{where}: noise must be a finite sigma >= 0 (metres), got {self.noise!r}")
+        if self.noise is not None:
+            from sr_mav.errors import ConfigError
+            from sr_mav.rl.env import noise_levels
+
+            try:
+                noise_levels(self.noise)
+            except ConfigError as exc:
+                raise UsageError(f"{where}: {exc}") from None
         if self.attack is not None:
             from sr_mav.sr.attacks import ATTACKS
 
