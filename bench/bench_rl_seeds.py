@@ -7,7 +7,10 @@ baseline, analytic and early-exit on the same missions: the mean mission time ov
 with its 95 % bootstrap interval, paired against baseline (docs/rl.md, "Results across training seeds").
 
     PYTHONPATH=. python bench/bench_rl_seeds.py [--algos sac,td3] [--seeds 0-4] [--decisions 20000]
-        [--eval-seeds 0-19] [--out runs/bench-rl-seeds]
+        [--eval-seeds 0-19] [--sc-exit paper|governed] [--out runs/bench-rl-seeds]
+
+``--sc-exit governed`` trains the policies of ``rl-early-exit`` (the agent also times the SC exit) and flies
+them as that governor.
 
 A run folder that holds a sweep.json is not trained again (a cut-off bench resumes where it was).
 """
@@ -42,8 +45,11 @@ def main() -> int:
     ap.add_argument("--seeds", default="0-4")
     ap.add_argument("--decisions", type=int, default=20_000)
     ap.add_argument("--eval-seeds", default="0-19")
+    ap.add_argument("--sc-exit", choices=("paper", "governed"), default="paper")
     ap.add_argument("--out", type=Path, default=Path("runs/bench-rl-seeds"))
     args = ap.parse_args()
+    trained = "rl" if args.sc_exit == "paper" else "rl-early-exit"
+    given = "--policies" if args.sc_exit == "paper" else "--early-exit-policies"
     args.out.mkdir(parents=True, exist_ok=True)
     results: dict = {"training": {}, "conditions": {}}
     for algo in args.algos.split(","):
@@ -51,14 +57,15 @@ def main() -> int:
         if not (folder / "sweep.json").exists():
             t0 = time.monotonic()
             subprocess.run([*SR_MAV, "train", "--algo", algo, "--seeds", args.seeds, "--decisions",
-                            str(args.decisions), *TRAINING, "--out", str(folder), "--json"], check=True,
+                            str(args.decisions), *TRAINING, "--sc-exit", args.sc_exit, "--out", str(folder),
+                            "--json"], check=True,
                            stdout=subprocess.DEVNULL)
             results["training"][algo] = {"wall_s": round(time.monotonic() - t0, 1)}
             print(f"{algo}: trained {args.seeds} in {results['training'][algo]['wall_s']} s", file=sys.stderr)
         for name, extra in CONDITIONS.items():
             t0 = time.monotonic()
-            out = subprocess.run([*SR_MAV, "eval", "--governors", "baseline,analytic,early-exit,rl", "--seeds",
-                                  args.eval_seeds, "--policies", *policies(folder), "--json", *extra],
+            out = subprocess.run([*SR_MAV, "eval", "--governors", f"baseline,analytic,early-exit,{trained}",
+                                  "--seeds", args.eval_seeds, given, *policies(folder), "--json", *extra],
                                  check=True, capture_output=True, text=True)
             result = json.loads(out.stdout)
             result.pop("runs")
@@ -77,8 +84,8 @@ def table(results: dict) -> str:
         shown = set()
         for algo, result in by_algo.items():
             for governor, stats in result["over_training_seeds"].items():
-                runs = len(result["policies"].get("rl", []))
-                label = f"rl ({algo}, {runs} training seeds)" if governor == "rl" else governor
+                runs = len(result["policies"].get(governor, []))
+                label = f"{governor} ({algo}, {runs} training seeds)" if runs else governor
                 if label in shown:
                     continue
                 shown.add(label)

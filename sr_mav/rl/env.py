@@ -174,6 +174,7 @@ class SRMavEnv(gym.Env):
         design = self.design
         if self.designs is not None and len(self.designs) > 1:
             design = self.designs[int(self.np_random.integers(len(self.designs)))]
+        self.attack_name = name
         attack = make_attack(name, design)
         self.loop = MissionLoop(design, mission_seed, attack, "rl-early-exit" if self.governed else "rl",
                                 times_exit=self.governed)
@@ -224,7 +225,8 @@ class SRMavEnv(gym.Env):
                 "r_mpn": r_mpn, "cycle_s": cycle_s, "status": status}
         if terminated or truncated:
             summary = loop.summary(0.0)
-            info.update(reached_goal=summary.reached_goal, mission_time_s=summary.mission_time_s,
+            info.update(attack=self.attack_name, reached_goal=summary.reached_goal,
+                        mission_time_s=summary.mission_time_s,
                         cycles=summary.cycles, safety_violations=summary.safety_violations,
                         left_safe_set=summary.left_safe_set,
                         shield_interventions=self.shield.interventions if self.shield else 0)

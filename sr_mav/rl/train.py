@@ -138,7 +138,7 @@ def _evaluate(model, env_kwargs: dict, episodes: int, seed0: int = 10_000) -> di
     from sr_mav.rl.env import SRMavEnv
 
     env = SRMavEnv(**env_kwargs)
-    times, reached, violations, rewards = [], 0, 0, []
+    times, reached, windows, left, violations, rewards = [], 0, 0, 0, 0, []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed0 + i)
         done, total, info = False, 0.0, {}
@@ -150,9 +150,14 @@ def _evaluate(model, env_kwargs: dict, episodes: int, seed0: int = 10_000) -> di
         rewards.append(total)
         reached += bool(info.get("reached_goal"))
         times.append(info.get("mission_time_s", float("nan")))
-        violations += info.get("safety_violations", 0)
+        windows += info.get("safety_violations", 0)
+        left += int(info.get("left_safe_set", False))
+        # docs/sr.md, Safety vocabulary: without an attack an MC window above rho_m, under one an exit from E(1)
+        attacked = info.get("attack", "none") != "none"
+        violations += int(info.get("left_safe_set", False)) if attacked else info.get("safety_violations", 0)
     return {"mission_time_mean_s": float(np.mean(times)), "reached": reached, "episodes": episodes,
-            "safety_violations": violations, "return_mean": float(np.mean(rewards))}
+            "safety_violations": windows, "left_safe_set": left, "violations": violations,
+            "return_mean": float(np.mean(rewards))}
 
 
 def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
@@ -231,13 +236,15 @@ def train(options: TrainOptions, config: SRMavConfig | None = None) -> dict:
                 evaluations.append(result)
                 self.logger.record("eval/mission_time_s", result["mission_time_mean_s"])
                 self.logger.record("eval/reached", result["reached"])
-                safe = result["reached"] == result["episodes"] and result["safety_violations"] == 0
+                safe = result["reached"] == result["episodes"] and result["violations"] == 0
                 if safe and result["mission_time_mean_s"] < best["mission_time_mean_s"]:
                     best.update(result)
                     export_actor(self.model, meta | {"decisions": self.done}).save(out / "best_policy.npz")
                 self.bar.write(file=sys.stderr, s=f"eval @ {self.done}: mission {result['mission_time_mean_s']:.2f} s, "
                                f"reached {result['reached']}/{result['episodes']}, "
-                               f"MC windows above rho_m {result['safety_violations']}")
+                               f"MC windows above rho_m {result['safety_violations']}, left E(1) "
+                               f"{result['left_safe_set']}, violations {result['violations']} (an attacked "
+                               "episode's criterion is E(1))")
             if _crossed(before, self.done, options.checkpoint_every):
                 path = out / "checkpoints" / f"{options.algo}_{self.done}.zip"
                 self.model.save(path)
