@@ -196,3 +196,18 @@ def test_train_seeds_then_eval_policies_from_the_command_line(tmp_path):
     assert too_many.returncode == 2 and "at most 100" in too_many.stderr
     both = run_sr_mav("train", "--seeds", "0-1", "--sweep", "x.toml")
     assert both.returncode == 2 and "--seeds trains one run per seed" in both.stderr
+
+
+def test_the_training_evaluation_judges_an_attacked_episode_by_e1():
+    """Under hijack every MC window goes above rho_m (the attack's effect); the violation is leaving E(1)."""
+    from sr_mav.rl.train import _evaluate
+
+    class Fixed:  # a policy that always asks for the middle of the step range
+        def predict(self, obs, deterministic=True):
+            return np.zeros(1, dtype=np.float32), None
+
+    result = _evaluate(Fixed(), {"attack": "hijack"}, episodes=1)
+    assert result["reached"] == 1 and result["safety_violations"] > 10 and result["left_safe_set"] == 0
+    assert result["violations"] == 0
+    nominal = _evaluate(Fixed(), {"attack": "none"}, episodes=1)
+    assert nominal["violations"] == nominal["safety_violations"] == 0
