@@ -211,3 +211,17 @@ def test_the_training_evaluation_judges_an_attacked_episode_by_e1():
     assert result["violations"] == 0
     nominal = _evaluate(Fixed(), {"attack": "none"}, episodes=1)
     assert nominal["violations"] == nominal["safety_violations"] == 0
+
+
+def test_a_policy_file_with_an_unknown_output_is_one_clear_error(tmp_path):
+    """The exported actor's ``output`` (tanh or clip) comes from a file a user hands in: anything else is refused."""
+    import json
+
+    from sr_mav.errors import UsageError
+    from sr_mav.rl.policy import FORMAT
+
+    path = tmp_path / "crafted.npz"
+    meta = {"format": FORMAT, "output": {"x": 1}}
+    np.savez(path, meta=np.array(json.dumps(meta)), w0=np.zeros((1, 12), np.float32), b0=np.zeros(1, np.float32))
+    with pytest.raises(UsageError, match="has output .* expected 'tanh' or 'clip'"):
+        load_actor(path)
