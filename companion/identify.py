@@ -67,8 +67,6 @@ class IdentifyProcess(ValidationFlights, CompanionProcess):
         self.plan = step_plan(paper_to_ned(hover), 0.0, ident)
         self.samples: list[TelemetrySample] = []
         self._lpos = None
-        self._cycle_seen: tuple[tuple[int, int], int] | None = None
-        """(the flight's supervisor and its cycle count, the FC tick it was first seen): a stall's clock."""
         self._x_sp: np.ndarray | None = None
         """The setpoint of the hold being flown (None: not collecting)."""
 
@@ -100,18 +98,6 @@ class IdentifyProcess(ValidationFlights, CompanionProcess):
         elif self.validating and self.validation is not None:
             self._stop_a_stalled_flight()
         return msgs
-
-    def _stop_a_stalled_flight(self) -> None:
-        """End a validation flight whose next SR cycle has not come for ``cycle_timeout_s`` of mission time."""
-        a, sup = self.autopilot, self.supervisor
-        if sup.start_tick is None or a.time_limit_reached:
-            return
-        if self._cycle_seen is None or self._cycle_seen[0] != (id(sup), sup.machine.cycle):
-            self._cycle_seen = ((id(sup), sup.machine.cycle), a.fc_tick)
-        elif a.fc_tick - self._cycle_seen[1] >= round(self.validation.cycle_timeout_s / self.design.ticks.dt_control_s):
-            a.time_limit_reached = self.stalled = True
-            self.log(f"validation: no SR cycle for {self.validation.cycle_timeout_s:g} s of the mission "
-                     f"({sup.machine.cycle} so far): flight stopped")
 
     def fly_steps(self) -> None:
         """The hover point, settled, then each hold of the plan for its time on the autopilot's clock."""
@@ -183,7 +169,6 @@ class IdentifyProcess(ValidationFlights, CompanionProcess):
         self.hold_target = None
         record, sr = self.validate(self.config, identified.p, sr, self.validation, self.log_dir)
         return fit, identified, sr, record
-
 
     def revalidate(self) -> tuple[None, None, dict[str, float], dict]:
         """The validation flights of a given design: its P, its levels (the configuration's where it has none)."""

@@ -44,6 +44,20 @@ class ValidationFlights:
 
     stalled = False
     """The last flight was stopped for want of an SR cycle (``cycle_timeout_s``): its family flies no more."""
+    _cycle_seen: tuple[int, int] | None = None
+    """(the flight's SR cycle count, the FC tick it was first seen at): the stall's clock."""
+
+    def _stop_a_stalled_flight(self) -> None:
+        """End a validation flight whose next SR cycle has not come for ``cycle_timeout_s`` of mission time."""
+        a, sup = self.autopilot, self.supervisor
+        if sup.start_tick is None or a.time_limit_reached:
+            return
+        if self._cycle_seen is None or self._cycle_seen[0] != sup.machine.cycle:
+            self._cycle_seen = (sup.machine.cycle, a.fc_tick)
+        elif a.fc_tick - self._cycle_seen[1] >= round(self.validation.cycle_timeout_s / self.design.ticks.dt_control_s):
+            a.time_limit_reached = self.stalled = True
+            self.log(f"validation: no SR cycle for {self.validation.cycle_timeout_s:g} s of the mission "
+                     f"({sup.machine.cycle} so far): flight stopped")
 
     def in_background(self, work: Callable[..., T], what: str, *args, process: bool = False) -> T:
         """``work(*args)`` on a worker thread (``process``: in a process of its own, for work that holds the
@@ -70,7 +84,7 @@ class ValidationFlights:
         design, recorder = self.in_background(prepare, "preparing a validation flight")
         self.design, self.supervisor = design, Supervisor(design, make_governor(family))
         self.autopilot.new_mission(self.supervisor)
-        self.stalled = False
+        self.stalled, self._cycle_seen = False, None  # this flight's own stall clock
         self.recorder = recorder
         self.link.recorder = self.autopilot.recorder = self.recorder
         self._idle = self._idle_work

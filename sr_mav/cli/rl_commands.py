@@ -29,7 +29,8 @@ def add_train_parser(sub, parents: list[argparse.ArgumentParser]) -> None:
                                    "policy on missions it never trained on.")
     p.add_argument("--decisions", type=int, default=20_000, help="training decisions (SR cycles; default 20000)")
     p.add_argument("--out", default=None, metavar="DIR",
-                   help="output folder (default runs/sac; with --sweep runs/<spec file name>)")
+                   help="output folder (default runs/ALGO; with --sweep runs/<spec file name>; with --seeds "
+                        "runs/ALGO-seeds-A-B)")
     p.add_argument("--sweep", default=None, metavar="SPEC",
                    help="a sweep spec (TOML): every run's folder under --out, sweep.json, best_policy.npz")
     p.add_argument("--seeds", default=None, metavar="A-B",
@@ -65,14 +66,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     options = TrainOptions(decisions=args.decisions, seed=args.seed, out_dir=args.out or f"runs/{args.algo}",
                            noise=args.noise_levels or args.noise, attack=args.attack, resume=args.resume,
-                           eval_every=args.eval_every,
-                           time_weight=args.time_weight, progress=not args.json, algo=args.algo,
+                           eval_every=args.eval_every, time_weight=args.time_weight, progress=not args.json,
+                           algo=args.algo,
                            n_envs=args.n_envs, threads=args.threads, train_freq=args.train_freq,
                            gradient_steps=args.gradient_steps)
     if args.sweep or args.seeds:
         return _train_sweep(args, options)
     if args.backend != "local" or args.workers or args.address:
-        raise UsageError("--backend, --address and --workers go with --sweep (one training runs here)")
+        raise UsageError("--backend, --address and --workers go with --sweep or --seeds (one training runs here)")
     report = train(options, _load(args))
     if args.export:
         source = report["best_policy"] or report["policy"]

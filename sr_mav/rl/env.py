@@ -124,13 +124,15 @@ class SRMavEnv(gym.Env):
                  render_mode: str | None = None):
         levels = noise_levels(noise)
         config = env_config(config, levels[0] if levels else None, sc_exit)
-        self.designs = [build_design(config.replace(noise={"sigma": sigma})) for sigma in levels] or None
-        """Per noise level (a drawn noise), its design (the sensors' noise is the design's configuration's)."""
+        self.designs = [build_design(config)] + [build_design(config.replace(noise={"sigma": sigma}))
+                                                 for sigma in levels[1:]]
+        """Per noise level (one drawn per episode when there are several), its design (the sensors' noise is the
+        design's configuration's); the first is :attr:`design`."""
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode {render_mode!r}: choose from None, {', '.join(RENDER_MODES)}")
         self.render_mode = render_mode
         self.renderer: MissionRenderer | None = None
-        self.design = build_design(config)
+        self.design = self.designs[0]
         sr = config.sr
         self.attack_names = [name.strip() for name in (attack or "none").split(",")]
         for name in self.attack_names:
@@ -171,9 +173,7 @@ class SRMavEnv(gym.Env):
         mission_seed = int(self.np_random.integers(0, 2**31 - 1))
         name = self.attack_names[int(self.np_random.integers(len(self.attack_names)))] if len(
             self.attack_names) > 1 else self.attack_names[0]
-        design = self.design
-        if self.designs is not None and len(self.designs) > 1:
-            design = self.designs[int(self.np_random.integers(len(self.designs)))]
+        design = self.designs[int(self.np_random.integers(len(self.designs)))] if len(self.designs) > 1 else self.design
         self.attack_name = name
         attack = make_attack(name, design)
         self.loop = MissionLoop(design, mission_seed, attack, "rl-early-exit" if self.governed else "rl",

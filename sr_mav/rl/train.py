@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from sr_mav.config import SRMavConfig
-from sr_mav.errors import UsageError
+from sr_mav.errors import ConfigError, UsageError
 
 ALGORITHMS = {"sac": "stable_baselines3:SAC", "td3": "stable_baselines3:TD3", "tqc": "sb3_contrib:TQC",
               "ppo": "stable_baselines3:PPO"}
@@ -117,7 +117,6 @@ class TrainOptions:
             raise UsageError(f"{where}: {self.decisions} decisions train nothing: SAC's first gradient step comes "
                              f"after learning_starts = {self.learning_starts} decisions (train for more)")
         if self.noise is not None:
-            from sr_mav.errors import ConfigError
             from sr_mav.rl.env import noise_levels
 
             try:
@@ -150,11 +149,10 @@ def _evaluate(model, env_kwargs: dict, episodes: int, seed0: int = 10_000) -> di
         rewards.append(total)
         reached += bool(info.get("reached_goal"))
         times.append(info.get("mission_time_s", float("nan")))
-        windows += info.get("safety_violations", 0)
-        left += int(info.get("left_safe_set", False))
+        above, exited = info.get("safety_violations", 0), int(info.get("left_safe_set", False))
+        windows, left = windows + above, left + exited
         # docs/sr.md, Safety vocabulary: without an attack an MC window above rho_m, under one an exit from E(1)
-        attacked = info.get("attack", "none") != "none"
-        violations += int(info.get("left_safe_set", False)) if attacked else info.get("safety_violations", 0)
+        violations += exited if info.get("attack", "none") != "none" else above
     return {"mission_time_mean_s": float(np.mean(times)), "reached": reached, "episodes": episodes,
             "safety_violations": windows, "left_safe_set": left, "violations": violations,
             "return_mean": float(np.mean(rewards))}
