@@ -526,17 +526,20 @@ def test_a_killed_companion_gets_the_protected_timer_then_the_failsafe(tmp_path,
             since = gcs.events.index((cp_ms, EV["checkpoint"])) + 1
             assert gcs.pump(lambda: gcs.time_ms != before_kill_ms, 2)
             killed_by_ms = gcs.time_ms  # the autopilot's clock soon after the kill (SYSTEM_TIME every 50 ms)
-            rounds = [(cp_ms, killed_by_ms, since)]
+            # its last message: sent after the first checkpoint; read by the applet after the kill when it was
+            # still on its way (measured on a loaded machine: a COMMAND_LONG read 73 ms after `killed_by_ms`)
+            rounds = [(cp_ms, first, killed_by_ms + MC_LATE_MS, since)]
             gcs.wait_event(EV["failsafe"], 5, since)
             assert proc.wait(timeout=10) == -signal.SIGKILL
             for _ in range(2):
                 last = gcs.last_cp()  # from 1/191: the companion is back (the failsafe clears)
                 hold = gcs.position
                 since = len(gcs.events)
+                sent_by_ms = gcs.time_ms  # the autopilot's clock before we send (at most 50 ms old)
                 acks = gcs.command(gcs.checkpoint(last + 1))
                 assert [(a.result, a.result_param2) for a in acks] == [(ACCEPTED, last + 1)], acks
                 cp_ms, _ = gcs.wait_event(EV["checkpoint"], 2, since)
-                rounds.append((cp_ms, cp_ms, since))  # our last message as the companion: that checkpoint
+                rounds.append((cp_ms, sent_by_ms, cp_ms, since))  # our last message as the companion: it
                 gcs.wait_event(EV["failsafe"], 5, since)
             assert gcs.pump(timeout=0.3) is False  # 3 s of autopilot time holding
             assert gcs.armed_guided and _near(gcs.position, hold, 0.5), (gcs.position, hold)
@@ -545,16 +548,20 @@ def test_a_killed_companion_gets_the_protected_timer_then_the_failsafe(tmp_path,
                 proc.kill()
                 proc.wait()
             gcs.close()
-    for cp_ms, last_heard_ms, since in rounds:
+    silences = [re.fullmatch(r"failsafe: companion silent (\d+) ms", t) for t in gcs.texts if "silent" in t]
+    assert len(silences) == 3 and all(silences), gcs.texts
+    silences = [int(m[1]) for m in silences]
+    for (cp_ms, sent_ms, last_heard_ms, since), silent_ms in zip(rounds, silences):
         after = [e for e in gcs.events[since:] if e[0] >= cp_ms]
         fs_ms = next(t for t, code in after if code == EV["failsafe"])
         window = [e for e in after if e[0] <= fs_ms and e[1] != EV["failsafe"]]
         assert _window(cp_ms, window)[1] == EV["protected_timer"], window  # no rollback came: the applet's own
-        # the failsafe: SRFC_CMP_TMO after the companion's last message, which came at the checkpoint (its
-        # target taken up to 2 ticks after it arrived) or later, before `last_heard_ms`
-        assert CMP_TMO_MS - 2 * TICK_MS <= fs_ms - cp_ms and fs_ms - last_heard_ms <= CMP_TMO_MS + MC_LATE_MS, \
-            (cp_ms, last_heard_ms, fs_ms)
-    assert sum(t.startswith("failsafe: companion silent") for t in gcs.texts) == 3, gcs.texts
+        # the failsafe: SRFC_CMP_TMO after the companion's last message as the applet heard it (its text), which
+        # was sent after `sent_ms` and heard by `last_heard_ms` (a checkpoint's own message is heard before the
+        # applet takes its target and stamps the checkpoint: measured on a loaded machine, 34 ms before)
+        heard_ms = fs_ms - silent_ms
+        assert CMP_TMO_MS < silent_ms <= CMP_TMO_MS + MC_LATE_MS and sent_ms <= heard_ms <= last_heard_ms, \
+            (cp_ms, sent_ms, last_heard_ms, fs_ms, silent_ms)
     assert sum(t.startswith("protected timer: cycle") for t in gcs.texts) >= 3, gcs.texts
     assert not [t for t in gcs.texts if t.startswith("sr_fc error")], gcs.texts
 

@@ -483,7 +483,8 @@ local function timers(now)
       fly_to(img[1], img[2], img[3], img[4])
     end
     event("failsafe", now)
-    say(SEV_WARNING, "failsafe: companion silent: holding the last checkpointed setpoint")
+    -- the silence as the applet measured it: its last message came at `now` minus this
+    say(SEV_WARNING, "failsafe: companion silent " .. (now - S.last_companion_ms) .. " ms")
   end
   if now - S.last_version_ms >= 1000 then
     S.last_version_ms = now
