@@ -40,9 +40,10 @@ from sr_mav.control.design import Design, build_design
 from sr_mav.control.flight_software import FlightSoftware
 from sr_mav.sr.governors import BaselineGovernor, governor_input, next_setpoint
 from sr_mav.sr.mission import run_mission
-from sr_mav.vehicle.dynamics import N_STATES, _derivatives, derivatives
+from sr_mav.vehicle.dynamics import _derivatives, derivatives
 from sr_mav.vehicle.plant import QuadrotorPlant
 from sr_mav.vehicle.sensors import Sensors
+from sr_mav.vehicle.state import N_STATES
 
 TARGET_RTF = 200.0
 TARGET_MS = 10.0

@@ -3,9 +3,10 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from sr_mav.vehicle.airframe import load_airframe
-from sr_mav.vehicle.dynamics import derivatives, hover_input, linearize_hover, rk4_integrate
+from sr_mav.vehicle.dynamics import derivatives, rk4_integrate
 from sr_mav.vehicle.frames import ned_to_paper, paper_to_ned
 from sr_mav.vehicle.plant import QuadrotorPlant
+from sr_mav.vehicle.state import hover_input, linearize_hover
 
 
 @pytest.fixture(params=["jmavsim", "iris"])

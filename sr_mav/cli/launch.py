@@ -26,7 +26,7 @@ from sr_mav.logs.feed import make_pipe
 from sr_mav.mavlink.endpoint import bind_udp, parse_endpoint
 from sr_mav.mavlink.signing import key_pipe, new_passphrase
 from sr_mav.progress_file import read_progress
-from sr_mav.sr.mission import MissionSummary, summarize
+from sr_mav.sr.summary import MissionSummary, summarize
 
 #: ``fly`` gives up when the simulation has not advanced for this many wall seconds (``--timeout``).
 STALL_S = 60.0

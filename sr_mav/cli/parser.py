@@ -37,7 +37,7 @@ from sr_mav.cli.commands import (
     _cmd_sim,
 )
 from sr_mav.cli.rl_commands import add_train_parser
-from sr_mav.control.validation import ValidationConfig
+from sr_mav.control.validation_config import ValidationConfig
 from sr_mav.errors import UsageError
 
 
@@ -130,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "mission summary. The same seed gives the same result.")
     p.set_defaults(func=_cmd_mission)
 
-    from sr_mav.mavlink.protocol import DEFAULT_COMPANION_URL, DEFAULT_GCS_URL
+    from sr_mav.mavlink.endpoint import DEFAULT_COMPANION_URL, DEFAULT_GCS_URL
 
     p = sub.add_parser("sim", parents=[common, seeded, flown, faulted, ruled],
                        help="the simulated flight controller alone (MAVLink on UDP)",

@@ -18,9 +18,9 @@ from sr_mav.control.sets import invariant_ellipsoid, max_step_p, pnorm
 from sr_mav.control.solve_cache import disk_memo
 from sr_mav.errors import ConfigError
 from sr_mav.vehicle.airframe import Airframe, load_airframe
-from sr_mav.vehicle.dynamics import N_STATES, hover_input, linearize_hover
 from sr_mav.vehicle.frames import paper_to_ned
 from sr_mav.vehicle.sensors import output_matrix, output_stds
+from sr_mav.vehicle.state import N_STATES, hover_input, linearize_hover
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ from sr_mav.control.design import Design, build_design
 from sr_mav.control.identify import ClosedLoopFit, IdentifiedDesign
 from sr_mav.control.validation import FAMILIES, validated_for
 from sr_mav.errors import ConfigError
-from sr_mav.vehicle.dynamics import N_STATES, STATE_NAMES
+from sr_mav.vehicle.state import N_STATES, STATE_NAMES
 
 FORMAT = "sr-mav-design"
 VERSION = 1

@@ -17,7 +17,7 @@ from sr_mav.control.design import (
 )
 from sr_mav.control.reference import authors_design, compare_with_authors, rel_error
 from sr_mav.control.sets import support
-from sr_mav.vehicle.dynamics import INPUT_NAMES, STATE_NAMES
+from sr_mav.vehicle.state import INPUT_NAMES, STATE_NAMES
 
 
 def design_report(design: Design, reference_check: bool = True) -> dict:

@@ -21,7 +21,7 @@ from sr_mav.config import SRMavConfig
 from sr_mav.control.sets import invariant_ellipsoid
 from sr_mav.control.telemetry_grid import TelemetrySample, resample_segments, tracking_error
 from sr_mav.errors import ConfigError
-from sr_mav.vehicle.dynamics import N_STATES, STATE_NAMES
+from sr_mav.vehicle.state import N_STATES, STATE_NAMES
 
 BLOCKS: dict[str, tuple[int, ...]] = {
     "horizontal": (0, 1, 3, 4, 6, 7, 9, 10),  # x, y, vx, vy, roll, pitch, p, q

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sr_mav.errors import ConfigError
-from sr_mav.vehicle.dynamics import N_STATES
+from sr_mav.vehicle.state import N_STATES
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,11 @@ from dataclasses import dataclass
 
 from sr_mav.errors import UsageError
 
+#: The FC's default links (``sr-mav sim``): a ground station and a companion on localhost, the ports
+#: MAVProxy and a companion computer listen on by convention.
+DEFAULT_GCS_URL = "udpout:127.0.0.1:14550"
+DEFAULT_COMPANION_URL = "udpout:127.0.0.1:14540"
+
 #: Schemes taking ``HOST:PORT`` that sr-mav accepts (pymavlink's spelling). ``udp`` listens, as pymavlink's does.
 UDP_SCHEMES = ("udpin", "udpout", "udp", "udpbcast")
 TCP_SCHEMES = ("tcp", "tcpin")

@@ -20,8 +20,7 @@ FC_SYSTEM_ID = 1
 FC_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
 COMPANION_SYSTEM_ID = 1
 COMPANION_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
-DEFAULT_GCS_URL = "udpout:127.0.0.1:14550"
-DEFAULT_COMPANION_URL = "udpout:127.0.0.1:14540"
+from sr_mav.mavlink.endpoint import DEFAULT_COMPANION_URL, DEFAULT_GCS_URL  # noqa: E402, F401
 
 # --- flight modes: ArduCopter's numbers are sr_mav.sr.wire.COPTER_MODES ---------------------------
 PX4_OFFBOARD_CUSTOM_MODE = 6 << 16

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -21,46 +21,9 @@ from sr_mav.sr.fast_sc import HINT_MARGIN, sc_ticks
 from sr_mav.sr.fc_core import ACCEPTED, FlightControllerCore
 from sr_mav.sr.governors import Governor, make_governor
 from sr_mav.sr.state_machine import SRMode
+from sr_mav.sr.summary import MissionSummary, summarize  # noqa: F401 (the mission's summary, here as well)
 from sr_mav.sr.supervisor import Supervisor
 from sr_mav.sr.wire import GUIDED, wire_round
-
-
-@dataclass
-class MissionSummary:
-    """The mission summary of DESIGN.md (pnorms are ``||x - x_sp||_P^2`` on ground truth)."""
-
-    governor: str
-    seed: int
-    reached_goal: bool
-    mission_time_s: float
-    cycles: int
-    max_pnorm_mc: float
-    max_pnorm: float
-    b_point_mean: float
-    safety_violations: int
-    left_safe_set: bool
-    terminated: bool
-    wall_s: float
-    log: str | None = None
-    noise_sigma: float = 0.0
-    alpha_mean: float = 0.0
-    b_point_max: float = 0.0
-    final_error_m: float = 0.0
-    attack: str = "none"
-    max_pnorm_by_phase: dict = field(default_factory=dict)
-    protected_timer_rollbacks: int = 0
-    sr_commands: bool = True
-    shield_interventions: int = 0
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-def summarize(supervisor: dict, fc: dict, seed: int, wall_s: float, **extra) -> MissionSummary:
-    """Merge the supervisor's half (timeline, governor) and the FC's half (ground truth) of a summary."""
-    fields = {**supervisor, **fc, "seed": seed, "wall_s": wall_s, **extra}
-    known = MissionSummary.__dataclass_fields__
-    return MissionSummary(**{k: v for k, v in fields.items() if k in known})
 
 
 def fc_summary(fc: FlightControllerCore) -> dict:

@@ -1,13 +1,7 @@
-"""Nonlinear 6-DOF quadrotor: equations of motion, RK4 integration, hover linearization.
+"""Nonlinear 6-DOF quadrotor: equations of motion and their RK4 integration (numba kernels).
 
-State (12, NED world frame, SI units), the order used everywhere in sr_mav::
-
-    0-2   x, y, z        position, north-east-down (m)
-    3-5   vx, vy, vz     velocity in the world frame (m/s)
-    6-8   phi, theta, psi   ZYX Euler angles roll, pitch, yaw (rad)
-    9-11  p, q, r        body rates, FRD body frame (rad/s)
-
-Input ``u = [F, tau_phi, tau_theta, tau_psi]``: collective thrust (N, along -z_body) and body torques (N m).
+State ``x`` (12) and input ``u = [F, tau_phi, tau_theta, tau_psi]`` as laid out in :mod:`sr_mav.vehicle.state`
+(which also holds the hover linearization):
 
     p_dot     = v
     v_dot     = g e3 - (F / m) R(phi, theta, psi) e3 - (c_d / m) v
@@ -24,6 +18,8 @@ import math
 
 import numpy as np
 
+from sr_mav.vehicle.state import N_STATES
+
 try:
     from numba import njit
 except ModuleNotFoundError:  # pragma: no cover - numba is a declared dependency
@@ -32,16 +28,6 @@ except ModuleNotFoundError:  # pragma: no cover - numba is a declared dependency
         if args and callable(args[0]):
             return args[0]
         return lambda fn: fn
-
-
-STATE_NAMES = ("x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r")
-INPUT_NAMES = ("F", "tau_phi", "tau_theta", "tau_psi")
-N_STATES = 12
-N_INPUTS = 4
-POS = slice(0, 3)
-VEL = slice(3, 6)
-EUL = slice(6, 9)
-RATES = slice(9, 12)
 
 
 @njit(cache=True, fastmath=False)
@@ -102,31 +88,3 @@ def rk4_integrate(x: np.ndarray, u: np.ndarray, params: np.ndarray, dt_s: float,
     x = np.array(x, dtype=float)
     _rk4_inplace(x, np.ascontiguousarray(u, dtype=float), params, float(dt_s), int(n_steps))
     return x
-
-
-def hover_input(params: np.ndarray) -> np.ndarray:
-    """The input that holds the vehicle still at level attitude: ``[m g, 0, 0, 0]``."""
-    return np.array([params[0] * params[1], 0.0, 0.0, 0.0])
-
-
-def linearize_hover(params: np.ndarray, yaw_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Analytic Jacobians ``A = df/dx``, ``B = df/du`` at hover (level, at rest, F = m g, yaw ``yaw_rad``).
-
-    At yaw 0 they are the authors' model: ``x_ddot = -g theta``, ``y_ddot = g phi``, ``z_ddot = -dF / m``,
-    ``omega_dot = J^-1 tau``, plus the linear drag ``-(c_d / m) v`` when the airframe has one.
-    """
-    m, g, jx, jy, jz, drag = params
-    a = np.zeros((N_STATES, N_STATES))
-    b = np.zeros((N_STATES, N_INPUTS))
-    a[POS, VEL] = np.eye(3)
-    a[VEL, VEL] = -drag / m * np.eye(3)
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    # d(-g R e3)/d(phi) and /d(theta) at level attitude
-    a[3:6, 6] = -g * np.array([s, -c, 0.0])
-    a[3:6, 7] = -g * np.array([c, s, 0.0])
-    a[EUL, RATES] = np.eye(3)
-    b[5, 0] = -1.0 / m
-    b[9, 1] = 1.0 / jx
-    b[10, 2] = 1.0 / jy
-    b[11, 3] = 1.0 / jz
-    return a, b

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from sr_mav.vehicle.airframe import Airframe
-from sr_mav.vehicle.dynamics import N_STATES, _rk4_inplace, hover_input, njit
+from sr_mav.vehicle.dynamics import _rk4_inplace, njit
+from sr_mav.vehicle.state import N_STATES, hover_input
 
 
 @njit(cache=True)

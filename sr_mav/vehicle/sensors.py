@@ -6,7 +6,7 @@ import numpy as np
 
 from sr_mav.config import NoiseConfig
 from sr_mav.errors import ConfigError
-from sr_mav.vehicle.dynamics import N_STATES
+from sr_mav.vehicle.state import N_STATES
 
 #: Measured state indices of each sensor suite (state order of :mod:`sr_mav.vehicle.dynamics`).
 SENSOR_SUITES: dict[str, tuple[int, ...]] = {

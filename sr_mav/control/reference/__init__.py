@@ -11,7 +11,7 @@ import numpy as np
 from sr_mav.control.lqr import lqr_gain
 from sr_mav.control.sets import invariant_ellipsoid
 from sr_mav.vehicle.airframe import Airframe
-from sr_mav.vehicle.dynamics import STATE_NAMES, linearize_hover
+from sr_mav.vehicle.state import STATE_NAMES, linearize_hover
 
 
 def authors_design() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
