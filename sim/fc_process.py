@@ -24,9 +24,8 @@ from sr_mav.mavlink.faults import make_faults
 from sr_mav.mavlink.fc_endpoint import FlightControllerEndpoint, open_fc_link
 from sr_mav.mavlink.fc_messages import handle
 from sr_mav.mavlink.fc_params import make_params
-from sr_mav.mavlink.fc_telemetry import publish, publish_events, publish_heartbeat, telemetry
+from sr_mav.mavlink.fc_telemetry import publish, publish_events, publish_heartbeat, publish_tick, telemetry
 from sr_mav.mavlink.link import MavLink, freeze_startup_objects
-from sr_mav.mavlink.lockstep_grant import publish_tick
 from sr_mav.mavlink.protocol import COMPANION_COMPONENT_ID, COMPANION_SYSTEM_ID, LOCKSTEP_SPIN_S, mavlink
 from sr_mav.mavlink.signing import LinkSigning
 from sr_mav.progress_file import Progress

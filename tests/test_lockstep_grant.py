@@ -17,7 +17,8 @@ from sr_mav.mavlink import validate
 from sr_mav.mavlink.companion_handlers import FLIGHT_HANDLERS, dispatch
 from sr_mav.mavlink.companion_link import CompanionLink
 from sr_mav.mavlink.fc_messages import handle
-from sr_mav.mavlink.lockstep_grant import level_message, level_name, publish_tick
+from sr_mav.mavlink.fc_telemetry import publish_tick
+from sr_mav.mavlink.lockstep_grant import level_message, level_name
 from sr_mav.mavlink.protocol import FC_SYSTEM_ID, TYPE_MASK_POSITION_ONLY, mavlink
 from sr_mav.sr.governors import make_governor
 from sr_mav.sr.state_machine import SRMode

@@ -263,14 +263,22 @@ def attack_input_vertices(design: Design, authority: float | None = None) -> np.
 def _reach_components(design: Design, horizon_s: float,
                       vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Times, ``||Phi(t)||_P`` and ``int_0^t max_w ||Phi(s) B w||_P ds`` on the ``dt_plant`` grid."""
-    import scipy.linalg  # (not on the FC's and companion's start-up path)
-
     dt = design.config.control.dt_plant_s
     n = int(round(horizon_s / dt))
-    root = np.real(scipy.linalg.sqrtm(design.p))
+    free, forced = _reach_table(design.p, design.a, design.b @ vertices.T, np.array([dt, n]))
+    return np.arange(n + 1) * dt, free, forced
+
+
+@disk_memo
+def _reach_table(p: np.ndarray, a: np.ndarray, bw: np.ndarray, dt_n: np.ndarray) -> np.ndarray:
+    """``[||Phi(t)||_P, int max_w ||Phi B w||_P]`` at ``t = 0, dt, ..., n dt`` (``dt_n = [dt, n]``), memoized on
+    disk: a few thousand matrix norms, which every flight log's design report needs at the FC's start."""
+    import scipy.linalg  # (not on the FC's and companion's start-up path)
+
+    dt, n = float(dt_n[0]), int(dt_n[1])
+    root = np.real(scipy.linalg.sqrtm(p))
     root_inv = np.linalg.inv(root)
-    step = scipy.linalg.expm(design.a * dt)
-    bw = design.b @ vertices.T
+    step = scipy.linalg.expm(a * dt)
     phi = np.eye(N_STATES)
     free = np.empty(n + 1)
     forced_rate = np.empty(n + 1)
@@ -279,7 +287,7 @@ def _reach_components(design: Design, horizon_s: float,
         forced_rate[i] = np.max(np.linalg.norm(root @ phi @ bw, axis=0))
         phi = step @ phi
     forced = np.concatenate([[0.0], np.cumsum(0.5 * (forced_rate[1:] + forced_rate[:-1]) * dt)])
-    return np.arange(n + 1) * dt, free, forced
+    return np.stack([free, forced])
 
 
 def reach_bound_curve(design: Design, horizon_s: float = 1.0, rho0: float | None = None,
@@ -321,19 +329,24 @@ def certified_attack_authority(design: Design) -> float:
 
 def observer_error_norms(design: Design, horizon_s: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
     """``||(Ad - L C)^k||_P`` on the control tick grid: how the observer shrinks an error, in P-norm."""
-    import scipy.linalg  # (not on the FC's and companion's start-up path)
-
     dt = design.config.control.dt_control_s
     n = int(round(horizon_s / dt))
-    root = np.real(scipy.linalg.sqrtm(design.p))
-    root_inv = np.linalg.inv(root)
-    step = root @ (design.ad - design.l @ design.c) @ root_inv
-    m = np.eye(N_STATES)
-    out = np.empty(n + 1)
-    for i in range(n + 1):
-        out[i] = np.linalg.norm(m, 2)
-        m = step @ m
-    return np.arange(n + 1) * dt, out
+    return np.arange(n + 1) * dt, _power_norms(design.p, design.ad - design.l @ design.c, np.array([n]))
+
+
+@disk_memo
+def _power_norms(p: np.ndarray, m: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """``||m^k||_P`` for ``k = 0 ... n``, memoized on disk (as :func:`_reach_table`)."""
+    import scipy.linalg  # (not on the FC's and companion's start-up path)
+
+    root = np.real(scipy.linalg.sqrtm(p))
+    step = root @ m @ np.linalg.inv(root)
+    power = np.eye(N_STATES)
+    out = np.empty(int(n[0]) + 1)
+    for i in range(len(out)):
+        out[i] = np.linalg.norm(power, 2)
+        power = step @ power
+    return out
 
 
 def required_t_est_s(design: Design) -> float:

@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from sr_mav.config import SRConfig, SRMavConfig, checked_number, show
 from sr_mav.config.files import read_document
@@ -83,6 +82,12 @@ def design_document(fit: ClosedLoopFit, identified: IdentifiedDesign, source: di
     }
 
 
+def _expm(a: np.ndarray) -> np.ndarray:
+    import scipy.linalg  # here: a companion that reads a design file starts without scipy
+
+    return scipy.linalg.expm(a)
+
+
 def reference_document(design: Design, source: dict[str, str]) -> dict[str, Any]:
     """A configuration's own design (our FC's closed loop, its P and SR levels) as a design file: what
     ``sr-mav design --out FILE`` writes, so that ``sr-mav identify --design FILE`` can validate it on another
@@ -95,7 +100,7 @@ def reference_document(design: Design, source: dict[str, str]) -> dict[str, Any]
         "source": {"model": "reference (sr-mav design)", **source},
         "state_order": list(STATE_NAMES),
         "dt_s": dt,
-        "a_d": scipy.linalg.expm(design.a_cl * dt).tolist(),
+        "a_d": _expm(design.a_cl * dt).tolist(),
         "a_c": design.a_cl.tolist(),
         "c": design.c.tolist(),
         "p": design.p.tolist(),

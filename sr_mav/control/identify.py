@@ -15,7 +15,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from sr_mav.config import SRMavConfig
 from sr_mav.control.sets import invariant_ellipsoid
@@ -265,6 +264,8 @@ def continuous_model(a_d: np.ndarray, dt_s: float) -> np.ndarray:
     if radius >= 1:
         raise ConfigError(f"identify: the fitted loop is not stable (spectral radius {radius:.4f} >= 1): "
                           "too little excitation, an autopilot that did not follow the steps, or holds too short")
+    import scipy.linalg  # here, not at the top: a companion reading a design file starts without scipy
+
     log = scipy.linalg.logm(a_d)
     if np.max(np.abs(np.imag(log))) > 1e-6 * max(np.max(np.abs(log)), 1.0):
         raise ConfigError("identify: the fitted A_d has an eigenvalue on the negative real axis, so no real "
@@ -306,6 +307,8 @@ def sorted_poles(a: np.ndarray) -> np.ndarray:
 def convergence_time_s(a_c: np.ndarray, p: np.ndarray, ratio: float, horizon_s: float,
                        dt_s: float = 0.01) -> float:
     """First time after which ``||exp(A_c t)||_P <= ratio`` for good (up to ``horizon_s``; inf if never)."""
+    import scipy.linalg
+
     root = np.real(scipy.linalg.sqrtm(p))
     step = root @ scipy.linalg.expm(a_c * dt_s) @ np.linalg.inv(root)
     n = int(round(horizon_s / dt_s))

@@ -17,6 +17,7 @@ import numpy as np
 
 from sr_mav import __version__
 from sr_mav.mavlink.fc_endpoint import DEFAULT_PERIODS, MESSAGE_NAMES, FlightControllerEndpoint
+from sr_mav.mavlink.lockstep_grant import ends_here
 from sr_mav.mavlink.protocol import (
     SR_EVENT_CODES,
     SR_EVENT_NAME,
@@ -250,3 +251,12 @@ def publish_events(ep: FlightControllerEndpoint) -> None:
         ep.last_sr_mode = core.sr_mode
         ep.broadcast(mavlink.MAVLink_named_value_int_message(core.time_boot_ms, SR_MODE_NAME,
                                                              SR_MODE_CODES[core.sr_mode]))
+
+
+def publish_tick(ep, lockstep: bool) -> None:
+    """The telemetry of the tick the FC just stepped to: in lockstep, a grant with a level first ends here if
+    the estimate is near (:func:`~sr_mav.mavlink.lockstep_grant.ends_here`), and a tick inside a quiet grant
+    sends the companion no estimate."""
+    if lockstep and ep.grant_level is not None:
+        ends_here(ep)
+    publish(ep, quiet=lockstep and ep.quiet_grant and ep.ack_tick >= ep.core.tick)

@@ -1,10 +1,10 @@
 """Which lockstep ticks a companion setpoint acknowledges (docs/protocol.md, Clocks, items 3-5).
 
 The FC's half: :func:`acknowledge` (a setpoint's stamp: this tick, or a grant through a later one),
-:func:`on_level` (a grant that ends near the setpoint, or is quiet) and :func:`publish_tick` (each stepped
-tick: :func:`ends_here`, then its telemetry). The companion's half: :func:`level_message` and
-:func:`design_fingerprint`. Both sides judge "near" on the same numbers: the estimate as the wire carries it
-and the setpoint the FC follows.
+:func:`on_level` (a grant that ends near the setpoint, or is quiet) and :func:`ends_here` (each stepped tick,
+before :func:`sr_mav.mavlink.fc_telemetry.publish_tick` sends its telemetry). The companion's half:
+:func:`level_message` and :func:`design_fingerprint`. Both sides judge "near" on the same numbers: the estimate
+as the wire carries it and the setpoint the FC follows.
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ import numpy as np
 
 from sr_mav.control.sets import pnorm2
 from sr_mav.mavlink import validate as v
-from sr_mav.mavlink.fc_telemetry import publish
 from sr_mav.mavlink.protocol import LOCKSTEP_GRANT_MAX_TICKS, mavlink
 from sr_mav.sr.wire import wire_round
 
@@ -95,14 +94,6 @@ def _near(ep, level: float) -> bool:
     """The current tick's estimate as the wire carried it, against the setpoint the FC follows, within ``level``."""
     core = ep.core
     return pnorm2(wire_round(core.estimate) - core.legit_setpoint, ep.design.p) <= level
-
-
-def publish_tick(ep, lockstep: bool) -> None:
-    """The telemetry of the tick the FC just stepped to: in lockstep, a grant with a level first ends here if
-    the estimate is near (:func:`ends_here`), and a tick inside a quiet grant sends the companion no estimate."""
-    if lockstep and ep.grant_level is not None:
-        ends_here(ep)
-    publish(ep, quiet=lockstep and ep.quiet_grant and ep.ack_tick >= ep.core.tick)
 
 
 def ends_here(ep) -> bool:
