@@ -444,6 +444,49 @@ def test_the_log_feed_carries_every_record_to_the_writing_process_in_order(tmp_p
     assert truth[7] == {"t_s": 0.07, "x": 0.1 * 7, "phase": "MC"}  # the same doubles, read back
 
 
+def test_a_row_group_fed_to_another_process_is_written_as_the_same_rows_one_by_one(tmp_path):
+    """A tick's rows as one record through the feed (numpy scalars among them): the file holds exactly what the
+    recorder writes itself row by row, in the same order."""
+    import os
+    import subprocess
+    import sys
+
+    from sr_mav.logs.feed import FeedBackend, make_pipe
+    from sr_mav.logs.recorder import FlightRecorder
+
+    number = {"type": "number"}
+
+    def record(path, backend=None):
+        recorder = FlightRecorder(path, {"run": {"format_version": "1"}}, clock=lambda: 0, backend=backend)
+        a = recorder.rows("/a", "A", {"t_s": number, "x": number})
+        b = recorder.rows("/b", "B", {"t_s": number, "phase": {"type": "string"}, "v": number}, strings=("phase",))
+        group = recorder.row_group((a, b))
+        for i in range(200):
+            recorder.group_row(group, i * 10_000_000, (i / 100, np.float64(0.3) * i, i / 100, "MC", float(-i)))
+            if i % 50 == 0:
+                recorder.json("/sr/events", "E", {"tick": i})
+            recorder.work()
+        recorder.close()
+
+    def read(path):
+        with open(path, "rb") as fh:
+            return [(channel.topic, m.sequence, m.log_time, m.data)
+                    for _, channel, m in make_reader(fh, validate_crcs=True).iter_messages(log_time_order=False)]
+
+    read_end, write_end = make_pipe()
+    sink = subprocess.Popen([sys.executable, "-c", "import sys; from sr_mav.logs.feed import FeedSink; "
+                             "FeedSink(int(sys.argv[1])).drain(10)", str(read_end)], pass_fds=(read_end,))
+    os.close(read_end)
+    record(tmp_path / "fed.mcap", FeedBackend(write_end, str(tmp_path / "fed.mcap")))
+    assert sink.wait(timeout=30) == 0
+    record(tmp_path / "local.mcap")
+    fed, local = read(tmp_path / "fed.mcap"), read(tmp_path / "local.mcap")
+    assert fed == local and len(fed) == 404
+    sequences = [s for t, s, _, _ in fed if t == "/b"]
+    assert sequences == list(range(sequences[0], sequences[0] + 200))  # (the writer numbers them)
+    assert [json.loads(d) for t, _, _, d in fed if t == "/a"][1] == {"t_s": 0.01, "x": 0.3}  # the same doubles
+
+
 def test_a_truncated_frame_is_kept_as_rx_invalid_not_dropped():
     """A datagram that ends inside a frame: the valid frame before it is a message, the cut tail goes to the
     log's rx_invalid bytes (never a silent drop)."""

@@ -75,20 +75,18 @@ class FlightControllerLog:
             self._rows = (rec.rows("/sim/truth", "sr_mav.State", state),
                           rec.rows("/fc/estimate", "sr_mav.State", state),
                           rec.rows("/sr/pnorm", "sr_mav.PNorm", pnorm, strings=("phase",)))
+            self._tick_rows = rec.row_group(self._rows)
             from sr_mav.logs.foxglove import ellipsoid_axes
 
             shadow = ellipsoid_axes(self.design.p, self.design.config.sr.rho_m)
             rec.viz(rec.clock(), {"rho": shadow.rho, "semi_axes_m": shadow.semi_axes_m.tolist(),
                                   "orientation": list(shadow.orientation)},
                     self.design.goal_ned.tolist(), self._rows[0], self._rows[2])
-        truth, estimate, pnorm = self._rows
-        t_ns = rec.clock()
         t_s = core.time_boot_ms / 1000
-        rec.row(truth, t_ns, (t_s, *core.truth.tolist()))
-        rec.row(estimate, t_ns, (t_s, *core.estimate.tolist()))
         sp, sr = core.legit_setpoint, self.design.config.sr
-        rec.row(pnorm, t_ns, (t_s, float(core.monitor.last), core.sr_mode, float(sp[0]), float(sp[1]), float(sp[2]),
-                              sr.rho_s, sr.rho_m))
+        rec.group_row(self._tick_rows, rec.clock(),
+                      (t_s, *core.truth.tolist(), t_s, *core.estimate.tolist(), t_s, float(core.monitor.last),
+                       core.sr_mode, float(sp[0]), float(sp[1]), float(sp[2]), sr.rho_s, sr.rho_m))
 
     def event(self, ev: FCEvent) -> None:
         """One core event on ``/sr/events``, at the time of its tick."""

@@ -24,13 +24,14 @@ import os
 import struct
 import sys
 import time
+from collections import deque
 
 from sr_mav.logs.mcap_foxglove import FoxgloveMcapFile
 from sr_mav.logs.mcap_records import JsonDecoder, RowChannel
 from sr_mav.logs.recorder import FlightRecorder
 
 _LEN = struct.Struct("<I")
-OPEN, SCHEMA, CHANNEL, MESSAGE, METADATA, FLUSH, FINISH, DECODE, ROWDEF, ROW, POSE = range(11)
+OPEN, SCHEMA, CHANNEL, MESSAGE, METADATA, FLUSH, FINISH, DECODE, ROWDEF, ROW, POSE, GROUPDEF, GROUP = range(13)
 PIPE_BYTES = 1 << 20  # a megabyte of pipe: several hundred ticks of records
 
 
@@ -45,6 +46,7 @@ def make_pipe() -> tuple[int, int]:
 
 
 _PLAIN = (float, int, str, bool, type(None))
+_PLAIN_TYPES = frozenset(_PLAIN)
 
 
 def _plain(value):
@@ -73,6 +75,8 @@ class FeedBackend:
         self._schemas = 0
         self._channels = 0
         self._rows: set[int] = set()
+        self._groups: dict[int, int] = {}
+        """id of a :class:`~sr_mav.logs.recorder.RowGroup` -> its number on the feed."""
         self._put((OPEN, str(path)))
         self._send()
 
@@ -126,10 +130,23 @@ class FeedBackend:
     def add_row(self, row: RowChannel, t_ns: int, sequence: int, values: tuple) -> None:
         """A state row as numbers: the writer makes its JSON text (``row``'s template, sent once)."""
         self._define_row(row)
-        if not all(type(v) in _PLAIN for v in values):
+        if not _PLAIN_TYPES.issuperset(map(type, values)):
             # marshal would write a numpy float64 (a float subclass with a buffer) as its raw bytes
             values = tuple(_plain(v) for v in values)
         self._put((ROW, row.channel, t_ns, sequence, values))
+
+    def add_group(self, group, t_ns: int, values: tuple) -> None:
+        """One row of each channel of a :class:`~sr_mav.logs.recorder.RowGroup`, as one record of flat values:
+        the writer splits them and numbers each channel's rows from 0, as the recorder does."""
+        number = self._groups.get(id(group))
+        if number is None:
+            number = self._groups[id(group)] = len(self._groups) + 1
+            for row in group.channels:
+                self._define_row(row)
+            self._put((GROUPDEF, number, tuple(c.channel for c in group.channels), group.slices))
+        if not _PLAIN_TYPES.issuperset(map(type, values)):
+            values = tuple(_plain(v) for v in values)
+        self._put((GROUP, number, t_ns, values))
 
     def derive_pose(self, row: RowChannel, pose_channel: int) -> None:
         """From now on the writer also writes, after each row of ``row`` (``sr_mav.State``), its
@@ -176,6 +193,10 @@ class FeedSink:
         """Row channel -> [its /viz/pose channel, next sequence] (:meth:`FeedBackend.derive_pose`)."""
         self._pose_due: tuple | None = None
         """The pose of the row just written, written by the next :meth:`work_one`."""
+        self._groups: dict[int, list] = {}
+        """Row group -> [(its channel, (start, end) of its values), ...] and its next row sequence."""
+        self._rows_due: deque[tuple] = deque()
+        """A group's rows not yet written: one per :meth:`work_one`, after the pose due."""
 
     def _fill(self) -> bool:
         """Read what the pipe holds into the buffer (after dropping the batches already taken from it)."""
@@ -218,6 +239,9 @@ class FeedSink:
             self.file.add_message(pose[0], t_ns, self._pose_json(t_ns, values), t_ns, pose[1])
             pose[1] += 1
             return True
+        if self._rows_due:
+            self._write_row(*self._rows_due.popleft())
+            return True
         record = self._next()
         if record is None:
             return False
@@ -225,13 +249,17 @@ class FeedSink:
         if kind == MESSAGE:
             _, channel, log_time, data, publish_time, sequence = record
             f.add_message(self._channels[channel], log_time, data, publish_time, sequence)
+        elif kind == GROUP:
+            _, number, t_ns, values = record
+            parts, sequence = self._groups[number]
+            self._groups[number][1] = sequence + 1
+            self._rows_due.extend((channel, t_ns, sequence, values[a:b]) for channel, (a, b) in parts)
         elif kind == ROW:
             _, channel, t_ns, sequence, values = record
-            row = self._rows[channel]
-            f.add_message(row.channel, t_ns, row.encode(values), t_ns, sequence)
-            pose = self._poses.get(channel)
-            if pose is not None:
-                self._pose_due = (pose, t_ns, values)
+            self._write_row(channel, t_ns, sequence, values)
+        elif kind == GROUPDEF:
+            _, number, channels, slices = record
+            self._groups[number] = [tuple(zip(channels, slices)), 0]
         elif kind == DECODE:
             _, channel, t_ns, sequence, link, direction, raw = record
             msg = self._decode(raw)
@@ -271,6 +299,14 @@ class FeedSink:
                 self.file = _Discard()
             self._decode = FlightRecorder.decoder()
         return True
+
+    def _write_row(self, channel: int, t_ns: int, sequence: int, values: tuple) -> None:
+        """One row's text; its pose, if it has one, is the next piece (:meth:`work_one`)."""
+        row = self._rows[channel]
+        self.file.add_message(row.channel, t_ns, row.encode(values), t_ns, sequence)
+        pose = self._poses.get(channel)
+        if pose is not None:
+            self._pose_due = (pose, t_ns, values)
 
     def drain(self, timeout_s: float = 30.0) -> None:
         """Write everything until the FC closes the feed (or nothing comes for ``timeout_s``)."""

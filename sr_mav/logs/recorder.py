@@ -65,6 +65,22 @@ def check_log_file(path: Path) -> None:
             raise UsageError(f"{path} is not an MCAP file")
 
 
+class RowGroup:
+    """Row channels written together (:meth:`FlightRecorder.row_group`): their values travel as one flat tuple."""
+
+    def __init__(self, channels: tuple[RowChannel, ...]):
+        self.channels = tuple(channels)
+        self.widths = tuple(len(c.fields) for c in self.channels)
+        ends = [sum(self.widths[:i + 1]) for i in range(len(self.widths))]
+        self.slices = tuple(zip([0, *ends[:-1]], ends))
+        self.derived_at = tuple(zip(self.channels, self.slices))
+
+    def split(self, values: tuple) -> list[tuple[RowChannel, tuple]]:
+        if len(values) != sum(self.widths):
+            raise ValueError(f"a row group of {sum(self.widths)} values got {len(values)}")
+        return [(c, values[a:b]) for c, (a, b) in zip(self.channels, self.slices)]
+
+
 class FlightRecorder:
     """Writes one flight's MCAP log; call :meth:`close` at the end (a crash leaves the last flush).
 
@@ -92,6 +108,8 @@ class FlightRecorder:
         """The backend's decoder (it decodes in its process, when this one is short of time), else None."""
         self._remote_row = getattr(self._w, "add_row", None)
         """The backend's row encoder (it makes the rows' text in its process), else None."""
+        self._remote_group = getattr(self._w, "add_group", None)
+        """Its encoder of a :class:`RowGroup`'s rows, else None."""
         self._decoded_ids: dict[tuple[str, str, str], int] = {}
         for name, data in metadata.items():
             self._w.add_metadata(name, {k: str(v) for k, v in data.items()})
@@ -194,6 +212,16 @@ class FlightRecorder:
     def row(self, channel: RowChannel, t_ns: int, values: tuple) -> None:
         """One fixed-field record: ``values`` in the channel's field order (copied numbers, not live arrays)."""
         self._queue((self._write_row, t_ns, channel, values))
+
+    def row_group(self, channels: tuple[RowChannel, ...]) -> RowGroup:
+        """Row channels always written together, at one instant and in this order (a tick's state rows):
+        for :meth:`group_row`. Their rows go nowhere else."""
+        return RowGroup(channels)
+
+    def group_row(self, group: RowGroup, t_ns: int, values: tuple) -> None:
+        """One row of each channel of ``group``, their values one after the other in ``values``: what :meth:`row`
+        does for each, in order, queued as one record and handed to a backend in another process as one."""
+        self._queue((self._write_group, t_ns, group, values))
 
     def viz(self, t_ns: int, ellipsoid: dict, goal_ned: list, pose_rows: RowChannel, setpoint_rows: RowChannel) -> None:
         """The Foxglove 3D view, derived here from the state rows (no extra work for the caller per tick):
@@ -323,6 +351,21 @@ class FlightRecorder:
         derived = self._derived.get(id(channel))
         if derived is not None:
             derived(t_ns, values)
+
+    def _write_group(self, t_ns: int, group: RowGroup, values: tuple) -> None:
+        """A group's rows: to a backend in another process as one record (it writes them, and the poses it
+        derives, in the order :meth:`_write_row` gives), else one by one."""
+        if self._remote_group is None:
+            for channel, part in group.split(values):
+                self._write_row(t_ns, channel, part)
+            return
+        for channel in group.channels:
+            self._next_seq(channel.channel)  # the backend numbers the group's rows the same way
+        self._remote_group(group, t_ns, values)
+        for channel, index in group.derived_at:
+            derived = self._derived.get(id(channel))
+            if derived is not None:
+                derived(t_ns, values[index[0]:index[1]])
 
     def maybe_flush(self) -> None:
         now = time.monotonic()
