@@ -166,17 +166,10 @@ def realtime_warnings(result: dict, speedup: float) -> list[str]:
 
 def _cmd_fly(args: argparse.Namespace) -> int:
     from sr_mav.cli.launch import FlyOptions, fly
-    from sr_mav.control.design import build_design, min_mission_time_s
-    from sr_mav.sr.attacks import ATTACKS
-    from sr_mav.sr.governors import make_governor
-    from sr_mav.sr.sc_exit import check_governor_rule
 
     config = _load(args)
-    check_governor_rule(make_governor(args.governor, args.policy), config.sr)  # fails before anything starts
-    if args.attack not in (None, "none", *ATTACKS):
-        raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
     if args.key is not None:
-        from sr_mav.mavlink.signing import load_key_file
+        from sr_mav.mavlink.signing_keys import load_key_file
 
         load_key_file(args.key)  # the children's checks, before anything starts
     options = FlyOptions(governor=args.governor, policy=args.policy, seed=args.seed, clock=args.clock,
@@ -186,11 +179,26 @@ def _cmd_fly(args: argparse.Namespace) -> int:
                          log_path=args.log, signed=not args.insecure,
                          key_path=str(Path(args.key).resolve()) if args.key else None,
                          link_loss=args.link_loss, link_delay=args.link_delay, link_seed=_link_seed(args))
-    start_line = fly_start_line(args.governor, args.seed, args.clock, args.speedup, config.mission)
-    summary, extra = fly(options, config.mission.max_time_s,
-                         on_bound=None if args.json else lambda: print(start_line, flush=True))
+    figures: dict = {}
+
+    def while_the_children_start() -> None:
+        """The launcher's own checks and figures, in the children's start-up time (numpy and the design are
+        imported here, not before the FC is spawned); a failing check stops the children, one line."""
+        from sr_mav.control.design import build_design, min_mission_time_s
+        from sr_mav.sr.attacks import ATTACKS
+        from sr_mav.sr.governors import make_governor
+        from sr_mav.sr.sc_exit import check_governor_rule
+
+        check_governor_rule(make_governor(args.governor, args.policy), config.sr)
+        if args.attack not in (None, "none", *ATTACKS):
+            raise UsageError(f"unknown attack {args.attack!r} (choose from: none, {', '.join(ATTACKS)})")
+        figures["min_mission_time_s"] = min_mission_time_s(build_design(config))
+        if not args.json:
+            print(fly_start_line(args.governor, args.seed, args.clock, args.speedup, config.mission), flush=True)
+
+    summary, extra = fly(options, config.mission.max_time_s, on_started=while_the_children_start)
     result = summary.to_dict()
-    result["min_mission_time_s"] = min_mission_time_s(build_design(config))
+    result.update(figures)
     result.update(extra)
     if args.clock == "realtime":
         for line in realtime_warnings(result, args.speedup):

@@ -22,9 +22,9 @@ from pathlib import Path
 
 from sr_mav.cli.arg_types import FLIGHT_ID_HEX
 from sr_mav.errors import SRMavError
-from sr_mav.logs.feed import make_pipe
+from sr_mav.logs.feed_pipe import make_pipe
 from sr_mav.mavlink.endpoint import bind_udp, parse_endpoint
-from sr_mav.mavlink.signing import key_pipe, new_passphrase
+from sr_mav.mavlink.signing_keys import key_pipe, new_passphrase
 from sr_mav.progress_file import read_progress
 from sr_mav.sr.summary import MissionSummary, summarize
 
@@ -122,6 +122,18 @@ def _starting(pid: int) -> str | None:
         return None
 
 
+#: The launcher's niceness once its children run: its own work (the checks, the summary) takes a core only when
+#: the flight leaves one idle, as during the FC's start-up, where the companion waits for it.
+LAUNCHER_NICENESS = 10
+
+
+def _yield_to_children() -> None:
+    try:
+        os.nice(LAUNCHER_NICENESS)
+    except OSError:
+        pass  # not allowed here: the launcher competes with its children, nothing else changes
+
+
 def _last_line(text: str) -> str:
     lines = [line for line in text.strip().splitlines() if line.strip()]
     return lines[-1] if lines else "(no output)"
@@ -130,7 +142,7 @@ def _last_line(text: str) -> str:
 class Flight:
     """One `fly` run; use :meth:`run`."""
 
-    def __init__(self, options: FlyOptions, mission_time_hint_s: float):
+    def __init__(self, options: FlyOptions, mission_time_hint_s: float, on_started: Callable[[], None] | None = None):
         self.o = options
         if options.gcs_url and options.gcs_url.lower() != "none":
             parse_endpoint(options.gcs_url, "--gcs")  # one line here, not in the FC child
@@ -153,6 +165,8 @@ class Flight:
         changed."""
         self.logs: dict[str, Path] = {}
         self.signing = "insecure" if not options.signed else "key file" if options.key_path else "per-flight key"
+        self.on_started = on_started
+        """Run once both children are spawned, while they start (an exception stops them)."""
         self.stall_s = options.timeout_s or STALL_S
         """Give up once neither child has progressed for this long (wall seconds; :meth:`_stalled`)."""
 
@@ -236,6 +250,9 @@ class Flight:
                 os.close(feed[0])
                 os.close(feed[1])
                 feed = None
+            _yield_to_children()
+            if self.on_started is not None:
+                self.on_started()
             self._wait_companion(wall0, comp_out, early=record)
             self._stop("fc")
             self._wait_exit("fc", self.stall_s, "stop", ok=(0,))
@@ -359,12 +376,11 @@ class Flight:
 
 
 def fly(options: FlyOptions, mission_time_hint_s: float = 300.0,
-        on_bound: Callable[[], None] | None = None) -> tuple[MissionSummary, dict]:
-    """Run the two-process mission; returns the merged summary and the transport figures. ``on_bound`` runs once
-    the ports are this flight's, before any child starts (a port in use is an error before anything is said)."""
-    flight = Flight(options, mission_time_hint_s)
-    if on_bound is not None:
-        on_bound()
+        on_started: Callable[[], None] | None = None) -> tuple[MissionSummary, dict]:
+    """Run the two-process mission; returns the merged summary and the transport figures. The ports are bound
+    first (a port in use is an error before anything is said); ``on_started`` runs once both children are
+    spawned, while they start (what it raises stops them and ends the flight)."""
+    flight = Flight(options, mission_time_hint_s, on_started)
 
     def terminate(signum, frame):
         raise KeyboardInterrupt  # a `kill` ends the flight like Ctrl-C: children stopped, the log finished

@@ -56,7 +56,7 @@ def _add_key_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from sr_mav.sr.governors import governor_names
+    from sr_mav.sr.governor_registry import governor_names
 
     GOVERNORS = governor_names()
 

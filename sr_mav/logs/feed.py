@@ -18,7 +18,6 @@ run the same Python, and marshal is the cheapest way to move bytes, numbers and 
 
 from __future__ import annotations
 
-import fcntl
 import marshal
 import os
 import struct
@@ -26,25 +25,13 @@ import sys
 import time
 from collections import deque
 
+from sr_mav.logs.feed_pipe import PIPE_BYTES, make_pipe  # noqa: F401 (the feed's pipe, here as well)
 from sr_mav.logs.mcap_foxglove import FoxgloveMcapFile
 from sr_mav.logs.mcap_records import JsonDecoder, RowChannel
 from sr_mav.logs.recorder import FlightRecorder
 
 _LEN = struct.Struct("<I")
 OPEN, SCHEMA, CHANNEL, MESSAGE, METADATA, FLUSH, FINISH, DECODE, ROWDEF, ROW, POSE, GROUPDEF, GROUP = range(13)
-PIPE_BYTES = 1 << 20  # a megabyte of pipe: several hundred ticks of records
-
-
-def make_pipe() -> tuple[int, int]:
-    """(read end, write end), enlarged where Linux allows (F_SETPIPE_SZ) so a busy writer rarely blocks the FC."""
-    r, w = os.pipe()
-    try:
-        fcntl.fcntl(w, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
-    except OSError:
-        pass  # a smaller pipe still works, with more back-pressure
-    return r, w
-
-
 _PLAIN = (float, int, str, bool, type(None))
 _PLAIN_TYPES = frozenset(_PLAIN)
 

@@ -2,12 +2,11 @@
 
 ``x_sp' = x_sp + alpha v`` (eq. ``update_NN``), v the P-unit direction from the setpoint to the goal;
 the step is clamped at the goal. Every governor implements :class:`Governor` and is registered by name
-(:func:`register_governor`); the SAC policy's governor is ``sr_mav.rl.policy.RLGovernor``.
+(:mod:`sr_mav.sr.governor_registry`); the SAC policy's governor is ``sr_mav.rl.policy.RLGovernor``.
 """
 
 from __future__ import annotations
 
-import importlib
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -18,6 +17,13 @@ import numpy as np
 from sr_mav.config import SRConfig
 from sr_mav.control.sets import largest_step, min_governed_step_p, p_unit, pnorm
 from sr_mav.errors import UsageError
+from sr_mav.sr.governor_registry import (  # noqa: F401 (the registry, here as well)
+    GovernorSpec,
+    governor_names,
+    governor_spec,
+    make_governor,
+    register_governor,
+)
 
 
 @dataclass(frozen=True)
@@ -187,70 +193,6 @@ def exit_level_from_action(action: float, rho_s: float) -> float:
     lo, hi = (math.log(c) for c in EXIT_LEVEL_FACTORS)
     u = (min(max(float(action), -1.0), 1.0) + 1.0) * 0.5
     return math.exp(lo + u * (hi - lo)) * rho_s
-
-
-@dataclass(frozen=True)
-class GovernorSpec:
-    """How to build a registered governor: a class, or ``"module:Class"`` imported on first use."""
-
-    entry_point: type[Governor] | str
-    takes_policy: bool = False
-    """True if the governor loads a trained policy (``--policy``)."""
-
-    def load(self) -> type[Governor]:
-        if not isinstance(self.entry_point, str):
-            return self.entry_point
-        module, _, attr = self.entry_point.partition(":")
-        return getattr(importlib.import_module(module), attr)
-
-
-_REGISTRY: dict[str, GovernorSpec] = {}
-
-
-def register_governor(name: str, entry_point: type[Governor] | str, takes_policy: bool = False) -> None:
-    """Make a governor available by name to ``make_governor`` and every ``--governor`` option.
-
-    A string entry point (``"package.module:Class"``) is imported only when the governor is made, the way
-    Gymnasium registers environments: this module never imports the packages that build on it.
-    """
-    if name in _REGISTRY:
-        raise ValueError(f"governor {name!r} is already registered")
-    _REGISTRY[name] = GovernorSpec(entry_point, takes_policy)
-
-
-register_governor("conservative", ConservativeGovernor)
-register_governor("baseline", BaselineGovernor)
-register_governor("analytic", AnalyticGovernor)
-register_governor("early-exit", EarlyExitGovernor)
-# The SAC policy's numpy actor lives with its training in sr_mav.rl.
-register_governor("rl", "sr_mav.rl.policy:RLGovernor", takes_policy=True)
-register_governor("rl-early-exit", "sr_mav.rl.policy:RLEarlyExitGovernor", takes_policy=True)
-
-
-def governor_spec(name: str) -> GovernorSpec:
-    """The registration of ``name`` (a :class:`UsageError` if none)."""
-    if name not in _REGISTRY:
-        raise UsageError(f"unknown governor {name!r} (choose from: {', '.join(_REGISTRY)})")
-    return _REGISTRY[name]
-
-
-def governor_names() -> tuple[str, ...]:
-    """The registered governor names, in registration order."""
-    return tuple(_REGISTRY)
-
-
-def make_governor(name: str, policy: str | None = None) -> Governor:
-    """A governor by its CLI name (``rl`` loads ``policy`` or the shipped one); an unknown name is a
-    one-line :class:`UsageError`."""
-    spec = _REGISTRY.get(name)
-    if spec is None:
-        raise UsageError(f"unknown governor {name!r} (choose from: {', '.join(_REGISTRY)})")
-    if spec.takes_policy:
-        return spec.load()(policy)
-    if policy is not None:
-        raise UsageError("--policy applies to the governors that fly a trained policy: "
-                         + ", ".join(n for n, spec in _REGISTRY.items() if spec.takes_policy))
-    return spec.load()()
 
 
 def governor_input(estimate: np.ndarray, setpoint: np.ndarray, goal: np.ndarray, p: np.ndarray,
