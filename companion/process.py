@@ -49,6 +49,10 @@ from sr_mav.sr.governors import Governor
 from sr_mav.sr.supervisor import Supervisor
 from sr_mav.vehicle.frames import paper_to_ned
 
+#: Log writing per idle call between socket polls (seconds): a datagram that comes meanwhile waits at most
+#: this long (plus one record), and the FC's records are written as fast as the FC makes them.
+IDLE_SLICE_S = 50e-6
+
 
 class CompanionProcess(AutopilotPhases):
     """Connects to an autopilot, takes off, and flies the SR mission.
@@ -124,8 +128,8 @@ class CompanionProcess(AutopilotPhases):
             raise UnvalidatedDesign(f"{exc}; --allow-unvalidated flies it anyway") from None
 
     def _idle_work(self) -> bool:
-        """One piece of log writing while nothing has arrived; False when there is none."""
-        if self.sink is not None and self.sink.work_one():
+        """A slice of log writing while nothing has arrived (:data:`IDLE_SLICE_S`); False when there is none."""
+        if self.sink is not None and self.sink.work(IDLE_SLICE_S):
             return True
         if self.recorder is not None and self.recorder.pending:
             self.recorder.work_one()

@@ -487,6 +487,27 @@ def test_a_row_group_fed_to_another_process_is_written_as_the_same_rows_one_by_o
     assert [json.loads(d) for t, _, _, d in fed if t == "/a"][1] == {"t_s": 0.01, "x": 0.3}  # the same doubles
 
 
+def test_a_feed_read_after_the_fc_closed_it_is_written_to_its_last_record(tmp_path):
+    """The writer reads what the pipe holds at once, its end included: every record buffered before the end
+    is still written (the whole feed here is in the pipe before the writer starts)."""
+    from sr_mav.logs.feed import FeedBackend, FeedSink, make_pipe
+    from sr_mav.logs.recorder import FlightRecorder
+
+    path = tmp_path / "late.mcap"
+    read_end, write_end = make_pipe()
+    recorder = FlightRecorder(path, {"run": {"format_version": "1"}}, clock=lambda: 0,
+                              backend=FeedBackend(write_end, str(path)))
+    rows = recorder.rows("/sim/truth", "sr_mav.State", {"t_s": {"type": "number"}, "x": {"type": "number"}})
+    group = recorder.row_group((rows,))
+    for i in range(2000):
+        recorder.group_row(group, i * 10_000_000, (i / 100, float(i)))
+    recorder.close()  # the FC's end of the feed is closed: all of it waits in the pipe
+    FeedSink(read_end).drain(5)
+    with open(path, "rb") as fh:
+        xs = [json.loads(m.data)["x"] for _, _, m in make_reader(fh, validate_crcs=True).iter_messages()]
+    assert xs == [float(i) for i in range(2000)]
+
+
 def test_a_truncated_frame_is_kept_as_rx_invalid_not_dropped():
     """A datagram that ends inside a frame: the valid frame before it is a message, the cut tail goes to the
     log's rx_invalid bytes (never a silent drop)."""

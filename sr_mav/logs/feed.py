@@ -31,6 +31,10 @@ from sr_mav.logs.mcap_records import JsonDecoder, RowChannel
 from sr_mav.logs.recorder import FlightRecorder
 
 _LEN = struct.Struct("<I")
+READ_BYTES = 1 << 20
+MAX_BUFFERED = 64 << 20
+"""Unwritten feed bytes the writer holds at most (a whole 139-s flight is about 6 MB); past it the pipe fills
+and the FC waits for the writer: back-pressure, never a lost record."""
 OPEN, SCHEMA, CHANNEL, MESSAGE, METADATA, FLUSH, FINISH, DECODE, ROWDEF, ROW, POSE, GROUPDEF, GROUP = range(13)
 _PLAIN = (float, int, str, bool, type(None))
 _PLAIN_TYPES = frozenset(_PLAIN)
@@ -186,18 +190,34 @@ class FeedSink:
         """A group's rows not yet written: one per :meth:`work_one`, after the pose due."""
 
     def _fill(self) -> bool:
-        """Read what the pipe holds into the buffer (after dropping the batches already taken from it)."""
+        """Read all the pipe holds into the buffer (after dropping the batches already taken from it), up to
+        :data:`MAX_BUFFERED` unread bytes: the FC then never waits on a full pipe while this process still has
+        records to write, and the writing keeps to this process's idle time."""
         if self._pos:
             del self._buf[:self._pos]
             self._pos = 0
-        try:
-            data = os.read(self.fd, 1 << 16)
-        except BlockingIOError:
+        got = False
+        while len(self._buf) < MAX_BUFFERED:
+            try:
+                data = os.read(self.fd, READ_BYTES)
+            except BlockingIOError:
+                break
+            if not data:
+                self.eof = True
+                break
+            self._buf += data
+            got = True
+        return got
+
+    def work(self, budget_s: float) -> bool:
+        """Replay records for about ``budget_s`` (at least one, if one has arrived); False when there was none.
+        A budget of tens of microseconds keeps a datagram that arrives meanwhile waiting no longer than that,
+        with far fewer socket polls between records than one record per call."""
+        if not self.work_one():
             return False
-        if not data:
-            self.eof = True
-            return False
-        self._buf += data
+        deadline = time.perf_counter() + budget_s
+        while time.perf_counter() < deadline and self.work_one():
+            pass
         return True
 
     def _next(self) -> tuple | None:
@@ -298,9 +318,11 @@ class FeedSink:
     def drain(self, timeout_s: float = 30.0) -> None:
         """Write everything until the FC closes the feed (or nothing comes for ``timeout_s``)."""
         last = time.monotonic()
-        while not self.eof:
-            if self.work_one():
+        while True:
+            if self.work_one():  # what is buffered is written before the end of the feed counts
                 last = time.monotonic()
+            elif self.eof:
+                break
             elif time.monotonic() - last > timeout_s:
                 print(f"[log] nothing from the FC for {timeout_s:g} s: closing the log", file=sys.stderr, flush=True)
                 break
@@ -311,8 +333,8 @@ class FeedSink:
     def close(self) -> None:
         """Finish the file if the FC did not (it was killed): the records that arrived are all kept."""
         if self.file is not None and not self.finished:
-            if self._pose_due is not None:
-                self.work_one()  # the last row's pose
+            while self._pose_due is not None or self._rows_due:
+                self.work_one()  # the rows of the last record, and the last row's pose
             self.file.finish()
             self.finished = True
         try:

@@ -16,6 +16,7 @@ leaves a file readable up to its last flush. An existing file is never overwritt
 from __future__ import annotations
 
 import json
+import operator
 import struct
 import time
 from collections import deque
@@ -249,8 +250,10 @@ class FlightRecorder:
         def pose(t: int, values: tuple) -> None:
             self._put(pose_ch, t, pose_json(t, values))
 
+        setpoint_of = operator.itemgetter(*sp_idx)
+
         def scene(t: int, values: tuple) -> None:
-            sp = tuple(values[i] for i in sp_idx)
+            sp = setpoint_of(values)
             if not path or sp != path[-1]:
                 path.append(sp)
                 self._put(scene_ch, t, json.dumps(foxglove.setpoint_scene(t, sp, goal_ned, shadow, path)).encode())
@@ -359,9 +362,7 @@ class FlightRecorder:
             for channel, part in group.split(values):
                 self._write_row(t_ns, channel, part)
             return
-        for channel in group.channels:
-            self._next_seq(channel.channel)  # the backend numbers the group's rows the same way
-        self._remote_group(group, t_ns, values)
+        self._remote_group(group, t_ns, values)  # (it numbers the group's rows itself)
         for channel, index in group.derived_at:
             derived = self._derived.get(id(channel))
             if derived is not None:
