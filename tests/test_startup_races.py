@@ -21,7 +21,7 @@ from pymavlink import mavutil
 from sitl import WORKDIR, free_port, run_sr_mav, sr_mav_cmd
 
 from sr_mav.cli import main
-from sr_mav.cli.launch import Flight, FlyOptions, check_same_flight
+from sr_mav.cli.launch import Flight, FlyOptions, _child_cmd, check_same_flight
 from sr_mav.errors import UsageError
 from sr_mav.mavlink.endpoint import bind_udp, parse_endpoint
 from sr_mav.mavlink.link import MavLink
@@ -143,7 +143,7 @@ def test_timeout_holds_when_a_peer_never_appears(short_config):
     try:
         while stopped is None and time.monotonic() - started < 30:
             for pid, cmdline in _children(proc.pid):
-                if f"sr_mav.cli {absent} " in cmdline:
+                if " ".join(_child_cmd(absent)[1:]) + " " in cmdline:
                     os.kill(pid, signal.SIGSTOP)
                     stopped, started = pid, time.monotonic()
             time.sleep(0.005)

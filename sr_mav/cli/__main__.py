@@ -1,4 +1,4 @@
-"""``python -m sr_mav.cli`` is ``sr-mav``: the form the ``fly`` launcher starts its children with."""
+"""``python -m sr_mav.cli`` is ``sr-mav`` (``fly`` starts its children as :mod:`sr_mav.cli.child`)."""
 
 import sys
 

@@ -94,7 +94,7 @@ class FlyOptions:
 
 
 def _child_cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "sr_mav.cli", *args]
+    return [sys.executable, "-m", "sr_mav.cli.child", *args]  # sr-mav, ending without the interpreter's teardown
 
 
 def _timing(wall0: float, fc: dict, sup: dict, summary: MissionSummary) -> dict:
