@@ -9,8 +9,9 @@ disk caches). Each repeat runs, for both trees in turn (the order alternates), t
 ``python -m sr_mav.cli fly --governor baseline --seed 0 --json`` with its default log and with ``--log none``,
 and times it from spawn to exit. From fly's ``timing``: start-up (spawn of the launcher's FC child to its first
 tick) and the SR loop. Every flight's mission time, cycles and ``max_pnorm_mc`` must equal this tree's
-``sr-mav mission``; each repeat's two logs must hold the same flight (``bench/log_content.py``); ``sr-mav report
-LOG --out DIR`` is timed on both trees' logs.
+``sr-mav mission``; each repeat's two logs must hold the same flight (``bench/log_content.py``: every state,
+view and event record, in order, and the metadata) and give the same ``sr-mav report --json`` (the summary and
+the audit, recomputed from each log by its own tree), which ``sr-mav report LOG --out DIR`` times.
 
 Usage: ``python bench/bench_fly_command.py [--before REV] [--repeats N] [--json]``
 """
@@ -34,6 +35,8 @@ from log_content import differences  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 FLY = ("fly", "--governor", "baseline", "--seed", "0", "--json")
 KEYS = ("whole_s", "fc_first_tick_s", "flight_loop_s")
+PATHS = ("log", "files")
+"""Keys of ``sr-mav report --json`` that name files (the log's, the ones --out wrote), not the flight."""
 
 
 def run(tree: Path, *args: str) -> tuple[dict, float]:
@@ -76,12 +79,17 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"{i + 1}/{a.repeats} {name:>6} / {lg:<6}: whole {whole:.2f} s "
                           f"({key[0] / whole:.1f}x), first tick {row['fc_first_tick_s']:.2f} s, "
                           f"SR loop {row['flight_loop_s']:.3f} s, parity {row['parity']}", file=sys.stderr, flush=True)
-            same_log.append(differences(str(logs["before"]), str(logs["after"])))
+            found = differences(str(logs["before"]), str(logs["after"]))
+            reports = {}
             for name in names:
                 out_dir = scratch / f"report-{name}-{i}"
-                _, seconds = run(trees[name], "report", str(logs[name]), "--out", str(out_dir), "--json")
+                reports[name], seconds = run(trees[name], "report", str(logs[name]), "--out", str(out_dir), "--json")
                 report_s[name].append(seconds)
                 shutil.rmtree(out_dir, ignore_errors=True)
+            if {k: v for k, v in reports["before"].items() if k not in PATHS} != \
+                    {k: v for k, v in reports["after"].items() if k not in PATHS}:
+                found.append("sr-mav report --json differs")
+            same_log.append(found)
     finally:
         subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(worktree)], check=False)
         shutil.rmtree(scratch, ignore_errors=True)

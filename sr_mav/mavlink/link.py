@@ -30,8 +30,8 @@ MAX_DATAGRAMS_PER_RECEIVE = 256
 def freeze_startup_objects() -> None:
     """Move everything built so far (modules, the design, pymavlink's dialect) out of the garbage
     collector's reach (:func:`gc.freeze`): a full collection then scans only what the flight allocates,
-    instead of pausing a lockstep peer for tens of milliseconds several times a flight."""
-    gc.collect()
+    instead of pausing a lockstep peer for tens of milliseconds several times a flight. No collection first:
+    after the FC's imports it took 42 ms to find 7 unreachable objects, on the start-up's critical path."""
     gc.freeze()
 
 

@@ -11,6 +11,9 @@ import math
 import os
 
 os.environ.setdefault("MAVLINK20", "1")  # must precede the first pymavlink import
+# mavutil loads this dialect when it is imported ("all", both wire versions, unless set): ours is common, which
+# every link asks for anyway (sr_mav.mavlink.link), and which this module has loaded already
+os.environ.setdefault("MAVLINK_DIALECT", "common")
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
