@@ -172,7 +172,7 @@ class FlightControllerProcess:
                     # command a far setpoint; the summary reports it and the FC flies on
                     instability_reported = True
                     ep.statustext("SR mission terminated: ||x - x_sp||_P^2 > 10", mavlink.MAV_SEVERITY_CRITICAL)
-                if not np.all(np.isfinite(core.truth)):
+                if not np.isfinite(core.truth).all():
                     ep.statustext("simulation diverged (non-finite state), stopping", mavlink.MAV_SEVERITY_CRITICAL)
                     break
         finally:

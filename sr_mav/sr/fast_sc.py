@@ -69,3 +69,36 @@ def sc_ticks(truth, estimate, setpoint, last_input, k, ad, bd, l_gain, u_hover, 
         if v > rho_terminate or not finite:
             return done, row, True
     return done, row, False
+
+
+class ControlTick:
+    """One ordinary control tick (sensors, observer, LQR, rotors, plant) as one compiled call: :func:`sc_ticks`
+    for a single tick that never stops early. The FC core takes it for every armed tick without a rollback or an
+    attack's override; the per-tick path it replaces makes five compiled calls and the numpy around them, with
+    the same pieces in the same order on the same noise row, so the state comes out bit for bit the same
+    (tests/test_mission.py). The safety monitor still measures the tick on its own."""
+
+    NEVER = 1 << 62
+    """The T_est tick count given to the kernel: it never checks for an SC exit."""
+
+    def __init__(self, plant, sensors, fsw, design):
+        self.plant, self.sensors, self.fsw = plant, sensors, fsw
+        self._args = (design.k, design.ad, design.bd, design.l, design.u_hover, sensors.c_idx, sensors.stds)
+        self._plant_args = (plant._mixer, plant._mixer_inv, plant._f_max, plant.params, plant.dt_plant_s,
+                            design.plant_steps_per_tick, design.p)
+        self._advance_s = design.plant_steps_per_tick * plant.dt_plant_s
+        self._stats = np.zeros(4)
+        self.usable = bool(np.array_equal(sensors.c_idx, np.nonzero(design.c)[1]))
+        """The kernel takes one index list for what is measured and what the observer corrects: only when the
+        sensors measure exactly the design's outputs (always, for a design built from the configuration)."""
+
+    def __call__(self) -> np.ndarray:
+        """Run the tick; returns the wrench the flight software sent (a copy)."""
+        plant, sensors, fsw = self.plant, self.sensors, self.fsw
+        sensors.rows_left()
+        _, sensors.row, _ = sc_ticks(plant.state, fsw.estimate, fsw.setpoint, fsw.last_input, *self._args,
+                                     sensors.block, sensors.row, *self._plant_args, -1.0, 0, self.NEVER, 1, np.inf,
+                                     self._stats)
+        plant.time_s += self._advance_s
+        return fsw.last_input.copy()
+

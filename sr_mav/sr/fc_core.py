@@ -16,6 +16,7 @@ from sr_mav.config import DEFAULT_PROTECTED_MARGIN_TICKS
 from sr_mav.control.design import Design
 from sr_mav.control.flight_software import FlightSoftware
 from sr_mav.sr.attacks import Attack
+from sr_mav.sr.fast_sc import ControlTick
 from sr_mav.sr.monitor import SafetyMonitor
 from sr_mav.sr.sc_exit import SCExitRule
 from sr_mav.sr.wire import GUIDED, MODE_NAMES, wire_round
@@ -61,6 +62,7 @@ class FlightControllerCore:
         self.sensors = Sensors(cfg.noise, np.random.default_rng(seed))
         self.fsw = FlightSoftware(design, design.start_state)
         self.monitor = SafetyMonitor(design.p, cfg.sr.rho_m, cfg.sr.rho_terminate)
+        self._control_tick = ControlTick(self.plant, self.sensors, self.fsw, design)
         self.attack = attack
         self.protected_margin_ticks = protected_margin_ticks
         self.companion_timeout_ticks = companion_timeout_ticks
@@ -257,8 +259,11 @@ class FlightControllerCore:
                 attack, fsw = self.attack, self.fsw
                 override = lambda u: attack.output(u, fsw.estimate, fsw.setpoint)  # noqa: E731
             phase = self.sr_mode
-            self.last_output = self.fsw.tick(self.sensors.measure(self.plant.state), override)
-            self.plant.advance(self.last_output, self.design.plant_steps_per_tick)
+            if override is None and not self.fsw.in_rollback and self._control_tick.usable:
+                self.last_output = self._control_tick()
+            else:
+                self.last_output = self.fsw.tick(self.sensors.measure(self.plant.state), override)
+                self.plant.advance(self.last_output, self.design.plant_steps_per_tick)
             if self.sr_mode == "RB" and not self.fsw.in_rollback:
                 self.sr_mode = "SC"
                 self.sc_start_tick = self.tick + 1
