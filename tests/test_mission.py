@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 from sitl import mission_section
 
@@ -74,6 +75,36 @@ def test_compiled_sc_ticks_equal_the_per_tick_path(seed, attack):
     a.pop("wall_s"), b.pop("wall_s")
     assert a == b
     assert len(trace.t_s) == round(slow.mission_time_s / 0.01)  # every tick went through the slow path
+
+
+@pytest.mark.parametrize("noise", [None, 0.02])
+def test_the_fc_cores_compiled_tick_equals_its_five_call_path(noise):
+    """An armed FC core steps an ordinary tick in one compiled call (``ControlTick``); with it switched off
+    the same core runs sensors, LQR, observer, rotors and plant call by call. 3,000 ticks through setpoint
+    steps and a rollback: state, estimate, output, noise row and monitor agree bit for bit at every tick."""
+    from sr_mav.control.design import build_design
+    from sr_mav.sr.fc_core import FlightControllerCore
+
+    config = SRMavConfig() if noise is None else SRMavConfig().replace(noise={"sigma": noise})
+    design = build_design(config)
+    cores = [FlightControllerCore(design, seed=7, companion_timeout_ticks=None) for _ in range(2)]
+    cores[1]._control_tick.usable = False
+    for core in cores:
+        core.arm(True)
+        core.set_mode(4)
+    assert cores[0]._control_tick.usable
+    for tick in range(3000):
+        if tick % 500 == 100:
+            for core in cores:
+                core.sr_checkpoint(tick // 500 + 1, core.legit_setpoint + np.array([0.3, -0.2, -0.25] + [0.0] * 9))
+        for core in cores:
+            core.step()
+        a, b = cores
+        assert np.array_equal(a.truth, b.truth) and np.array_equal(a.estimate, b.estimate), tick
+        assert np.array_equal(a.last_output, b.last_output) and a.sensors.row == b.sensors.row, tick
+        assert a.monitor.last == b.monitor.last and a.sr_mode == b.sr_mode, tick
+    restored = [sum(e.kind == "restored" for e in core.events) for core in cores]
+    assert restored[0] == restored[1] == 6  # each checkpoint's window ended in a rollback (the five-call path)
 
 
 def test_a_goal_float32_cannot_hold_is_still_reached():
