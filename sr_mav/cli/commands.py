@@ -165,7 +165,7 @@ def realtime_warnings(result: dict, speedup: float) -> list[str]:
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
-    from sr_mav.cli.launch import FlyOptions, fly
+    from sr_mav.cli.launch import FlyOptions, fly, yield_to_children
 
     config = _load(args)
     if args.key is not None:
@@ -184,6 +184,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     def while_the_children_start() -> None:
         """The launcher's own checks and figures, in the children's start-up time (numpy and the design are
         imported here, not before the FC is spawned); a failing check stops the children, one line."""
+        yield_to_children()
         from sr_mav.control.design import build_design, min_mission_time_s
         from sr_mav.sr.attacks import ATTACKS
         from sr_mav.sr.governors import make_governor

@@ -127,7 +127,9 @@ def _starting(pid: int) -> str | None:
 LAUNCHER_NICENESS = 10
 
 
-def _yield_to_children() -> None:
+def yield_to_children() -> None:
+    """Lower this process's priority (:data:`LAUNCHER_NICENESS`) for good: for ``sr-mav fly``'s own process,
+    once its children run (the command ends with the flight), not for a program that embeds :func:`fly`."""
     try:
         os.nice(LAUNCHER_NICENESS)
     except OSError:
@@ -250,7 +252,6 @@ class Flight:
                 os.close(feed[0])
                 os.close(feed[1])
                 feed = None
-            _yield_to_children()
             if self.on_started is not None:
                 self.on_started()
             self._wait_companion(wall0, comp_out, early=record)
