@@ -50,8 +50,10 @@ from sr_mav.sr.supervisor import Supervisor
 from sr_mav.vehicle.frames import paper_to_ned
 
 #: Log writing per idle call between socket polls (seconds): a datagram that comes meanwhile waits at most
-#: this long (plus one record), and the FC's records are written as fast as the FC makes them.
-IDLE_SLICE_S = 50e-6
+#: this long (plus one record). Measured on the baseline flight (5 interleaved runs each): with 50 us slices
+#: the writer still had about 24,000 records to write when the mission ended (0.2 s after it); with 1 ms,
+#: 400-7,000 (0.02-0.06 s), for an SR loop about 0.03 s longer: the whole command 0.1 s shorter.
+IDLE_SLICE_S = 1e-3
 
 
 class CompanionProcess(AutopilotPhases):

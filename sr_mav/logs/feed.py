@@ -211,7 +211,7 @@ class FeedSink:
 
     def work(self, budget_s: float) -> bool:
         """Replay records for about ``budget_s`` (at least one, if one has arrived); False when there was none.
-        A budget of tens of microseconds keeps a datagram that arrives meanwhile waiting no longer than that,
+        A budget of about a millisecond keeps a datagram that arrives meanwhile waiting no longer than that,
         with far fewer socket polls between records than one record per call."""
         if not self.work_one():
             return False
