@@ -88,11 +88,11 @@ def test_the_fc_cores_compiled_tick_equals_its_five_call_path(noise):
     config = SRMavConfig() if noise is None else SRMavConfig().replace(noise={"sigma": noise})
     design = build_design(config)
     cores = [FlightControllerCore(design, seed=7, companion_timeout_ticks=None) for _ in range(2)]
-    cores[1]._control_tick.usable = False
+    cores[1].control_tick.usable = False
     for core in cores:
         core.arm(True)
         core.set_mode(4)
-    assert cores[0]._control_tick.usable
+    assert cores[0].control_tick.usable
     for tick in range(3000):
         if tick % 500 == 100:
             for core in cores:

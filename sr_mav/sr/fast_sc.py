@@ -83,12 +83,14 @@ class ControlTick:
 
     def __init__(self, plant, sensors, fsw, design):
         self.plant, self.sensors, self.fsw = plant, sensors, fsw
-        self._args = (design.k, design.ad, design.bd, design.l, design.u_hover, sensors.c_idx, sensors.stds)
-        self._plant_args = (plant._mixer, plant._mixer_inv, plant._f_max, plant.params, plant.dt_plant_s,
-                            design.plant_steps_per_tick, design.p)
+        self.kernel_args = (design.k, design.ad, design.bd, design.l, design.u_hover, sensors.c_idx, sensors.stds)
+        """:func:`sc_ticks`'s arguments after the four state arrays (the in-process mission passes them too)."""
+        self.plant_args = (plant._mixer, plant._mixer_inv, plant._f_max, plant.params, plant.dt_plant_s,
+                           design.plant_steps_per_tick, design.p)
+        """Its arguments after the noise block and row."""
         self._advance_s = design.plant_steps_per_tick * plant.dt_plant_s
         self._stats = np.zeros(4)
-        self.usable = bool(np.array_equal(sensors.c_idx, np.nonzero(design.c)[1]))
+        self.usable = bool(np.array_equal(sensors.c_idx, fsw._c_idx))
         """The kernel takes one index list for what is measured and what the observer corrects: only when the
         sensors measure exactly the design's outputs (always, for a design built from the configuration)."""
 
@@ -96,8 +98,8 @@ class ControlTick:
         """Run the tick; returns the wrench the flight software sent (a copy)."""
         plant, sensors, fsw = self.plant, self.sensors, self.fsw
         sensors.rows_left()
-        _, sensors.row, _ = sc_ticks(plant.state, fsw.estimate, fsw.setpoint, fsw.last_input, *self._args,
-                                     sensors.block, sensors.row, *self._plant_args, -1.0, 0, self.NEVER, 1, np.inf,
+        _, sensors.row, _ = sc_ticks(plant.state, fsw.estimate, fsw.setpoint, fsw.last_input, *self.kernel_args,
+                                     sensors.block, sensors.row, *self.plant_args, -1.0, 0, self.NEVER, 1, np.inf,
                                      self._stats)
         plant.time_s += self._advance_s
         return fsw.last_input.copy()

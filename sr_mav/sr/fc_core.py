@@ -62,7 +62,8 @@ class FlightControllerCore:
         self.sensors = Sensors(cfg.noise, np.random.default_rng(seed))
         self.fsw = FlightSoftware(design, design.start_state)
         self.monitor = SafetyMonitor(design.p, cfg.sr.rho_m, cfg.sr.rho_terminate)
-        self._control_tick = ControlTick(self.plant, self.sensors, self.fsw, design)
+        self.control_tick = ControlTick(self.plant, self.sensors, self.fsw, design)
+        """An ordinary armed tick in one compiled call (the in-process mission's SC kernel takes its arguments)."""
         self.attack = attack
         self.protected_margin_ticks = protected_margin_ticks
         self.companion_timeout_ticks = companion_timeout_ticks
@@ -259,8 +260,8 @@ class FlightControllerCore:
                 attack, fsw = self.attack, self.fsw
                 override = lambda u: attack.output(u, fsw.estimate, fsw.setpoint)  # noqa: E731
             phase = self.sr_mode
-            if override is None and not self.fsw.in_rollback and self._control_tick.usable:
-                self.last_output = self._control_tick()
+            if override is None and not self.fsw.in_rollback and self.control_tick.usable:
+                self.last_output = self.control_tick()
             else:
                 self.last_output = self.fsw.tick(self.sensors.measure(self.plant.state), override)
                 self.plant.advance(self.last_output, self.design.plant_steps_per_tick)

@@ -120,8 +120,6 @@ class MissionLoop:
         self.max_ticks = int(math.ceil(design.config.mission.max_time_s / design.ticks.dt_control_s))
         self.on_tick = on_tick
         self.pending: object | None = None
-        self._kernel_args = None
-        self._plant_args = None
         self.cycle_max_pnorm = 0.0
         """Max of ``||x - x_sp||_P^2`` on ground truth since the last decision (the paper's r_mpn), the B point
         at the checkpoint included."""
@@ -164,18 +162,13 @@ class MissionLoop:
                 or not np.array_equal(fsw.setpoint, fc.legit_setpoint)
                 or not np.array_equal(fc.legit_setpoint, wire_round(sup.setpoint))):
             return False
-        d, monitor, sensors = self.design, fc.monitor, fc.sensors
-        if self._kernel_args is None:
-            plant = fc.plant
-            self._kernel_args = (d.k, d.ad, d.bd, d.l, d.u_hover, sensors.c_idx, sensors.stds)
-            self._plant_args = (plant._mixer, plant._mixer_inv, plant._f_max, plant.params, plant.dt_plant_s,
-                                d.plant_steps_per_tick, d.p)
+        d, monitor, sensors, kernel = self.design, fc.monitor, fc.sensors, fc.control_tick
         sensors.rows_left()
         elapsed = fc.tick - sup.start_tick - sup.machine.mode_start_tick
         stats = np.array([monitor.max_pnorm, monitor.phase_max["SC"], self.cycle_max_pnorm, monitor.last])
         done, row, terminated = sc_ticks(
-            fc.plant.state, fsw.estimate, fsw.setpoint, fsw.last_input, *self._kernel_args, sensors.block,
-            sensors.row, *self._plant_args, sup.exit_hint() * HINT_MARGIN, elapsed, d.ticks.n_est,
+            fc.plant.state, fsw.estimate, fsw.setpoint, fsw.last_input, *kernel.kernel_args, sensors.block,
+            sensors.row, *kernel.plant_args, sup.exit_hint() * HINT_MARGIN, elapsed, d.ticks.n_est,
             self.max_ticks - fc.tick, monitor.rho_terminate, stats)
         if done == 0:
             return False
