@@ -5,13 +5,14 @@ zstd chunks, about ten records a tick) has to fit in the tens of microseconds ea
 So the work is split where the idle time is. The FC's :class:`~sr_mav.logs.recorder.FlightRecorder` writes,
 in its waits, the frames' JSON (from the message in hand) and its events, and hands everything to a
 :class:`FeedBackend` instead of a file, as the MCAP writer's calls packed into a pipe; the state rows
-travel as numbers (:meth:`FeedBackend.add_row`), and a frame that would need decoding again goes on as
-bytes when the FC's queue is long. The companion, which spends most of each tick waiting for the FC's
-next datagram, runs a :class:`FeedSink` between its socket polls: it replays those calls on an
-:class:`~sr_mav.logs.recorder.McapFile`, one record per call, makes the rows' text and derives ``/viz/pose``
-from each truth row. ``sr-mav fly`` connects the two.
+travel as numbers, a tick's rows as one record (:meth:`FeedBackend.add_group`), and a frame that would need
+decoding again goes on as bytes when the FC's queue is long. The companion, which spends most of each tick
+waiting for the FC's next datagram, runs a :class:`FeedSink` between its socket polls: it replays those calls
+on the MCAP writer in slices of about a millisecond (:meth:`FeedSink.work`), makes the rows' text and derives
+``/viz/pose`` from each truth row. ``sr-mav fly`` connects the two.
 
-The pipe blocks the FC when it is full, so a slow writer slows the flight and never loses a record.
+The sink reads all the pipe holds into its memory, up to :data:`MAX_BUFFERED`; past it the pipe fills and
+blocks the FC, so a slow writer slows the flight and never loses a record.
 Records travel as :mod:`marshal`-led lists of tuples, one length-prefixed batch per write: both ends
 run the same Python, and marshal is the cheapest way to move bytes, numbers and short strings.
 """
