@@ -74,7 +74,6 @@ class RowGroup:
         self.widths = tuple(len(c.fields) for c in self.channels)
         ends = [sum(self.widths[:i + 1]) for i in range(len(self.widths))]
         self.slices = tuple(zip([0, *ends[:-1]], ends))
-        self.derived_at = tuple(zip(self.channels, self.slices))
 
     def split(self, values: tuple) -> list[tuple[RowChannel, tuple]]:
         if len(values) != sum(self.widths):
@@ -363,10 +362,10 @@ class FlightRecorder:
                 self._write_row(t_ns, channel, part)
             return
         self._remote_group(group, t_ns, values)  # (it numbers the group's rows itself)
-        for channel, index in group.derived_at:
+        for channel, (start, end) in zip(group.channels, group.slices):
             derived = self._derived.get(id(channel))
             if derived is not None:
-                derived(t_ns, values[index[0]:index[1]])
+                derived(t_ns, values[start:end])
 
     def maybe_flush(self) -> None:
         now = time.monotonic()
